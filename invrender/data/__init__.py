@@ -1,0 +1,1 @@
+"""Datasets: the Mitsuba 3 scene builder and renderer, and the dataset reader/writer."""

@@ -1,0 +1,213 @@
+"""The dataset format: NeRF/Blender ``transforms.json`` plus lights, mesh and material.
+
+```
+{
+  "camera_angle_x": 0.69,                  # or "fl_x", "fl_y", "cx", "cy", "w", "h"
+  "w": 256, "h": 256,
+  "mesh": "mesh.obj",                      # relative to the dataset folder
+  "material": {"model": "lambert_ggx", "k_s": 0.2},
+  "height_scale": 0.02,
+  "lights": [{"type": "point", "position": [x, y, z], "intensity": [r, g, b]}],
+  "split": {"train": [0, 1, ...], "test": [...]},
+  "maps": {"albedo": "gt/albedo.exr", ...},          # optional true maps
+  "frames": [{"file_path": "images/000.exr",
+              "transform_matrix": [[...4x4 camera-to-world, OpenGL axes...]],
+              "lights": [...]}]                      # optional per-frame lights
+}
+```
+Intrinsic keys may also appear per frame (they override the top-level ones).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from invrender.errors import InvrenderError
+from invrender.io import read_exr, read_json, read_png, srgb_to_linear, write_json
+from invrender.scene.camera import Camera
+from invrender.scene.lights import PointLight
+from invrender.scene.maps import MAP_NAMES, MaterialMaps, decode_normal
+from invrender.scene.mesh import Mesh, load_mesh
+
+FORMAT = "invrender-dataset/1"
+
+
+@dataclass
+class Frame:
+    """One image of the dataset: a camera and the lights that were on."""
+
+    image_path: Path
+    camera: Camera
+    lights: list[PointLight]
+
+
+@dataclass
+class Dataset:
+    """A dataset read from ``transforms.json`` (see the module docstring)."""
+
+    root: Path
+    frames: list[Frame]
+    mesh_path: Path
+    material: dict
+    height_scale: float
+    split: dict[str, list[int]]
+    maps: dict[str, Path] = field(default_factory=dict)
+
+    def load_mesh(self) -> Mesh:
+        return load_mesh(self.mesh_path)
+
+    def load_image(self, index: int) -> np.ndarray:
+        """Frame ``index``'s image ``[H, W, 3]`` float32 linear radiance.
+
+        Raises:
+            InvrenderError: missing file, wrong size, or NaN/Inf/negative pixels.
+        """
+        frame = self.frames[index]
+        path = frame.image_path
+        img = read_png(path)[..., :3] if path.suffix.lower() == ".png" else read_exr(path)
+        if path.suffix.lower() == ".png":
+            img = srgb_to_linear(img).astype(np.float32)
+        if img.shape[-1] == 1:
+            img = np.repeat(img, 3, axis=-1)
+        img = img[..., :3]
+        cam = frame.camera
+        if img.shape[:2] != (cam.height, cam.width):
+            raise InvrenderError(f"{path}: image is {img.shape[1]}x{img.shape[0]} but the "
+                                 f"camera says {cam.width}x{cam.height}; fix 'w'/'h' or the image")
+        bad = ~np.isfinite(img)
+        if bad.any():
+            raise InvrenderError(f"{path}: {int(bad.any(-1).sum())} pixels are NaN or Inf; "
+                                 "re-render the frame or drop it from the split")
+        if (img < 0).any():
+            raise InvrenderError(f"{path}: {int((img < 0).any(-1).sum())} pixels are negative; "
+                                 "images must be linear radiance >= 0")
+        return img
+
+    def load_true_maps(self) -> MaterialMaps | None:
+        """The optional true maps (for scoring), or None when the dataset has none."""
+        if not all(k in self.maps for k in MAP_NAMES):
+            return None
+        import torch
+
+        m = {k: torch.from_numpy(read_exr(self.maps[k])) for k in MAP_NAMES}
+        return MaterialMaps(albedo=m["albedo"][..., :3], roughness=m["roughness"][..., :1],
+                            height=m["height"][..., :1],
+                            normal=decode_normal(m["normal"][..., :3]))
+
+
+def _intrinsics(d: dict, base: dict, where: str) -> dict:
+    merged = {**base, **{k: d[k] for k in ("camera_angle_x", "camera_angle_y", "fl_x", "fl_y",
+                                           "cx", "cy", "w", "h") if k in d}}
+    if "w" not in merged or "h" not in merged:
+        raise InvrenderError(f"{where}: image size missing; add 'w' and 'h' to transforms.json")
+    w, h = int(merged["w"]), int(merged["h"])
+    if "fl_x" in merged:
+        fx = float(merged["fl_x"])
+        fy = float(merged.get("fl_y", fx))
+    elif "camera_angle_x" in merged:
+        fx = 0.5 * w / math.tan(0.5 * float(merged["camera_angle_x"]))
+        fy = (0.5 * h / math.tan(0.5 * float(merged["camera_angle_y"]))
+              if "camera_angle_y" in merged else fx)
+    else:
+        raise InvrenderError(f"{where}: no focal length; add 'camera_angle_x' or 'fl_x'")
+    return {"w": w, "h": h, "fx": fx, "fy": fy, "cx": float(merged.get("cx", w / 2)),
+            "cy": float(merged.get("cy", h / 2))}
+
+
+def _light(d: dict, where: str) -> PointLight:
+    if d.get("type", "point") != "point":
+        raise InvrenderError(f"{where}: light type {d.get('type')!r} is not supported; "
+                             "use 'point'")
+    try:
+        pos = [float(x) for x in d["position"]]
+        inten = d["intensity"]
+        inten = [float(inten)] * 3 if isinstance(inten, int | float) else [float(x) for x in inten]
+    except (KeyError, TypeError, ValueError):
+        raise InvrenderError(f"{where}: a point light needs 'position' [x,y,z] and "
+                             "'intensity' [r,g,b]") from None
+    if len(pos) != 3 or len(inten) != 3:
+        raise InvrenderError(f"{where}: 'position' and 'intensity' need 3 numbers each")
+    return PointLight(pos, inten, float(d.get("kc", 0.0)), float(d.get("kl", 0.0)),
+                      float(d.get("kq", 1.0)))
+
+
+def read_dataset(root: str | Path) -> Dataset:
+    """Read and validate ``root/transforms.json`` (images are read lazily).
+
+    Raises:
+        InvrenderError: missing folder/file/key, malformed values, missing images.
+    """
+    root = Path(root)
+    tf = root / "transforms.json"
+    if not tf.is_file():
+        raise InvrenderError(f"no transforms.json in {root}; point --dataset at a dataset folder")
+    d = read_json(tf)
+    where = str(tf)
+    for key in ("frames", "mesh"):
+        if key not in d:
+            raise InvrenderError(f"{where}: missing key '{key}'")
+    base = {k: d[k] for k in ("camera_angle_x", "camera_angle_y", "fl_x", "fl_y", "cx", "cy",
+                              "w", "h") if k in d}
+    top_lights = [_light(x, f"{where} lights[{i}]") for i, x in enumerate(d.get("lights", []))]
+    frames = []
+    for i, fr in enumerate(d["frames"]):
+        fw = f"{where} frames[{i}]"
+        if "file_path" not in fr or "transform_matrix" not in fr:
+            raise InvrenderError(f"{fw}: needs 'file_path' and 'transform_matrix'")
+        m = np.asarray(fr["transform_matrix"], dtype=np.float64)
+        if m.shape != (4, 4) or not np.isfinite(m).all():
+            raise InvrenderError(f"{fw}: 'transform_matrix' must be a finite 4x4 matrix")
+        intr = _intrinsics(fr, base, fw)
+        cam = Camera(m, intr["w"], intr["h"], intr["fx"], intr["fy"], intr["cx"], intr["cy"])
+        lights = ([_light(x, f"{fw} lights[{k}]") for k, x in enumerate(fr["lights"])]
+                  if "lights" in fr else top_lights)
+        if not lights:
+            raise InvrenderError(f"{fw}: no lights; add a top-level or per-frame 'lights' list")
+        path = root / fr["file_path"]
+        if path.suffix == "":
+            path = path.with_suffix(".exr")
+        if not path.is_file():
+            raise InvrenderError(f"{fw}: image not found: {path}")
+        frames.append(Frame(path, cam, lights))
+    n = len(frames)
+    if n == 0:
+        raise InvrenderError(f"{where}: 'frames' is empty")
+    split = d.get("split", {"train": list(range(n)), "test": []})
+    for k in ("train", "test"):
+        idx = split.get(k, [])
+        if any((not isinstance(i, int)) or i < 0 or i >= n for i in idx):
+            raise InvrenderError(f"{where}: split '{k}' must list frame indices in [0, {n})")
+    if not split.get("train"):
+        raise InvrenderError(f"{where}: split 'train' is empty")
+    mesh_path = root / d["mesh"]
+    if not mesh_path.is_file():
+        raise InvrenderError(f"{where}: mesh not found: {mesh_path}")
+    material = dict(d.get("material", {"model": "lambert_ggx", "k_s": 0.0}))
+    material.setdefault("model", "lambert_ggx")
+    maps = {k: root / p for k, p in d.get("maps", {}).items()}
+    return Dataset(root, frames, mesh_path, material, float(d.get("height_scale", 0.0)),
+                   {"train": list(split.get("train", [])), "test": list(split.get("test", []))},
+                   maps)
+
+
+def write_transforms(root: str | Path, frames: list[dict], mesh: str, material: dict,
+                     height_scale: float, split: dict, maps: dict | None = None,
+                     lights: list[dict] | None = None, extra: dict | None = None) -> Path:
+    """Write ``root/transforms.json`` atomically; ``frames`` are already in JSON form."""
+    d: dict = {"format": FORMAT}
+    if extra:
+        d.update(extra)
+    d.update({"mesh": mesh, "material": material, "height_scale": height_scale,
+              "split": split})
+    if lights is not None:
+        d["lights"] = lights
+    if maps:
+        d["maps"] = maps
+    d["frames"] = frames
+    path = Path(root) / "transforms.json"
+    write_json(path, d)
+    return path

@@ -1,0 +1,92 @@
+"""Procedural ground-truth maps for synthetic scenes (deterministic from a seed)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from invrender.scene.maps import MaterialMaps, normal_from_height
+
+
+def _value_noise(rng: np.random.Generator, res: int, cells: int) -> np.ndarray:
+    """Smooth value noise ``[res, res]`` in [0, 1]: a ``cells²`` random grid, bicubic-smoothstep
+    interpolated at texel centres."""
+    grid = rng.random((cells + 1, cells + 1))
+    t = (np.arange(res) + 0.5) / res * cells
+    i0 = np.floor(t).astype(int)
+    f = t - i0
+    f = f * f * (3 - 2 * f)
+    a = grid[i0][:, i0]
+    b = grid[i0][:, i0 + 1]
+    c = grid[i0 + 1][:, i0]
+    d = grid[i0 + 1][:, i0 + 1]
+    fx, fy = f[None, :], f[:, None]
+    return (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
+
+
+def _fbm(rng: np.random.Generator, res: int, base_cells: int, octaves: int) -> np.ndarray:
+    out = np.zeros((res, res))
+    amp, total = 1.0, 0.0
+    for o in range(octaves):
+        out += amp * _value_noise(rng, res, base_cells * 2**o)
+        total += amp
+        amp *= 0.5
+    return out / total
+
+
+def _smoothstep(e0: float, e1: float, x: np.ndarray) -> np.ndarray:
+    t = np.clip((x - e0) / (e1 - e0), 0.0, 1.0)
+    return t * t * (3 - 2 * t)
+
+
+def procedural_maps(resolution: int, height_scale: float, uv_scale: tuple[float, float],
+                    seed: int = 0, roughness_range: tuple[float, float] = (0.15, 0.8),
+                    tiles: int = 4, bricks: tuple[int, int] = (4, 8)) -> MaterialMaps:
+    """Ground truth for the demo scene.
+
+    - albedo: ``tiles × tiles`` coloured tiles with multiplicative noise, in [0.04, 0.9];
+    - roughness: diagonal bands times a smooth noise field (independent of the albedo's
+      pattern), in ``roughness_range``;
+    - height: bevelled bricks (running bond) with shallow bumps, in [0, 1];
+    - normal: derived from the height with :func:`normal_from_height`.
+
+    Args:
+        resolution: square map resolution ``R`` (maps are ``[R, R, C]``).
+        height_scale, uv_scale: as in :func:`normal_from_height`.
+    """
+    rng = np.random.default_rng(seed)
+    R = resolution
+    t = (np.arange(R) + 0.5) / R
+    u, v = np.meshgrid(t, t, indexing="xy")  # u along columns, v along rows
+
+    palette = rng.uniform(0.08, 0.85, size=(tiles * tiles, 3))
+    tile = (np.floor(v * tiles) * tiles + np.floor(u * tiles)).astype(int)
+    noise = _fbm(rng, R, 8, 3)
+    albedo = palette[tile] * (0.75 + 0.5 * noise[..., None])
+    albedo = np.clip(albedo, 0.04, 0.9)
+
+    bands = 0.5 + 0.5 * np.sin(2 * np.pi * 2.5 * (u + 0.6 * v) + 0.7)
+    rnoise = _fbm(rng, R, 3, 2)
+    r = 0.55 * bands + 0.45 * rnoise
+    r = (r - r.min()) / max(r.max() - r.min(), 1e-9)
+    lo, hi = roughness_range
+    roughness = lo + (hi - lo) * r
+
+    rows, cols = bricks
+    bv = v * rows
+    row_idx = np.floor(bv)
+    bu = u * cols + 0.5 * (row_idx % 2)
+    fu = bu - np.floor(bu)
+    fv = bv - row_idx
+    # distance to the mortar in brick-local units, bevel a few texels wide
+    edge = np.minimum(np.minimum(fu, 1 - fu) / cols * R, np.minimum(fv, 1 - fv) / rows * R)
+    brick = _smoothstep(0.8, 4.0, edge)
+    bumps = _fbm(rng, R, 6, 2)
+    height = 0.1 + 0.7 * brick + 0.2 * brick * bumps
+    height = (height - height.min()) / max(height.max() - height.min(), 1e-9)
+
+    h = torch.tensor(height, dtype=torch.float32)[..., None]
+    normal = normal_from_height(h, height_scale, uv_scale)
+    return MaterialMaps(albedo=torch.tensor(albedo, dtype=torch.float32),
+                        roughness=torch.tensor(roughness, dtype=torch.float32)[..., None],
+                        height=h, normal=normal)

@@ -1,0 +1,1 @@
+"""Fitting: the deferred forward model, parameterisations, losses, the loop, metrics."""

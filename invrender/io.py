@@ -1,0 +1,161 @@
+"""File I/O shared by every stage: atomic writes, EXR, PNG, JSON.
+
+Every writer goes through :func:`atomic_path`, so an interrupted run never
+leaves a half-written file in place of a good earlier one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from invrender.errors import InvrenderError
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; move it over ``path`` on success.
+
+    The temporary file keeps ``path``'s extension (writers pick the format from it).
+    On an exception the temporary file is removed and ``path`` is untouched.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    suffix = suffix if suffix is not None else path.suffix
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{suffix}", dir=path.parent)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        os.replace(tmp_path, path)
+    finally:
+        if tmp_path.exists():
+            tmp_path.unlink()
+
+
+def write_text(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+
+
+def write_json(path: str | os.PathLike, data: Any) -> None:
+    """Write ``data`` as indented JSON atomically."""
+    write_text(path, json.dumps(data, indent=2, sort_keys=False) + "\n")
+
+
+def read_json(path: str | os.PathLike) -> Any:
+    """Read a JSON file; a missing or malformed file is an :class:`InvrenderError`."""
+    path = Path(path)
+    if not path.is_file():
+        raise InvrenderError(f"file not found: {path}")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise InvrenderError(f"{path} is not valid JSON (line {e.lineno}: {e.msg})") from None
+
+
+_CHANNELS = {1: "Y", 2: "RG", 3: "RGB", 4: "RGBA"}
+
+
+def write_exr(path: str | os.PathLike, image: np.ndarray) -> None:
+    """Write a linear float32 EXR atomically.
+
+    Args:
+        image: ``[H, W]`` or ``[H, W, C]`` with C in 1..4 (Y, RG, RGB, RGBA).
+    """
+    import OpenEXR
+
+    image = np.asarray(image, dtype=np.float32)
+    if image.ndim == 2:
+        image = image[..., None]
+    if image.ndim != 3 or image.shape[-1] not in _CHANNELS:
+        raise ValueError(f"write_exr expects [H, W] or [H, W, 1..4], got {image.shape}")
+    name = _CHANNELS[image.shape[-1]]
+    data = image[..., 0] if image.shape[-1] == 1 else image
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    with atomic_path(path) as tmp:
+        OpenEXR.File(header, {name: np.ascontiguousarray(data)}).write(str(tmp))
+
+
+def read_exr(path: str | os.PathLike) -> np.ndarray:
+    """Read an EXR into float32 ``[H, W, C]`` (C = 1, 2, 3 or 4).
+
+    Raises:
+        InvrenderError: the file is missing or is not a readable EXR.
+    """
+    import OpenEXR
+
+    path = Path(path)
+    if not path.is_file():
+        raise InvrenderError(f"image not found: {path}")
+    try:
+        with OpenEXR.File(str(path), separate_channels=True) as f:
+            channels = {k: np.asarray(v.pixels) for k, v in f.channels().items()}
+    except Exception as e:  # OpenEXR raises bare RuntimeErrors / OSErrors
+        raise InvrenderError(f"cannot read EXR {path}: {e}") from None
+    for order in ("RGBA", "RGB", "RG", "Y"):
+        if all(c in channels for c in order):
+            return np.stack([channels[c] for c in order], axis=-1).astype(np.float32)
+    if len(channels) == 1:
+        return next(iter(channels.values()))[..., None].astype(np.float32)
+    raise InvrenderError(f"EXR {path} has channels {sorted(channels)}; expected RGB(A), RG or Y")
+
+
+def linear_to_srgb(x: np.ndarray) -> np.ndarray:
+    """The sRGB transfer function on linear values clipped to [0, 1]."""
+    x = np.clip(x, 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+
+
+def srgb_to_linear(x: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`linear_to_srgb`."""
+    x = np.clip(x, 0.0, 1.0)
+    return np.where(x <= 0.04045, x / 12.92, np.power((x + 0.055) / 1.055, 2.4))
+
+
+def write_png(path: str | os.PathLike, image: np.ndarray, srgb: bool = True,
+              bits: int = 8) -> None:
+    """Write ``[H, W]`` or ``[H, W, 1|3|4]`` values in [0, 1] as a PNG, atomically.
+
+    Args:
+        srgb: apply the sRGB transfer function first (for linear radiance/colour).
+        bits: 8 or 16 (16-bit only for single-channel images).
+    """
+    from PIL import Image
+
+    image = np.asarray(image, dtype=np.float64)
+    if image.ndim == 3 and image.shape[-1] == 1:
+        image = image[..., 0]
+    image = linear_to_srgb(image) if srgb else np.clip(image, 0.0, 1.0)
+    if bits == 16:
+        if image.ndim != 2:
+            raise ValueError(f"16-bit PNG needs a single channel, got {image.shape}")
+        pil = Image.fromarray(np.round(image * 65535).astype(np.uint16))
+    elif bits == 8:
+        pil = Image.fromarray(np.round(image * 255).astype(np.uint8))
+    else:
+        raise ValueError(f"bits must be 8 or 16, got {bits}")
+    with atomic_path(path) as tmp:
+        pil.save(tmp, format="PNG")
+
+
+def read_png(path: str | os.PathLike) -> np.ndarray:
+    """Read a PNG into float32 in [0, 1], ``[H, W, C]``; no transfer function applied."""
+    from PIL import Image
+
+    path = Path(path)
+    if not path.is_file():
+        raise InvrenderError(f"image not found: {path}")
+    with Image.open(path) as im:
+        arr = np.asarray(im)
+    scale = 65535.0 if arr.dtype == np.uint16 or arr.dtype == np.int32 else 255.0
+    arr = arr.astype(np.float32) / scale
+    return arr[..., None] if arr.ndim == 2 else arr

@@ -1,0 +1,51 @@
+#!/usr/bin/env bash
+# Set up a fresh machine for invrender: virtual env in .venv, torch first,
+# then the package with its dependencies, then a usable Dr.Jit LLVM back end.
+# Idempotent: a second run only checks what the first one did.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+PYTHON=${PYTHON:-python3}
+VENV=${VENV:-.venv}
+TORCH_VERSION=${TORCH_VERSION:-2.13.0}
+STAMP="$VENV/.invrender-setup"
+
+if [ ! -x "$VENV/bin/python" ]; then
+  echo "[setup] creating $VENV with $($PYTHON --version)"
+  "$PYTHON" -m venv "$VENV"
+fi
+PY="$VENV/bin/python"
+
+# The stamp records the hash of the inputs of the last successful set-up.
+want=$(cat pyproject.toml scripts/setup.sh | sha1sum | cut -d' ' -f1)
+if [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$want" ]; then
+  echo "[setup] $VENV is up to date"
+  exit 0
+fi
+
+"$PY" -m pip install -q --upgrade pip >/dev/null
+# torch before anything that depends on it: a pre-installed torch is kept,
+# otherwise the pinned release (a CPU build where one lies on local disk).
+if ! "$PY" -c "import torch" >/dev/null 2>&1; then
+  echo "[setup] installing torch==$TORCH_VERSION"
+  "$PY" -m pip install -q "torch==$TORCH_VERSION"
+fi
+echo "[setup] installing invrender and its dependencies"
+"$PY" -m pip install -q -e ".[test]"
+
+# Dr.Jit's LLVM back end needs libLLVM >= 16; with an older one it aborts the
+# process, so probe it in a subprocess.
+probe() { "$PY" -m invrender.data.mitsuba_variant --probe >/dev/null 2>&1; }
+if ! probe; then
+  if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then
+    echo "[setup] Dr.Jit's LLVM back end is not usable: installing libllvm19 with apt"
+    (apt-get install -y -q libllvm19 >/dev/null 2>&1) || \
+      (apt-get update -q >/dev/null 2>&1 && apt-get install -y -q libllvm19 >/dev/null 2>&1) || \
+      echo "[setup] warning: could not install libllvm19; Mitsuba falls back to scalar_rgb"
+  else
+    echo "[setup] warning: Dr.Jit's LLVM back end is not usable and apt is not available as root;"
+    echo "[setup]          install libLLVM >= 16 for speed; Mitsuba falls back to scalar_rgb"
+  fi
+fi
+"$PY" -m invrender.data.mitsuba_variant --report
+echo "$want" > "$STAMP"
