@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import torch
 
 from invrender.ops.raster import interpolate, rasterize
-from invrender.ops.texture import sample
+from invrender.ops.texture import LinearOperator, bilinear_operator, sample
 from invrender.scene.camera import Camera
 from invrender.scene.lights import PointLight
 from invrender.scene.maps import MaterialMaps
@@ -98,31 +98,34 @@ def sample_material(gb: GBuffer, maps: MaterialMaps, wrap: str = "clamp"
 
 
 def frame_lights(frames_lights: Sequence[Sequence[PointLight]]
-                 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Pad per-frame light lists to ``[Fr, K, 3]`` positions and intensities (padding has
-    intensity 0)."""
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Pad per-frame light lists to ``[Fr, K, 3]`` positions, intensities and attenuation
+    ``(kc, kl, kq)`` (padding has intensity 0 and attenuation ``(0, 0, 1)``)."""
     k = max(len(x) for x in frames_lights)
     pos = torch.zeros(len(frames_lights), k, 3)
     inten = torch.zeros(len(frames_lights), k, 3)
+    att = torch.tensor([0.0, 0.0, 1.0]).repeat(len(frames_lights), k, 1)
     for i, lights in enumerate(frames_lights):
-        p, e, _ = point_light_tensors(lights)
+        p, e, a = point_light_tensors(lights)
         pos[i, : len(lights)] = p
         inten[i, : len(lights)] = e
-    return pos, inten
+        att[i, : len(lights)] = a
+    return pos, inten, att
 
 
 def shade_samples(gb: GBuffer, albedo: torch.Tensor, roughness: torch.Tensor,
                   normal: torch.Tensor, light_pos: torch.Tensor, light_int: torch.Tensor,
-                  material: dict) -> torch.Tensor:
+                  material: dict, light_att: torch.Tensor | None = None) -> torch.Tensor:
     """Radiance ``[N, Fr, 3]`` of every sample for ``Fr`` frames with lights
-    ``[Fr, K, 3]`` (each frame sums its K lights)."""
+    ``[Fr, K, 3]`` (each frame sums its K lights; ``light_att`` is ``(kc, kl, kq)``)."""
     brdf = get_brdf(material.get("model", "lambert_ggx"))
     fr, k = light_pos.shape[:2]
     params = {"albedo": albedo, "roughness": roughness,
               "k_s": float(material.get("k_s", 0.0))}
     rad = shade_point_lights(brdf, gb.position, normal, gb.normal, gb.view_dir,
                              light_pos.reshape(fr * k, 3), light_int.reshape(fr * k, 3),
-                             params, per_light=True)
+                             params, None if light_att is None else light_att.reshape(fr * k, 3),
+                             per_light=True)
     return rad.view(-1, fr, k, 3).sum(2)
 
 
@@ -143,6 +146,188 @@ def render(mesh: Mesh, maps: MaterialMaps, camera: Camera, lights: Sequence[Poin
     """
     gb = build_gbuffer(mesh, camera, supersample)
     albedo, rough, n = sample_material(gb, maps)
-    pos, inten = frame_lights([list(lights)])
-    rad = shade_samples(gb, albedo, rough, n, pos, inten, material)
+    pos, inten, att = frame_lights([list(lights)])
+    rad = shade_samples(gb, albedo, rough, n, pos, inten, material, att)
     return resolve(gb, rad)[0].view(camera.height, camera.width, 3)
+
+
+@dataclass
+class SampleBatch:
+    """The G-buffers of several cameras concatenated into one flat batch, with the
+    frames of each camera padded to ``F`` (and their lights to ``K``).
+
+    Shading all samples of all frames at once keeps the tensor shapes fixed, so the
+    whole step compiles into a few fused kernels.
+
+    Attributes:
+        uv ``[N, 2]``; position, normal, tangent, bitangent, view_dir ``[N, 3]``;
+        sample_camera ``[N]`` and sample_pixel ``[N]`` (index into the ``P`` covered
+        pixels); light_pos, light_int, light_att ``[C, F, K, 3]``; targets ``[P, F, 3]``;
+        frame_valid ``[P, F]`` (1 where the pixel's camera has that frame);
+        frame_ids ``[C][F]`` dataset frame indices (``-1`` for padding);
+        pixel_camera, pixel_index ``[P]`` (camera and ``row·W + col`` of each pixel).
+    """
+
+    uv: torch.Tensor
+    position: torch.Tensor
+    normal: torch.Tensor
+    tangent: torch.Tensor
+    bitangent: torch.Tensor
+    view_dir: torch.Tensor
+    sample_camera: torch.Tensor
+    sample_pixel: torch.Tensor
+    light_pos: torch.Tensor
+    light_int: torch.Tensor
+    light_att: torch.Tensor
+    targets: torch.Tensor
+    frame_valid: torch.Tensor
+    frame_ids: list[list[int]]
+    pixel_camera: torch.Tensor
+    pixel_index: torch.Tensor
+    weight: float
+
+    @property
+    def num_samples(self) -> int:
+        return int(self.uv.shape[0])
+
+
+def make_batch(gbuffers: Sequence[GBuffer], frame_ids: Sequence[Sequence[int]],
+               lights: Sequence[Sequence[Sequence[PointLight]]],
+               targets: Sequence[torch.Tensor] | None) -> SampleBatch:
+    """Concatenate cameras' G-buffers and their frames.
+
+    Args:
+        gbuffers: one per camera (same supersampling).
+        frame_ids: per camera, the dataset indices of its frames.
+        lights: per camera, per frame, the lights that were on.
+        targets: per camera ``[Fr, H·W, 3]`` images, or None (zeros).
+    """
+    if not gbuffers:
+        raise ValueError("make_batch needs at least one camera")
+    F_ = max(len(f) for f in frame_ids)
+    K = max(len(fl) for cam in lights for fl in cam)
+    C = len(gbuffers)
+    light_pos = torch.zeros(C, F_, K, 3)
+    light_int = torch.zeros(C, F_, K, 3)
+    light_att = torch.tensor([0.0, 0.0, 1.0]).repeat(C, F_, K, 1)
+    parts: dict[str, list[torch.Tensor]] = {k: [] for k in (
+        "uv", "position", "normal", "tangent", "bitangent", "view_dir", "sample_camera",
+        "sample_pixel", "targets", "frame_valid", "pixel_camera", "pixel_index")}
+    offset = 0
+    for c, gb in enumerate(gbuffers):
+        pos, inten, att = frame_lights(lights[c])
+        light_pos[c, : pos.shape[0], : pos.shape[1]] = pos
+        light_int[c, : pos.shape[0], : pos.shape[1]] = inten
+        light_att[c, : pos.shape[0], : pos.shape[1]] = att
+        pix = torch.nonzero(gb.coverage > 0).squeeze(1)
+        compact = torch.full((gb.height * gb.width,), -1, dtype=torch.long)
+        compact[pix] = torch.arange(len(pix)) + offset
+        for k in ("uv", "position", "normal", "tangent", "bitangent", "view_dir"):
+            parts[k].append(getattr(gb, k))
+        parts["sample_camera"].append(torch.full((gb.num_samples,), c, dtype=torch.long))
+        parts["sample_pixel"].append(compact[gb.pixel])
+        n_fr = len(frame_ids[c])
+        tgt = torch.zeros(len(pix), F_, 3)
+        if targets is not None:
+            tgt[:, :n_fr] = targets[c][:, pix].permute(1, 0, 2)
+        parts["targets"].append(tgt)
+        valid = torch.zeros(len(pix), F_)
+        valid[:, :n_fr] = 1.0
+        parts["frame_valid"].append(valid)
+        parts["pixel_camera"].append(torch.full((len(pix),), c, dtype=torch.long))
+        parts["pixel_index"].append(pix)
+        offset += len(pix)
+    cat = {k: torch.cat(v) for k, v in parts.items()}
+    ids = [list(f) + [-1] * (F_ - len(f)) for f in frame_ids]
+    return SampleBatch(light_pos=light_pos, light_int=light_int, light_att=light_att,
+                       frame_ids=ids,
+                       weight=gbuffers[0].weight, **cat)
+
+
+@dataclass
+class FixedShading:
+    """Everything of a :class:`SampleBatch` that stays constant while only the maps
+    change: the bilinear lookups as a sparse operator, the box filter as a sparse
+    operator, and per (sample, frame·light) the unit light direction and the
+    incident-radiance factor ``I / (kc + kl·d + kq·d²)`` (zero where light or viewer is below the
+    geometric normal).
+
+    Attributes:
+        lookup: ``[N, R·R]`` operator; resolve: ``[P, N]`` operator (weights ``1/s²``).
+        light_dir, light_scale: ``[N, F·K, 3]``.
+    """
+
+    lookup: LinearOperator
+    resolve: LinearOperator
+    tangent: torch.Tensor
+    bitangent: torch.Tensor
+    normal: torch.Tensor
+    view_dir: torch.Tensor
+    light_dir: torch.Tensor
+    light_scale: torch.Tensor
+    frames: int
+    lights: int
+
+
+def prepare_fixed(batch: SampleBatch, map_size: tuple[int, int], wrap: str = "clamp"
+                  ) -> FixedShading:
+    """Precompute the fixed parts of shading ``batch`` with maps of ``map_size``."""
+    b = batch
+    _, F_, K, _ = b.light_pos.shape
+    lp = b.light_pos[b.sample_camera].view(-1, F_ * K, 3)
+    li = b.light_int[b.sample_camera].view(-1, F_ * K, 3)
+    kc, kl, kq = b.light_att[b.sample_camera].view(-1, F_ * K, 3).unbind(-1)
+    to_light = lp - b.position[:, None]
+    d2 = (to_light * to_light).sum(-1, keepdim=True).clamp_min(1e-12)
+    l = to_light * torch.rsqrt(d2)
+    falloff = 1.0 / (kc[..., None] + kl[..., None] * d2.sqrt() + kq[..., None] * d2
+                     ).clamp_min(1e-12)
+    above = ((b.normal[:, None] * l).sum(-1, keepdim=True) > 0) & (
+        (b.normal * b.view_dir).sum(-1, keepdim=True)[:, None] > 0)
+    scale = torch.where(above, li * falloff, torch.zeros_like(li))
+    n = b.num_samples
+    P = b.targets.shape[0]
+    resolve = LinearOperator(b.sample_pixel, torch.arange(n),
+                             torch.full((n,), float(b.weight)), (P, n))
+    return FixedShading(bilinear_operator(b.uv, map_size, wrap), resolve, b.tangent,
+                        b.bitangent, b.normal, b.view_dir, l.contiguous(), scale.contiguous(),
+                        F_, K)
+
+
+def stack_maps(albedo: torch.Tensor, roughness: torch.Tensor, normal: torch.Tensor
+               ) -> torch.Tensor:
+    """``[R·R, 7]`` texel table (albedo, roughness, tangent-space normal) for ``lookup``."""
+    return torch.cat([albedo, roughness, normal], dim=-1).reshape(-1, 7)
+
+
+def shade_fixed_samples(texels: torch.Tensor, tangent: torch.Tensor, bitangent: torch.Tensor,
+                        normal: torch.Tensor, view_dir: torch.Tensor, light_dir: torch.Tensor,
+                        light_scale: torch.Tensor, frames: int, lights: int, model: str,
+                        k_s: float) -> torch.Tensor:
+    """Per-sample radiance ``[N, F·3]`` from looked-up texels ``[N, 7]`` (pure
+    elementwise work: the part worth compiling)."""
+    albedo, rough, nt = texels[:, 0:3], texels[:, 3:4], texels[:, 4:7]
+    nt = safe_normalize(nt)
+    n = safe_normalize(nt[:, 0:1] * tangent + nt[:, 1:2] * bitangent + nt[:, 2:3] * normal)
+    n_ = n[:, None]
+    f = get_brdf(model)(n_, light_dir, view_dir[:, None], albedo[:, None], rough[:, None],
+                        k_s)
+    cos_l = (n_ * light_dir).sum(-1, keepdim=True).clamp_min(0.0)
+    rad = f * light_scale * cos_l
+    return rad.view(-1, frames, lights, 3).sum(2).reshape(-1, frames * 3)
+
+
+def render_fixed(texels_table: torch.Tensor, fixed: FixedShading, material: dict,
+                 shade_fn=shade_fixed_samples) -> torch.Tensor:
+    """Radiance ``[P, F, 3]`` of every covered pixel in every frame.
+
+    Args:
+        texels_table: ``[R·R, 7]`` from :func:`stack_maps`.
+        shade_fn: :func:`shade_fixed_samples` or a compiled version of it.
+    """
+    fx = fixed
+    tex = fx.lookup(texels_table)
+    rad = shade_fn(tex, fx.tangent, fx.bitangent, fx.normal, fx.view_dir, fx.light_dir,
+                   fx.light_scale, fx.frames, fx.lights, material.get("model", "lambert_ggx"),
+                   float(material.get("k_s", 0.0)))
+    return fx.resolve(rad).view(-1, fx.frames, 3)

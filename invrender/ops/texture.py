@@ -72,3 +72,62 @@ def sample(tex: torch.Tensor, uv: torch.Tensor, *, filter: str = "linear",
     top = t00 + (t01 - t00) * fx
     bottom = t10 + (t11 - t10) * fx
     return (top + (bottom - top) * fy).reshape(*lead, C)
+
+
+class _SparseApply(torch.autograd.Function):
+    """``y = M @ x`` with a fixed sparse ``M`` and its precomputed transpose."""
+
+    @staticmethod
+    def forward(ctx, x, m, m_t):
+        ctx.m_t = m_t
+        return m @ x
+
+    @staticmethod
+    def backward(ctx, g):
+        return ctx.m_t @ g.contiguous(), None, None
+
+
+class LinearOperator:
+    """A fixed sparse linear map ``[rows, cols]`` (CSR) applied to ``[cols, C]`` tensors,
+    differentiable with respect to its input (the transpose is stored, so the backward
+    is one sparse product too)."""
+
+    def __init__(self, rows: torch.Tensor, cols: torch.Tensor, values: torch.Tensor,
+                 shape: tuple[int, int]):
+        idx = torch.stack([rows, cols])
+        self.shape = shape
+        self.matrix = torch.sparse_coo_tensor(idx, values, shape).coalesce().to_sparse_csr()
+        self.matrix_t = torch.sparse_coo_tensor(idx.flip(0), values, shape[::-1]
+                                                ).coalesce().to_sparse_csr()
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        if x.shape[0] != self.shape[1]:
+            raise ValueError(f"operator takes [{self.shape[1]}, C], got {tuple(x.shape)}")
+        return _SparseApply.apply(x.contiguous(), self.matrix, self.matrix_t)
+
+
+def bilinear_operator(uv: torch.Tensor, size: tuple[int, int], wrap: str = "repeat"
+                      ) -> LinearOperator:
+    """Precompute bilinear lookups at fixed ``uv`` ``[N, 2]`` into a ``size = (H, W)``
+    texture as a sparse ``[N, H·W]`` operator: ``op(tex.reshape(H·W, C))`` equals
+    ``sample(tex, uv, filter="linear", wrap=wrap)``. For fixed geometry (the fit) this
+    replaces four gathers and their scatter-add backward by two sparse products."""
+    if wrap not in WRAPS:
+        raise ValueError(f"wrap must be one of {WRAPS}, got {wrap!r}")
+    H, W = size
+    uv = uv.reshape(-1, 2).double()
+    x = uv[:, 0] * W - 0.5
+    y = uv[:, 1] * H - 0.5
+    x0f, y0f = torch.floor(x), torch.floor(y)
+    fx, fy = x - x0f, y - y0f
+    x0, y0 = x0f.long(), y0f.long()
+    n = uv.shape[0]
+    rows, cols, vals = [], [], []
+    for dy in (0, 1):
+        for dx in (0, 1):
+            i = _wrap_index(y0 + dy, H, wrap)
+            j = _wrap_index(x0 + dx, W, wrap)
+            rows.append(torch.arange(n))
+            cols.append(i * W + j)
+            vals.append((fx if dx else 1 - fx) * (fy if dy else 1 - fy))
+    return LinearOperator(torch.cat(rows), torch.cat(cols), torch.cat(vals).float(), (n, H * W))

@@ -155,9 +155,19 @@ def load_mesh(path: str | Path) -> Mesh:
     if not path.is_file():
         raise InvrenderError(f"mesh not found: {path}")
     try:
-        loaded = trimesh.load(str(path), force="mesh", process=False)
+        # Not force="mesh": that path drops the file's vertex normals.
+        loaded = trimesh.load(str(path), process=False)
+        if isinstance(loaded, trimesh.Scene):
+            geoms = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh)]
+            if not geoms:
+                raise InvrenderError(f"mesh {path} holds no triangle mesh")
+            loaded = geoms[0] if len(geoms) == 1 else trimesh.util.concatenate(geoms)
+    except InvrenderError:
+        raise
     except Exception as e:
         raise InvrenderError(f"cannot read mesh {path}: {e}") from None
+    if not isinstance(loaded, trimesh.Trimesh):
+        raise InvrenderError(f"{path} is not a triangle mesh ({type(loaded).__name__})")
     uv = getattr(getattr(loaded, "visual", None), "uv", None)
     if uv is None or len(uv) != len(loaded.vertices):
         raise InvrenderError(
@@ -167,7 +177,7 @@ def load_mesh(path: str | Path) -> Mesh:
         raise InvrenderError(f"mesh {path} has no faces")
     uv = np.asarray(uv, dtype=np.float64).copy()
     uv[:, 1] = 1.0 - uv[:, 1]  # trimesh keeps v up; ours is v down
-    normals = np.asarray(loaded.vertex_normals)  # the file's, else trimesh's own
+    normals = np.array(loaded.vertex_normals)  # the file's, else trimesh's own
     return Mesh.from_arrays(np.asarray(loaded.vertices), np.asarray(loaded.faces), uv, normals)
 
 

@@ -1,0 +1,212 @@
+"""The ``invrender`` command line: render, fit, export, view, run, config.
+
+Every command takes a YAML config and dotted overrides::
+
+    invrender fit configs/demo.yaml fit.steps=300 render.views=12
+
+User errors print one line (``error: ...``) and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from invrender.config import Config, describe, load_config, to_yaml
+from invrender.errors import InvrenderError
+from invrender.io import write_text
+
+
+def _config(args: argparse.Namespace) -> Config:
+    return load_config(args.config, args.overrides)
+
+
+def _save_config(cfg: Config, run_dir: Path) -> None:
+    write_text(run_dir / "config.yaml", to_yaml(cfg))
+
+
+def _check_run_dir(run_dir: Path, args: argparse.Namespace) -> None:
+    if run_dir.exists() and any(run_dir.iterdir()) and not (args.overwrite or args.resume):
+        raise InvrenderError(f"run directory {run_dir} already exists; pass --overwrite to "
+                             "replace it or --resume to continue it")
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    from invrender.pipeline import prepare_stage, render_stage
+
+    cfg = _config(args)
+    out = Path(args.out) if args.out else cfg.run_dir / "dataset"
+    prepare_stage(out, args.overwrite, args.resume)
+    _save_config(cfg, cfg.run_dir)
+    render_stage(cfg, out)
+    print(f"dataset written to {out}")
+    return 0
+
+
+def cmd_fit(args: argparse.Namespace) -> int:
+    from invrender.pipeline import fit_stage, prepare_stage
+
+    cfg = _config(args)
+    dataset = Path(args.dataset) if args.dataset else cfg.run_dir / "dataset"
+    out = Path(args.out) if args.out else cfg.run_dir / "fit"
+    if not (dataset / "transforms.json").is_file():
+        raise InvrenderError(f"no dataset at {dataset}; run `invrender render` first or pass "
+                             "--dataset DIR")
+    prepare_stage(out, args.overwrite, args.resume)
+    _save_config(cfg, out.parent)
+    fit_stage(cfg, dataset, out, resume=args.resume)
+    print(f"maps written to {out / 'maps'}")
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from invrender.pipeline import export_stage, prepare_stage
+
+    cfg = _config(args)
+    dataset = Path(args.dataset) if args.dataset else cfg.run_dir / "dataset"
+    fit_dir = Path(args.fit) if args.fit else cfg.run_dir / "fit"
+    out = Path(args.out) if args.out else cfg.run_dir / "export"
+    if not (fit_dir / "metrics.json").is_file():
+        raise InvrenderError(f"no finished fit in {fit_dir}; run `invrender fit` first")
+    prepare_stage(out, args.overwrite, args.resume)
+    export_stage(cfg, dataset, fit_dir, out)
+    print(f"package written to {out}")
+    return 0
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    from invrender.pipeline import prepare_stage, view_camera_index, view_stage
+
+    cfg = _config(args)
+    dataset = Path(args.dataset) if args.dataset else cfg.run_dir / "dataset"
+    package = Path(args.package) if args.package else cfg.run_dir / "export"
+    out = Path(args.out) if args.out else cfg.run_dir / "viewer"
+    if not (package / "manifest.json").is_file():
+        raise InvrenderError(f"no package in {package}; run `invrender export` first")
+    if args.window:
+        from invrender.data.dataset import read_dataset
+        from invrender.viewer.runtime import run_window
+
+        ds = read_dataset(dataset)
+        frame = ds.frames[view_camera_index(cfg, ds)]
+        run_window(package, frame.camera, frame.lights, technique=cfg.view.techniques[-1])
+        return 0
+    prepare_stage(out, args.overwrite, args.resume)
+    view_stage(cfg, dataset, package, out)
+    print(f"screenshots written to {out}")
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from invrender.pipeline import (
+        export_stage,
+        fit_stage,
+        prepare_stage,
+        render_stage,
+        stage_done,
+        view_stage,
+    )
+    from invrender.report import write_report
+
+    cfg = _config(args)
+    run_dir = cfg.run_dir
+    _check_run_dir(run_dir, args)
+    t0 = time.perf_counter()
+    if args.overwrite and run_dir.exists():
+        import shutil
+
+        shutil.rmtree(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    _save_config(cfg, run_dir)
+    stages = {"dataset": run_dir / "dataset", "fit": run_dir / "fit",
+              "export": run_dir / "export", "viewer": run_dir / "viewer"}
+    resume = args.resume
+
+    def todo(name: str) -> bool:
+        if resume and stage_done(stages[name]):
+            print(f"[run] {name}: done earlier, kept")
+            return False
+        prepare_stage(stages[name], overwrite=not resume, resume=resume)
+        return True
+
+    if todo("dataset"):
+        render_stage(cfg, stages["dataset"])
+    if todo("fit"):
+        fit_stage(cfg, stages["dataset"], stages["fit"], resume=resume)
+    if todo("export"):
+        export_stage(cfg, stages["dataset"], stages["fit"], stages["export"])
+    if todo("viewer"):
+        view_stage(cfg, stages["dataset"], stages["export"], stages["viewer"])
+    report = write_report(run_dir, total_seconds=time.perf_counter() - t0)
+    print(f"[run] finished in {time.perf_counter() - t0:.0f} s")
+    print(f"results in {run_dir}: report {report}, maps {stages['fit'] / 'maps'}, "
+          f"package {stages['export']}, screenshots {stages['viewer']}")
+    return 0
+
+
+def cmd_config(args: argparse.Namespace) -> int:
+    if args.config:
+        print(to_yaml(_config(args)), end="")
+    else:
+        print("\n".join(describe()))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="invrender", description=(
+        "Recover albedo, roughness, height and normal maps from multi-view renders, "
+        "export them and view them in real time."))
+    sub = p.add_subparsers(dest="command", required=True)
+
+    def add(name: str, fn, help: str, config_required: bool = True) -> argparse.ArgumentParser:
+        sp = sub.add_parser(name, help=help, description=help)
+        sp.add_argument("config", nargs=None if config_required else "?",
+                        help="experiment config (YAML)")
+        sp.add_argument("overrides", nargs="*", help="dotted overrides, e.g. fit.steps=300")
+        if name != "config":
+            g = sp.add_mutually_exclusive_group()
+            g.add_argument("--overwrite", action="store_true",
+                           help="replace existing outputs")
+            g.add_argument("--resume", action="store_true",
+                           help="continue an interrupted run (keeps finished stages)")
+        sp.set_defaults(fn=fn)
+        return sp
+
+    sp = add("render", cmd_render, "render the config's scene into a dataset with Mitsuba 3")
+    sp.add_argument("--out", help="dataset folder (default <run>/dataset)")
+    sp = add("fit", cmd_fit, "fit maps to a dataset")
+    sp.add_argument("--dataset", help="any dataset folder with transforms.json "
+                    "(default <run>/dataset)")
+    sp.add_argument("--out", help="fit folder (default <run>/fit)")
+    sp = add("export", cmd_export, "export fitted maps as a real-time package")
+    sp.add_argument("--dataset", help="dataset folder (default <run>/dataset)")
+    sp.add_argument("--fit", help="fit folder (default <run>/fit)")
+    sp.add_argument("--out", help="package folder (default <run>/export)")
+    sp = add("view", cmd_view, "screenshots of a package (offscreen), or a window")
+    sp.add_argument("--dataset", help="dataset whose camera/lights to use")
+    sp.add_argument("--package", help="package folder (default <run>/export)")
+    sp.add_argument("--out", help="screenshot folder (default <run>/viewer)")
+    sp.add_argument("--window", action="store_true", help="open a window (needs a display)")
+    add("run", cmd_run, "render, fit, export and view, then write report.md")
+    add("config", cmd_config, "print the resolved config, or every key with its doc",
+        config_required=False)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.fn(args) or 0)
+    except InvrenderError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted; outputs written so far are kept (continue with --resume)",
+              file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,315 @@
+"""Typed experiment configs: dataclasses loaded from YAML with dotted overrides.
+
+Every field carries its documentation and its allowed range in the field metadata
+(``help``, ``min``, ``max``, ``choices``); :func:`load_config` checks keys, types
+and ranges and raises :class:`InvrenderError` with a one-line message naming the
+key and what is allowed. The resolved config is saved as plain YAML.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from invrender.errors import InvrenderError
+
+
+def _f(default: Any, help: str, **meta: Any) -> Any:
+    if isinstance(default, list | dict):
+        return field(default_factory=lambda d=default: type(d)(d), metadata={"help": help, **meta})
+    return field(default=default, metadata={"help": help, **meta})
+
+
+@dataclass
+class LightConfig:
+    """One point light of the synthetic scene."""
+
+    position: list[float] = _f([0.0, 2.0, 0.0], "world position [x, y, z]", length=3)
+    intensity: list[float] = _f([5.0, 5.0, 5.0], "radiant intensity [r, g, b] in W/sr",
+                                length=3, min=0.0)
+
+
+@dataclass
+class SceneConfig:
+    """The synthetic scene that `invrender render` turns into a dataset."""
+
+    mesh: str = _f("quad", "'quad' for the built-in 2x2 quad, or a path to an OBJ/PLY/GLB "
+                   "mesh with UVs")
+    quad_size: float = _f(2.0, "edge length of the built-in quad in world units", min=1e-6)
+    map_resolution: int = _f(128, "resolution R of the square true maps (R x R)", min=4,
+                             max=8192)
+    height_scale: float = _f(0.02, "world units of height = 1 in the height map", min=0.0)
+    roughness_range: list[float] = _f([0.15, 0.8], "[min, max] of the true roughness",
+                                      length=2, min=0.0, max=1.0)
+    seed: int = _f(0, "seed of the procedural maps", min=0)
+
+
+@dataclass
+class MaterialConfig:
+    """The reflectance model shared by the renderer and the fit."""
+
+    model: str = _f("lambert_ggx", "registered BRDF name", choices=["lambert_ggx"])
+    k_s: float = _f(0.2, "specular weight k_s of lambert_ggx (f = (1-k_s) diffuse + "
+                    "k_s specular)", min=0.0, max=1.0)
+
+
+@dataclass
+class RenderConfig:
+    """Cameras, lights and Mitsuba settings of the rendered dataset."""
+
+    views: int = _f(10, "number of cameras on the hemisphere", min=1, max=1000)
+    test_views: int = _f(2, "cameras held out from the fit (the last ones)", min=0)
+    width: int = _f(256, "image width in pixels", min=8, max=8192)
+    height: int = _f(256, "image height in pixels", min=8, max=8192)
+    fov_deg: float = _f(40.0, "horizontal field of view in degrees", min=1.0, max=170.0)
+    radius: float = _f(3.4, "distance of the cameras from the origin", min=1e-3)
+    elevations_deg: list[float] = _f([30.0, 50.0, 70.0, 85.0],
+                                     "camera elevations (cycled) in degrees", min=5.0,
+                                     max=90.0)
+    azimuth_offset_deg: float = _f(10.0, "azimuth of the first camera in degrees")
+    lights: list[LightConfig] = _f([], "point lights; each frame is one camera under one "
+                                   "light (one light at a time)")
+    spp: int = _f(64, "Mitsuba samples per pixel (stratified, box filter)", min=1,
+                  max=65536)
+    seed: int = _f(0, "Mitsuba sampler seed", min=0)
+
+
+@dataclass
+class FitConfig:
+    """The optimisation that recovers the maps."""
+
+    steps: int = _f(300, "Adam steps", min=0, max=10_000_000)
+    lr: float = _f(0.03, "Adam learning rate of the map parameters", min=0.0, max=10.0)
+    roughness_lr_factor: float = _f(0.5, "learning rate of the roughness relative to lr",
+                                    min=0.0, max=10.0)
+    roughness_delay: float = _f(0.2, "fraction of the steps during which the roughness is "
+                                "held at its initial value (normals and albedo settle "
+                                "first, so misplaced highlights do not push the roughness "
+                                "into a saturated local minimum)", min=0.0, max=1.0)
+    lr_final_factor: float = _f(0.1, "learning rate at the last step relative to lr "
+                                "(cosine decay)", min=0.0, max=1.0)
+    supersample: int = _f(2, "s: s x s stratified samples per pixel (box filter, as "
+                          "Mitsuba)", min=1, max=8)
+    compile: bool = _f(True, "fuse the per-sample shading with torch.compile (falls back "
+                       "to eager when no compiler works)")
+    pyramid_levels: int = _f(5, "levels of the multi-resolution map parameterisation "
+                             "(1 = plain per-texel)", min=1, max=12)
+    loss: str = _f("log_l1", "image loss: 'log_l1' (L1 of log(1+x/c), robust to "
+                   "highlights), 'l1' or 'l2'", choices=["log_l1", "l1", "l2"])
+    loss_scale: float = _f(0.1, "c of log_l1: radiance where the log compression starts",
+                           min=1e-6)
+    height_smoothness: float = _f(1e-4, "weight of the height Laplacian penalty "
+                                  "(removes the null space of central differences)",
+                                  min=0.0)
+    roughness_init: float = _f(0.5, "initial roughness", min=0.01, max=1.0)
+    albedo_init: float = _f(0.5, "initial albedo", min=0.0, max=1.0)
+    eval_every: int = _f(50, "steps between map-error evaluations in curve.csv", min=1)
+    checkpoint_every: int = _f(50, "steps between checkpoints", min=1)
+    threads: int = _f(0, "torch CPU threads (0 = torch's default)", min=0)
+    seed: int = _f(0, "seed of frame sampling", min=0)
+
+
+@dataclass
+class ExportConfig:
+    """The real-time package."""
+
+    glb: bool = _f(True, "write material.glb (glTF 2.0)")
+
+
+@dataclass
+class ViewConfig:
+    """Viewer screenshots."""
+
+    camera: int = _f(-1, "dataset frame whose camera and lights the screenshots use "
+                     "(-1 = first held-out frame, else first frame)")
+    techniques: list[str] = _f(["none", "normal", "parallax"], "mapping techniques to "
+                               "screenshot", choices=["none", "normal", "parallax"])
+    supersample: int = _f(2, "supersampling of the screenshots", min=1, max=8)
+
+
+@dataclass
+class Config:
+    """An experiment: scene → dataset → fit → export → view."""
+
+    name: str = _f("demo", "run name; outputs go to <output_dir>/<name>")
+    output_dir: str = _f("runs", "folder of the run directories")
+    scene: SceneConfig = field(default_factory=SceneConfig, metadata={"help": "scene"})
+    material: MaterialConfig = field(default_factory=MaterialConfig,
+                                     metadata={"help": "material"})
+    render: RenderConfig = field(default_factory=RenderConfig, metadata={"help": "render"})
+    fit: FitConfig = field(default_factory=FitConfig, metadata={"help": "fit"})
+    export: ExportConfig = field(default_factory=ExportConfig, metadata={"help": "export"})
+    view: ViewConfig = field(default_factory=ViewConfig, metadata={"help": "view"})
+
+    @property
+    def run_dir(self) -> Path:
+        return Path(self.output_dir) / self.name
+
+
+def _type_name(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if origin is list:
+        (arg,) = typing.get_args(tp)
+        return f"list of {_type_name(arg)}"
+    return getattr(tp, "__name__", str(tp))
+
+
+def _convert(value: Any, tp: Any, key: str, meta: dict) -> Any:
+    """Check ``value`` against type ``tp`` and the metadata bounds; return it converted."""
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise InvrenderError(f"config key '{key}' must be a mapping, got {value!r}")
+        return _build(tp, value, key)
+    if origin is list:
+        (arg,) = typing.get_args(tp)
+        if not isinstance(value, list):
+            raise InvrenderError(f"config key '{key}' must be a {_type_name(tp)}, got {value!r}")
+        if "length" in meta and len(value) != meta["length"]:
+            raise InvrenderError(f"config key '{key}' must have {meta['length']} entries, "
+                                 f"got {len(value)}")
+        item_meta = {k: v for k, v in meta.items() if k != "length"}
+        return [_convert(v, arg, f"{key}[{i}]", item_meta) for i, v in enumerate(value)]
+    if origin in (typing.Union, types.UnionType):
+        raise TypeError("union config fields are not supported")
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise InvrenderError(f"config key '{key}' must be true or false, got {value!r}")
+    elif tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise InvrenderError(f"config key '{key}' must be an integer, got {value!r}")
+    elif tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise InvrenderError(f"config key '{key}' must be a number, got {value!r}")
+        value = float(value)
+    elif tp is str:
+        if not isinstance(value, str):
+            raise InvrenderError(f"config key '{key}' must be a string, got {value!r}")
+    if "choices" in meta and value not in meta["choices"]:
+        raise InvrenderError(f"config key '{key}' must be one of {meta['choices']}, "
+                             f"got {value!r}")
+    if "min" in meta and value < meta["min"]:
+        raise InvrenderError(f"config key '{key}' must be >= {meta['min']}, got {value!r}")
+    if "max" in meta and value > meta["max"]:
+        raise InvrenderError(f"config key '{key}' must be <= {meta['max']}, got {value!r}")
+    return value
+
+
+def _build(cls: type, data: dict, prefix: str = "") -> Any:
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for k in data:
+        if k not in fields:
+            where = f"{prefix}.{k}" if prefix else k
+            raise InvrenderError(f"unknown config key '{where}'; known keys here: "
+                                 f"{', '.join(fields)}")
+    kwargs = {}
+    for name, f in fields.items():
+        if name in data:
+            key = f"{prefix}.{name}" if prefix else name
+            kwargs[name] = _convert(data[name], hints[name], key, dict(f.metadata))
+    return cls(**kwargs)
+
+
+def _set_dotted(d: dict, dotted: str, value: Any) -> None:
+    parts = dotted.split(".")
+    cur = d
+    for p in parts[:-1]:
+        nxt = cur.setdefault(p, {})
+        if not isinstance(nxt, dict):
+            raise InvrenderError(f"config key '{dotted}': '{p}' is not a section")
+        cur = nxt
+    cur[parts[-1]] = value
+
+
+def parse_overrides(items: list[str]) -> dict:
+    """``["fit.steps=300", "render.views=12"]`` → a nested dict (values parsed as YAML)."""
+    out: dict = {}
+    for item in items:
+        if "=" not in item:
+            raise InvrenderError(f"override {item!r} must look like key.sub=value")
+        key, raw = item.split("=", 1)
+        key = key.strip()
+        if not key:
+            raise InvrenderError(f"override {item!r} has an empty key")
+        try:
+            value = yaml.safe_load(raw) if raw.strip() else ""
+        except yaml.YAMLError:
+            value = raw
+        _set_dotted(out, key, value)
+    return out
+
+
+def _merge(base: dict, extra: dict) -> dict:
+    out = dict(base)
+    for k, v in extra.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
+    """Load a YAML config (or the defaults) and apply dotted overrides.
+
+    Raises:
+        InvrenderError: missing file, malformed YAML, unknown key, wrong type or range.
+    """
+    data: dict = {}
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise InvrenderError(f"config file not found: {path}")
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as e:
+            mark = getattr(e, "problem_mark", None)
+            where = f" (line {mark.line + 1})" if mark else ""
+            raise InvrenderError(f"{path} is not valid YAML{where}") from None
+        if not isinstance(data, dict):
+            raise InvrenderError(f"{path} must hold a mapping of config keys")
+    data = _merge(data, parse_overrides(overrides or []))
+    cfg = _build(Config, data)
+    validate(cfg)
+    return cfg
+
+
+def validate(cfg: Config) -> None:
+    """Cross-field checks that a single field's range cannot express."""
+    if cfg.render.test_views >= cfg.render.views:
+        raise InvrenderError(f"config key 'render.test_views' must be < render.views "
+                             f"({cfg.render.views}), got {cfg.render.test_views}")
+    lo, hi = cfg.scene.roughness_range
+    if lo > hi:
+        raise InvrenderError("config key 'scene.roughness_range' must be [min, max] with "
+                             f"min <= max, got {cfg.scene.roughness_range}")
+
+
+def to_dict(cfg: Any) -> dict:
+    """The config as plain data (for YAML)."""
+    return dataclasses.asdict(cfg)
+
+
+def to_yaml(cfg: Config) -> str:
+    return yaml.safe_dump(to_dict(cfg), sort_keys=False)
+
+
+def describe(cls: type = Config, prefix: str = "") -> list[str]:
+    """One line per key: ``key (type, default): help`` — for ``invrender config``."""
+    lines = []
+    for f in dataclasses.fields(cls):
+        key = f"{prefix}{f.name}"
+        tp = typing.get_type_hints(cls)[f.name]
+        if dataclasses.is_dataclass(tp):
+            lines += describe(tp, key + ".")
+            continue
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        lines.append(f"{key} ({_type_name(tp)}, default {default!r}): {f.metadata['help']}")
+    return lines

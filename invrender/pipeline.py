@@ -1,0 +1,182 @@
+"""The stages of a run, each reading the previous stage's files only.
+
+``render``: scene config → ``dataset/``; ``fit``: ``dataset/`` → ``fit/``;
+``export``: ``fit/maps`` → ``export/``; ``view``: ``export/`` → ``viewer/``;
+``report``: everything → ``report.md``.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from invrender.config import Config
+from invrender.errors import InvrenderError
+from invrender.io import read_json, write_exr, write_json
+from invrender.scene.camera import orbit_cameras
+from invrender.scene.lights import PointLight
+from invrender.scene.maps import encode_normal
+from invrender.scene.mesh import load_mesh, make_quad, save_obj
+
+DONE = ".done"
+
+DEFAULT_LIGHTS = [
+    PointLight([1.7, 1.6, 1.1], [7.0, 7.0, 7.0]),
+    PointLight([-1.5, 1.9, 0.6], [7.0, 7.0, 7.0]),
+    PointLight([0.3, 1.5, -1.8], [7.0, 7.0, 7.0]),
+]
+
+
+def stage_done(stage_dir: Path) -> bool:
+    return (stage_dir / DONE).is_file()
+
+
+def prepare_stage(stage_dir: Path, overwrite: bool, resume: bool) -> None:
+    """Refuse to overwrite a stage's outputs unless asked (``--overwrite``/``--resume``)."""
+    if stage_dir.exists() and any(stage_dir.iterdir()):
+        if overwrite:
+            shutil.rmtree(stage_dir)
+        elif not resume:
+            raise InvrenderError(f"{stage_dir} already exists; pass --overwrite to replace it "
+                                 "or --resume to continue it")
+    stage_dir.mkdir(parents=True, exist_ok=True)
+
+
+def mark_done(stage_dir: Path, info: dict) -> None:
+    write_json(stage_dir / DONE, info)
+
+
+def scene_lights(cfg: Config) -> list[PointLight]:
+    if cfg.render.lights:
+        return [PointLight(list(lt.position), list(lt.intensity)) for lt in cfg.render.lights]
+    return list(DEFAULT_LIGHTS)
+
+
+def render_stage(cfg: Config, out: Path, log=print) -> dict:
+    """Build the scene from ``cfg`` and render the dataset into ``out`` with Mitsuba."""
+    from invrender.data.dataset import write_transforms
+    from invrender.data.mitsuba_scene import RenderJob, render_frames
+    from invrender.data.mitsuba_variant import choose_variant
+    from invrender.data.procedural import procedural_maps
+
+    t0 = time.perf_counter()
+    sc, rc = cfg.scene, cfg.render
+    mesh = make_quad(sc.quad_size) if sc.mesh == "quad" else load_mesh(sc.mesh)
+    maps = procedural_maps(sc.map_resolution, sc.height_scale, mesh.uv_scale(), sc.seed,
+                           tuple(sc.roughness_range))
+    cameras = orbit_cameras(rc.views, rc.radius, list(rc.elevations_deg), rc.width, rc.height,
+                            rc.fov_deg, rc.azimuth_offset_deg)
+    lights = scene_lights(cfg)
+    jobs, frames_json, train, test = [], [], [], []
+    n_train_cams = rc.views - rc.test_views
+    for c, cam in enumerate(cameras):
+        for k, light in enumerate(lights):
+            idx = len(jobs)
+            jobs.append(RenderJob(c, [light]))
+            frames_json.append({"file_path": f"images/cam{c:03d}_light{k}.exr",
+                                "transform_matrix": cam.camera_to_world.tolist(),
+                                "lights": [light.to_json()]})
+            (train if c < n_train_cams else test).append(idx)
+    material = {"model": cfg.material.model, "k_s": cfg.material.k_s}
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(jobs), desc="render", unit="frame", dynamic_ncols=True)
+    images = render_frames(mesh, maps, material, cameras, jobs, rc.spp, rc.seed,
+                           progress=lambda: bar.update(1))
+    bar.close()
+    for fr, img in zip(frames_json, images, strict=True):
+        write_exr(out / fr["file_path"], img)
+    # Noise: the first held-out frame rendered again with another seed.
+    probe = test[0] if test else 0
+    again = render_frames(mesh, maps, material, cameras, [jobs[probe]], rc.spp, rc.seed + 1)[0]
+    covered = images[probe].sum(-1) > 0
+    noise_rms = float(np.sqrt(((again - images[probe]) ** 2)[covered].mean() / 2))
+    save_obj(mesh, out / "mesh.obj")
+    gt = {"albedo": maps.albedo, "roughness": maps.roughness, "height": maps.height,
+          "normal": encode_normal(maps.normal)}
+    for k, v in gt.items():
+        write_exr(out / "gt" / f"{k}.exr", v.numpy())
+    cam0 = cameras[0]
+    write_transforms(out, frames_json, "mesh.obj", material, sc.height_scale,
+                     {"train": train, "test": test},
+                     {k: f"gt/{k}.exr" for k in gt},
+                     extra={"camera_angle_x": float(np.radians(cam0.fov_x_deg)),
+                            "w": cam0.width, "h": cam0.height})
+    info = {"frames": len(jobs), "cameras": len(cameras), "lights": len(lights),
+            "spp": rc.spp, "mitsuba_variant": choose_variant(),
+            "noise_rms": noise_rms, "noise_psnr_db": float(-10 * np.log10(max(
+                noise_rms ** 2, 1e-30))),
+            "seconds": round(time.perf_counter() - t0, 2)}
+    write_json(out / "render_info.json", info)
+    mark_done(out, info)
+    log(f"[render] {len(jobs)} frames ({len(cameras)} cameras x {len(lights)} lights) at "
+        f"{rc.spp} spp in {info['seconds']} s; noise RMS {noise_rms:.2e} -> {out}")
+    return info
+
+
+def fit_stage(cfg: Config, dataset_dir: Path, out: Path, resume: bool, log=print) -> dict:
+    from invrender.data.dataset import read_dataset
+    from invrender.fit.loop import Fitter
+
+    ds = read_dataset(dataset_dir)
+    fitter = Fitter(ds, cfg.fit, out)
+    log(f"[fit] {len(ds.split['train'])} train / {len(ds.split['test'])} test frames, "
+        f"{fitter.train.cameras} cameras rasterized once in {fitter.setup_seconds:.1f} s; "
+        f"maps {fitter.resolution[0]}x{fitter.resolution[1]}")
+    metrics = fitter.run(resume=resume)
+    mark_done(out, {"steps": metrics["steps"]})
+    keys = ["albedo_rmse", "roughness_rmse_constrained", "roughness_rmse_all",
+            "normal_mae_deg", "height_rmse", "psnr_train", "psnr_test", "fit_seconds"]
+    log("[fit] " + ", ".join(f"{k} {metrics[k]:.4g}" for k in keys if k in metrics)
+        + f" -> {out}")
+    return metrics
+
+
+def export_stage(cfg: Config, dataset_dir: Path, fit_dir: Path, out: Path, log=print) -> dict:
+    from invrender.data.dataset import read_dataset
+    from invrender.export.package import export_package
+    from invrender.io import read_exr
+    from invrender.scene.maps import MaterialMaps, decode_normal
+
+    ds = read_dataset(dataset_dir)
+    fm = read_json(fit_dir / "metrics.json")
+    maps_dir = fit_dir / "maps"
+    m = {k: torch.from_numpy(read_exr(maps_dir / f"{k}.exr"))
+         for k in ("albedo", "roughness", "height", "normal")}
+    maps = MaterialMaps(m["albedo"][..., :3], m["roughness"][..., :1], m["height"][..., :1],
+                        decode_normal(m["normal"][..., :3]))
+    manifest = export_package(out, ds.load_mesh(), maps, dict(ds.material),
+                              float(fm.get("height_scale", ds.height_scale)))
+    mark_done(out, {"files": len(manifest.get("files", {}))})
+    log(f"[export] package -> {out}")
+    return manifest
+
+
+def view_camera_index(cfg: Config, ds) -> int:
+    if cfg.view.camera >= 0:
+        if cfg.view.camera >= len(ds.frames):
+            raise InvrenderError(f"config key 'view.camera' must be < {len(ds.frames)} "
+                                 f"(frames in the dataset), got {cfg.view.camera}")
+        return cfg.view.camera
+    return ds.split["test"][0] if ds.split["test"] else 0
+
+
+def view_stage(cfg: Config, dataset_dir: Path, package_dir: Path, out: Path,
+               window: bool = False, log=print) -> dict:
+    from invrender.data.dataset import read_dataset
+    from invrender.viewer.runtime import view_package
+
+    ds = read_dataset(dataset_dir)
+    idx = view_camera_index(cfg, ds)
+    frame = ds.frames[idx]
+    info = view_package(package_dir, [frame.camera], frame.lights, out,
+                        techniques=tuple(cfg.view.techniques),
+                        supersample=cfg.view.supersample)
+    info = {"frame": idx, **{k: (str(v) if isinstance(v, Path) else v) for k, v in info.items()}}
+    mark_done(out, info)
+    log(f"[view] screenshots of frame {idx} -> {out}")
+    return info

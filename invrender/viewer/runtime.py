@@ -1,0 +1,644 @@
+"""The moderngl real-time runtime: the same ``lambert_ggx`` model as the PyTorch side,
+in GLSL, with normal / parallax mapping, offscreen (EGL) or in a window.
+
+Orientation, once (DESIGN.md):
+
+- Textures: the map arrays are uploaded row 0 first, and OpenGL puts the first row
+  of data at ``t = 0``. Our ``v = 0`` is row 0 as well, so GL's ``(s, t)`` *is* our
+  ``(u, v)``: no uv or texture flip exists anywhere in the viewer (see
+  :meth:`Viewer._upload_map`, the one place that decides it).
+- Images: ``glReadPixels`` returns the bottom row first; :meth:`Viewer._read_image`
+  flips it once so that row 0 is the top of the image (NDC ``y = +1``), as in the
+  PyTorch renderer. This is the only flip.
+
+Techniques live in one registry, :data:`TECHNIQUES`: each is a GLSL file under
+``shaders/`` defining ``Surface technique(Frame f, vec3 v)`` (the uv to read the
+maps at and the world shading normal), spliced into ``mesh.frag.glsl`` at
+``#include <technique>``. POM, relief or displacement mapping plug in by adding a
+file and a :func:`register_technique` call.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import statistics
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from invrender.errors import InvrenderError
+from invrender.export.package import Package, load_package
+from invrender.io import write_exr, write_json, write_png
+from invrender.scene.camera import Camera, look_at
+from invrender.scene.lights import PointLight
+
+DEFAULT_MAX_LIGHTS = 8
+GL_REQUIRE = 330
+
+
+# --------------------------------------------------------------------------- techniques
+
+
+@dataclass(frozen=True)
+class Technique:
+    """A mapping technique of the viewer.
+
+    Attributes:
+        name: the key in :data:`TECHNIQUES` and the screenshot's file name.
+        shader: the GLSL file (in ``shaders/``) defining
+            ``Surface technique(Frame f, vec3 v)``.
+        description: one line for ``--help`` texts and reports.
+    """
+
+    name: str
+    shader: str
+    description: str
+
+
+TECHNIQUES: dict[str, Technique] = {}
+
+
+def register_technique(technique: Technique) -> Technique:
+    """Add a technique to :data:`TECHNIQUES` (its shader file must exist)."""
+    if technique.name in TECHNIQUES:
+        raise ValueError(f"technique {technique.name!r} is already registered")
+    TECHNIQUES[technique.name] = technique
+    return technique
+
+
+register_technique(Technique("none", "technique_none.glsl",
+                             "interpolated vertex normal, no normal or height map"))
+register_technique(Technique("normal", "technique_normal.glsl",
+                             "normal mapping (TBN from the vertex tangent and handedness)"))
+register_technique(Technique("parallax", "technique_parallax.glsl",
+                             "parallax mapping with offset limiting, then normal mapping"))
+
+
+def get_technique(name: str) -> Technique:
+    """The registered technique ``name``; an :class:`InvrenderError` lists the known ones."""
+    try:
+        return TECHNIQUES[name]
+    except KeyError:
+        raise InvrenderError(f"unknown viewer technique {name!r}; choose from "
+                             f"{', '.join(TECHNIQUES)}") from None
+
+
+# --------------------------------------------------------------------------- shaders
+
+
+_INCLUDE = re.compile(r'^\s*#include\s+(?:"([^"]+)"|<([^>]+)>)\s*$')
+
+
+def shader_source(name: str) -> str:
+    """The text of ``shaders/<name>`` (package data)."""
+    res = resources.files("invrender.viewer").joinpath("shaders", name)
+    if not res.is_file():
+        raise FileNotFoundError(f"viewer shader {name!r} is missing from invrender/viewer/shaders")
+    return res.read_text()
+
+
+def assemble_shader(name: str, technique: Technique | None = None,
+                    defines: dict[str, Any] | None = None) -> tuple[str, list[str]]:
+    """Resolve ``#include "file.glsl"`` (each file once) and ``#include <technique>``.
+
+    Returns:
+        ``(source, files)``: the GLSL 330 source with a ``#line 1 k`` before the text
+        of ``files[k]``, so compiler messages name ``k:line``.
+    """
+    files: list[str] = []
+    seen: set[str] = set()
+
+    def expand(fname: str) -> str:
+        if fname in seen:
+            return ""
+        seen.add(fname)
+        index = len(files)
+        files.append(fname)
+        out = [f"#line 1 {index}"]
+        for lineno, line in enumerate(shader_source(fname).splitlines(), start=1):
+            m = _INCLUDE.match(line)
+            if m is None:
+                out.append(line)
+                continue
+            target = m.group(1)
+            if m.group(2) is not None:
+                if m.group(2) != "technique" or technique is None:
+                    raise ValueError(f"{fname}:{lineno}: unknown include <{m.group(2)}>")
+                target = technique.shader
+            out.append(expand(target))
+            out.append(f"#line {lineno + 1} {index}")
+        return "\n".join(out)
+
+    header = [f"#version {GL_REQUIRE} core"]
+    header += [f"#define {k} {v}" for k, v in (defines or {}).items()]
+    return "\n".join(header) + "\n" + expand(name) + "\n", files
+
+
+# --------------------------------------------------------------------------- context
+
+
+def has_display() -> bool:
+    """True when a window could be opened (``DISPLAY`` or ``WAYLAND_DISPLAY`` is set)."""
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def create_gl_context(backend: str | None = "egl"):
+    """A standalone (offscreen) moderngl context, OpenGL 3.3 core or newer.
+
+    Args:
+        backend: ``"egl"`` (headless, e.g. Mesa llvmpipe) or ``None`` for the platform
+            default (GLX/WGL/CGL, needs a display on Linux).
+    Raises:
+        InvrenderError: no context could be created.
+    """
+    import moderngl
+
+    try:
+        kwargs = {"backend": backend} if backend else {}
+        return moderngl.create_standalone_context(require=GL_REQUIRE, **kwargs)
+    except Exception as e:
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise InvrenderError(
+            f"cannot create an OpenGL {GL_REQUIRE // 100}.{GL_REQUIRE // 10 % 10} context "
+            f"(backend={backend!r}: {msg}); install Mesa's EGL/GL drivers (Debian: libegl1 "
+            "libgl1-mesa-dri) or pick another backend") from None
+
+
+# --------------------------------------------------------------------------- viewer
+
+
+def _near_far(camera: Camera, center: np.ndarray, radius: float) -> tuple[float, float]:
+    """Clip planes that enclose the mesh's bounding sphere (depth along the view axis)."""
+    w2c = camera.world_to_camera()
+    depth = -(w2c[:3, :3] @ center + w2c[:3, 3])[2]
+    far = max(depth + radius, 1e-3) * 1.01 + 1e-3
+    near = max(depth - radius, 0.0) * 0.99
+    return max(near, far * 1e-5), far
+
+
+def fit_camera(camera: Camera, width: int, height: int) -> Camera:
+    """``camera`` with its intrinsics rescaled to a ``width × height`` image."""
+    if (camera.width, camera.height) == (width, height):
+        return camera
+    sx, sy = width / camera.width, height / camera.height
+    return Camera(np.asarray(camera.camera_to_world, dtype=np.float64), int(width), int(height),
+                  camera.fl_x * sx, camera.fl_y * sy, camera.cx * sx, camera.cy * sy)
+
+
+class Viewer:
+    """Render a :class:`~invrender.export.Package` with moderngl.
+
+    The mesh is uploaded once (positions, normals, tangents with ``w``, uv) and the
+    maps as float textures (RGBA32F / R32F, ``GL_LINEAR``, ``GL_CLAMP_TO_EDGE``, no
+    mipmaps: the PyTorch reference samples bilinear with clamp). Each frame is drawn
+    at ``supersample ×`` the size into an RGBA32F framebuffer and box-downsampled.
+
+    Args:
+        package: the loaded package (model ``lambert_ggx``; ``k_s`` from its material).
+        width, height: output image size in pixels.
+        backend: moderngl standalone backend (``"egl"`` offscreen); ignored with ``ctx``.
+        supersample: samples per pixel along each axis (``s × s`` box filter).
+        max_lights: size of the shaders' point-light arrays.
+        ctx: an existing moderngl context to use (not released by :meth:`release`).
+        parallax_bias: the lecture notes' ``b`` in ``h_n = s·h − b`` (0: the mesh is
+            the ``height = 0`` surface).
+
+    ``last_info`` holds the timings of the latest frame (``draw_ms``: draw and
+    ``glFinish``; ``frame_ms``: also readback and downsampling).
+    """
+
+    def __init__(self, package: Package, width: int, height: int, backend: str | None = "egl",
+                 supersample: int = 2, max_lights: int = DEFAULT_MAX_LIGHTS, ctx=None,
+                 parallax_bias: float = 0.0) -> None:
+        if int(width) < 1 or int(height) < 1:
+            raise ValueError(f"width and height must be >= 1, got {width}x{height}")
+        if int(supersample) < 1:
+            raise ValueError(f"supersample must be >= 1, got {supersample}")
+        if package.model != "lambert_ggx":
+            raise InvrenderError(f"the viewer shades 'lambert_ggx' only; the package's model is "
+                                 f"{package.model!r}: export with model lambert_ggx")
+        self.package = package
+        self.width, self.height = int(width), int(height)
+        self.supersample = int(supersample)
+        self.max_lights = int(max_lights)
+        self.parallax_bias = float(parallax_bias)
+        self.k_s = float(package.material.get("k_s", package.manifest.get("constants", {})
+                                              .get("k_s", 0.0)))
+        self._own_ctx = ctx is None
+        self.ctx = create_gl_context(backend) if ctx is None else ctx
+        self._programs: dict[str, Any] = {}
+        self._vaos: dict[str, Any] = {}
+        self.last_info: dict[str, Any] = {}
+        try:
+            self._upload_mesh()
+            self._textures = {name: self._upload_map(getattr(package.maps, name))
+                              for name in ("albedo", "roughness", "height", "normal")}
+            self._make_framebuffer()
+        except BaseException:
+            self.release()
+            raise
+
+    # -- resources
+
+    def _upload_mesh(self) -> None:
+        mesh = self.package.mesh
+        attrs = np.concatenate([mesh.positions.numpy(), mesh.normals.numpy(),
+                                mesh.tangents.numpy(), mesh.uvs.numpy()], axis=1)
+        self._vbo = self.ctx.buffer(np.ascontiguousarray(attrs, dtype="f4").tobytes())
+        self._ibo = self.ctx.buffer(mesh.faces.numpy().astype("u4").tobytes())
+        p = mesh.positions.double().numpy()
+        self._center = 0.5 * (p.min(0) + p.max(0))
+        self._radius = float(np.linalg.norm(p - self._center, axis=1).max()) + 1e-6
+        # parallax can lift the surface by up to height_scale
+        self._radius += abs(self.package.height_scale)
+
+    def _upload_map(self, tensor) -> Any:
+        """Upload an ``[H, W, C]`` map as a float texture, row 0 first.
+
+        This decides the texture orientation for the whole viewer: GL's first row of
+        data is ``t = 0`` and our row 0 is ``v = 0``, so shaders sample at ``(u, v)``
+        unchanged (no flip of the data, nor of the uv).
+        """
+        import moderngl
+
+        a = tensor.detach().cpu().float().numpy()
+        h, w, c = a.shape
+        if c == 3:  # RGBA32F (three-channel float textures are not colour-renderable)
+            a = np.concatenate([a, np.ones((h, w, 1), np.float32)], axis=-1)
+        tex = self.ctx.texture((w, h), a.shape[-1], np.ascontiguousarray(a, "f4").tobytes(),
+                               dtype="f4")
+        tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        tex.repeat_x = False  # GL_CLAMP_TO_EDGE
+        tex.repeat_y = False
+        return tex
+
+    def _make_framebuffer(self) -> None:
+        s = self.supersample
+        size = (self.width * s, self.height * s)
+        self._color = self.ctx.texture(size, 4, dtype="f4")  # RGBA32F: linear radiance
+        import moderngl
+
+        self._color.filter = (moderngl.NEAREST, moderngl.NEAREST)
+        self._depth = self.ctx.depth_renderbuffer(size)
+        self.fbo = self.ctx.framebuffer(color_attachments=[self._color],
+                                        depth_attachment=self._depth)
+
+    def program(self, technique: str):
+        """The compiled program of ``technique`` (compiled on first use)."""
+        tech = get_technique(technique)
+        if tech.name not in self._programs:
+            defines = {"MAX_LIGHTS": self.max_lights}
+            vs, vfiles = assemble_shader("mesh.vert.glsl")
+            fs, ffiles = assemble_shader("mesh.frag.glsl", tech, defines)
+            try:
+                prog = self.ctx.program(vertex_shader=vs, fragment_shader=fs)
+            except Exception as e:
+                raise RuntimeError(f"GLSL of technique {tech.name!r} does not compile "
+                                   f"(vertex files {vfiles}, fragment files {ffiles}; "
+                                   f"errors are 'file_index:line'):\n{e}") from None
+            self._set_if(prog, "u_albedo", 0)
+            self._set_if(prog, "u_roughness", 1)
+            self._set_if(prog, "u_height", 2)
+            self._set_if(prog, "u_normal", 3)
+            self._set_if(prog, "u_k_s", self.k_s)
+            self._set_if(prog, "u_height_scale", float(self.package.height_scale))
+            self._set_if(prog, "u_uv_scale", tuple(float(x) for x in self.package.uv_scale))
+            self._set_if(prog, "u_parallax_bias", self.parallax_bias)
+            names = [n for n in ("in_position", "in_normal", "in_tangent", "in_uv") if n in prog]
+            fmt = " ".join(f if n in names else f"{int(f[0]) * 4}x" for n, f in
+                           zip(("in_position", "in_normal", "in_tangent", "in_uv"),
+                               ("3f", "3f", "4f", "2f"), strict=True))
+            self._vaos[tech.name] = self.ctx.vertex_array(
+                prog, [(self._vbo, fmt, *names)], index_buffer=self._ibo, index_element_size=4)
+            self._programs[tech.name] = prog
+        return self._programs[tech.name]
+
+    @staticmethod
+    def _set_if(prog, name: str, value) -> None:
+        if name in prog:  # the compiler drops unused uniforms
+            prog[name].value = value
+
+    # -- drawing
+
+    def _set_lights(self, prog, lights: Sequence[PointLight]) -> None:
+        if len(lights) > self.max_lights:
+            raise InvrenderError(f"{len(lights)} lights, but the viewer was built for at most "
+                                 f"{self.max_lights}: pass max_lights={len(lights)}")
+        pos = np.zeros((self.max_lights, 3), np.float32)
+        inten = np.zeros((self.max_lights, 3), np.float32)
+        att = np.zeros((self.max_lights, 3), np.float32)
+        att[:, 2] = 1.0
+        for k, lt in enumerate(lights):
+            if getattr(lt, "type", None) != "point" or not isinstance(lt, PointLight):
+                raise InvrenderError(f"light {k} is a {getattr(lt, 'type', type(lt).__name__)!r} "
+                                     "light; the viewer shades point lights only")
+            pos[k], inten[k] = lt.position, lt.intensity
+            att[k] = (lt.kc, lt.kl, lt.kq)
+        self._set_if(prog, "u_num_lights", len(lights))
+        for name, arr in (("u_light_position", pos), ("u_light_intensity", inten),
+                          ("u_light_attenuation", att)):
+            if name in prog:
+                prog[name].write(arr.tobytes())
+
+    def draw(self, camera: Camera, lights: Sequence[PointLight],
+             technique: str = "normal") -> None:
+        """Draw one frame into the supersampled float framebuffer (no readback).
+
+        Args:
+            camera: any size; its intrinsics are rescaled to the viewer's size.
+            lights: at most ``max_lights`` point lights.
+            technique: a key of :data:`TECHNIQUES`.
+        """
+        import moderngl
+
+        prog = self.program(technique)
+        cam = fit_camera(camera, self.width, self.height)
+        near, far = _near_far(cam, self._center, self._radius)
+        prog["u_world_to_clip"].write(cam.world_to_clip(near, far).T.astype("f4").tobytes())
+        self._set_if(prog, "u_eye", tuple(float(x) for x in cam.position))
+        self._set_lights(prog, lights)
+        for unit, name in enumerate(("albedo", "roughness", "height", "normal")):
+            self._textures[name].use(location=unit)
+        self.fbo.use()
+        self.ctx.viewport = (0, 0, self.width * self.supersample, self.height * self.supersample)
+        self.ctx.enable_only(moderngl.DEPTH_TEST)  # no culling: back faces shade dark
+        self.fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+        self._vaos[get_technique(technique).name].render(moderngl.TRIANGLES)
+
+    def _read_image(self) -> np.ndarray:
+        """The framebuffer as ``[H·s, W·s, 4]`` float32, row 0 at the top: the one
+        flip of the viewer (``glReadPixels`` starts at the bottom row)."""
+        s = self.supersample
+        data = self.fbo.read(components=4, dtype="f4", attachment=0)
+        img = np.frombuffer(data, dtype=np.float32).reshape(self.height * s, self.width * s, 4)
+        return img[::-1]
+
+    def render_rgba(self, camera: Camera, lights: Sequence[PointLight],
+                    technique: str = "normal") -> np.ndarray:
+        """One frame as ``[H, W, 4]`` float32: linear radiance and coverage (alpha in
+        [0, 1], the fraction of the ``s × s`` samples that hit the mesh)."""
+        t0 = time.perf_counter()
+        self.draw(camera, lights, technique)
+        self.ctx.finish()
+        t1 = time.perf_counter()
+        img = self._read_image()
+        s = self.supersample
+        if s > 1:
+            img = img.reshape(self.height, s, self.width, s, 4).mean(axis=(1, 3))
+        img = np.ascontiguousarray(img, dtype=np.float32)
+        t2 = time.perf_counter()
+        self.last_info = {"technique": technique, "width": self.width, "height": self.height,
+                          "supersample": s, "lights": len(lights),
+                          "draw_ms": 1e3 * (t1 - t0), "frame_ms": 1e3 * (t2 - t0)}
+        return img
+
+    def render(self, camera: Camera, lights: Sequence[PointLight],
+               technique: str = "normal") -> np.ndarray:
+        """One frame as ``[H, W, 3]`` float32 linear radiance, row 0 at the top.
+
+        Uncovered pixels are 0.
+        """
+        return self.render_rgba(camera, lights, technique)[..., :3].copy()
+
+    def time_frames(self, camera: Camera, lights: Sequence[PointLight], technique: str,
+                    frames: int = 5) -> dict[str, float]:
+        """Median ``draw_ms`` / ``frame_ms`` over ``frames`` renders (after one warm-up)."""
+        self.render_rgba(camera, lights, technique)
+        draw, frame = [], []
+        for _ in range(max(1, frames)):
+            self.render_rgba(camera, lights, technique)
+            draw.append(self.last_info["draw_ms"])
+            frame.append(self.last_info["frame_ms"])
+        return {"draw_ms": statistics.median(draw), "frame_ms": statistics.median(frame),
+                "frames": max(1, frames)}
+
+    @property
+    def device(self) -> str:
+        """The GL renderer string (e.g. ``llvmpipe (LLVM 15.0.6, 256 bits)``)."""
+        return str(self.ctx.info.get("GL_RENDERER", "unknown"))
+
+    # -- lifetime
+
+    def release(self) -> None:
+        """Free the GL objects (and the context if the viewer created it)."""
+        for vao in getattr(self, "_vaos", {}).values():
+            vao.release()
+        for prog in getattr(self, "_programs", {}).values():
+            prog.release()
+        for tex in getattr(self, "_textures", {}).values():
+            tex.release()
+        for name in ("fbo", "_color", "_depth", "_vbo", "_ibo"):
+            obj = getattr(self, name, None)
+            if obj is not None:
+                obj.release()
+                setattr(self, name, None)
+        self._vaos, self._programs, self._textures = {}, {}, {}
+        if self._own_ctx and getattr(self, "ctx", None) is not None:
+            self.ctx.release()
+            self.ctx = None
+
+    def __enter__(self) -> Viewer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+# --------------------------------------------------------------------------- outputs
+
+
+def screenshot(path: str | os.PathLike, image: np.ndarray) -> Path:
+    """Save a rendered ``[H, W, 3|4]`` linear image: ``.png`` as 8-bit sRGB (via
+    :func:`invrender.io.write_png`), ``.exr`` as linear float32."""
+    path = Path(path)
+    rgb = np.asarray(image, dtype=np.float32)[..., :3]
+    if path.suffix.lower() == ".png":
+        write_png(path, rgb, srgb=True)
+    elif path.suffix.lower() == ".exr":
+        write_exr(path, rgb)
+    else:
+        raise InvrenderError(f"screenshot {path}: use a .png or .exr file name")
+    return path
+
+
+def view_package(package_dir: str | os.PathLike, cameras: Camera | Sequence[Camera],
+                 lights: Sequence[PointLight], out_dir: str | os.PathLike,
+                 techniques: Sequence[str] = ("none", "normal", "parallax"),
+                 width: int | None = None, height: int | None = None, supersample: int = 2,
+                 backend: str | None = "egl", timing_frames: int = 3) -> dict[str, Path]:
+    """Offscreen screenshots of a package, one per technique (and camera).
+
+    Writes ``out_dir/<technique>.png`` (sRGB) and ``.exr`` (linear) — with several
+    cameras ``<technique>_<k:03d>.*`` — and ``out_dir/view.json`` with the device,
+    the size and the median ms per frame of each technique.
+
+    Args:
+        package_dir: a directory written by :func:`invrender.export.export_package`.
+        cameras: one camera or several; ``width``/``height`` default to the first's.
+        lights: point lights.
+        techniques: keys of :data:`TECHNIQUES`.
+    Returns:
+        ``{name: png path}`` for each image (name = the file stem), plus ``"info"`` →
+        the ``view.json`` path.
+    """
+    cams = [cameras] if isinstance(cameras, Camera) else list(cameras)
+    if not cams:
+        raise InvrenderError("view needs at least one camera: give the dataset or a camera")
+    techs = [get_technique(t).name for t in techniques]
+    if not techs:
+        raise InvrenderError(f"no technique to view; choose from {', '.join(TECHNIQUES)}")
+    package = load_package(package_dir)
+    width = int(width or cams[0].width)
+    height = int(height or cams[0].height)
+    out = Path(out_dir)
+    written: dict[str, Path] = {}
+    info: dict[str, Any] = {"package": str(package_dir), "width": width, "height": height,
+                            "supersample": supersample, "lights": len(lights),
+                            "cameras": len(cams), "techniques": {}, "files": {}}
+    with Viewer(package, width, height, backend=backend, supersample=supersample,
+                max_lights=max(DEFAULT_MAX_LIGHTS, len(lights))) as viewer:
+        info["device"] = viewer.device
+        for tech in techs:
+            for k, cam in enumerate(cams):
+                name = tech if len(cams) == 1 else f"{tech}_{k:03d}"
+                image = viewer.render(cam, lights, tech)
+                written[name] = screenshot(out / f"{name}.png", image)
+                screenshot(out / f"{name}.exr", image)
+                info["files"][name] = {"png": f"{name}.png", "exr": f"{name}.exr"}
+            info["techniques"][tech] = viewer.time_frames(cams[0], lights, tech, timing_frames)
+    info["ms_per_frame"] = {t: v["frame_ms"] for t, v in info["techniques"].items()}
+    write_json(out / "view.json", info)
+    written["info"] = out / "view.json"
+    return written
+
+
+# --------------------------------------------------------------------------- window
+
+
+def run_window(package_dir: str | os.PathLike, camera: Camera, lights: Sequence[PointLight],
+               technique: str = "normal", width: int | None = None, height: int | None = None,
+               supersample: int = 2, max_frames: int | None = None,
+               screenshot_path: str | os.PathLike | None = None) -> dict[str, Any]:
+    """An interactive window (GLFW): orbit the camera around the mesh's centre, starting
+    from ``camera``'s position (the view is re-aimed at the centre).
+
+    Keys: arrows orbit, ``+``/``-`` zoom, ``1``… switch technique (in
+    :data:`TECHNIQUES` order), ``S`` saves ``screenshot_path``, ``Esc`` quits. The
+    title shows ms per frame.
+
+    Args:
+        max_frames: stop after this many frames (``None``: until closed).
+        screenshot_path: where ``S`` (and the last frame) is saved as the sRGB PNG
+            shown on screen.
+
+    Returns:
+        ``{"frames": n, "ms_per_frame": mean, "technique": last technique}``.
+    Raises:
+        InvrenderError: no display (``DISPLAY``/``WAYLAND_DISPLAY`` unset), or no
+            ``glfw`` module, or no window could be opened.
+    """
+    if not has_display():
+        raise InvrenderError("no display (DISPLAY and WAYLAND_DISPLAY are unset): use offscreen "
+                             "screenshots instead (`invrender view` / view_package)")
+    get_technique(technique)
+    try:
+        import glfw
+    except ImportError:
+        raise InvrenderError("the interactive viewer needs GLFW: `pip install glfw` (or use "
+                             "offscreen screenshots with `invrender view`)") from None
+    import moderngl
+
+    package = load_package(package_dir)
+    width = int(width or camera.width)
+    height = int(height or camera.height)
+    if not glfw.init():
+        raise InvrenderError("GLFW could not initialise the display; use offscreen screenshots "
+                             "(`invrender view`)")
+    try:
+        glfw.window_hint(glfw.CONTEXT_VERSION_MAJOR, 3)
+        glfw.window_hint(glfw.CONTEXT_VERSION_MINOR, 3)
+        glfw.window_hint(glfw.OPENGL_PROFILE, glfw.OPENGL_CORE_PROFILE)
+        glfw.window_hint(glfw.OPENGL_FORWARD_COMPAT, True)
+        glfw.window_hint(glfw.RESIZABLE, False)
+        window = glfw.create_window(width, height, "invrender", None, None)
+        if not window:
+            raise InvrenderError("could not open an OpenGL 3.3 window; use offscreen "
+                                 "screenshots (`invrender view`)")
+        glfw.make_context_current(window)
+        glfw.swap_interval(1)
+        ctx = moderngl.create_context(require=GL_REQUIRE)
+        fb_w, fb_h = glfw.get_framebuffer_size(window)
+        viewer = Viewer(package, fb_w, fb_h, ctx=ctx, supersample=supersample,
+                        max_lights=max(DEFAULT_MAX_LIGHTS, len(lights)))
+        vs, _ = assemble_shader("present.vert.glsl")
+        fs, _ = assemble_shader("present.frag.glsl")
+        present = ctx.program(vertex_shader=vs, fragment_shader=fs)
+        present["u_image"].value = 0
+        present["u_supersample"].value = viewer.supersample
+        quad = ctx.vertex_array(present, [])
+
+        names = list(TECHNIQUES)
+        state = {"technique": technique}
+        target = viewer._center
+        offset = camera.position - target
+        radius = float(np.linalg.norm(offset)) or 1.0
+        azimuth = math.atan2(offset[0], offset[2])
+        elevation = math.asin(float(np.clip(offset[1] / radius, -1.0, 1.0)))
+        frames, total_ms = 0, 0.0
+        while not glfw.window_should_close(window):
+            glfw.poll_events()
+            if glfw.get_key(window, glfw.KEY_ESCAPE) == glfw.PRESS:
+                break
+            step = 0.03
+            azimuth += step * ((glfw.get_key(window, glfw.KEY_RIGHT) == glfw.PRESS)
+                               - (glfw.get_key(window, glfw.KEY_LEFT) == glfw.PRESS))
+            elevation += step * ((glfw.get_key(window, glfw.KEY_UP) == glfw.PRESS)
+                                 - (glfw.get_key(window, glfw.KEY_DOWN) == glfw.PRESS))
+            elevation = float(np.clip(elevation, -1.5, 1.5))
+            radius *= 1.0 + 0.02 * ((glfw.get_key(window, glfw.KEY_MINUS) == glfw.PRESS)
+                                    - (glfw.get_key(window, glfw.KEY_EQUAL) == glfw.PRESS))
+            for i, name in enumerate(names[:9]):
+                if glfw.get_key(window, glfw.KEY_1 + i) == glfw.PRESS:
+                    state["technique"] = name
+            eye = target + radius * np.array([math.cos(elevation) * math.sin(azimuth),
+                                              math.sin(elevation),
+                                              math.cos(elevation) * math.cos(azimuth)])
+            cam = Camera(look_at(eye, target), camera.width, camera.height, camera.fl_x,
+                         camera.fl_y, camera.cx, camera.cy)
+            t0 = time.perf_counter()
+            viewer.draw(cam, lights, state["technique"])
+            ctx.screen.use()
+            ctx.viewport = (0, 0, fb_w, fb_h)
+            ctx.disable(moderngl.DEPTH_TEST)
+            viewer._color.use(location=0)
+            quad.render(moderngl.TRIANGLES, vertices=3)
+            ctx.finish()
+            ms = 1e3 * (time.perf_counter() - t0)
+            frames += 1
+            total_ms += ms
+            glfw.set_window_title(window, f"invrender — {state['technique']} — {ms:.1f} ms")
+            last = max_frames is not None and frames >= max_frames
+            if screenshot_path is not None and (
+                    last or glfw.get_key(window, glfw.KEY_S) == glfw.PRESS):
+                shown = np.frombuffer(ctx.screen.read(viewport=(0, 0, fb_w, fb_h),
+                                                      components=3), dtype=np.uint8)
+                shown = shown.reshape(fb_h, fb_w, 3)[::-1]  # the screen's bottom row first
+                write_png(screenshot_path, shown / 255.0, srgb=False)
+            glfw.swap_buffers(window)
+            if last:
+                break
+        quad.release()
+        present.release()
+        viewer.release()
+        glfw.destroy_window(window)
+        return {"frames": frames, "ms_per_frame": total_ms / max(frames, 1),
+                "technique": state["technique"]}
+    finally:
+        glfw.terminate()

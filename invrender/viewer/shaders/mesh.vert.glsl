@@ -1,0 +1,26 @@
+// Mesh vertex shader: world-space attributes straight through (the mesh is stored
+// in world space, so there is no model matrix), clip position from one matrix.
+//
+// in_tangent.xyz is dp/du, in_tangent.w the handedness sign (glTF TANGENT).
+// in_uv is our uv (v down) and is used as GL's (s, t) unchanged: textures are
+// uploaded row 0 first, so t = 0 is row 0 = v = 0 (see runtime.py).
+
+uniform mat4 u_world_to_clip;
+
+in vec3 in_position;
+in vec3 in_normal;
+in vec4 in_tangent;
+in vec2 in_uv;
+
+out vec3 v_position;
+out vec3 v_normal;
+out vec4 v_tangent;
+out vec2 v_uv;
+
+void main() {
+    v_position = in_position;
+    v_normal = in_normal;
+    v_tangent = in_tangent;
+    v_uv = in_uv;
+    gl_Position = u_world_to_clip * vec4(in_position, 1.0);
+}

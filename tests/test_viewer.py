@@ -1,0 +1,450 @@
+"""The moderngl viewer against independent evaluations: orientation, coverage, shading
+(lambert_ggx per pixel), parallax offsets, supersampling, and the PyTorch renderer."""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import gl_utils
+import numpy as np
+import pytest
+import torch
+
+from invrender.errors import InvrenderError
+from invrender.export import Package, export_package, load_package
+from invrender.io import linear_to_srgb, read_exr, read_json, read_png
+from invrender.ops.texture import sample
+from invrender.scene.camera import Camera, look_at, pixel_rays
+from invrender.scene.lights import PointLight
+from invrender.scene.maps import MaterialMaps, normal_from_height
+from invrender.scene.mesh import make_quad
+from invrender.shading.brdf import lambert_ggx
+from invrender.shading.shade import shade_point_lights
+from invrender.viewer import TECHNIQUES, Viewer, run_window, view_package
+
+SIZE = 64
+LIGHTS = [PointLight([0.8, 1.5, 0.6], [4.0, 4.0, 4.0]),
+          PointLight([-1.0, 1.2, -0.5], [1.5, 2.0, 2.5])]
+
+
+@pytest.fixture
+def gl_ctx():
+    """The shared EGL context (the test is skipped, saying why, without one)."""
+    return gl_utils.require_gl_context()
+
+
+def oblique_camera(size: int = SIZE, eye=(0.6, 2.2, 1.8)) -> Camera:
+    return Camera.from_fov(look_at(eye), size, size, 50.0)
+
+
+def texel_grid(res: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(u, v)`` of texel centres, each ``[res, res]`` (row index = v)."""
+    c = (torch.arange(res, dtype=torch.float32) + 0.5) / res
+    v, u = torch.meshgrid(c, c, indexing="ij")
+    return u, v
+
+
+def bumpy_maps(res: int = 64, height_scale: float = 0.1, flat: bool = False,
+               zero_height: bool = False) -> MaterialMaps:
+    """Smooth procedural maps: a sinusoidal height field and its normals, albedo and
+    roughness that vary over the texture."""
+    u, v = texel_grid(res)
+    h = 0.5 + 0.5 * torch.sin(2 * math.pi * 2 * u) * torch.cos(2 * math.pi * 1.5 * v)
+    h = h[..., None]
+    normal = normal_from_height(h, height_scale, (2.0, 2.0))
+    if flat:
+        normal = torch.zeros_like(normal)
+        normal[..., 2] = 1.0
+    albedo = torch.stack([0.3 + 0.5 * u, 0.6 - 0.3 * v, 0.4 + 0.2 * u * v], -1)
+    rough = (0.25 + 0.5 * (0.5 + 0.5 * torch.cos(2 * math.pi * (u + v))))[..., None]
+    return MaterialMaps(albedo, rough, torch.zeros_like(h) if zero_height else h, normal)
+
+
+def make_package(tmp_path: Path, maps: MaterialMaps, k_s: float = 0.3,
+                 height_scale: float = 0.1, name: str = "pkg") -> Package:
+    out = tmp_path / name
+    export_package(out, make_quad(2.0), maps, {"model": "lambert_ggx", "k_s": k_s}, height_scale)
+    return load_package(out)
+
+
+def project(camera: Camera, points: np.ndarray) -> np.ndarray:
+    """World points ``[N, 3]`` → continuous pixel coordinates ``[N, 2]`` (col, row),
+    pixel ``(i, j)`` covering ``[j, j+1] × [i, i+1]``, row 0 at the top."""
+    p = np.concatenate([points, np.ones((len(points), 1))], axis=1)
+    clip = p @ camera.world_to_clip().T
+    ndc = clip[:, :3] / clip[:, 3:4]
+    return np.stack([(ndc[:, 0] + 1) / 2 * camera.width,
+                     (1 - ndc[:, 1]) / 2 * camera.height], axis=1)
+
+
+def plane_hits(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """Where the rays through the pixel centres hit ``y = 0``: points ``[H, W, 3]`` and
+    uv ``[H, W, 2]`` on the 2×2 quad (``u = (x+1)/2``, ``v = (z+1)/2``)."""
+    origin, dirs = pixel_rays(camera, dtype=torch.float64)
+    o, d = origin.numpy(), dirs.numpy()
+    t = -o[1] / d[..., 1]
+    p = o + t[..., None] * d
+    uv = np.stack([(p[..., 0] + 1) / 2, (p[..., 2] + 1) / 2], axis=-1)
+    return p, uv
+
+
+def interior(alpha: np.ndarray) -> np.ndarray:
+    """Fully covered pixels whose 8 neighbours are fully covered too."""
+    full = alpha >= 1.0
+    out = full.copy()
+    for di in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            out &= np.roll(np.roll(full, di, 0), dj, 1)
+    out[[0, -1], :] = False
+    out[:, [0, -1]] = False
+    return out
+
+
+# --------------------------------------------------------------------------- basics
+
+
+@pytest.mark.gl
+def test_renders_are_finite_and_cover_the_quad(gl_ctx, tmp_path):
+    pkg = make_package(tmp_path, bumpy_maps())
+    cam = oblique_camera()
+    with Viewer(pkg, SIZE, SIZE, ctx=gl_ctx) as viewer:
+        for tech in TECHNIQUES:
+            rgba = viewer.render_rgba(cam, LIGHTS, tech)
+            assert rgba.shape == (SIZE, SIZE, 4) and rgba.dtype == np.float32
+            assert np.isfinite(rgba).all(), tech
+            cover = rgba[..., 3] > 0
+            assert 0.2 < cover.mean() < 0.99, tech
+            assert (rgba[~cover, :3] == 0).all()
+            lit = rgba[..., :3].sum(-1) > 1e-4
+            assert lit[cover].mean() > 0.9, tech
+            assert viewer.last_info["frame_ms"] > 0 and viewer.last_info["technique"] == tech
+            img = viewer.render(cam, LIGHTS, tech)
+            assert img.shape == (SIZE, SIZE, 3) and np.array_equal(img, rgba[..., :3])
+
+
+@pytest.mark.gl
+def test_normal_mapping_matters_only_with_a_bumpy_map(gl_ctx, tmp_path):
+    cam = oblique_camera()
+    bumpy = make_package(tmp_path, bumpy_maps(), name="bumpy")
+    flat = make_package(tmp_path, bumpy_maps(flat=True), name="flat")
+    with Viewer(bumpy, SIZE, SIZE, ctx=gl_ctx) as viewer:
+        a, b = viewer.render(cam, LIGHTS, "none"), viewer.render(cam, LIGHTS, "normal")
+    assert np.abs(a - b).max() > 0.1 * a.max()
+    with Viewer(flat, SIZE, SIZE, ctx=gl_ctx) as viewer:
+        a, b = viewer.render(cam, LIGHTS, "none"), viewer.render(cam, LIGHTS, "normal")
+    np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6 * a.max())
+
+
+@pytest.mark.gl
+def test_parallax_with_zero_height_is_normal_mapping(gl_ctx, tmp_path):
+    cam = oblique_camera()
+    pkg = make_package(tmp_path, bumpy_maps(zero_height=True))
+    with Viewer(pkg, SIZE, SIZE, ctx=gl_ctx) as viewer:
+        a, b = viewer.render(cam, LIGHTS, "normal"), viewer.render(cam, LIGHTS, "parallax")
+        assert np.abs(a).max() > 0
+        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6 * a.max())
+    # and with a real height map parallax does move the texture
+    pkg = make_package(tmp_path, bumpy_maps(), name="bumpy")
+    with Viewer(pkg, SIZE, SIZE, ctx=gl_ctx) as viewer:
+        a, b = viewer.render(cam, LIGHTS, "normal"), viewer.render(cam, LIGHTS, "parallax")
+    assert np.abs(a - b).max() > 0.02 * a.max()
+
+
+@pytest.mark.gl
+def test_supersampling_is_a_box_filter_of_the_big_render(gl_ctx, tmp_path):
+    pkg = make_package(tmp_path, bumpy_maps())
+    cam = oblique_camera(32)
+    with Viewer(pkg, 32, 32, ctx=gl_ctx, supersample=2) as small:
+        a = small.render_rgba(cam, LIGHTS, "normal")
+    with Viewer(pkg, 64, 64, ctx=gl_ctx, supersample=1) as big:  # camera rescaled to 64²
+        b = big.render_rgba(cam, LIGHTS, "normal")
+    np.testing.assert_allclose(a, b.reshape(32, 2, 32, 2, 4).mean(axis=(1, 3)), atol=1e-6)
+    assert 0 < ((a[..., 3] > 0) & (a[..., 3] < 1)).sum()  # partial coverage on edges
+
+
+# --------------------------------------------------------------------------- orientation
+
+
+@pytest.mark.gl
+def test_coverage_matches_the_projected_quad(gl_ctx, tmp_path):
+    """Row 0 of the image is the top: the oblique quad's trapezoid lands where the
+    camera's projection puts it (a flipped readback would mirror it)."""
+    pkg = make_package(tmp_path, bumpy_maps(), k_s=0.0)
+    cam = oblique_camera(eye=(0.9, 1.6, 2.4))
+    with Viewer(pkg, SIZE, SIZE, ctx=gl_ctx, supersample=1) as viewer:
+        alpha = viewer.render_rgba(cam, LIGHTS, "none")[..., 3]
+    corners = project(cam, np.array([[-1, 0, -1], [1, 0, -1], [1, 0, 1], [-1, 0, 1.0]]))
+    jj, ii = np.meshgrid(np.arange(SIZE) + 0.5, np.arange(SIZE) + 0.5)
+    inside = np.ones(alpha.shape, dtype=bool)
+    dist = np.full(alpha.shape, np.inf)  # distance of each pixel centre to the outline
+    centre = corners.mean(0)
+    for k in range(4):
+        (x0, y0), (x1, y1) = corners[k], corners[(k + 1) % 4]
+
+        def side(x, y, x0=x0, y0=y0, x1=x1, y1=y1):
+            return (x1 - x0) * (y - y0) - (y1 - y0) * (x - x0)
+
+        inside &= np.sign(side(jj, ii)) == np.sign(side(*centre))
+        dist = np.minimum(dist, np.abs(side(jj, ii)) / math.hypot(x1 - x0, y1 - y0))
+    mismatch = (alpha > 0) != inside
+    assert inside.sum() > 0.2 * SIZE * SIZE
+    assert (dist[mismatch] < 0.05).all(), f"{mismatch.sum()} pixels disagree away from edges"
+    assert not np.array_equal(inside, inside[::-1])  # the test can see a vertical flip
+
+
+@pytest.mark.gl
+def test_uv_orientation_top_left_block(gl_ctx, tmp_path):
+    """A bright block in the albedo's top-left texels (uv near (0, 0), i.e. world
+    x, z near -1 on make_quad) shows up at the projection of that world point."""
+    res = 16
+    maps = bumpy_maps(res, flat=True)
+    albedo = torch.full((res, res, 3), 0.02)
+    albedo[:4, :4] = 1.0  # rows 0..3 = v in [0, 0.25], cols 0..3 = u in [0, 0.25]
+    maps.albedo = albedo
+    pkg = make_package(tmp_path, maps, k_s=0.0)
+    cam = oblique_camera(eye=(0.7, 2.4, 1.6))
+    lights = [PointLight([0.0, 3.0, 0.0], [9.0, 9.0, 9.0])]
+    with Viewer(pkg, SIZE, SIZE, ctx=gl_ctx) as viewer:
+        for tech in ("none", "normal", "parallax"):
+            img = viewer.render(cam, lights, tech).mean(-1)
+            bright = img > 0.5 * img.max()
+            centres = project(cam, np.array([[-0.75, 0, -0.75], [0.75, 0, -0.75],
+                                             [-0.75, 0, 0.75], [0.75, 0, 0.75]]))
+            col, row = np.floor(centres).astype(int).T
+            assert bright[row[0], col[0]], tech
+            assert not bright[row[1:], col[1:]].any(), tech  # the mirrored candidates
+            ii, jj = np.nonzero(bright)
+            centroid = np.array([jj.mean() + 0.5, ii.mean() + 0.5])
+            assert np.linalg.norm(centroid - centres[0]) < 1.5, (tech, centroid, centres[0])
+
+
+# --------------------------------------------------------------------------- shading
+
+
+def reference_pixels(pkg: Package, cam: Camera, lights: list[PointLight], technique: str
+                     ) -> np.ndarray:
+    """Independent per-pixel-centre evaluation on the quad: ray/plane hit, bilinear
+    clamp lookups, TBN from the mesh's tangent (B = w·N×T), lambert_ggx per light."""
+    mesh = pkg.mesh
+    t = mesh.tangents[0, :3].double()
+    w = float(mesh.tangents[0, 3])
+    n_geo = mesh.normals[0].double()
+    b = w * torch.linalg.cross(n_geo, t)
+    assert torch.allclose(b, torch.tensor([0.0, 0.0, -1.0], dtype=b.dtype))  # +Y is -z
+    p, uv0 = plane_hits(cam)
+    p = torch.from_numpy(p)
+    uv = torch.from_numpy(uv0)
+    eye = torch.from_numpy(cam.position)
+    view = torch.nn.functional.normalize(eye - p, dim=-1)
+    maps = {k: v.double() for k, v in pkg.maps.as_dict().items()}
+    if technique == "parallax":
+        h = sample(maps["height"], uv, filter="linear", wrap="clamp")
+        vt = torch.stack([(view * t).sum(-1), (view * b).sum(-1)], -1)
+        su, sv = pkg.uv_scale
+        off = h * pkg.height_scale * vt
+        uv = uv + torch.stack([off[..., 0] / su, -off[..., 1] / sv], -1)
+    albedo = sample(maps["albedo"], uv, filter="linear", wrap="clamp")
+    rough = sample(maps["roughness"], uv, filter="linear", wrap="clamp")
+    if technique == "none":
+        n = n_geo.expand_as(p)
+    else:
+        nt = torch.nn.functional.normalize(sample(maps["normal"], uv, filter="linear",
+                                                  wrap="clamp"), dim=-1)
+        n = torch.nn.functional.normalize(nt[..., :1] * t + nt[..., 1:2] * b
+                                          + nt[..., 2:3] * n_geo, dim=-1)
+    lp = torch.tensor([lt.position for lt in lights], dtype=torch.float64)
+    li = torch.tensor([lt.intensity for lt in lights], dtype=torch.float64)
+    la = torch.tensor([[lt.kc, lt.kl, lt.kq] for lt in lights], dtype=torch.float64)
+    out = shade_point_lights(lambert_ggx, p, n, n_geo.expand_as(p), view, lp, li,
+                             {"albedo": albedo, "roughness": rough,
+                              "k_s": float(pkg.material["k_s"])}, light_attenuation=la)
+    return out.numpy()
+
+
+@pytest.mark.gl
+@pytest.mark.parametrize("technique", ["none", "normal", "parallax"])
+def test_shading_matches_lambert_ggx_per_pixel(gl_ctx, tmp_path, technique):
+    pkg = make_package(tmp_path, bumpy_maps(32), k_s=0.35)
+    cam = oblique_camera(48, eye=(0.5, 1.9, 1.7))
+    lights = [PointLight([0.7, 1.4, 0.9], [3.0, 3.0, 3.0]),
+              PointLight([-0.9, 1.0, -0.4], [1.0, 1.5, 2.0], kc=0.5, kl=0.3, kq=0.8),
+              # below the plane: dark although tilted mapped normals face it
+              PointLight([1.6, -0.1, 0.0], [3.0, 3.0, 3.0])]
+    with Viewer(pkg, 48, 48, ctx=gl_ctx, supersample=1) as viewer:
+        rgba = viewer.render_rgba(cam, lights, technique)
+    ref = reference_pixels(pkg, cam, lights, technique)
+    mask = interior(rgba[..., 3])
+    assert mask.sum() > 500
+    got, want = rgba[..., :3][mask], ref[mask]
+    assert want.max() > 0.05
+    np.testing.assert_allclose(got, want, rtol=3e-3, atol=3e-4 * want.max())
+
+
+@pytest.mark.gl
+def test_parallax_offset_direction_and_size(gl_ctx, tmp_path):
+    """With height 1 everywhere the texture shifts by ``height_scale · V.xy`` (world),
+    i.e. toward the viewer: read the uv actually used back from a ramp albedo."""
+    res = 32
+    u, v = texel_grid(res)
+    maps = bumpy_maps(res, flat=True)
+    maps.albedo = torch.stack([0.1 + 0.8 * u, 0.1 + 0.8 * v, torch.full_like(u, 0.5)], -1)
+    maps.height = torch.ones(res, res, 1)
+    scale = 0.2
+    pkg = make_package(tmp_path, maps, k_s=0.0, height_scale=scale)
+    cam = oblique_camera(48, eye=(1.1, 1.5, 1.6))
+    lights = [PointLight([0.0, 2.0, 0.0], [4.0, 4.0, 4.0])]
+    with Viewer(pkg, 48, 48, ctx=gl_ctx, supersample=1) as viewer:
+        img = viewer.render_rgba(cam, lights, "parallax")
+    shade = img[..., 2] / 0.5
+    used = np.stack([(img[..., 0] / np.maximum(shade, 1e-9) - 0.1) / 0.8,
+                     (img[..., 1] / np.maximum(shade, 1e-9) - 0.1) / 0.8], -1)
+    p, uv0 = plane_hits(cam)
+    view = cam.position - p
+    view /= np.linalg.norm(view, axis=-1, keepdims=True)
+    # tangent +x, bitangent -z on make_quad, |dp/du| = |dp/dv| = 2:
+    # du = s·V.x / 2, dv = -s·(V·B) / 2 = s·V.z / 2 — the world shift toward the eye
+    want = uv0 + scale / 2 * np.stack([view[..., 0], view[..., 2]], -1)
+    lo, hi = 0.6 / res, 1 - 0.6 / res  # inside the ramp (no clamping)
+    mask = interior(img[..., 3]) & (want > lo).all(-1) & (want < hi).all(-1) & (shade > 1e-3)
+    assert mask.sum() > 300
+    shift = np.linalg.norm(want - uv0, axis=-1)[mask]
+    assert shift.min() > 0.02
+    np.testing.assert_allclose(used[mask], want[mask], atol=2e-3)
+
+
+# --------------------------------------------------------------------------- PyTorch
+
+
+@pytest.mark.gl
+def test_viewer_matches_pytorch_render(gl_ctx, tmp_path):
+    forward = pytest.importorskip("invrender.fit.forward")
+    pkg = make_package(tmp_path, bumpy_maps(64), k_s=0.3)
+    cam = oblique_camera(SIZE)
+    with Viewer(pkg, SIZE, SIZE, ctx=gl_ctx, supersample=2) as viewer:
+        rgba = viewer.render_rgba(cam, LIGHTS, "normal")
+    with torch.no_grad():
+        ref = forward.render(pkg.mesh, pkg.maps, cam, LIGHTS, pkg.material,
+                             supersample=2).numpy()
+    assert ref.shape == (SIZE, SIZE, 3)
+    covered = (rgba[..., 3] > 0) | (ref.max(-1) > 0)
+    assert covered.mean() > 0.2
+    a = np.clip(rgba[..., :3][covered], 0, 1)
+    b = np.clip(ref[covered], 0, 1)
+    psnr = 10 * math.log10(1.0 / max(float(np.mean((a - b) ** 2)), 1e-20))
+    print(f"viewer vs invrender.fit.forward.render: PSNR {psnr:.2f} dB")
+    assert psnr >= 35.0
+
+
+# --------------------------------------------------------------------------- outputs
+
+
+@pytest.mark.gl
+def test_view_package_writes_screenshots_and_timings(gl_ctx, tmp_path):
+    pkg_dir = tmp_path / "pkg"
+    export_package(pkg_dir, make_quad(2.0), bumpy_maps(32), {"model": "lambert_ggx",
+                                                             "k_s": 0.3}, 0.1)
+    out = tmp_path / "view"
+    cam = oblique_camera(48)
+    written = view_package(pkg_dir, cam, LIGHTS, out, timing_frames=1)
+    assert set(written) == {"none", "normal", "parallax", "info"}
+    for tech in ("none", "normal", "parallax"):
+        png, exr = out / f"{tech}.png", out / f"{tech}.exr"
+        assert written[tech] == png and png.is_file() and exr.is_file()
+        lin = read_exr(exr)
+        assert lin.shape == (48, 48, 3) and lin.max() > 0
+        srgb = read_png(png)[..., :3]
+        assert np.abs(srgb - linear_to_srgb(lin)).max() <= 0.5 / 255 + 1e-6
+    info = read_json(written["info"])
+    assert set(info["ms_per_frame"]) == {"none", "normal", "parallax"}
+    assert all(ms > 0 for ms in info["ms_per_frame"].values())
+    assert info["width"] == 48 and info["supersample"] == 2 and info["device"]
+    # several cameras: one file per camera, other size
+    two = view_package(pkg_dir, [cam, oblique_camera(48, eye=(-1, 2, 1))], LIGHTS,
+                       tmp_path / "two", techniques=("normal",), width=24, height=16,
+                       timing_frames=1)
+    assert set(two) == {"normal_000", "normal_001", "info"}
+    assert read_exr(tmp_path / "two" / "normal_001.exr").shape == (16, 24, 3)
+
+
+@pytest.mark.gl
+def test_user_errors_are_one_line(gl_ctx, tmp_path):
+    pkg = make_package(tmp_path, bumpy_maps(16))
+    cam = oblique_camera(16)
+    with Viewer(pkg, 16, 16, ctx=gl_ctx, max_lights=2) as viewer:
+        with pytest.raises(InvrenderError, match="none, normal, parallax") as e:
+            viewer.render(cam, LIGHTS, "pom_magic")
+        assert "\n" not in str(e.value)
+        with pytest.raises(InvrenderError, match="max_lights=4"):
+            viewer.render(cam, LIGHTS * 2, "normal")
+        assert viewer.render(cam, [], "normal").max() == 0  # no light: black
+    with pytest.raises(InvrenderError, match="technique"):
+        view_package(tmp_path / "pkg", cam, LIGHTS, tmp_path / "v", techniques=("bogus",))
+    with pytest.raises(InvrenderError, match="export"):
+        view_package(tmp_path / "missing", cam, LIGHTS, tmp_path / "v")
+
+
+def test_run_window_without_a_display_says_use_screenshots(monkeypatch, tmp_path):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    with pytest.raises(InvrenderError, match="offscreen screenshots") as e:
+        run_window(tmp_path, oblique_camera(16), LIGHTS)
+    assert "\n" not in str(e.value)
+
+
+def test_run_window_without_glfw_says_how_to_install(monkeypatch, tmp_path):
+    monkeypatch.setenv("DISPLAY", ":12345")
+    monkeypatch.setitem(sys.modules, "glfw", None)  # import glfw → ImportError
+    with pytest.raises(InvrenderError, match="pip install glfw"):
+        run_window(tmp_path, oblique_camera(16), LIGHTS)
+
+
+def _glfw_or_skip():
+    from invrender.viewer import has_display
+
+    if not has_display():
+        pytest.skip("no display (DISPLAY/WAYLAND_DISPLAY unset) for the window test")
+    return pytest.importorskip("glfw", reason="the window test needs the glfw package")
+
+
+@pytest.mark.gl
+def test_run_window_shows_the_offscreen_image(gl_ctx, tmp_path):
+    """Where a display and glfw exist: the window shows what the offscreen path renders.
+    The window runs in a subprocess (Mesa refuses a GLX context in a process that
+    already holds an EGL one, as this test process does)."""
+    import subprocess
+
+    _glfw_or_skip()
+    pkg_dir = tmp_path / "pkg"
+    export_package(pkg_dir, make_quad(2.0), bumpy_maps(32), {"model": "lambert_ggx",
+                                                             "k_s": 0.3}, 0.1)
+    cam = oblique_camera(48)  # looks at the quad's centre, as the window's orbit does
+    shot = tmp_path / "window.png"
+    code = (
+        "import sys, json, numpy as np\n"
+        "from invrender.scene.camera import Camera\n"
+        "from invrender.scene.lights import PointLight\n"
+        "from invrender.viewer import run_window\n"
+        "a = json.loads(sys.argv[1])\n"
+        "cam = Camera(np.array(a['c2w']), *a['intr'])\n"
+        "lights = [PointLight(**d) for d in a['lights']]\n"
+        "info = run_window(a['pkg'], cam, lights, technique='parallax', max_frames=3,\n"
+        "                  screenshot_path=a['shot'])\n"
+        "print(json.dumps(info))\n")
+    import json
+
+    args = {"c2w": cam.camera_to_world.tolist(),
+            "intr": [cam.width, cam.height, cam.fl_x, cam.fl_y, cam.cx, cam.cy],
+            "lights": [{"position": lt.position, "intensity": lt.intensity} for lt in LIGHTS],
+            "pkg": str(pkg_dir), "shot": str(shot)}
+    proc = subprocess.run([sys.executable, "-c", code, json.dumps(args)], capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    info = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert info["frames"] == 3 and info["ms_per_frame"] > 0
+    with Viewer(load_package(pkg_dir), 48, 48, ctx=gl_ctx) as viewer:
+        want = linear_to_srgb(viewer.render(cam, LIGHTS, "parallax"))
+    got = read_png(shot)[..., :3]
+    assert got.shape == want.shape
+    assert np.abs(got - want).max() <= 2.5 / 255
