@@ -34,19 +34,19 @@ def _check_run_dir(run_dir: Path, args: argparse.Namespace) -> None:
 
 
 def cmd_render(args: argparse.Namespace) -> int:
-    from invrender.pipeline import prepare_stage, render_stage
+    from invrender.pipeline import render_stage, stage_directory
 
     cfg = _config(args)
     out = Path(args.out) if args.out else cfg.run_dir / "dataset"
-    prepare_stage(out, args.overwrite, args.resume)
+    with stage_directory(out, args.overwrite, args.resume):
+        render_stage(cfg, out)
     _save_config(cfg, cfg.run_dir)
-    render_stage(cfg, out)
     print(f"dataset written to {out}")
     return 0
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
-    from invrender.pipeline import fit_stage, prepare_stage
+    from invrender.pipeline import fit_stage, stage_directory
 
     cfg = _config(args)
     dataset = Path(args.dataset) if args.dataset else cfg.run_dir / "dataset"
@@ -54,15 +54,15 @@ def cmd_fit(args: argparse.Namespace) -> int:
     if not (dataset / "transforms.json").is_file():
         raise InvrenderError(f"no dataset at {dataset}; run `invrender render` first or pass "
                              "--dataset DIR")
-    prepare_stage(out, args.overwrite, args.resume)
+    with stage_directory(out, args.overwrite, args.resume):
+        fit_stage(cfg, dataset, out, resume=args.resume)
     _save_config(cfg, out.parent)
-    fit_stage(cfg, dataset, out, resume=args.resume)
     print(f"maps written to {out / 'maps'}")
     return 0
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from invrender.pipeline import export_stage, prepare_stage
+    from invrender.pipeline import export_stage, stage_directory
 
     cfg = _config(args)
     dataset = Path(args.dataset) if args.dataset else cfg.run_dir / "dataset"
@@ -70,14 +70,14 @@ def cmd_export(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else cfg.run_dir / "export"
     if not (fit_dir / "metrics.json").is_file():
         raise InvrenderError(f"no finished fit in {fit_dir}; run `invrender fit` first")
-    prepare_stage(out, args.overwrite, args.resume)
-    export_stage(cfg, dataset, fit_dir, out)
+    with stage_directory(out, args.overwrite, args.resume):
+        export_stage(cfg, dataset, fit_dir, out)
     print(f"package written to {out}")
     return 0
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    from invrender.pipeline import prepare_stage, view_camera_index, view_stage
+    from invrender.pipeline import stage_directory, view_camera_index, view_stage
 
     cfg = _config(args)
     dataset = Path(args.dataset) if args.dataset else cfg.run_dir / "dataset"
@@ -93,8 +93,8 @@ def cmd_view(args: argparse.Namespace) -> int:
         frame = ds.frames[view_camera_index(cfg, ds)]
         run_window(package, frame.camera, frame.lights, technique=cfg.view.techniques[-1])
         return 0
-    prepare_stage(out, args.overwrite, args.resume)
-    view_stage(cfg, dataset, package, out)
+    with stage_directory(out, args.overwrite, args.resume):
+        view_stage(cfg, dataset, package, out)
     print(f"screenshots written to {out}")
     return 0
 
@@ -103,8 +103,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     from invrender.pipeline import (
         export_stage,
         fit_stage,
-        prepare_stage,
         render_stage,
+        stage_directory,
         stage_done,
         view_stage,
     )
@@ -114,31 +114,26 @@ def cmd_run(args: argparse.Namespace) -> int:
     run_dir = cfg.run_dir
     _check_run_dir(run_dir, args)
     t0 = time.perf_counter()
-    if args.overwrite and run_dir.exists():
-        import shutil
-
-        shutil.rmtree(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     _save_config(cfg, run_dir)
     stages = {"dataset": run_dir / "dataset", "fit": run_dir / "fit",
               "export": run_dir / "export", "viewer": run_dir / "viewer"}
     resume = args.resume
-
-    def todo(name: str) -> bool:
+    actions = {
+        "dataset": lambda: render_stage(cfg, stages["dataset"]),
+        "fit": lambda: fit_stage(cfg, stages["dataset"], stages["fit"], resume=resume),
+        "export": lambda: export_stage(cfg, stages["dataset"], stages["fit"],
+                                       stages["export"]),
+        "viewer": lambda: view_stage(cfg, stages["dataset"], stages["export"],
+                                     stages["viewer"]),
+    }
+    for name, action in actions.items():
         if resume and stage_done(stages[name]):
             print(f"[run] {name}: done earlier, kept")
-            return False
-        prepare_stage(stages[name], overwrite=not resume, resume=resume)
-        return True
-
-    if todo("dataset"):
-        render_stage(cfg, stages["dataset"])
-    if todo("fit"):
-        fit_stage(cfg, stages["dataset"], stages["fit"], resume=resume)
-    if todo("export"):
-        export_stage(cfg, stages["dataset"], stages["fit"], stages["export"])
-    if todo("viewer"):
-        view_stage(cfg, stages["dataset"], stages["export"], stages["viewer"])
+            continue
+        with stage_directory(stages[name], overwrite=not resume, resume=resume):
+            action()
+        resume = False  # the stages after one that ran again take its new outputs
     report = write_report(run_dir, total_seconds=time.perf_counter() - t0)
     print(f"[run] finished in {time.perf_counter() - t0:.0f} s")
     print(f"results in {run_dir}: report {report}, maps {stages['fit'] / 'maps'}, "

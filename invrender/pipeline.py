@@ -7,8 +7,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -35,15 +37,35 @@ def stage_done(stage_dir: Path) -> bool:
     return (stage_dir / DONE).is_file()
 
 
-def prepare_stage(stage_dir: Path, overwrite: bool, resume: bool) -> None:
-    """Refuse to overwrite a stage's outputs unless asked (``--overwrite``/``--resume``)."""
+@contextlib.contextmanager
+def stage_directory(stage_dir: Path, overwrite: bool, resume: bool) -> Iterator[Path]:
+    """Enter a stage's output folder without ever losing earlier outputs.
+
+    An existing, non-empty folder is an error unless ``overwrite`` (it is moved aside
+    and deleted only once the stage succeeds; on any failure it is put back) or
+    ``resume`` (the stage continues in place).
+    """
+    stage_dir = Path(stage_dir)
+    backup = None
     if stage_dir.exists() and any(stage_dir.iterdir()):
         if overwrite:
-            shutil.rmtree(stage_dir)
+            backup = stage_dir.with_name(stage_dir.name + ".previous")
+            if backup.exists():
+                shutil.rmtree(backup)
+            stage_dir.rename(backup)
         elif not resume:
             raise InvrenderError(f"{stage_dir} already exists; pass --overwrite to replace it "
                                  "or --resume to continue it")
     stage_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        yield stage_dir
+    except BaseException:
+        if backup is not None:
+            shutil.rmtree(stage_dir, ignore_errors=True)
+            backup.rename(stage_dir)
+        raise
+    if backup is not None:
+        shutil.rmtree(backup, ignore_errors=True)
 
 
 def mark_done(stage_dir: Path, info: dict) -> None:

@@ -38,11 +38,35 @@ def _bitmap(mi, array: np.ndarray) -> dict:
             "filter_type": "bilinear", "wrap_mode": "clamp"}
 
 
+_NORMALMAP_PLAIN = {"use_shadowing_function": False, "flip_invalid_normals": False}
+_normalmap_options_cache: dict[str, dict] = {}
+
+
+def _normalmap_options(mi) -> dict:
+    """Options that make ``normalmap`` the plain frame change the torch model is.
+
+    Newer Mitsuba 3 releases default to ``use_shadowing_function=True`` (an extra
+    shadow-terminator factor) and ``flip_invalid_normals=True``; older ones know
+    neither option (and reject unknown ones), so probe the plugin once per variant.
+    """
+    variant = mi.variant()
+    if variant not in _normalmap_options_cache:
+        try:
+            mi.load_dict({"type": "normalmap", **_NORMALMAP_PLAIN,
+                          "normalmap": {"type": "rgb", "value": [0.5, 0.5, 1.0]},
+                          "bsdf": {"type": "diffuse"}})
+            _normalmap_options_cache[variant] = dict(_NORMALMAP_PLAIN)
+        except Exception:
+            _normalmap_options_cache[variant] = {}
+    return _normalmap_options_cache[variant]
+
+
 def material_bsdf(mi, maps: MaterialMaps, material: dict) -> dict:
     """The Mitsuba BSDF dict of a material model with its parameters from maps.
 
     ``lambert_ggx``: ``normalmap(blendbsdf(weight=k_s, diffuse(albedo),
-    roughconductor(ggx, alpha=roughness², material='none')))``.
+    roughconductor(ggx, alpha=roughness², material='none')))``, with the
+    normal map's shadowing function and normal flipping off where Mitsuba has them.
     """
     model = material.get("model")
     if model != "lambert_ggx":
@@ -56,7 +80,8 @@ def material_bsdf(mi, maps: MaterialMaps, material: dict) -> dict:
                 "alpha": _bitmap(mi, alpha), "sample_visible": True}
     inner = {"type": "blendbsdf", "weight": k_s, "bsdf_0": diffuse, "bsdf_1": specular}
     normal = encode_normal(maps.normal.detach().cpu()).numpy()
-    return {"type": "normalmap", "normalmap": _bitmap(mi, normal), "bsdf": inner}
+    return {"type": "normalmap", "normalmap": _bitmap(mi, normal), "bsdf": inner,
+            **_normalmap_options(mi)}
 
 
 def mitsuba_mesh(mi, mesh: Mesh, bsdf: dict | None, name: str = "mesh"):

@@ -8,6 +8,8 @@ with ``GL_REPEAT``, ``GL_MIRRORED_REPEAT``, ``GL_CLAMP_TO_EDGE``.
 
 from __future__ import annotations
 
+import warnings
+
 import torch
 
 FILTERS = ("nearest", "linear")
@@ -96,9 +98,13 @@ class LinearOperator:
                  shape: tuple[int, int]):
         idx = torch.stack([rows, cols])
         self.shape = shape
-        self.matrix = torch.sparse_coo_tensor(idx, values, shape).coalesce().to_sparse_csr()
-        self.matrix_t = torch.sparse_coo_tensor(idx.flip(0), values, shape[::-1]
-                                                ).coalesce().to_sparse_csr()
+        with warnings.catch_warnings():  # "sparse CSR support is in beta"
+            warnings.simplefilter("ignore", UserWarning)
+            self.matrix = torch.sparse_coo_tensor(
+                idx, values, shape, check_invariants=False).coalesce().to_sparse_csr()
+            self.matrix_t = torch.sparse_coo_tensor(
+                idx.flip(0), values, shape[::-1], check_invariants=False
+            ).coalesce().to_sparse_csr()
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         if x.shape[0] != self.shape[1]:

@@ -1,0 +1,39 @@
+"""Shared fixtures: small scenes built from the library's own pieces."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+# Keep Inductor's compile cache inside the test session's temp area and tests eager:
+# compiled shading is exercised by the demo and the benchmarks, not the unit tests.
+os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", os.path.join(
+    os.environ.get("TMPDIR", "/tmp"), "invrender-inductor-cache"))
+
+
+@pytest.fixture
+def tiny_overrides() -> list[str]:
+    """Overrides that shrink configs/demo.yaml to a seconds-long run."""
+    return ["render.views=3", "render.test_views=1", "render.width=32", "render.height=32",
+            "render.spp=4", "scene.map_resolution=16", "fit.steps=2", "fit.compile=false",
+            "fit.eval_every=1", "fit.checkpoint_every=1", "view.supersample=1"]
+
+
+@pytest.fixture
+def gl_or_skip():
+    """Skips (with the reason) where no OpenGL 3.3 context can be created through EGL."""
+    from tests import gl_utils
+
+    return gl_utils.require_gl_context()
+
+
+@pytest.fixture
+def mitsuba_or_skip():
+    """Skips (with the reason) where Mitsuba 3 cannot be imported."""
+    try:
+        from invrender.data.mitsuba_variant import load_mitsuba
+
+        return load_mitsuba()
+    except Exception as e:
+        pytest.skip(f"Mitsuba 3 unavailable: {e}")

@@ -1,0 +1,46 @@
+"""Small datasets written by the PyTorch forward model (no Mitsuba needed)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from invrender.data.dataset import write_transforms
+from invrender.data.procedural import procedural_maps
+from invrender.fit.forward import render
+from invrender.io import write_exr
+from invrender.scene import PointLight, make_quad, orbit_cameras
+from invrender.scene.maps import encode_normal
+from invrender.scene.mesh import save_obj
+
+LIGHTS = [PointLight([1.7, 1.6, 1.1], [7.0, 7.0, 7.0]),
+          PointLight([-1.5, 1.9, 0.6], [7.0, 7.0, 7.0]),
+          PointLight([0.3, 1.5, -1.8], [7.0, 7.0, 7.0])]
+
+
+def write_torch_dataset(root: Path, map_res: int = 16, image: int = 32, views: int = 3,
+                        k_s: float = 0.2, height_scale: float = 0.02) -> Path:
+    """A dataset in the documented format, rendered with ``forward.render``."""
+    mesh = make_quad()
+    maps = procedural_maps(map_res, height_scale, mesh.uv_scale(), seed=1)
+    cams = orbit_cameras(views, 3.4, [40.0, 60.0, 80.0], image, image, 40.0, 10.0)
+    material = {"model": "lambert_ggx", "k_s": k_s}
+    frames, train, test = [], [], []
+    for c, cam in enumerate(cams):
+        for k, light in enumerate(LIGHTS):
+            img = render(mesh, maps, cam, [light], material, supersample=2).numpy()
+            path = f"images/c{c}_l{k}.exr"
+            write_exr(root / path, img)
+            (test if c == views - 1 else train).append(len(frames))
+            frames.append({"file_path": path, "transform_matrix": cam.camera_to_world.tolist(),
+                           "lights": [light.to_json()]})
+    save_obj(mesh, root / "mesh.obj")
+    gt = {"albedo": maps.albedo, "roughness": maps.roughness, "height": maps.height,
+          "normal": encode_normal(maps.normal)}
+    for name, v in gt.items():
+        write_exr(root / "gt" / f"{name}.exr", v.numpy())
+    write_transforms(root, frames, "mesh.obj", material, height_scale,
+                     {"train": train, "test": test}, {k: f"gt/{k}.exr" for k in gt},
+                     extra={"camera_angle_x": float(np.radians(40.0)), "w": image, "h": image})
+    return root
