@@ -27,7 +27,8 @@ import mitsuba as mi
 mi.set_variant('llvm_ad_rgb')
 scene = mi.load_dict({'type': 'scene', 'integrator': {'type': 'direct'},
     'sensor': {'type': 'perspective', 'fov': 40,
-               'to_world': mi.ScalarTransform4f().look_at(origin=[0, 0, 3], target=[0, 0, 0], up=[0, 1, 0]),
+               'to_world': mi.ScalarTransform4f().look_at(origin=[0, 0, 3], target=[0, 0, 0],
+                                                          up=[0, 1, 0]),
                'film': {'type': 'hdrfilm', 'width': 8, 'height': 8, 'rfilter': {'type': 'box'}}},
     'shape': {'type': 'rectangle', 'bsdf': {'type': 'roughconductor', 'alpha': 0.3}},
     'light': {'type': 'point', 'position': [0, 0, 2], 'intensity': {'type': 'rgb', 'value': 1.0}}})
