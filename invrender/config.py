@@ -85,6 +85,8 @@ class FitConfig:
     """The optimisation that recovers the maps."""
 
     steps: int = _f(300, "Adam steps", min=0, max=10_000_000)
+    map_resolution: int = _f(0, "resolution R of the recovered square maps (0 = that of the "
+                             "dataset's true maps, else 256)", min=0, max=8192)
     lr: float = _f(0.03, "Adam learning rate of the map parameters", min=0.0, max=10.0)
     roughness_lr_factor: float = _f(0.5, "learning rate of the roughness relative to lr",
                                     min=0.0, max=10.0)

@@ -158,6 +158,18 @@ def fit_stage(cfg: Config, dataset_dir: Path, out: Path, resume: bool, log=print
     return metrics
 
 
+def normalize_height(height: torch.Tensor, height_scale: float
+                     ) -> tuple[torch.Tensor, float]:
+    """The same surface with the height in [0, 1] and 1 at the top: the fit recovers the
+    height up to a constant, so shift it to ``max = 1``; where its range exceeds 1,
+    rescale it and multiply ``height_scale`` by the range (slopes are unchanged)."""
+    lo, hi = float(height.min()), float(height.max())
+    span = hi - lo
+    if span > 1.0:
+        return (height - lo) / span, height_scale * span
+    return height - hi + 1.0, height_scale
+
+
 def export_stage(cfg: Config, dataset_dir: Path, fit_dir: Path, out: Path, log=print) -> dict:
     from invrender.data.dataset import read_dataset
     from invrender.export.package import export_package
@@ -169,10 +181,11 @@ def export_stage(cfg: Config, dataset_dir: Path, fit_dir: Path, out: Path, log=p
     maps_dir = fit_dir / "maps"
     m = {k: torch.from_numpy(read_exr(maps_dir / f"{k}.exr"))
          for k in ("albedo", "roughness", "height", "normal")}
-    maps = MaterialMaps(m["albedo"][..., :3], m["roughness"][..., :1], m["height"][..., :1],
+    height, height_scale = normalize_height(m["height"][..., :1],
+                                            float(fm.get("height_scale", ds.height_scale)))
+    maps = MaterialMaps(m["albedo"][..., :3], m["roughness"][..., :1], height,
                         decode_normal(m["normal"][..., :3]))
-    manifest = export_package(out, ds.load_mesh(), maps, dict(ds.material),
-                              float(fm.get("height_scale", ds.height_scale)))
+    manifest = export_package(out, ds.load_mesh(), maps, dict(ds.material), height_scale)
     mark_done(out, {"files": len(manifest.get("files", {}))})
     log(f"[export] package -> {out}")
     return manifest

@@ -143,8 +143,14 @@ class Fitter:
         self.material = dict(dataset.material)
         self.true = dataset.load_true_maps()
         if resolution is None:
-            resolution = tuple(self.true.albedo.shape[:2]) if self.true is not None else (
-                256, 256)
+            if cfg.map_resolution > 0:
+                resolution = (cfg.map_resolution, cfg.map_resolution)
+            elif self.true is not None:
+                resolution = tuple(self.true.albedo.shape[:2])
+            else:
+                resolution = (256, 256)
+        if self.true is not None and tuple(self.true.albedo.shape[:2]) != tuple(resolution):
+            self.true = None  # map errors need the true maps' resolution; images still score
         self.resolution = resolution
         uv_scale = self.mesh.uv_scale()
         hs = dataset.height_scale
