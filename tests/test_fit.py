@@ -14,6 +14,7 @@ from invrender.data.dataset import read_dataset
 from invrender.fit.forward import render
 from invrender.fit.loop import Fitter, masked_psnr
 from invrender.fit.params import MaterialParams, laplacian_penalty
+from invrender.shading.models import get_model
 from tests.synthetic import write_torch_dataset
 
 
@@ -30,7 +31,7 @@ def dataset(pristine, tmp_path):
 def test_flat_batch_render_equals_per_view_render(dataset, tmp_path):
     f = Fitter(dataset, FitConfig(steps=0, compile=False), tmp_path / "fit")
     true = dataset.load_true_maps()
-    pred = f.render(f.train, true)  # [P, F, 3]
+    pred = f.render(f.train, true.as_dict())  # [P, F, 3]
     b = f.train.batch
     for c, ids in enumerate(b.frame_ids):
         for k, i in enumerate(ids):
@@ -70,15 +71,15 @@ def test_every_parameter_level_gets_a_gradient(dataset, tmp_path):
 
 
 def test_parameterisation_ranges_and_integrable_normals():
-    p = MaterialParams((8, 12), 3, 0.05, (2.0, 2.0))
+    p = MaterialParams(get_model("lambert_ggx"), (8, 12), 3, 0.05, (2.0, 2.0))
     with torch.no_grad():
         for lvl in p.parameters():
             lvl.normal_(0, 2)
     m = p()
-    assert m.albedo.shape == (8, 12, 3) and m.roughness.shape == (8, 12, 1)
-    assert (m.albedo >= 0).all() and (m.albedo <= 1).all() and m.albedo.std() > 0.2
-    assert (m.roughness >= 0.02).all() and (m.roughness <= 1).all()
-    torch.testing.assert_close(m.normal.norm(dim=-1), torch.ones(8, 12))
+    assert m["albedo"].shape == (8, 12, 3) and m["roughness"].shape == (8, 12, 1)
+    assert (m["albedo"] >= 0).all() and (m["albedo"] <= 1).all() and m["albedo"].std() > 0.2
+    assert (m["roughness"] >= 0.02).all() and (m["roughness"] <= 1).all()
+    torch.testing.assert_close(m["normal"].norm(dim=-1), torch.ones(8, 12))
 
 
 def test_laplacian_penalty_sees_the_checkerboard_central_differences_miss():

@@ -87,6 +87,23 @@ class Dataset:
                                  "images must be linear radiance >= 0")
         return img
 
+    def load_maps(self, names: list[str] | tuple[str, ...]) -> dict | None:
+        """The true maps ``names`` as ``{name: [H, W, C] tensor}`` (a ``normal`` map is
+        decoded from ``0.5·n + 0.5`` to unit vectors), or None unless all are listed.
+
+        Raises:
+            InvrenderError: a listed map file is missing or unreadable.
+        """
+        if not all(k in self.maps for k in names):
+            return None
+        import torch
+
+        out = {}
+        for k in names:
+            t = torch.from_numpy(read_exr(self.maps[k]))
+            out[k] = decode_normal(t[..., :3]) if k == "normal" else t
+        return out
+
     def load_true_maps(self) -> MaterialMaps | None:
         """The optional true maps (for scoring), or None when the dataset has none."""
         if not all(k in self.maps for k in MAP_NAMES):

@@ -20,6 +20,7 @@ from invrender.scene.lights import PointLight
 from invrender.scene.maps import MaterialMaps
 from invrender.scene.mesh import Mesh
 from invrender.shading.brdf import get_brdf, safe_normalize
+from invrender.shading.models import ModelSpec, get_model
 from invrender.shading.shade import point_light_tensors, shade_point_lights
 
 
@@ -294,24 +295,36 @@ def prepare_fixed(batch: SampleBatch, map_size: tuple[int, int], wrap: str = "cl
                         F_, K)
 
 
-def stack_maps(albedo: torch.Tensor, roughness: torch.Tensor, normal: torch.Tensor
-               ) -> torch.Tensor:
-    """``[R·R, 7]`` texel table (albedo, roughness, tangent-space normal) for ``lookup``."""
-    return torch.cat([albedo, roughness, normal], dim=-1).reshape(-1, 7)
+def stack_maps(values: dict[str, torch.Tensor], spec: ModelSpec) -> torch.Tensor:
+    """``[R·R, C + 3]`` texel table for ``lookup``: the model's parameter maps in the
+    order of ``spec.params``, then the tangent-space normal map.
+
+    Args:
+        values: ``{param name: [R, R, channels], "normal": [R, R, 3]}``.
+    """
+    parts = [values[p.name] for p in spec.params] + [values["normal"]]
+    return torch.cat(parts, dim=-1).reshape(-1, sum(spec.channels()) + 3)
 
 
 def shade_fixed_samples(texels: torch.Tensor, tangent: torch.Tensor, bitangent: torch.Tensor,
                         normal: torch.Tensor, view_dir: torch.Tensor, light_dir: torch.Tensor,
                         light_scale: torch.Tensor, frames: int, lights: int, model: str,
-                        k_s: float) -> torch.Tensor:
-    """Per-sample radiance ``[N, F·3]`` from looked-up texels ``[N, 7]`` (pure
+                        constants: dict[str, float]) -> torch.Tensor:
+    """Per-sample radiance ``[N, F·3]`` from looked-up texels ``[N, C + 3]`` (pure
     elementwise work: the part worth compiling)."""
-    albedo, rough, nt = texels[:, 0:3], texels[:, 3:4], texels[:, 4:7]
-    nt = safe_normalize(nt)
+    spec = get_model(model)
+    params, start = {}, 0
+    for p in spec.params:
+        params[p.name] = texels[:, None, start:start + p.channels]
+        start += p.channels
+    nt = safe_normalize(texels[:, start:start + 3])
     n = safe_normalize(nt[:, 0:1] * tangent + nt[:, 1:2] * bitangent + nt[:, 2:3] * normal)
     n_ = n[:, None]
-    f = get_brdf(model)(n_, light_dir, view_dir[:, None], albedo[:, None], rough[:, None],
-                        k_s)
+    if getattr(spec, "needs_tangent", False):
+        t = safe_normalize(tangent - n * (n * tangent).sum(-1, keepdim=True))
+        params["tangent"] = t[:, None]
+        params["bitangent"] = torch.linalg.cross(n, t)[:, None]
+    f = spec.brdf(n_, light_dir, view_dir[:, None], **params, **constants)
     cos_l = (n_ * light_dir).sum(-1, keepdim=True).clamp_min(0.0)
     rad = f * light_scale * cos_l
     return rad.view(-1, frames, lights, 3).sum(2).reshape(-1, frames * 3)
@@ -322,12 +335,14 @@ def render_fixed(texels_table: torch.Tensor, fixed: FixedShading, material: dict
     """Radiance ``[P, F, 3]`` of every covered pixel in every frame.
 
     Args:
-        texels_table: ``[R·R, 7]`` from :func:`stack_maps`.
+        texels_table: ``[R·R, C + 3]`` from :func:`stack_maps`.
+        material: the dataset's ``{"model": name, **constants}``.
         shade_fn: :func:`shade_fixed_samples` or a compiled version of it.
     """
     fx = fixed
+    spec = get_model(material.get("model", "lambert_ggx"))
     tex = fx.lookup(texels_table)
     rad = shade_fn(tex, fx.tangent, fx.bitangent, fx.normal, fx.view_dir, fx.light_dir,
-                   fx.light_scale, fx.frames, fx.lights, material.get("model", "lambert_ggx"),
-                   float(material.get("k_s", 0.0)))
+                   fx.light_scale, fx.frames, fx.lights, spec.name,
+                   spec.resolve_constants(material))
     return fx.resolve(rad).view(-1, fx.frames, 3)

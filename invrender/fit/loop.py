@@ -33,8 +33,9 @@ from invrender.fit.losses import image_loss
 from invrender.fit.metrics import map_errors
 from invrender.fit.params import MaterialParams, laplacian_penalty
 from invrender.io import atomic_path, write_exr, write_json, write_png, write_text
-from invrender.scene.maps import MaterialMaps, encode_normal
+from invrender.scene.maps import encode_normal
 from invrender.scene.mesh import Mesh
+from invrender.shading.models import ModelSpec, get_model
 
 
 def _camera_key(cam) -> tuple:
@@ -84,23 +85,35 @@ def masked_psnr(pred: torch.Tensor, fs: FrameSet) -> float:
     return float("inf") if mse <= 0 else -10 * math.log10(mse)
 
 
-def constrained_texels(fs: FrameSet, true: MaterialMaps, material: dict,
-                       threshold: float = 0.1) -> torch.Tensor:
-    """``[R, R]`` bool: texels where, in some frame, the specular term is at least
-    ``threshold`` of a sample's radiance (some frame shows their highlight), i.e. where
-    the roughness is observable at all."""
-    R_h, R_w = true.roughness.shape[:2]
-    k_s = float(material.get("k_s", 0.0))
-    if k_s == 0:
+def constrained_texels(fs: FrameSet, true: dict[str, torch.Tensor], material: dict,
+                       step: float = 0.05, threshold: float = 0.01) -> torch.Tensor:
+    """``[R, R]`` bool: texels whose lobe parameters (roughness, shininess, ...) the
+    train frames constrain: in some frame, moving every lobe parameter by ``step`` of
+    its range changes a sample's radiance by at least ``threshold`` (relative). Where
+    no frame shows a texel's highlight this is false: the images say nothing about
+    its lobe. A model without lobe parameters constrains nothing."""
+    spec = get_model(material["model"])
+    R_h, R_w = true["normal"].shape[:2]
+    if not any(p.lobe for p in spec.params):
         return torch.zeros(R_h, R_w, dtype=torch.bool)
     fx = fs.fixed
+    constants = spec.resolve_constants(material)
+    args = (fx.tangent, fx.bitangent, fx.normal, fx.view_dir, fx.light_dir, fx.light_scale,
+            fx.frames, fx.lights, spec.name, constants)
     with torch.no_grad():
-        tex = fx.lookup(stack_maps(true.albedo, true.roughness, true.normal))
-        args = (fx.tangent, fx.bitangent, fx.normal, fx.view_dir, fx.light_dir,
-                fx.light_scale, fx.frames, fx.lights, material["model"])
-        full = shade_fixed_samples(tex, *args, k_s).view(-1, fx.frames, 3).sum(-1)
-        diff = shade_fixed_samples(tex, *args, 0.0).view(-1, fx.frames, 3).sum(-1)
-        frac = ((full - (1 - k_s) * diff) / full.clamp_min(1e-8)).amax(1)
+        base = shade_fixed_samples(fx.lookup(stack_maps(true, spec)), *args)
+        base = base.view(-1, fx.frames, 3).sum(-1)
+        change = torch.zeros_like(base)
+        for sign in (-1.0, 1.0):
+            moved = dict(true)
+            for p in spec.params:
+                if p.lobe:
+                    moved[p.name] = (true[p.name] + sign * step * (p.hi - p.lo)).clamp(
+                        p.lo, p.hi)
+            other = shade_fixed_samples(fx.lookup(stack_maps(moved, spec)), *args)
+            other = other.view(-1, fx.frames, 3).sum(-1)
+            change = torch.maximum(change, (other - base).abs())
+        frac = (change / base.clamp_min(1e-8)).amax(1)
         uv = fs.batch.uv
         col = (uv[:, 0] * R_w).long().clamp(0, R_w - 1)
         row = (uv[:, 1] * R_h).long().clamp(0, R_h - 1)
@@ -115,19 +128,20 @@ def _lr_at(step: int, total: int, lr: float, final: float) -> float:
     return lr * (final + (1 - final) * 0.5 * (1 + math.cos(math.pi * t)))
 
 
-def save_maps(out_dir: Path, maps: MaterialMaps) -> None:
-    """Write the maps as EXR (normal encoded as ``0.5·n + 0.5``) and PNG previews."""
-    m = maps.detach()
-    write_exr(out_dir / "albedo.exr", m.albedo.numpy())
-    write_exr(out_dir / "roughness.exr", m.roughness.numpy())
-    write_exr(out_dir / "height.exr", m.height.numpy())
-    write_exr(out_dir / "normal.exr", encode_normal(m.normal).numpy())
-    write_png(out_dir / "albedo.png", m.albedo.numpy(), srgb=True)
-    write_png(out_dir / "roughness.png", m.roughness.numpy(), srgb=False)
-    h = m.height.numpy()
+def save_maps(out_dir: Path, maps: dict[str, torch.Tensor], spec: ModelSpec) -> None:
+    """Write every map as EXR (the normal encoded as ``0.5·n + 0.5``) and a PNG preview."""
+    for p in spec.params:
+        m = maps[p.name].detach().numpy()
+        write_exr(out_dir / f"{p.name}.exr", m)
+        write_png(out_dir / f"{p.name}.png", (m - p.lo) / (p.hi - p.lo) if p.hi > p.lo
+                  else m, srgb=p.srgb)
+    h = maps["height"].detach().numpy()
+    write_exr(out_dir / "height.exr", h)
     write_png(out_dir / "height.png", (h - h.min()) / max(float(h.max() - h.min()), 1e-9),
               srgb=False)
-    write_png(out_dir / "normal.png", encode_normal(m.normal).numpy(), srgb=False)
+    n = encode_normal(maps["normal"].detach()).numpy()
+    write_exr(out_dir / "normal.exr", n)
+    write_png(out_dir / "normal.png", n, srgb=False)
 
 
 class Fitter:
@@ -141,15 +155,21 @@ class Fitter:
         self.out_dir = Path(out_dir)
         self.mesh = dataset.load_mesh()
         self.material = dict(dataset.material)
-        self.true = dataset.load_true_maps()
+        try:
+            self.spec = get_model(self.material.get("model", "lambert_ggx"))
+            self.spec.resolve_constants(self.material)
+        except KeyError as e:
+            raise InvrenderError(f"{dataset.root}: {e.args[0]}") from None
+        names = [p.name for p in self.spec.params] + ["height", "normal"]
+        self.true = dataset.load_maps(names)
         if resolution is None:
             if cfg.map_resolution > 0:
                 resolution = (cfg.map_resolution, cfg.map_resolution)
             elif self.true is not None:
-                resolution = tuple(self.true.albedo.shape[:2])
+                resolution = tuple(self.true["normal"].shape[:2])
             else:
                 resolution = (256, 256)
-        if self.true is not None and tuple(self.true.albedo.shape[:2]) != tuple(resolution):
+        if self.true is not None and tuple(self.true["normal"].shape[:2]) != tuple(resolution):
             self.true = None  # map errors need the true maps' resolution; images still score
         self.resolution = resolution
         uv_scale = self.mesh.uv_scale()
@@ -159,14 +179,16 @@ class Fitter:
         self.height_scale = hs
         self.uv_scale = uv_scale
         torch.manual_seed(cfg.seed)
-        self.params = MaterialParams(resolution, cfg.pyramid_levels, hs, uv_scale,
-                                     cfg.albedo_init, cfg.roughness_init)
-        self.opt = torch.optim.Adam([
-            {"params": list(self.params.albedo.parameters()), "factor": 1.0},
-            {"params": list(self.params.height.parameters()), "factor": 1.0},
-            {"params": list(self.params.roughness.parameters()),
-             "factor": cfg.roughness_lr_factor, "delay": cfg.roughness_delay},
-        ], lr=cfg.lr)
+        self.params = MaterialParams(self.spec, resolution, cfg.pyramid_levels, hs, uv_scale,
+                                     {"albedo": cfg.albedo_init,
+                                      "roughness": cfg.roughness_init})
+        groups = [{"params": list(self.params.height.parameters()), "factor": 1.0}]
+        for p in self.spec.params:
+            group = {"params": list(self.params.maps[p.name].parameters()), "factor": 1.0}
+            if p.lobe:
+                group.update(factor=cfg.roughness_lr_factor, delay=cfg.roughness_delay)
+            groups.append(group)
+        self.opt = torch.optim.Adam(groups, lr=cfg.lr)
         self.step = 0
         self.elapsed = 0.0
         self.curve_rows: list[dict] = []
@@ -209,12 +231,12 @@ class Fitter:
         return True
 
     # -- optimisation ---------------------------------------------------------------
-    def render(self, fs: FrameSet, maps: MaterialMaps) -> torch.Tensor:
+    def render(self, fs: FrameSet, maps: dict[str, torch.Tensor]) -> torch.Tensor:
         """``[P, F, 3]`` radiance of a frame set's covered pixels."""
-        return render_fixed(stack_maps(maps.albedo, maps.roughness, maps.normal), fs.fixed,
-                            self.material, self.shade_fn)
+        return render_fixed(stack_maps(maps, self.spec), fs.fixed, self.material,
+                            self.shade_fn)
 
-    def loss(self, maps: MaterialMaps) -> torch.Tensor:
+    def loss(self, maps: dict[str, torch.Tensor]) -> torch.Tensor:
         cfg = self.cfg
         fs = self.train
         pred = self.render(fs, maps)
@@ -222,7 +244,7 @@ class Fitter:
         per = image_loss(pred, fs.batch.targets, cfg.loss, cfg.loss_scale, reduce=False)
         loss = (per * valid).sum() / (valid.sum() * 3)
         if cfg.height_smoothness > 0:
-            loss = loss + cfg.height_smoothness * laplacian_penalty(maps.height)
+            loss = loss + cfg.height_smoothness * laplacian_penalty(maps["height"])
         return loss
 
     def evaluate(self, with_images: bool = True) -> dict:
@@ -230,7 +252,8 @@ class Fitter:
             maps = self.params()
             out: dict = {}
             if self.true is not None:
-                out.update(map_errors(maps, self.true, self.constrained, self.height_scale))
+                out.update(map_errors(maps, self.true, self.spec, self.constrained,
+                                      self.height_scale))
             if with_images:
                 for name, fs in (("train", self.train), ("test", self.test)):
                     if fs is not None:
@@ -292,8 +315,9 @@ class Fitter:
         write_text(self.out_dir / "curve.csv", buf.getvalue())
 
     def finish(self) -> dict:
-        maps = self.params().detach()
-        save_maps(self.out_dir / "maps", maps)
+        with torch.no_grad():
+            maps = self.params()
+        save_maps(self.out_dir / "maps", maps, self.spec)
         metrics = self.evaluate(with_images=True)
         if self.true is not None:
             floor = {}
@@ -304,6 +328,7 @@ class Fitter:
                             self.render(fs, self.true), fs)
             metrics.update(floor)
         metrics.update({
+            "model": self.spec.name,
             "steps": self.step,
             "fit_seconds": round(self.elapsed, 2),
             "seconds_per_step": round(self.elapsed / max(self.step, 1), 4),

@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from invrender.scene.maps import MaterialMaps
+from invrender.shading.models import ModelSpec
 
 
 def psnr(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None) -> float:
@@ -39,23 +39,33 @@ def rmse(a: torch.Tensor, b: torch.Tensor, mask: torch.Tensor | None = None) -> 
     return float(se.mean().sqrt())
 
 
-def map_errors(maps: MaterialMaps, true: MaterialMaps, constrained: torch.Tensor | None,
-               height_scale: float) -> dict[str, float]:
-    """Albedo RMSE, roughness RMSE (all texels and constrained ones), height RMSE after
-    removing the mean (map units and world units), normal mean angular error."""
-    m = maps.detach()
-    h = m.height[..., 0] - m.height.mean()
-    th = true.height[..., 0] - true.height.mean()
-    ang = angular_error_deg(m.normal, true.normal)
-    out = {
-        "albedo_rmse": rmse(m.albedo, true.albedo),
-        "roughness_rmse_all": rmse(m.roughness, true.roughness),
-        "height_rmse": rmse(h, th),
-        "height_rmse_world": rmse(h, th) * height_scale,
-        "normal_mae_deg": float(ang.mean()),
-        "normal_median_deg": float(ang.median()),
-    }
+def map_errors(maps: dict[str, torch.Tensor], true: dict[str, torch.Tensor],
+               spec: ModelSpec, constrained: torch.Tensor | None, height_scale: float
+               ) -> dict[str, float]:
+    """Per-parameter RMSE (``<name>_rmse``; lobe parameters as ``<name>_rmse_all`` and,
+    with a mask, ``<name>_rmse_constrained``), height RMSE after removing the mean (map
+    units and world units) and normal mean/median angular error in degrees."""
+    out: dict[str, float] = {}
+    for p in spec.params:
+        if p.name not in true:
+            continue
+        a, b = maps[p.name].detach(), true[p.name]
+        if p.lobe:
+            out[f"{p.name}_rmse_all"] = rmse(a, b)
+            if constrained is not None:
+                out[f"{p.name}_rmse_constrained"] = rmse(a, b, constrained)
+        else:
+            out[f"{p.name}_rmse"] = rmse(a, b)
     if constrained is not None:
-        out["roughness_rmse_constrained"] = rmse(m.roughness, true.roughness, constrained)
         out["constrained_fraction"] = float(constrained.float().mean())
+    if "height" in true:
+        h = maps["height"].detach()[..., 0]
+        th = true["height"][..., 0]
+        e = rmse(h - h.mean(), th - th.mean())
+        out["height_rmse"] = e
+        out["height_rmse_world"] = e * height_scale
+    if "normal" in true:
+        ang = angular_error_deg(maps["normal"].detach(), true["normal"])
+        out["normal_mae_deg"] = float(ang.mean())
+        out["normal_median_deg"] = float(ang.median())
     return out

@@ -13,9 +13,8 @@ import math
 import torch
 import torch.nn.functional as F
 
-from invrender.scene.maps import MaterialMaps, normal_from_height
-
-ROUGHNESS_MIN = 0.02
+from invrender.scene.maps import normal_from_height
+from invrender.shading.models import ModelSpec
 
 
 def _logit(p: float) -> float:
@@ -48,31 +47,38 @@ class PyramidImage(torch.nn.Module):
 
 
 class MaterialParams(torch.nn.Module):
-    """Albedo (sigmoid), roughness (sigmoid onto ``[ROUGHNESS_MIN, 1]``) and height
-    (raw, in units of ``height_scale``); the normal map is derived from the height with
-    the same central-difference rule as the data, so it is integrable by construction."""
+    """One pyramid per parameter of a material model, mapped into its range
+    ``[lo, hi]`` by a sigmoid, and a height (raw, in units of ``height_scale``); the
+    normal map is derived from the height with the same central-difference rule as the
+    data, so it is integrable by construction.
 
-    def __init__(self, resolution: tuple[int, int], levels: int, height_scale: float,
-                 uv_scale: tuple[float, float], albedo_init: float = 0.5,
-                 roughness_init: float = 0.5):
+    ``forward()`` returns ``{param name: [H, W, C], "height": [H, W, 1],
+    "normal": [H, W, 3]}``.
+    """
+
+    def __init__(self, spec: ModelSpec, resolution: tuple[int, int], levels: int,
+                 height_scale: float, uv_scale: tuple[float, float],
+                 init: dict[str, float] | None = None):
         super().__init__()
         h, w = resolution
+        self.spec = spec
         self.height_scale = height_scale
         self.uv_scale = uv_scale
-        r0 = (roughness_init - ROUGHNESS_MIN) / (1 - ROUGHNESS_MIN)
-        self.albedo = PyramidImage(h, w, 3, levels, _logit(albedo_init))
-        self.roughness = PyramidImage(h, w, 1, levels, _logit(r0))
+        init = init or {}
+        self.maps = torch.nn.ModuleDict()
+        for p in spec.params:
+            v = min(max(init.get(p.name, p.default), p.lo), p.hi)
+            t = (v - p.lo) / (p.hi - p.lo) if p.hi > p.lo else 0.5
+            self.maps[p.name] = PyramidImage(h, w, p.channels, levels, _logit(t))
         self.height = PyramidImage(h, w, 1, levels, 0.5)
 
-    def height_map(self) -> torch.Tensor:
-        return self.height()
-
-    def forward(self) -> MaterialMaps:
-        albedo = torch.sigmoid(self.albedo())
-        rough = ROUGHNESS_MIN + (1 - ROUGHNESS_MIN) * torch.sigmoid(self.roughness())
-        height = self.height()
-        normal = normal_from_height(height, self.height_scale, self.uv_scale)
-        return MaterialMaps(albedo=albedo, roughness=rough, height=height, normal=normal)
+    def forward(self) -> dict[str, torch.Tensor]:
+        out = {}
+        for p in self.spec.params:
+            out[p.name] = p.lo + (p.hi - p.lo) * torch.sigmoid(self.maps[p.name]())
+        out["height"] = self.height()
+        out["normal"] = normal_from_height(out["height"], self.height_scale, self.uv_scale)
+        return out
 
 
 def laplacian_penalty(height: torch.Tensor) -> torch.Tensor:
