@@ -88,7 +88,7 @@ def mitsuba_eval(mi, bsdf_dict: dict, wi: np.ndarray, wo: np.ndarray,
     bsdf = mi.load_dict(bsdf_dict)
     ctx = mi.BSDFContext()
     if mitsuba_utils.is_scalar(mi):
-        idx = np.arange(min(SCALAR_SUBSET, len(wi)))
+        idx = np.unique(np.linspace(0, len(wi) - 1, SCALAR_SUBSET).astype(int))  # spread
         out = []
         for k in idx:
             si = mi.SurfaceInteraction3f()
@@ -167,9 +167,9 @@ def test_lambert_ggx_matches_mitsuba_blendbsdf(mi, source, roughness, k_s, albed
     big = up[:, None] & (want > FLOOR)
     rel = np.abs(got - want)[big] / want[big]
     print(f"\n[{source} r={roughness} k_s={k_s}] pairs={len(idx)} "
-          f"compared={int(big.sum())} max rel err={rel.max():.3e}")
-    min_compared = 3 * 10 ** 4 if not mitsuba_utils.is_scalar(mi) else 3 * SCALAR_SUBSET // 2
-    assert big.sum() >= min_compared  # ≥ 10⁴ pairs in each of the three channels
+          f"compared={int(big.all(-1).sum())} max rel err={rel.max():.3e}")
+    min_pairs = 10 ** 4 if not mitsuba_utils.is_scalar(mi) else SCALAR_SUBSET // 2
+    assert big.all(-1).sum() >= min_pairs
     assert rel.max() <= REL_TOL, f"max relative error {rel.max():.3e}"
     # Values under the floor agree absolutely (nothing hides below it).
     small = up[:, None] & ~big
@@ -204,7 +204,7 @@ def test_normalmap_matches_shade_with_tilted_normal(mi, tilted, roughness, k_s):
     maps = constant_maps(albedo, roughness, tilted)
     bsdf = material_bsdf(mi, maps, {"model": "lambert_ggx", "k_s": k_s})
     rng = np.random.default_rng(7)
-    n_pairs = 20000
+    n_pairs = 40000
     wi = unit_sphere(rng, n_pairs)
     wi[:, 2] = np.abs(wi[:, 2])
     wo = unit_sphere(rng, n_pairs)
@@ -242,8 +242,9 @@ def test_normalmap_matches_shade_with_tilted_normal(mi, tilted, roughness, k_s):
     rel = np.abs(got - want)[strict] / want[strict]
     mixed = np.abs(got - want) <= REL_TOL * want + 5e-7 * f_r + 1e-12
     print(f"\n[normalmap n={tilted} r={roughness} k_s={k_s}] pairs={m} "
-          f"compared={int(strict.sum())} max rel err={rel.max():.3e}")
-    assert strict.sum() >= (1.5e4 if not mitsuba_utils.is_scalar(mi) else SCALAR_SUBSET)
+          f"compared={int(strict.any(-1).sum())} max rel err={rel.max():.3e}")
+    assert strict.any(-1).sum() >= (10 ** 4 if not mitsuba_utils.is_scalar(mi)
+                                    else SCALAR_SUBSET // 4)
     assert rel.max() <= REL_TOL, f"max relative error {rel.max():.3e}"
     assert mixed.all(), f"{int((~mixed).sum())} values off the mixed bound"
 

@@ -7,7 +7,7 @@ import math
 import sys
 from pathlib import Path
 
-import gl_utils
+from tests import gl_utils
 import numpy as np
 import pytest
 import torch

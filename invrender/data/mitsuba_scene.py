@@ -19,7 +19,17 @@ import numpy as np
 from invrender.data.mitsuba_variant import load_mitsuba
 from invrender.errors import InvrenderError
 from invrender.scene.camera import Camera
-from invrender.scene.lights import PointLight
+from invrender.scene.lights import (
+    AmbientLight,
+    BoxVolumeLight,
+    DirectionalLight,
+    DiskLight,
+    Light,
+    PointLight,
+    RectangleLight,
+    SphereLight,
+    SphereVolumeLight,
+)
 from invrender.scene.maps import MaterialMaps, encode_normal
 from invrender.scene.mesh import Mesh
 
@@ -61,26 +71,46 @@ def _normalmap_options(mi) -> dict:
     return _normalmap_options_cache[variant]
 
 
-def material_bsdf(mi, maps: MaterialMaps, material: dict) -> dict:
+def material_bsdf(mi, maps: MaterialMaps | dict, material: dict) -> dict:
     """The Mitsuba BSDF dict of a material model with its parameters from maps.
 
     ``lambert_ggx``: ``normalmap(blendbsdf(weight=k_s, diffuse(albedo),
     roughconductor(ggx, alpha=roughness², material='none')))``, with the
     normal map's shadowing function and normal flipping off where Mitsuba has them.
+    Every other registered model: its writer in :mod:`invrender.data.mitsuba_bsdfs`
+    (native plugins where Mitsuba has them, the Dr.Jit plugins of
+    :mod:`invrender.data.mitsuba_plugins` otherwise), inside the same ``normalmap``.
+
+    Args:
+        maps: :class:`MaterialMaps` (albedo, roughness, normal) or a dict of parameter
+            maps ``name → [H, W, C]`` tensor/array (or number), plus an optional
+            ``"normal"`` map (unit tangent-space normals); ``"height"`` is ignored.
+        material: the dataset's ``"material"`` entry (``model`` and constants).
     """
+    from invrender.data.mitsuba_bsdfs import model_bsdf
+
     model = material.get("model")
-    if model != "lambert_ggx":
-        raise InvrenderError(f"material model {model!r} has no Mitsuba scene writer yet; "
-                             "use 'lambert_ggx'")
-    k_s = float(material.get("k_s", 0.0))
-    albedo = maps.albedo.detach().cpu().numpy()
-    alpha = (maps.roughness.detach().cpu().numpy() ** 2)
-    diffuse = {"type": "diffuse", "reflectance": _bitmap(mi, albedo)}
-    specular = {"type": "roughconductor", "distribution": "ggx", "material": "none",
-                "alpha": _bitmap(mi, alpha), "sample_visible": True}
-    inner = {"type": "blendbsdf", "weight": k_s, "bsdf_0": diffuse, "bsdf_1": specular}
-    normal = encode_normal(maps.normal.detach().cpu()).numpy()
-    return {"type": "normalmap", "normalmap": _bitmap(mi, normal), "bsdf": inner,
+    if isinstance(maps, MaterialMaps):
+        params = {"albedo": maps.albedo, "roughness": maps.roughness}
+        normal = maps.normal
+    else:
+        params = {k: v for k, v in maps.items() if k not in ("normal", "height")}
+        normal = maps.get("normal")
+
+    def arr(x):
+        if hasattr(x, "detach"):
+            return x.detach().cpu().numpy()
+        return x
+
+    inner = model_bsdf(mi, str(model), {k: arr(v) for k, v in params.items()}, material)
+    if normal is None:
+        return inner
+    if not hasattr(normal, "detach"):
+        import torch
+
+        normal = torch.as_tensor(np.asarray(normal, dtype=np.float32))
+    enc = encode_normal(normal.detach().cpu()).numpy()
+    return {"type": "normalmap", "normalmap": _bitmap(mi, enc), "bsdf": inner,
             **_normalmap_options(mi)}
 
 
@@ -92,10 +122,13 @@ def mitsuba_mesh(mi, mesh: Mesh, bsdf: dict | None, name: str = "mesh"):
     m = mi.Mesh(name, int(mesh.positions.shape[0]), int(mesh.faces.shape[0]), props=props,
                 has_vertex_normals=True, has_vertex_texcoords=True)
     params = mi.traverse(m)
-    params["vertex_positions"] = mi.Float(mesh.positions.numpy().astype(np.float32).ravel())
-    params["faces"] = mi.UInt32(mesh.faces.numpy().astype(np.uint32).ravel())
-    params["vertex_normals"] = mi.Float(mesh.normals.numpy().astype(np.float32).ravel())
-    params["vertex_texcoords"] = mi.Float(mesh.uvs.numpy().astype(np.float32).ravel())
+    # Each buffer is rebuilt with its own array type: mi.Float on vectorised variants,
+    # a dynamic array (drjit.scalar.ArrayXf / ArrayXu) on scalar_* ones.
+    for key, data, dtype in (("vertex_positions", mesh.positions, np.float32),
+                             ("faces", mesh.faces, np.uint32),
+                             ("vertex_normals", mesh.normals, np.float32),
+                             ("vertex_texcoords", mesh.uvs, np.float32)):
+        params[key] = type(params[key])(data.numpy().astype(dtype).ravel())
     params.update()
     return m
 
@@ -118,13 +151,77 @@ def sensor_dict(mi, camera: Camera, spp: int, seed: int = 0) -> dict:
     return d
 
 
-def emitter_dict(light: PointLight) -> dict:
-    """Mitsuba ``point`` emitter (inverse-square falloff only)."""
-    if not light.is_physical:
-        raise InvrenderError("Mitsuba's point emitter has inverse-square falloff only; "
-                             "set kc=0, kl=0, kq=1 for rendered datasets")
-    return {"type": "point", "position": list(map(float, light.position)),
-            "intensity": {"type": "rgb", "value": list(map(float, light.intensity))}}
+def _look_frame(normal) -> np.ndarray:
+    """``[3, 3]`` columns ``(s, t, n)``, orthonormal, ``n`` the unit ``normal``."""
+    n = np.asarray(normal, dtype=np.float64)
+    n = n / np.linalg.norm(n)
+    sign = 1.0 if n[2] >= 0 else -1.0
+    a = -1.0 / (sign + n[2])
+    b = n[0] * n[1] * a
+    s = np.array([1.0 + sign * n[0] ** 2 * a, sign * b, -sign * n[0]])
+    t = np.array([b, sign + n[1] ** 2 * a, -n[1]])
+    return np.stack([s, t, n], 1)
+
+
+def _rgb(x) -> dict:
+    return {"type": "rgb", "value": [float(v) for v in x]}
+
+
+def emitter_dict(light: Light, mi=None) -> dict:
+    """The Mitsuba emitter (or emitting shape) dict of any light.
+
+    ``point`` (inverse square) → ``point``; a point light with other attenuation →
+    the ``invrender_point`` plugin; ``directional`` → ``directional``; rectangle /
+    disk / sphere → that shape with an ``area`` emitter; box / sphere volume → the
+    ``invrender_volume`` plugin; ambient → ``constant``. ``mi`` (needed for the shapes'
+    transforms and to register the plugins) defaults to :func:`load_mitsuba`.
+    """
+    if isinstance(light, PointLight) and light.is_physical:
+        return {"type": "point", "position": list(map(float, light.position)),
+                "intensity": _rgb(light.intensity)}
+    if isinstance(light, DirectionalLight):
+        return {"type": "directional", "direction": [float(x) for x in light.direction],
+                "irradiance": _rgb(light.irradiance)}
+    if isinstance(light, AmbientLight):
+        return {"type": "constant", "radiance": _rgb(light.radiance)}
+    mi = mi if mi is not None else load_mitsuba()
+    if isinstance(light, PointLight | BoxVolumeLight | SphereVolumeLight):
+        from invrender.data.mitsuba_plugins import register_plugins
+
+        register_plugins(mi)
+        if isinstance(light, PointLight):
+            return {"type": "invrender_point", "position": list(map(float, light.position)),
+                    "intensity": _rgb(light.intensity), "kc": float(light.kc),
+                    "kl": float(light.kl), "kq": float(light.kq)}
+        if isinstance(light, BoxVolumeLight):
+            return {"type": "invrender_volume", "shape": "box",
+                    "center": [float(x) for x in light.center],
+                    "half_size": [float(x) for x in light.half_size],
+                    "emission": _rgb(light.emission)}
+        return {"type": "invrender_volume", "shape": "sphere",
+                "center": [float(x) for x in light.center], "radius": float(light.radius),
+                "emission": _rgb(light.emission)}
+    area = {"type": "area", "radiance": _rgb(light.radiance)}
+    if isinstance(light, SphereLight):
+        return {"type": "sphere", "center": [float(x) for x in light.center],
+                "radius": float(light.radius), "emitter": area}
+    m = np.eye(4)
+    if isinstance(light, RectangleLight):
+        u = np.asarray(light.u_axis, dtype=np.float64)
+        v = np.asarray(light.v_axis, dtype=np.float64)
+        if abs(float(u @ v)) > 1e-9 * max(float(u @ u), float(v @ v)):
+            raise InvrenderError("a rectangle light needs orthogonal u_axis and v_axis")
+        n = np.cross(u, v)
+        m[:3, 0], m[:3, 1], m[:3, 2] = u, v, n / np.linalg.norm(n)
+        m[:3, 3] = light.center
+        return {"type": "rectangle", "to_world": mi.ScalarTransform4f(m.tolist()),
+                "emitter": area}
+    if isinstance(light, DiskLight):
+        f = _look_frame(light.normal)
+        m[:3, :3] = f * np.array([light.radius, light.radius, 1.0])
+        m[:3, 3] = light.center
+        return {"type": "disk", "to_world": mi.ScalarTransform4f(m.tolist()), "emitter": area}
+    raise InvrenderError(f"no Mitsuba emitter for light type {type(light).__name__}")
 
 
 @dataclass

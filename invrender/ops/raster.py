@@ -49,6 +49,16 @@ def _edge(ax, ay, bx, by, px, py):
     return (bx - ax) * (py - ay) - (by - ay) * (px - ax)
 
 
+def _edge_watertight(ax, ay, bx, by, px, py):
+    """:func:`_edge`, always evaluated from the edge's (y, x)-smaller endpoint and negated
+    when a→b runs the other way, so that two triangles sharing an edge get exactly
+    opposite values (in floating point too) and a pixel centre on it is owned by one."""
+    swap = (ay > by) | ((ay == by) & (ax > bx))
+    e = _edge(torch.where(swap, bx, ax), torch.where(swap, by, ay),
+              torch.where(swap, ax, bx), torch.where(swap, ay, by), px, py)
+    return torch.where(swap, -e, e)
+
+
 def _rasterize_one(clip: torch.Tensor, tris: torch.Tensor, height: int, width: int,
                    cull_backfaces: bool, near_w: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Visibility for one view: ``tri_id [H*W]`` and screen depth buffer."""
@@ -110,9 +120,9 @@ def _rasterize_one(clip: torch.Tensor, tris: torch.Tensor, height: int, width: i
         px = x_lo[f] + (local % bwf).double() + 0.5
         py = y_lo[f] + (local // bwf).double() + 0.5
         xf, yf, of = x[f], y[f], orient[f]
-        e0 = _edge(xf[:, 1], yf[:, 1], xf[:, 2], yf[:, 2], px, py) * of
-        e1 = _edge(xf[:, 2], yf[:, 2], xf[:, 0], yf[:, 0], px, py) * of
-        e2 = _edge(xf[:, 0], yf[:, 0], xf[:, 1], yf[:, 1], px, py) * of
+        e0 = _edge_watertight(xf[:, 1], yf[:, 1], xf[:, 2], yf[:, 2], px, py) * of
+        e1 = _edge_watertight(xf[:, 2], yf[:, 2], xf[:, 0], yf[:, 0], px, py) * of
+        e2 = _edge_watertight(xf[:, 0], yf[:, 0], xf[:, 1], yf[:, 1], px, py) * of
         inside = ((e0 > 0) | ((e0 == 0) & owns_zero(xf[:, 1], yf[:, 1], xf[:, 2], yf[:, 2], of)))
         inside &= ((e1 > 0) | ((e1 == 0) & owns_zero(xf[:, 2], yf[:, 2], xf[:, 0], yf[:, 0], of)))
         inside &= ((e2 > 0) | ((e2 == 0) & owns_zero(xf[:, 0], yf[:, 0], xf[:, 1], yf[:, 1], of)))

@@ -109,6 +109,9 @@ class LinearOperator:
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         if x.shape[0] != self.shape[1]:
             raise ValueError(f"operator takes [{self.shape[1]}, C], got {tuple(x.shape)}")
+        if x.dtype != self.matrix.dtype or x.device != self.matrix.device:
+            self.matrix = self.matrix.to(dtype=x.dtype, device=x.device)
+            self.matrix_t = self.matrix_t.to(dtype=x.dtype, device=x.device)
         return _SparseApply.apply(x.contiguous(), self.matrix, self.matrix_t)
 
 
@@ -121,6 +124,7 @@ def bilinear_operator(uv: torch.Tensor, size: tuple[int, int], wrap: str = "repe
     if wrap not in WRAPS:
         raise ValueError(f"wrap must be one of {WRAPS}, got {wrap!r}")
     H, W = size
+    dtype = uv.dtype if uv.dtype.is_floating_point else torch.float32
     uv = uv.reshape(-1, 2).double()
     x = uv[:, 0] * W - 0.5
     y = uv[:, 1] * H - 0.5
@@ -136,4 +140,5 @@ def bilinear_operator(uv: torch.Tensor, size: tuple[int, int], wrap: str = "repe
             rows.append(torch.arange(n))
             cols.append(i * W + j)
             vals.append((fx if dx else 1 - fx) * (fy if dy else 1 - fy))
-    return LinearOperator(torch.cat(rows), torch.cat(cols), torch.cat(vals).float(), (n, H * W))
+    return LinearOperator(torch.cat(rows), torch.cat(cols), torch.cat(vals).to(dtype),
+                          (n, H * W))

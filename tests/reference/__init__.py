@@ -1,0 +1,1 @@
+"""Slow, obviously-correct reference implementations for the tests."""

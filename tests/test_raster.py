@@ -1,0 +1,304 @@
+"""``rasterize`` / ``interpolate`` against the per-pixel loop reference and against
+properties that need no reference (exact single coverage of tilings and closed meshes)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from scipy.spatial import Delaunay
+
+from invrender.ops.raster import interpolate, rasterize
+from invrender.scene import Camera, look_at
+from tests.reference.raster_reference import rasterize_reference
+
+
+def clip_from_screen(sx, sy, z_ndc, w, height: int, width: int) -> torch.Tensor:
+    """Clip coordinates ``[V, 4]`` (float64) of screen positions (pixels, y down), NDC
+    depth and clip ``w``."""
+    sx, sy, z_ndc, w = (np.asarray(a, dtype=np.float64) for a in (sx, sy, z_ndc, w))
+    ndc_x = sx / (0.5 * width) - 1.0
+    ndc_y = 1.0 - sy / (0.5 * height)
+    return torch.tensor(np.stack([ndc_x * w, ndc_y * w, z_ndc * w, w], -1))
+
+
+def random_soup(seed: int, n_tris: int, height: int, width: int):
+    """Overlapping triangles of a few pixels to a third of the image, random depths and
+    perspective ``w``, random winding, plus a degenerate one and one behind the eye."""
+    rng = np.random.default_rng(seed)
+    centre = rng.uniform([-2, -2], [width + 2, height + 2], (n_tris, 1, 2))
+    radius = rng.uniform(2.0, 0.3 * max(height, width), (n_tris, 1)) * rng.uniform(
+        0.6, 1.0, (n_tris, 3))
+    turn = np.where(rng.random((n_tris, 1)) < 0.5, 1.0, -1.0)  # both windings
+    angle = rng.uniform(0, 2 * np.pi, (n_tris, 1)) + turn * (
+        np.arange(3) * 2 * np.pi / 3 + rng.uniform(-0.5, 0.5, (n_tris, 3)))
+    xy = centre + radius[..., None] * np.stack([np.cos(angle), np.sin(angle)], -1)
+    z = rng.uniform(-0.95, 0.95, (n_tris, 3))
+    w = rng.uniform(0.4, 3.0, (n_tris, 3))
+    xy[0, 2] = 0.5 * (xy[0, 0] + xy[0, 1])  # zero area
+    w[1, 1] = -0.5  # a vertex behind the eye: the triangle is dropped
+    clip = clip_from_screen(xy[..., 0].ravel(), xy[..., 1].ravel(), z.ravel(), w.ravel(),
+                            height, width)
+    tris = torch.arange(3 * n_tris).view(n_tris, 3)
+    return clip, tris
+
+
+def assert_matches_reference(clip, tris, height, width, cull=False):
+    rast = rasterize(clip[None], tris, (height, width), cull_backfaces=cull)
+    ref_id, ref_bary, ref_depth = rasterize_reference(clip.numpy(), tris.numpy(), height,
+                                                      width, cull_backfaces=cull)
+    got_id = rast.tri_id[0].numpy()
+    assert np.array_equal(got_id, ref_id), f"{int((got_id != ref_id).sum())} pixels differ"
+    assert np.abs(rast.bary[0].detach().numpy() - ref_bary).max() <= 1e-6
+    assert np.abs(rast.depth[0].detach().numpy() - ref_depth).max() <= 1e-6 * max(
+        1.0, np.abs(ref_depth).max())
+    return rast, ref_id
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("cull", [False, True])
+def test_random_soup_matches_reference(seed, cull):
+    H, W = 20, 28
+    clip, tris = random_soup(seed, 30, H, W)
+    _, ref_id = assert_matches_reference(clip, tris, H, W, cull)
+    covered = ref_id >= 0
+    assert covered.mean() > (0.2 if cull else 0.5)
+    assert len(np.unique(ref_id[covered])) >= 8  # many triangles are visible
+    # Overlaps were resolved by the depth test, not by drawing order alone: somewhere a
+    # higher-index triangle is in front of a lower-index one that also covers the pixel.
+    ids_alone = [rasterize(clip[None], tris[f:f + 1], (H, W), cull_backfaces=cull
+                           ).tri_id[0].numpy() >= 0 for f in range(len(tris))]
+    counts = np.sum(ids_alone, axis=0)
+    assert (counts >= 2).sum() >= 10
+    lower_hidden = [(ids_alone[f] & (ref_id > f)).any() for f in range(len(tris))]
+    assert any(lower_hidden)
+
+
+def grid_mesh(n: int, step: int, seed: int, size: int):
+    """An ``n × n`` grid of ``step``-pixel cells with vertices at pixel centres (ties on
+    every edge: horizontal, vertical and both diagonals) in a ``size²`` image, random
+    windings and power-of-two ``w``. With a power-of-two ``size`` the screen positions
+    are exact (exact ties); otherwise they are off by rounding (near-ties)."""
+    rng = np.random.default_rng(seed)
+    k = np.arange(n + 1)
+    gx, gy = np.meshgrid(0.5 + step * k, 0.5 + step * k)
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    faces = []
+    for i in range(n):
+        for j in range(n):
+            a, b, c, d = idx[i, j], idx[i, j + 1], idx[i + 1, j + 1], idx[i + 1, j]
+            pair = [[a, b, c], [a, c, d]] if (i + j) % 2 else [[a, b, d], [b, c, d]]
+            for t in pair:
+                faces.append(t if rng.random() < 0.5 else t[::-1])
+    w = 2.0 ** rng.integers(-1, 2, gx.size)
+    z = rng.uniform(-0.5, 0.5, gx.size)
+    return clip_from_screen(gx.ravel(), gy.ravel(), z, w, size, size), torch.tensor(faces)
+
+
+def coverage_counts(clip, tris, size):
+    """How many triangles cover each pixel, each triangle rasterized alone."""
+    counts = np.zeros((size, size), int)
+    for f in range(len(tris)):
+        counts += rasterize(clip[None], tris[f:f + 1], (size, size)).mask[0].numpy()
+    return counts
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_grid_mesh_shared_edges_exact_tiling(seed):
+    n, step, size = 4, 4, 32
+    clip, tris = grid_mesh(n, step, seed, size)
+    _, ref_id = assert_matches_reference(clip, tris, size, size)
+    # Each triangle alone: every pixel whose centre lies in [0.5, 0.5 + n·step) in both
+    # axes (top and left borders in, bottom and right out) is covered exactly once.
+    counts = coverage_counts(clip, tris, size)
+    want = np.zeros((size, size), int)
+    want[: n * step, : n * step] = 1
+    assert np.array_equal(counts, want)
+    assert np.array_equal(ref_id >= 0, want == 1)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_grid_mesh_watertight_under_rounding(seed):
+    """Pixel centres on shared edges up to rounding (image size 18: screen positions
+    are not exact): still no pixel missed or covered twice inside the grid."""
+    n, step, size = 4, 4, 18
+    clip, tris = grid_mesh(n, step, seed, size)
+    counts = coverage_counts(clip, tris, size)
+    inner = counts[1: n * step, 1: n * step]  # the outer border itself is a near-tie
+    assert (inner == 1).all(), f"missed {(inner == 0).sum()}, double {(inner > 1).sum()}"
+    assert counts.max() == 1
+    full = rasterize(clip[None], tris, (size, size)).mask[0].numpy()
+    assert full[1: n * step, 1: n * step].all()
+
+
+def test_depth_ties_go_to_the_lower_index():
+    H = W = 12
+    # Two identical triangles at the same depth (NDC z = 0 exactly), listed twice.
+    sx, sy = [1.0, 11.0, 2.0], [1.0, 3.0, 10.0]
+    tri = clip_from_screen(sx, sy, [0.0] * 3, [1.0, 2.0, 0.5], H, W)
+    clip = torch.cat([tri, tri])
+    tris = torch.tensor([[3, 4, 5], [0, 1, 2]])
+    rast, ref_id = assert_matches_reference(clip, tris, H, W)
+    assert (ref_id[ref_id >= 0] == 0).all() and (ref_id >= 0).sum() > 10
+
+
+def closed_mesh_clip(mesh: trimesh.Trimesh, eye, size: int):
+    cam = Camera.from_fov(look_at(eye), size, size, 40.0)
+    v = np.concatenate([mesh.vertices, np.ones((len(mesh.vertices), 1))], 1)
+    clip = torch.tensor(v @ cam.world_to_clip().T)
+    return clip, torch.tensor(np.asarray(mesh.faces))
+
+
+@pytest.mark.parametrize("name", ["icosphere", "box"])
+def test_closed_mesh_covers_silhouette_exactly_once(name):
+    mesh = (trimesh.creation.icosphere(subdivisions=1) if name == "icosphere"
+            else trimesh.creation.box(extents=(1.2, 1.0, 1.4)))
+    size = 40
+    clip, tris = closed_mesh_clip(mesh, [1.9, 1.3, 2.7], size)
+    ndc = (clip[:, :2] / clip[:, 3:]).numpy()
+    screen = np.stack([(ndc[:, 0] + 1) * 0.5 * size, (1 - ndc[:, 1]) * 0.5 * size], 1)
+    rows, cols = np.indices((size, size))
+    centres = np.stack([cols.ravel() + 0.5, rows.ravel() + 0.5], 1)
+    inside = (Delaunay(screen).find_simplex(centres) >= 0).reshape(size, size)
+    assert inside.sum() > 200
+
+    front = np.zeros((size, size), int)
+    every = np.zeros((size, size), int)
+    for f in range(len(tris)):
+        one = tris[f:f + 1]
+        front += rasterize(clip[None], one, (size, size), cull_backfaces=True).mask[0].numpy()
+        every += rasterize(clip[None], one, (size, size)).mask[0].numpy()
+    assert np.array_equal(front, inside.astype(int)), "front faces: missed or double pixels"
+    assert np.array_equal(every, 2 * inside.astype(int)), "front + back: not exactly twice"
+
+    full = rasterize(clip[None], tris, (size, size))
+    culled = rasterize(clip[None], tris, (size, size), cull_backfaces=True)
+    assert np.array_equal(full.mask[0].numpy(), inside)
+    # The visible surface is the front one (outward winding, counter-clockwise = front).
+    assert torch.equal(full.tri_id, culled.tri_id)
+    assert torch.allclose(full.depth, culled.depth)
+    assert_matches_reference(clip, tris, size, size)
+    assert_matches_reference(clip, tris, size, size, cull=True)
+
+
+def test_cull_backfaces_keeps_counter_clockwise():
+    H = W = 16
+    ccw = clip_from_screen([2.0, 2.0, 14.0], [2.0, 14.0, 8.0], [0.1] * 3, [1.0] * 3, H, W)
+    # screen (y down) order top → bottom → right is counter-clockwise with NDC y up
+    a, b = (ccw[1, :2] - ccw[0, :2]).numpy(), (ccw[2, :2] - ccw[0, :2]).numpy()
+    assert a[0] * b[1] - a[1] * b[0] > 0
+    cw = ccw.flip(0)
+    for clip, visible in ((ccw, True), (cw, False)):
+        tris = torch.tensor([[0, 1, 2]])
+        culled = rasterize(clip, tris, (H, W), cull_backfaces=True)
+        plain = rasterize(clip, tris, (H, W))
+        assert plain.mask.sum() > 30
+        assert bool(culled.mask.any()) == visible
+        if visible:
+            assert torch.equal(culled.tri_id, plain.tri_id)
+
+
+def test_batch_equals_single_views():
+    H, W = 14, 18
+    c0, tris = random_soup(5, 12, H, W)
+    c1, _ = random_soup(6, 12, H, W)
+    both = rasterize(torch.stack([c0, c1]), tris, (H, W))
+    for b, c in enumerate((c0, c1)):
+        one = rasterize(c[None], tris, (H, W))
+        assert torch.equal(both.tri_id[b], one.tri_id[0])
+        assert torch.equal(both.bary[b], one.bary[0])
+    assert torch.equal(rasterize(c0, tris, (H, W)).tri_id, both.tri_id[:1])  # [V, 4] form
+    assert not torch.equal(both.tri_id[0], both.tri_id[1])
+
+
+def test_bad_shapes_raise_value_error():
+    clip = torch.rand(1, 3, 4) + torch.tensor([0.0, 0.0, 0.0, 1.0])
+    tris = torch.tensor([[0, 1, 2]])
+    with pytest.raises(ValueError, match="clip_pos"):
+        rasterize(torch.rand(1, 3, 3), tris, (4, 4))
+    with pytest.raises(ValueError, match="clip_pos"):
+        rasterize(torch.rand(1, 1, 3, 4), tris, (4, 4))
+    with pytest.raises(ValueError, match="tris"):
+        rasterize(clip, torch.tensor([[0, 1, 2, 0]]), (4, 4))
+    with pytest.raises(ValueError, match="tris"):
+        rasterize(clip, torch.tensor([0, 1, 2]), (4, 4))
+    with pytest.raises(ValueError, match="outside"):
+        rasterize(clip, torch.tensor([[0, 1, 3]]), (4, 4))
+    with pytest.raises(ValueError, match="outside"):
+        rasterize(clip, torch.tensor([[0, -1, 2]]), (4, 4))
+    with pytest.raises(ValueError, match="resolution"):
+        rasterize(clip, tris, (0, 4))
+    rast = rasterize(clip, tris, (4, 4))
+    with pytest.raises(ValueError, match="attr"):
+        interpolate(torch.rand(2, 3, 2), rast, tris)  # batch 2 ≠ 1
+    with pytest.raises(ValueError, match="attr"):
+        interpolate(torch.rand(3), rast, tris)
+
+
+def test_bary_gradients_match_finite_differences():
+    H, W = 10, 12
+    sx, sy = [1.3, 10.7, 4.1], [0.8, 3.9, 9.6]
+    clip = clip_from_screen(sx, sy, [0.2, -0.3, 0.5], [1.3, 2.1, 0.7], H, W)
+    tris = torch.tensor([[0, 1, 2]])
+    rast = rasterize(clip[None], tris, (H, W))
+    _, ref_bary, _ = rasterize_reference(clip.numpy(), tris.numpy(), H, W)
+    b = np.concatenate([ref_bary, 1 - ref_bary.sum(-1, keepdims=True)], -1)
+    well_inside = (rast.mask[0].numpy()) & (b.min(-1) > 0.08)
+    pix = np.argwhere(well_inside)[:: max(1, well_inside.sum() // 4)][:4]
+    assert len(pix) >= 3
+    rows, cols = torch.tensor(pix[:, 0]), torch.tensor(pix[:, 1])
+
+    def f(c):
+        r = rasterize(c[None], tris, (H, W))
+        return torch.cat([r.bary[0, rows, cols].reshape(-1), r.depth[0, rows, cols]])
+
+    x = clip.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(f, (x,), eps=1e-6, atol=1e-7, rtol=1e-5)
+    # And the gradient is not trivially zero.
+    g = torch.autograd.grad(f(x)[0], x)[0]
+    assert g.abs().max() > 1e-3
+
+
+def test_interpolate_is_the_barycentric_combination():
+    H, W = 16, 20
+    clip, tris = random_soup(3, 15, H, W)
+    rast = rasterize(clip[None], tris, (H, W))
+    attr = torch.randn(clip.shape[0], 5, dtype=torch.float64)
+    out = interpolate(attr, rast, tris)
+    assert out.shape == (1, H, W, 5)
+    tid = rast.tri_id[0]
+    for i in range(H):
+        for j in range(W):
+            t = int(tid[i, j])
+            if t < 0:
+                assert torch.all(out[0, i, j] == 0)
+                continue
+            b0, b1 = rast.bary[0, i, j]
+            v = tris[t]
+            want = b0 * attr[v[0]] + b1 * attr[v[1]] + (1 - b0 - b1) * attr[v[2]]
+            assert torch.allclose(out[0, i, j], want, atol=1e-12)
+    assert (tid >= 0).sum() > 30
+    # A batched attribute [B, V, C] gives the same.
+    assert torch.equal(interpolate(attr[None], rast, tris), out)
+
+
+def test_interpolated_position_lies_on_the_pixel_ray():
+    """Perspective correctness without a reference: interpolating world positions and
+    projecting them back lands on the pixel centre; the depth is the point's clip w."""
+    cam = Camera.from_fov(look_at([0.7, 0.9, 2.4]), 24, 18, 60.0)
+    pos = torch.tensor([[-1.5, -0.5, -1.2], [1.6, 0.2, -0.5], [-0.4, 0.9, 1.5]],
+                       dtype=torch.float64)
+    m = torch.tensor(cam.world_to_clip())
+    clip = torch.cat([pos, torch.ones(3, 1, dtype=torch.float64)], 1) @ m.T
+    tris = torch.tensor([[0, 1, 2]])
+    rast = rasterize(clip[None], tris, (cam.height, cam.width))
+    p = interpolate(pos, rast, tris)[0][rast.mask[0]]
+    assert p.shape[0] > 40
+    c = torch.cat([p, torch.ones(len(p), 1, dtype=torch.float64)], 1) @ m.T
+    sx = (c[:, 0] / c[:, 3] + 1) * 0.5 * cam.width
+    sy = (1 - c[:, 1] / c[:, 3]) * 0.5 * cam.height
+    rows, cols = torch.nonzero(rast.mask[0], as_tuple=True)
+    assert torch.allclose(sx, cols.double() + 0.5, atol=1e-9)
+    assert torch.allclose(sy, rows.double() + 0.5, atol=1e-9)
+    assert torch.allclose(rast.depth[0][rast.mask[0]], c[:, 3], rtol=1e-12)
