@@ -7,7 +7,6 @@ import math
 import sys
 from pathlib import Path
 
-from tests import gl_utils
 import numpy as np
 import pytest
 import torch
@@ -23,6 +22,7 @@ from invrender.scene.mesh import make_quad
 from invrender.shading.brdf import lambert_ggx
 from invrender.shading.shade import shade_point_lights
 from invrender.viewer import TECHNIQUES, Viewer, run_window, view_package
+from tests import gl_utils
 
 SIZE = 64
 LIGHTS = [PointLight([0.8, 1.5, 0.6], [4.0, 4.0, 4.0]),
