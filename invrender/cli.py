@@ -141,6 +141,16 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+BENCHES = {"stability": "invrender.bench.stability"}
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    import importlib
+
+    module = importlib.import_module(BENCHES[args.name])
+    return int(module.main(args.rest) or 0)
+
+
 def cmd_config(args: argparse.Namespace) -> int:
     if args.config:
         print(to_yaml(_config(args)), end="")
@@ -187,6 +197,11 @@ def build_parser() -> argparse.ArgumentParser:
     add("run", cmd_run, "render, fit, export and view, then write report.md")
     add("config", cmd_config, "print the resolved config, or every key with its doc",
         config_required=False)
+    sp = sub.add_parser("bench", help="reports and benchmarks (stability: NaN/Inf stress "
+                        "report of every shading model)")
+    sp.add_argument("name", choices=sorted(BENCHES))
+    sp.add_argument("rest", nargs=argparse.REMAINDER, help="options of the report")
+    sp.set_defaults(fn=cmd_bench)
     return p
 
 

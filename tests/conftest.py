@@ -37,3 +37,28 @@ def mitsuba_or_skip():
         return load_mitsuba()
     except Exception as e:
         pytest.skip(f"Mitsuba 3 unavailable: {e}")
+
+
+@pytest.fixture(scope="session")
+def _synthetic_datasets(tmp_path_factory):
+    from tests.synthetic import write_torch_dataset
+
+    cache: dict[int, object] = {}
+
+    def get(map_res: int):
+        if map_res not in cache:
+            root = tmp_path_factory.mktemp(f"synthetic{map_res}") / "ds"
+            cache[map_res] = write_torch_dataset(root, map_res=map_res)
+        return cache[map_res]
+
+    return get
+
+
+@pytest.fixture
+def synthetic_dataset(_synthetic_datasets, tmp_path):
+    """A fresh copy (free to edit) of a small dataset written by the PyTorch forward
+    model: 3 cameras x 3 lights of 32x32, 16x16 true maps."""
+    import shutil
+    from pathlib import Path
+
+    return Path(shutil.copytree(_synthetic_datasets(16), tmp_path / "ds"))

@@ -3,13 +3,10 @@
 from __future__ import annotations
 
 import json
-import shutil
-from pathlib import Path
 
 import pytest
 
 from invrender.cli import main
-from tests.synthetic import write_torch_dataset
 
 
 def _run(args, capsys):
@@ -66,14 +63,9 @@ def test_missing_config_file(capsys, tmp_path):
     assert code == 2 and "config file not found" in _error_line(err)
 
 
-@pytest.fixture(scope="module")
-def pristine(tmp_path_factory):
-    return write_torch_dataset(tmp_path_factory.mktemp("cli") / "ds")
-
-
 @pytest.fixture
-def dataset(pristine, tmp_path):
-    return Path(shutil.copytree(pristine, tmp_path / "ds"))
+def dataset(synthetic_dataset):
+    return synthetic_dataset
 
 
 def _fit_args(tmp_path, dataset, *extra):

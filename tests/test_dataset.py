@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,17 +11,11 @@ import pytest
 from invrender.data.dataset import read_dataset
 from invrender.errors import InvrenderError
 from invrender.io import write_exr
-from tests.synthetic import write_torch_dataset
-
-
-@pytest.fixture(scope="module")
-def pristine(tmp_path_factory):
-    return write_torch_dataset(tmp_path_factory.mktemp("pristine") / "ds")
 
 
 @pytest.fixture
-def dataset_dir(pristine, tmp_path):
-    return Path(shutil.copytree(pristine, tmp_path / "ds"))
+def dataset_dir(synthetic_dataset):
+    return synthetic_dataset
 
 
 def _edit(root, fn):

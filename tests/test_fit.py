@@ -3,9 +3,6 @@ made by the same model, and every map parameter receives a gradient."""
 
 from __future__ import annotations
 
-import shutil
-from pathlib import Path
-
 import pytest
 import torch
 
@@ -15,17 +12,11 @@ from invrender.fit.forward import render
 from invrender.fit.loop import Fitter, masked_psnr
 from invrender.fit.params import MaterialParams, laplacian_penalty
 from invrender.shading.models import get_model
-from tests.synthetic import write_torch_dataset
-
-
-@pytest.fixture(scope="module")
-def pristine(tmp_path_factory):
-    return write_torch_dataset(tmp_path_factory.mktemp("fit") / "ds", map_res=32)
 
 
 @pytest.fixture
-def dataset(pristine, tmp_path):
-    return read_dataset(Path(shutil.copytree(pristine, tmp_path / "ds")))
+def dataset(_synthetic_datasets):
+    return read_dataset(_synthetic_datasets(32))  # the fit only reads it
 
 
 def test_flat_batch_render_equals_per_view_render(dataset, tmp_path):

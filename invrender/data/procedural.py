@@ -90,3 +90,49 @@ def procedural_maps(resolution: int, height_scale: float, uv_scale: tuple[float,
     return MaterialMaps(albedo=torch.tensor(albedo, dtype=torch.float32),
                         roughness=torch.tensor(roughness, dtype=torch.float32)[..., None],
                         height=h, normal=normal)
+
+
+def procedural_param_maps(params, resolution: int, height_scale: float,
+                          uv_scale: tuple[float, float], seed: int = 0,
+                          roughness_range: tuple[float, float] = (0.15, 0.8)
+                          ) -> dict[str, torch.Tensor]:
+    """Ground truth for any material model: one map per parameter description.
+
+    ``params`` are objects with ``name``, ``channels``, ``lo``, ``hi`` (and optionally
+    ``demo_range = (lo, hi)``) — a model's ``ParamSpec`` list. Colour parameters get
+    noisy coloured tiles, scalar ones smooth bands with their own orientation and phase
+    (so no two maps share a pattern), both inside ``demo_range`` (default: 15 %–80 % of
+    ``[lo, hi]``). ``albedo`` and ``roughness`` are those of :func:`procedural_maps`
+    (clipped to the parameter's range), so ``lambert_ggx`` gets the demo's maps. Also
+    returns ``height`` and ``normal``.
+    """
+    base = procedural_maps(resolution, height_scale, uv_scale, seed, roughness_range)
+    out: dict[str, torch.Tensor] = {"height": base.height, "normal": base.normal}
+    rng = np.random.default_rng(seed + 1)
+    R = resolution
+    t = (np.arange(R) + 0.5) / R
+    u, v = np.meshgrid(t, t, indexing="xy")
+    for k, p in enumerate(params):
+        lo, hi = getattr(p, "demo_range", None) or (p.lo + 0.15 * (p.hi - p.lo),
+                                                     p.lo + 0.8 * (p.hi - p.lo))
+        if p.name == "albedo" and p.channels == 3:
+            x = np.clip(base.albedo.numpy(), p.lo, p.hi)
+        elif p.name == "roughness" and p.channels == 1:
+            x = np.clip(base.roughness.numpy(), p.lo, p.hi)
+        elif p.channels == 3:
+            tiles = 3 + k % 3
+            palette = rng.uniform(0.0, 1.0, size=(tiles * tiles, 3))
+            tile = (np.floor(v * tiles) * tiles + np.floor(u * tiles)).astype(int)
+            noise = _fbm(rng, R, 6, 2)
+            x = lo + (hi - lo) * np.clip(palette[tile] * (0.8 + 0.4 * noise[..., None]), 0, 1)
+        else:
+            angle = 0.7 + 1.3 * k
+            w = np.cos(angle) * u + np.sin(angle) * v
+            bands = 0.5 + 0.5 * np.sin(2 * np.pi * (1.5 + k % 2) * w + k)
+            r = 0.6 * bands + 0.4 * _fbm(rng, R, 3, 2)
+            r = (r - r.min()) / max(r.max() - r.min(), 1e-9)
+            x = lo + (hi - lo) * r
+        x = np.asarray(x, dtype=np.float32)
+        out[p.name] = torch.from_numpy(x if x.ndim == 3 else x[..., None]).reshape(
+            R, R, p.channels).contiguous()
+    return out
