@@ -127,7 +127,13 @@ def cmd_run(args: argparse.Namespace) -> int:
         "viewer": lambda: view_stage(cfg, stages["dataset"], stages["export"],
                                      stages["viewer"]),
     }
+    from invrender.viewer.runtime import VIEWER_MODELS
+
     for name, action in actions.items():
+        if name in ("export", "viewer") and cfg.material.model not in VIEWER_MODELS:
+            print(f"[run] {name}: skipped; the real-time runtime shades "
+                  f"{', '.join(VIEWER_MODELS)}, not {cfg.material.model!r}")
+            continue
         if resume and stage_done(stages[name]):
             print(f"[run] {name}: done earlier, kept")
             continue

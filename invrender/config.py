@@ -54,9 +54,28 @@ class SceneConfig:
 class MaterialConfig:
     """The reflectance model shared by the renderer and the fit."""
 
-    model: str = _f("lambert_ggx", "registered BRDF name", choices=["lambert_ggx"])
-    k_s: float = _f(0.2, "specular weight k_s of lambert_ggx (f = (1-k_s) diffuse + "
-                    "k_s specular)", min=0.0, max=1.0)
+    model: str = _f("lambert_ggx", "registered material model (see `invrender config`; "
+                    "invrender.shading.models.MODELS)")
+    k_s: float = _f(0.2, "specular weight k_s of the models that have one, e.g. lambert_ggx "
+                    "(f = (1-k_s) diffuse + k_s specular)", min=0.0, max=1.0)
+    constants: dict[str, float] = _f({}, "other constants of the model (name: value), "
+                                     "e.g. {eta: 1.5}; unset ones take the model's "
+                                     "defaults")
+
+    def as_material(self) -> dict:
+        """The dataset's ``"material"`` entry: the model and all of its constants."""
+        from invrender.shading.models import get_model
+
+        spec = get_model(self.model)
+        unknown = sorted(set(self.constants) - set(spec.constants))
+        if unknown:
+            raise InvrenderError(f"config key 'material.constants' has {unknown}, which model "
+                                 f"{self.model!r} does not know; its constants: "
+                                 f"{sorted(spec.constants)}")
+        out: dict = {"model": self.model}
+        for k, default in spec.constants.items():
+            out[k] = float(self.constants.get(k, self.k_s if k == "k_s" else default))
+        return out
 
 
 @dataclass
@@ -178,6 +197,12 @@ def _convert(value: Any, tp: Any, key: str, meta: dict) -> Any:
                                  f"got {len(value)}")
         item_meta = {k: v for k, v in meta.items() if k != "length"}
         return [_convert(v, arg, f"{key}[{i}]", item_meta) for i, v in enumerate(value)]
+    if origin is dict:
+        key_t, val_t = typing.get_args(tp)
+        if not isinstance(value, dict) or not all(isinstance(k, str) for k in value):
+            raise InvrenderError(f"config key '{key}' must be a mapping of names to "
+                                 f"{_type_name(val_t)}, got {value!r}")
+        return {k: _convert(v, val_t, f"{key}.{k}", meta) for k, v in value.items()}
     if origin in (typing.Union, types.UnionType):
         raise TypeError("union config fields are not supported")
     if tp is bool:
@@ -288,6 +313,12 @@ def validate(cfg: Config) -> None:
     if cfg.render.test_views >= cfg.render.views:
         raise InvrenderError(f"config key 'render.test_views' must be < render.views "
                              f"({cfg.render.views}), got {cfg.render.test_views}")
+    from invrender.shading.models import MODELS
+
+    if cfg.material.model not in MODELS:
+        raise InvrenderError(f"config key 'material.model' must be one of {sorted(MODELS)}, "
+                             f"got {cfg.material.model!r}")
+    cfg.material.as_material()  # unknown constants
     lo, hi = cfg.scene.roughness_range
     if lo > hi:
         raise InvrenderError("config key 'scene.roughness_range' must be [min, max] with "

@@ -83,13 +83,15 @@ def render_stage(cfg: Config, out: Path, log=print) -> dict:
     from invrender.data.dataset import write_transforms
     from invrender.data.mitsuba_scene import RenderJob, render_frames
     from invrender.data.mitsuba_variant import choose_variant
-    from invrender.data.procedural import procedural_maps
+    from invrender.data.procedural import procedural_param_maps
+    from invrender.shading.models import get_model
 
     t0 = time.perf_counter()
     sc, rc = cfg.scene, cfg.render
     mesh = make_quad(sc.quad_size) if sc.mesh == "quad" else load_mesh(sc.mesh)
-    maps = procedural_maps(sc.map_resolution, sc.height_scale, mesh.uv_scale(), sc.seed,
-                           tuple(sc.roughness_range))
+    spec = get_model(cfg.material.model)
+    maps = procedural_param_maps(spec.params, sc.map_resolution, sc.height_scale,
+                                 mesh.uv_scale(), sc.seed, tuple(sc.roughness_range))
     cameras = orbit_cameras(rc.views, rc.radius, list(rc.elevations_deg), rc.width, rc.height,
                             rc.fov_deg, rc.azimuth_offset_deg)
     lights = scene_lights(cfg)
@@ -103,7 +105,7 @@ def render_stage(cfg: Config, out: Path, log=print) -> dict:
                                 "transform_matrix": cam.camera_to_world.tolist(),
                                 "lights": [light.to_json()]})
             (train if c < n_train_cams else test).append(idx)
-    material = {"model": cfg.material.model, "k_s": cfg.material.k_s}
+    material = cfg.material.as_material()
     from tqdm import tqdm
 
     bar = tqdm(total=len(jobs), desc="render", unit="frame", dynamic_ncols=True)
@@ -118,8 +120,8 @@ def render_stage(cfg: Config, out: Path, log=print) -> dict:
     covered = images[probe].sum(-1) > 0
     noise_rms = float(np.sqrt(((again - images[probe]) ** 2)[covered].mean() / 2))
     save_obj(mesh, out / "mesh.obj")
-    gt = {"albedo": maps.albedo, "roughness": maps.roughness, "height": maps.height,
-          "normal": encode_normal(maps.normal)}
+    gt = {**{k: v for k, v in maps.items() if k != "normal"},
+          "normal": encode_normal(maps["normal"])}
     for k, v in gt.items():
         write_exr(out / "gt" / f"{k}.exr", v.numpy())
     cam0 = cameras[0]

@@ -40,6 +40,7 @@ from invrender.scene.camera import Camera, look_at
 from invrender.scene.lights import PointLight
 
 DEFAULT_MAX_LIGHTS = 8
+VIEWER_MODELS = ("lambert_ggx",)  # material models the GLSL side implements
 GL_REQUIRE = 330
 
 
@@ -221,9 +222,9 @@ class Viewer:
             raise ValueError(f"width and height must be >= 1, got {width}x{height}")
         if int(supersample) < 1:
             raise ValueError(f"supersample must be >= 1, got {supersample}")
-        if package.model != "lambert_ggx":
-            raise InvrenderError(f"the viewer shades 'lambert_ggx' only; the package's model is "
-                                 f"{package.model!r}: export with model lambert_ggx")
+        if package.model not in VIEWER_MODELS:
+            raise InvrenderError(f"the viewer shades {', '.join(VIEWER_MODELS)} only; the "
+                                 f"package's model is {package.model!r}")
         self.package = package
         self.width, self.height = int(width), int(height)
         self.supersample = int(supersample)

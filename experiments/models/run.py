@@ -1,0 +1,61 @@
+"""Per-model study: render a dataset with Mitsuba using each material model, fit it
+back with the same model, and tabulate map errors, held-out PSNR and time.
+
+    .venv/bin/python experiments/models/run.py [--steps 200] [--models lambert phong ...]
+
+Each model runs the demo scene at reduced size (64x64 maps, 128x128 images, 6 + 2
+cameras x 3 lights) through `invrender render` and `invrender fit`; the results go to
+runs/models/<model>/ and the table to stdout (paste it into README.md here).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from invrender.cli import main as cli
+
+DEFAULT_MODELS = ["lambert", "lambert_ggx", "phong_normalized", "blinn_phong_normalized",
+                  "oren_nayar", "cook_torrance_ggx_smith_correlated_schlick",
+                  "cook_torrance_beckmann_vcavity_dielectric", "ward", "gaussian",
+                  "principled"]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--models", nargs="*", default=DEFAULT_MODELS)
+    ap.add_argument("--out", default="runs/models")
+    args = ap.parse_args()
+    rows = []
+    for model in args.models:
+        common = ["configs/demo.yaml", f"output_dir={args.out}", f"name={model}",
+                  f"material.model={model}", "scene.map_resolution=64", "render.width=128",
+                  "render.height=128", "render.views=8", "render.test_views=2",
+                  "render.spp=128", f"fit.steps={args.steps}", "fit.eval_every=50"]
+        t0 = time.perf_counter()
+        for cmd in ("render", "fit"):
+            code = cli([cmd, *common, "--overwrite"])
+            if code != 0:
+                print(f"{model}: `invrender {cmd}` failed with {code}")
+                break
+        else:
+            m = json.loads((Path(args.out) / model / "fit" / "metrics.json").read_text())
+            m["wall_seconds"] = time.perf_counter() - t0
+            rows.append((model, m))
+    keys = sorted({k for _, m in rows for k in m if k.endswith(("_rmse", "_rmse_all",
+                                                                "_rmse_constrained"))})
+    head = ["model", *keys, "normal_mae_deg", "psnr_test", "seconds_per_step", "fit_seconds"]
+    print("| " + " | ".join(head) + " |")
+    print("|" + "---|" * len(head))
+    for model, m in rows:
+        cells = [model] + [f"{m[k]:.4g}" if isinstance(m.get(k), float) else "" for k in
+                           head[1:]]
+        print("| " + " | ".join(cells) + " |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
