@@ -34,7 +34,7 @@ def main() -> int:
         common = ["configs/demo.yaml", f"output_dir={args.out}", f"name={model}",
                   f"material.model={model}", "scene.map_resolution=64", "render.width=128",
                   "render.height=128", "render.views=8", "render.test_views=2",
-                  "render.spp=128", f"fit.steps={args.steps}", "fit.eval_every=50"]
+                  "render.spp=64", f"fit.steps={args.steps}", "fit.eval_every=50"]
         t0 = time.perf_counter()
         for cmd in ("render", "fit"):
             code = cli([cmd, *common, "--overwrite"])

@@ -92,6 +92,14 @@ def procedural_maps(resolution: int, height_scale: float, uv_scale: tuple[float,
                         height=h, normal=normal)
 
 
+def _default_range(p) -> tuple[float, float]:
+    """15 %–80 % of the parameter's range (of its log range for ``log`` parameters)."""
+    if getattr(p, "log", False) and p.lo > 0:
+        a, b = np.log(p.lo), np.log(p.hi)
+        return float(np.exp(a + 0.15 * (b - a))), float(np.exp(a + 0.8 * (b - a)))
+    return p.lo + 0.15 * (p.hi - p.lo), p.lo + 0.8 * (p.hi - p.lo)
+
+
 def procedural_param_maps(params, resolution: int, height_scale: float,
                           uv_scale: tuple[float, float], seed: int = 0,
                           roughness_range: tuple[float, float] = (0.15, 0.8)
@@ -113,8 +121,7 @@ def procedural_param_maps(params, resolution: int, height_scale: float,
     t = (np.arange(R) + 0.5) / R
     u, v = np.meshgrid(t, t, indexing="xy")
     for k, p in enumerate(params):
-        lo, hi = getattr(p, "demo_range", None) or (p.lo + 0.15 * (p.hi - p.lo),
-                                                     p.lo + 0.8 * (p.hi - p.lo))
+        lo, hi = getattr(p, "demo_range", None) or _default_range(p)
         if p.name == "albedo" and p.channels == 3:
             x = np.clip(base.albedo.numpy(), p.lo, p.hi)
         elif p.name == "roughness" and p.channels == 1:
@@ -131,7 +138,10 @@ def procedural_param_maps(params, resolution: int, height_scale: float,
             bands = 0.5 + 0.5 * np.sin(2 * np.pi * (1.5 + k % 2) * w + k)
             r = 0.6 * bands + 0.4 * _fbm(rng, R, 3, 2)
             r = (r - r.min()) / max(r.max() - r.min(), 1e-9)
-            x = lo + (hi - lo) * r
+            if getattr(p, "log", False) and lo > 0:  # log-uniform over the decades
+                x = np.exp(np.log(lo) + (np.log(hi) - np.log(lo)) * r)
+            else:
+                x = lo + (hi - lo) * r
         x = np.asarray(x, dtype=np.float32)
         out[p.name] = torch.from_numpy(x if x.ndim == 3 else x[..., None]).reshape(
             R, R, p.channels).contiguous()

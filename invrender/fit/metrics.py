@@ -50,6 +50,12 @@ def map_errors(maps: dict[str, torch.Tensor], true: dict[str, torch.Tensor],
         if p.name not in true:
             continue
         a, b = maps[p.name].detach(), true[p.name]
+        if getattr(p, "log", False):  # decades: score the error in log10
+            out[f"{p.name}_rmse_log10"] = rmse(torch.log10(a), torch.log10(b))
+            if constrained is not None and p.lobe:
+                out[f"{p.name}_rmse_log10_constrained"] = rmse(torch.log10(a), torch.log10(b),
+                                                               constrained)
+            continue
         if p.lobe:
             out[f"{p.name}_rmse_all"] = rmse(a, b)
             if constrained is not None:

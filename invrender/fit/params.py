@@ -22,6 +22,12 @@ def _logit(p: float) -> float:
     return math.log(p / (1 - p))
 
 
+def _scaled(p, value: float) -> float:
+    """A parameter value in the space the fit moves it in: log for ``p.log`` parameters
+    spanning decades (e.g. shininess), linear otherwise."""
+    return math.log(value) if getattr(p, "log", False) else value
+
+
 class PyramidImage(torch.nn.Module):
     """A ``[H, W, C]`` image as a sum of ``levels`` upsampled parameter images."""
 
@@ -68,14 +74,17 @@ class MaterialParams(torch.nn.Module):
         self.maps = torch.nn.ModuleDict()
         for p in spec.params:
             v = min(max(init.get(p.name, p.default), p.lo), p.hi)
-            t = (v - p.lo) / (p.hi - p.lo) if p.hi > p.lo else 0.5
+            lo, hi, v = _scaled(p, p.lo), _scaled(p, p.hi), _scaled(p, v)
+            t = (v - lo) / (hi - lo) if hi > lo else 0.5
             self.maps[p.name] = PyramidImage(h, w, p.channels, levels, _logit(t))
         self.height = PyramidImage(h, w, 1, levels, 0.5)
 
     def forward(self) -> dict[str, torch.Tensor]:
         out = {}
         for p in self.spec.params:
-            out[p.name] = p.lo + (p.hi - p.lo) * torch.sigmoid(self.maps[p.name]())
+            lo, hi = _scaled(p, p.lo), _scaled(p, p.hi)
+            x = lo + (hi - lo) * torch.sigmoid(self.maps[p.name]())
+            out[p.name] = torch.exp(x) if getattr(p, "log", False) else x
         out["height"] = self.height()
         out["normal"] = normal_from_height(out["height"], self.height_scale, self.uv_scale)
         return out
