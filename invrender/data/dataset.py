@@ -29,7 +29,7 @@ import numpy as np
 from invrender.errors import InvrenderError
 from invrender.io import read_exr, read_json, read_png, srgb_to_linear, write_json
 from invrender.scene.camera import Camera
-from invrender.scene.lights import PointLight
+from invrender.scene.lights import Light, PointLight, light_from_json
 from invrender.scene.maps import MAP_NAMES, MaterialMaps, decode_normal
 from invrender.scene.mesh import Mesh, load_mesh
 
@@ -135,10 +135,13 @@ def _intrinsics(d: dict, base: dict, where: str) -> dict:
             "cy": float(merged.get("cy", h / 2))}
 
 
-def _light(d: dict, where: str) -> PointLight:
-    if d.get("type", "point") != "point":
-        raise InvrenderError(f"{where}: light type {d.get('type')!r} is not supported; "
-                             "use 'point'")
+def _light(d: dict, where: str) -> Light:
+    kind = d.get("type", "point")
+    if kind != "point":
+        try:
+            return light_from_json(d)
+        except ValueError as e:
+            raise InvrenderError(f"{where}: {e}") from None
     try:
         pos = [float(x) for x in d["position"]]
         inten = d["intensity"]

@@ -1,8 +1,26 @@
-"""Light descriptions (plain data). Shading of lights lives in ``invrender.shading``."""
+"""Light descriptions (plain data). Shading of lights lives in ``invrender.shading``.
+
+Every light has ``to_json()`` (the dataset's ``"lights"`` entries) and
+:func:`light_from_json` reads any of them back. Radiometric units: point lights have
+intensity (W/sr), directional lights irradiance (W/m²), area lights and the ambient
+light radiance (W/(m²·sr)), volume lights an emission per unit volume and solid angle
+(W/(m³·sr), i.e. radiance per unit length of a ray through the optically thin volume).
+All colours are linear ``[r, g, b]``.
+"""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
+
+
+def _vec(x, n: int = 3) -> list[float]:
+    if isinstance(x, int | float):
+        return [float(x)] * n
+    out = [float(v) for v in x]
+    if len(out) != n:
+        raise ValueError(f"expected {n} numbers, got {len(out)}")
+    return out
 
 
 @dataclass
@@ -34,3 +52,170 @@ class PointLight:
     def is_physical(self) -> bool:
         """True when the attenuation is the inverse-square law alone."""
         return self.kc == 0.0 and self.kl == 0.0 and self.kq == 1.0
+
+
+@dataclass
+class DirectionalLight:
+    """A light at infinity: parallel rays travelling along ``direction``.
+
+    Attributes:
+        direction: direction the light travels (from the light toward the scene);
+            the to-light vector is ``−direction/|direction|``. Mitsuba's ``directional``.
+        irradiance: ``[r, g, b]`` W/m² on a surface facing the light.
+    """
+
+    direction: list[float]
+    irradiance: list[float]
+    type: str = field(default="directional", init=False)
+
+    def to_json(self) -> dict:
+        return {"type": "directional", "direction": _vec(self.direction),
+                "irradiance": _vec(self.irradiance)}
+
+
+@dataclass
+class RectangleLight:
+    """A one-sided emitting parallelogram ``center + s·u_axis + t·v_axis``,
+    ``s, t ∈ [−1, 1]`` (``u_axis``, ``v_axis`` are half-edge vectors, orthogonal),
+    emitting ``radiance`` toward ``normal = u_axis × v_axis / |…|``. Mitsuba's
+    ``rectangle`` shape with an ``area`` emitter.
+    """
+
+    center: list[float]
+    u_axis: list[float]
+    v_axis: list[float]
+    radiance: list[float]
+    type: str = field(default="rectangle", init=False)
+
+    def to_json(self) -> dict:
+        return {"type": "rectangle", "center": _vec(self.center), "u_axis": _vec(self.u_axis),
+                "v_axis": _vec(self.v_axis), "radiance": _vec(self.radiance)}
+
+    @property
+    def area(self) -> float:
+        u, v = self.u_axis, self.v_axis
+        c = (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
+        return 4.0 * math.sqrt(sum(x * x for x in c))
+
+
+@dataclass
+class DiskLight:
+    """A one-sided emitting disk of ``radius`` at ``center`` facing ``normal``.
+    Mitsuba's ``disk`` shape with an ``area`` emitter."""
+
+    center: list[float]
+    normal: list[float]
+    radius: float
+    radiance: list[float]
+    type: str = field(default="disk", init=False)
+
+    def to_json(self) -> dict:
+        return {"type": "disk", "center": _vec(self.center), "normal": _vec(self.normal),
+                "radius": float(self.radius), "radiance": _vec(self.radiance)}
+
+
+@dataclass
+class SphereLight:
+    """An emitting sphere (outward ``radiance``). Mitsuba's ``sphere`` + ``area``."""
+
+    center: list[float]
+    radius: float
+    radiance: list[float]
+    type: str = field(default="sphere", init=False)
+
+    def to_json(self) -> dict:
+        return {"type": "sphere", "center": _vec(self.center), "radius": float(self.radius),
+                "radiance": _vec(self.radiance)}
+
+
+@dataclass
+class BoxVolumeLight:
+    """Uniform isotropic emission inside the axis-aligned box ``center ± half_size``
+    (optically thin: no absorption). ``emission`` in W/(m³·sr)."""
+
+    center: list[float]
+    half_size: list[float]
+    emission: list[float]
+    type: str = field(default="box_volume", init=False)
+
+    def to_json(self) -> dict:
+        return {"type": "box_volume", "center": _vec(self.center),
+                "half_size": _vec(self.half_size), "emission": _vec(self.emission)}
+
+
+@dataclass
+class SphereVolumeLight:
+    """Uniform isotropic emission inside a sphere (optically thin), W/(m³·sr)."""
+
+    center: list[float]
+    radius: float
+    emission: list[float]
+    type: str = field(default="sphere_volume", init=False)
+
+    def to_json(self) -> dict:
+        return {"type": "sphere_volume", "center": _vec(self.center),
+                "radius": float(self.radius), "emission": _vec(self.emission)}
+
+
+@dataclass
+class AmbientLight:
+    """A constant ambient term: uniform incident ``radiance`` from every direction,
+    unoccluded. Shading adds ``radiance × ρ_d`` (``ρ_d`` the model's diffuse
+    reflectance) — exactly what a Lambertian surface reflects under it; Mitsuba's
+    ``constant`` emitter."""
+
+    radiance: list[float]
+    type: str = field(default="ambient", init=False)
+
+    def to_json(self) -> dict:
+        return {"type": "ambient", "radiance": _vec(self.radiance)}
+
+    @property
+    def is_zero(self) -> bool:
+        return all(float(x) == 0.0 for x in self.radiance)
+
+
+Light = (PointLight | DirectionalLight | RectangleLight | DiskLight | SphereLight
+         | BoxVolumeLight | SphereVolumeLight | AmbientLight)
+
+LIGHT_TYPES = ("point", "directional", "rectangle", "disk", "sphere", "box_volume",
+               "sphere_volume", "ambient")
+
+_FIELDS: dict[str, tuple[type, tuple[str, ...], dict]] = {
+    "point": (PointLight, ("position", "intensity"), {"kc": 0.0, "kl": 0.0, "kq": 1.0}),
+    "directional": (DirectionalLight, ("direction", "irradiance"), {}),
+    "rectangle": (RectangleLight, ("center", "u_axis", "v_axis", "radiance"), {}),
+    "disk": (DiskLight, ("center", "normal", "radius", "radiance"), {}),
+    "sphere": (SphereLight, ("center", "radius", "radiance"), {}),
+    "box_volume": (BoxVolumeLight, ("center", "half_size", "emission"), {}),
+    "sphere_volume": (SphereVolumeLight, ("center", "radius", "emission"), {}),
+    "ambient": (AmbientLight, ("radiance",), {}),
+}
+_SCALARS = {"radius", "kc", "kl", "kq"}
+
+
+def light_from_json(d: dict) -> Light:
+    """The light of a ``to_json()`` dict (``type`` defaults to ``point``; a colour may be
+    one number for grey).
+
+    Raises:
+        ValueError: unknown type, missing key, or a malformed value (one line, naming
+            the type and its keys).
+    """
+    kind = d.get("type", "point")
+    if kind not in _FIELDS:
+        raise ValueError(f"light type {kind!r} is not supported; use one of {list(LIGHT_TYPES)}")
+    cls, required, optional = _FIELDS[kind]
+    try:
+        kw = {}
+        for k in required:
+            kw[k] = float(d[k]) if k in _SCALARS else _vec(d[k])
+        for k, default in optional.items():
+            kw[k] = float(d.get(k, default))
+    except (KeyError, TypeError, ValueError):
+        keys = ", ".join(f"'{k}'" for k in required)
+        raise ValueError(f"a {kind} light needs {keys} (3 numbers each for vectors and "
+                         "colours)") from None
+    if "radius" in kw and not kw["radius"] > 0:
+        raise ValueError(f"a {kind} light needs 'radius' > 0, got {kw['radius']}")
+    return cls(**kw)

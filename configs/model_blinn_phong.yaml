@@ -1,0 +1,22 @@
+# Example config for the 'blinn_phong' material model: configs/demo.yaml with
+# material.model = blinn_phong: classic OpenGL Blinn-Phong (k_d, k_s (N.H)^n / (N.L)) / pi.
+# Fitted maps: albedo [3] in [0, 1], specular [3] in [0, 1], shininess [1] in [1, 2000] (log).
+name: model_blinn_phong
+output_dir: runs
+scene:
+  mesh: quad
+  map_resolution: 128
+  height_scale: 0.02
+  roughness_range: [0.15, 0.8]
+  seed: 0
+material:
+  model: blinn_phong
+render:
+  views: 10
+  test_views: 2
+  width: 256
+  height: 256
+  spp: 256
+fit:
+  steps: 300
+  supersample: 2

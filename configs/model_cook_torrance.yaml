@@ -1,0 +1,24 @@
+# Example config for the 'cook_torrance' material model: configs/demo.yaml with
+# material.model = cook_torrance: (1 - k_s) Lambert + k_s Cook-Torrance D=beckmann G=vcavity F=schlick.
+# Fitted maps: albedo [3] in [0, 1], roughness [1] in [0.02, 1], f0 [3] in [0, 1].
+# Constants: k_s (model default 0.5).
+name: model_cook_torrance
+output_dir: runs
+scene:
+  mesh: quad
+  map_resolution: 128
+  height_scale: 0.02
+  roughness_range: [0.15, 0.8]
+  seed: 0
+material:
+  model: cook_torrance
+  k_s: 0.5
+render:
+  views: 10
+  test_views: 2
+  width: 256
+  height: 256
+  spp: 256
+fit:
+  steps: 300
+  supersample: 2

@@ -1,0 +1,26 @@
+# Example config for the 'cook_torrance_beckmann_smith_dielectric' material model: configs/demo.yaml with
+# material.model = cook_torrance_beckmann_smith_dielectric: (1 - k_s) Lambert + k_s Cook-Torrance D=beckmann G=smith F=dielectric.
+# Fitted maps: albedo [3] in [0, 1], roughness [1] in [0.02, 1].
+# Constants: k_s (model default 0.5), eta (model default 1.5).
+name: model_cook_torrance_beckmann_smith_dielectric
+output_dir: runs
+scene:
+  mesh: quad
+  map_resolution: 128
+  height_scale: 0.02
+  roughness_range: [0.15, 0.8]
+  seed: 0
+material:
+  model: cook_torrance_beckmann_smith_dielectric
+  k_s: 0.5
+  constants:
+    eta: 1.5
+render:
+  views: 10
+  test_views: 2
+  width: 256
+  height: 256
+  spp: 256
+fit:
+  steps: 300
+  supersample: 2

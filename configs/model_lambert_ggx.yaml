@@ -1,0 +1,24 @@
+# Example config for the 'lambert_ggx' material model: configs/demo.yaml with
+# material.model = lambert_ggx: (1 - k_s) Lambert + k_s GGX microfacet (separable Smith, Fresnel 1).
+# Fitted maps: albedo [3] in [0, 1], roughness [1] in [0.02, 1].
+# Constants: k_s (model default 0.0).
+name: model_lambert_ggx
+output_dir: runs
+scene:
+  mesh: quad
+  map_resolution: 128
+  height_scale: 0.02
+  roughness_range: [0.15, 0.8]
+  seed: 0
+material:
+  model: lambert_ggx
+  k_s: 0.2
+render:
+  views: 10
+  test_views: 2
+  width: 256
+  height: 256
+  spp: 256
+fit:
+  steps: 300
+  supersample: 2

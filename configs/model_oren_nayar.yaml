@@ -1,0 +1,22 @@
+# Example config for the 'oren_nayar' material model: configs/demo.yaml with
+# material.model = oren_nayar: full Oren-Nayar (with interreflection), sigma in radians.
+# Fitted maps: albedo [3] in [0, 1], sigma [1] in [0, 1].
+name: model_oren_nayar
+output_dir: runs
+scene:
+  mesh: quad
+  map_resolution: 128
+  height_scale: 0.02
+  roughness_range: [0.15, 0.8]
+  seed: 0
+material:
+  model: oren_nayar
+render:
+  views: 10
+  test_views: 2
+  width: 256
+  height: 256
+  spp: 256
+fit:
+  steps: 300
+  supersample: 2

@@ -1,0 +1,22 @@
+# Example config for the 'oren_nayar_qualitative' material model: configs/demo.yaml with
+# material.model = oren_nayar_qualitative: qualitative Oren-Nayar (A + B ...).
+# Fitted maps: albedo [3] in [0, 1], sigma [1] in [0, 1].
+name: model_oren_nayar_qualitative
+output_dir: runs
+scene:
+  mesh: quad
+  map_resolution: 128
+  height_scale: 0.02
+  roughness_range: [0.15, 0.8]
+  seed: 0
+material:
+  model: oren_nayar_qualitative
+render:
+  views: 10
+  test_views: 2
+  width: 256
+  height: 256
+  spp: 256
+fit:
+  steps: 300
+  supersample: 2

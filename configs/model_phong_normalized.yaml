@@ -1,0 +1,22 @@
+# Example config for the 'phong_normalized' material model: configs/demo.yaml with
+# material.model = phong_normalized: k_d/pi + k_s (n+2)/(2 pi) (R.V)^n.
+# Fitted maps: albedo [3] in [0, 1], specular [3] in [0, 1], shininess [1] in [1, 2000] (log).
+name: model_phong_normalized
+output_dir: runs
+scene:
+  mesh: quad
+  map_resolution: 128
+  height_scale: 0.02
+  roughness_range: [0.15, 0.8]
+  seed: 0
+material:
+  model: phong_normalized
+render:
+  views: 10
+  test_views: 2
+  width: 256
+  height: 256
+  spp: 256
+fit:
+  steps: 300
+  supersample: 2

@@ -1,0 +1,1 @@
+"""Benchmarks and reports run by ``invrender bench <name>`` (see each module's ``main``)."""

@@ -1,0 +1,190 @@
+"""Images: the PyTorch renderer (:func:`invrender.shading.render.render`) against
+Mitsuba 3's ``direct`` integrator, for every light type on a sphere and on the quad,
+and for the plugin-backed models through the dataset writer (``render_frames``).
+
+PSNR is ``10 log10(peak² / MSE)`` over the whole 64×64 image, ``peak`` the maximum of
+the Mitsuba image. Sample counts:
+
+- point (both attenuations), directional: torch 8×8 sub-pixel samples; Mitsuba 256 spp
+  (emitter sampling; the only noise is the pixel integral). Target ≥ 40 dB.
+- rectangle, disk, sphere, box volume, sphere volume: torch 4×4 sub-pixel samples ×
+  64 light samples (fixed 8×8 grid); Mitsuba 1024 spp, one emitter sample each.
+  Target ≥ 35 dB.
+- ambient (``constant`` emitter, Lambertian material so that ``L = ρ L_a`` is exact):
+  torch 8×8; Mitsuba 256 spp with BSDF sampling; the background is the environment in
+  both. Target ≥ 40 dB.
+
+Measured figures are printed (``pytest -s``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from invrender.data.mitsuba_scene import (
+    RenderJob,
+    emitter_dict,
+    material_bsdf,
+    mitsuba_mesh,
+    render_frames,
+    sensor_dict,
+)
+from invrender.scene import lights as L
+from invrender.scene.camera import Camera, look_at
+from invrender.scene.mesh import Mesh, make_quad
+from invrender.shading.models import MODELS
+from invrender.shading.render import render
+from tests import mitsuba_utils
+
+pytestmark = [pytest.mark.mitsuba, pytest.mark.slow]
+
+RES = 64
+
+
+@pytest.fixture(scope="module")
+def mi():
+    return mitsuba_utils.require_mitsuba()
+
+
+def uv_sphere(radius: float = 1.0, rings: int = 48, segments: int = 96) -> Mesh:
+    """A UV sphere (``u`` around ``+y``, ``v`` from the top), outward normals."""
+    th = torch.linspace(0, math.pi, rings + 1, dtype=torch.float64)
+    ph = torch.linspace(0, 2 * math.pi, segments + 1, dtype=torch.float64)
+    T, P = torch.meshgrid(th, ph, indexing="ij")
+    n = torch.stack([torch.sin(T) * torch.cos(P), torch.cos(T), -torch.sin(T) * torch.sin(P)],
+                    -1)
+    uv = torch.stack([P / (2 * math.pi), T / math.pi], -1)
+    w = segments + 1
+    faces = []
+    for i in range(rings):
+        for j in range(segments):
+            a, b, c, d = i * w + j, i * w + j + 1, (i + 1) * w + j, (i + 1) * w + j + 1
+            if i != 0:
+                faces.append([a, c, b])
+            if i != rings - 1:
+                faces.append([b, c, d])
+    return Mesh.from_arrays((radius * n).reshape(-1, 3).numpy(), np.array(faces),
+                            uv.reshape(-1, 2).numpy(), n.reshape(-1, 3).numpy())
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    return {"sphere": (uv_sphere(), Camera.from_fov(look_at([0.0, 1.2, 3.2]), RES, RES, 45.0)),
+            "quad": (make_quad(2.0), Camera.from_fov(look_at([0.0, 2.6, 1.6]), RES, RES, 50.0))}
+
+
+LIGHTS = {
+    "point": L.PointLight([1.5, 2.5, 2.0], [8.0, 8.0, 8.0]),
+    "point_attenuated": L.PointLight([1.5, 2.5, 2.0], [8.0, 8.0, 8.0], kc=1.0, kl=0.5, kq=0.3),
+    "directional": L.DirectionalLight([-0.4, -1.0, -0.5], [2.0, 2.0, 2.0]),
+    "rectangle": L.RectangleLight([0.0, 2.5, -0.5], [0.6, 0.0, 0.0], [0.0, 0.3, 0.5],
+                                  [3.0, 3.0, 3.0]),
+    "disk": L.DiskLight([-1.0, 2.2, 0.5], [0.4, -1.0, -0.2], 0.5, [3.0, 3.0, 3.0]),
+    "sphere": L.SphereLight([1.2, 2.2, -0.8], 0.4, [4.0, 4.0, 4.0]),
+    "box_volume": L.BoxVolumeLight([-1.0, 2.4, -0.5], [0.3, 0.2, 0.4], [6.0, 6.0, 6.0]),
+    "sphere_volume": L.SphereVolumeLight([1.0, 2.3, 0.3], 0.4, [6.0, 6.0, 6.0]),
+    "ambient": L.AmbientLight([0.5, 0.6, 0.7]),
+}
+SETTINGS = {  # name: (torch supersample, light samples, Mitsuba spp, PSNR target)
+    "point": (8, 1, 256, 40.0), "point_attenuated": (8, 1, 256, 40.0),
+    "directional": (8, 1, 256, 40.0), "ambient": (8, 1, 256, 40.0),
+    "rectangle": (4, 64, 1024, 35.0), "disk": (4, 64, 1024, 35.0),
+    "sphere": (4, 64, 1024, 35.0), "box_volume": (4, 64, 1024, 35.0),
+    "sphere_volume": (4, 64, 1024, 35.0),
+}
+ALBEDO = (0.7, 0.5, 0.3)
+
+
+def psnr(img: np.ndarray, ref: np.ndarray) -> float:
+    mse = float(((img - ref) ** 2).mean())
+    return float("inf") if mse == 0 else 10 * math.log10(float(ref.max()) ** 2 / mse)
+
+
+def const_maps(values: dict) -> dict:
+    out = {}
+    for k, v in values.items():
+        x = torch.as_tensor(v, dtype=torch.float32).reshape(-1)
+        out[k] = x.expand(4, 4, x.shape[0]).clone()
+    return out
+
+
+def mitsuba_image(mi, mesh, camera, bsdf, light, spp, integrator) -> np.ndarray:
+    scene = mi.load_dict({"type": "scene", "integrator": integrator,
+                          "shape": mitsuba_mesh(mi, mesh, bsdf),
+                          "light": emitter_dict(light, mi)})
+    sensor = mi.load_dict(sensor_dict(mi, camera, spp, 0))
+    return np.asarray(mi.render(scene, sensor=sensor, spp=spp, seed=0), np.float32)[..., :3]
+
+
+@pytest.mark.parametrize("light_name", list(LIGHTS))
+@pytest.mark.parametrize("scene_name", ["sphere", "quad"])
+def test_light_image_matches_mitsuba_direct(mi, scenes, light_name, scene_name):
+    torch.manual_seed(0)
+    mesh, cam = scenes[scene_name]
+    light = LIGHTS[light_name]
+    ss, samples, spp, target = SETTINGS[light_name]
+    if light_name == "ambient":
+        model, params, material = "lambert", {"albedo": ALBEDO}, {"model": "lambert"}
+        integrator = {"type": "direct", "emitter_samples": 0, "bsdf_samples": 1}
+        background = tuple(light.radiance)
+    else:
+        model = "lambert_ggx"
+        params = {"albedo": ALBEDO, "roughness": 0.4}
+        material = {"model": model, "k_s": 0.2}
+        integrator = {"type": "direct", "emitter_samples": 1, "bsdf_samples": 0}
+        background = (0.0, 0.0, 0.0)
+    prm = {k: torch.tensor(v if isinstance(v, tuple) else [v]) for k, v in params.items()}
+    if model == "lambert_ggx":
+        prm["k_s"] = 0.2
+    img = render(mesh, cam, model, prm, [light], supersample=ss, samples=samples,
+                 background=background)[..., :3].numpy()
+    ref = mitsuba_image(mi, mesh, cam, material_bsdf(mi, const_maps(params), material), light,
+                        spp, integrator)
+    p = psnr(img, ref)
+    print(f"\n[{light_name} on {scene_name}] PSNR {p:.2f} dB (torch {ss}x{ss} px samples x "
+          f"{samples} light samples; Mitsuba {spp} spp), peak {ref.max():.3f}")
+    assert ref.max() > 0.05  # the light reaches the object
+    assert p >= target
+
+
+MODEL_IMAGES = {  # model: (params, constants, scene)
+    "phong_normalized": ({"albedo": ALBEDO, "specular": (0.3, 0.3, 0.3), "shininess": 40.0},
+                         {}, "sphere"),
+    "blinn_phong": ({"albedo": ALBEDO, "specular": (0.3, 0.3, 0.3), "shininess": 40.0}, {},
+                    "sphere"),
+    "oren_nayar": ({"albedo": ALBEDO, "sigma": 0.5}, {}, "sphere"),
+    "cook_torrance": ({"albedo": ALBEDO, "roughness": 0.4, "f0": (0.9, 0.6, 0.3)},
+                      {"k_s": 0.5}, "sphere"),
+    "gaussian": ({"albedo": ALBEDO, "roughness": 0.45}, {"k_s": 0.4}, "sphere"),
+    "cook_torrance_ggx_smith_correlated_conductor": (
+        {"albedo": ALBEDO, "roughness": 0.4, "eta": (0.2, 0.9, 1.5), "k": (3.0, 2.4, 1.8)},
+        {"k_s": 0.8}, "sphere"),
+    "principled": ({"base_color": ALBEDO, "roughness": 0.4, "metallic": 0.3},
+                   {"specular": 0.5}, "sphere"),
+    "ward": ({"albedo": ALBEDO, "specular": (0.3, 0.3, 0.3), "alpha_x": 0.15, "alpha_y": 0.4},
+             {}, "quad"),
+}
+
+
+@pytest.mark.parametrize("model", list(MODEL_IMAGES))
+def test_dataset_writer_renders_each_plugin_model_as_torch_does(mi, scenes, model):
+    """``render_frames`` (the dataset writer: ``material_bsdf`` + ``emitter_dict``) with
+    an attenuated point light (the ``invrender_point`` plugin) against the torch render:
+    PSNR ≥ 40 dB (torch 8×8 samples, Mitsuba 256 spp)."""
+    params, consts, scene_name = MODEL_IMAGES[model]
+    mesh, cam = scenes[scene_name]
+    light = L.PointLight([1.5, 2.5, 2.0], [8.0, 8.0, 8.0], kc=0.5, kl=0.2, kq=0.6)
+    material = {"model": model, **consts}
+    ref = render_frames(mesh, const_maps(params), material, [cam], [RenderJob(0, [light])],
+                        spp=256)[0]
+    prm = {k: torch.tensor(v if isinstance(v, tuple) else [v], dtype=torch.float32)
+           for k, v in params.items()}
+    prm.update(MODELS[model].resolve_constants(material))
+    img = render(mesh, cam, model, prm, [light], supersample=8)[..., :3].numpy()
+    p = psnr(img, ref)
+    print(f"\n[{model} on {scene_name}] PSNR {p:.2f} dB, peak {ref.max():.3f}")
+    assert p >= 40.0
