@@ -119,6 +119,8 @@ class FitConfig:
                           "Mitsuba)", min=1, max=8)
     compile: bool = _f(True, "fuse the per-sample shading with torch.compile (falls back "
                        "to eager when no compiler works)")
+    light_samples: int = _f(16, "stratified samples per point for area and volume lights "
+                            "(a fixed set, so the loss is smooth)", min=1, max=1024)
     pyramid_levels: int = _f(5, "levels of the multi-resolution map parameterisation "
                              "(1 = plain per-texel)", min=1, max=12)
     loss: str = _f("log_l1", "image loss: 'log_l1' (L1 of log(1+x/c), robust to "

@@ -97,3 +97,30 @@ def test_compiled_shading_matches_eager(dataset, tmp_path):
     f.shade_fn = fn
     compiled = f.render(f.train, maps)
     torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("model", ["lambert_ggx", "ward", "phong_normalized", "oren_nayar"])
+def test_fit_forward_model_matches_the_shading_renderer_for_all_light_types(model):
+    """The fit's fixed-geometry path and ``invrender.shading.render`` are written
+    independently; they agree for every light type the fit accepts."""
+    from invrender.data.procedural import procedural_param_maps
+    from invrender.fit.forward import render as fit_render
+    from invrender.scene import make_quad, orbit_cameras
+    from invrender.scene.lights import DirectionalLight, PointLight, RectangleLight
+    from invrender.shading.render import render as shading_render
+
+    spec = get_model(model)
+    mesh = make_quad()
+    maps = procedural_param_maps(spec.params, 16, 0.02, mesh.uv_scale(), seed=3)
+    cam = orbit_cameras(1, 3.0, [50.0], 24, 24, 45.0)[0]
+    lights = [PointLight([1.0, 2.0, 0.5], [4.0, 4.0, 4.0], kc=0.2, kl=0.1, kq=0.8),
+              DirectionalLight([0.3, -1.0, 0.2], [1.0, 0.8, 0.6]),
+              RectangleLight([0.0, 2.0, 1.0], [0.5, 0.0, 0.0], [0.0, -0.3, 0.3],
+                             [2.0, 2.0, 2.0])]
+    material = {"model": model, **spec.constants}
+    ours = fit_render(mesh, maps, cam, lights, material, supersample=2, light_samples=16)
+    params = {k: v for k, v in maps.items() if k not in ("height", "normal")}
+    theirs = shading_render(mesh, cam, model, {**params, **spec.constants}, lights,
+                            supersample=2, samples=16, normal_map=maps["normal"])[..., :3]
+    assert ours.abs().max() > 0
+    torch.testing.assert_close(ours, theirs, rtol=2e-3, atol=2e-5)

@@ -13,15 +13,16 @@ from dataclasses import dataclass
 
 import torch
 
+from invrender.errors import InvrenderError
 from invrender.ops.raster import interpolate, rasterize
-from invrender.ops.texture import LinearOperator, bilinear_operator, sample
+from invrender.ops.texture import LinearOperator, bilinear_operator
 from invrender.scene.camera import Camera
-from invrender.scene.lights import PointLight
+from invrender.scene.lights import AmbientLight, Light
 from invrender.scene.maps import MaterialMaps
 from invrender.scene.mesh import Mesh
-from invrender.shading.brdf import get_brdf, safe_normalize
+from invrender.shading.brdf import safe_normalize
+from invrender.shading.lights import incident
 from invrender.shading.models import ModelSpec, get_model
-from invrender.shading.shade import point_light_tensors, shade_point_lights
 
 
 @dataclass
@@ -86,76 +87,10 @@ def build_gbuffer(mesh: Mesh, camera: Camera, supersample: int = 2) -> GBuffer:
                    camera.height, camera.width)
 
 
-def sample_material(gb: GBuffer, maps: MaterialMaps, wrap: str = "clamp"
-                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Bilinear lookups at the G-buffer's uv: albedo ``[N, 3]``, roughness ``[N, 1]`` and
-    the mapped world normal ``[N, 3]`` (tangent-space normal through the TBN)."""
-    albedo = sample(maps.albedo, gb.uv, filter="linear", wrap=wrap)
-    rough = sample(maps.roughness, gb.uv, filter="linear", wrap=wrap)
-    nt = safe_normalize(sample(maps.normal, gb.uv, filter="linear", wrap=wrap))
-    n = safe_normalize(nt[:, 0:1] * gb.tangent + nt[:, 1:2] * gb.bitangent
-                       + nt[:, 2:3] * gb.normal)
-    return albedo, rough, n
-
-
-def frame_lights(frames_lights: Sequence[Sequence[PointLight]]
-                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Pad per-frame light lists to ``[Fr, K, 3]`` positions, intensities and attenuation
-    ``(kc, kl, kq)`` (padding has intensity 0 and attenuation ``(0, 0, 1)``)."""
-    k = max(len(x) for x in frames_lights)
-    pos = torch.zeros(len(frames_lights), k, 3)
-    inten = torch.zeros(len(frames_lights), k, 3)
-    att = torch.tensor([0.0, 0.0, 1.0]).repeat(len(frames_lights), k, 1)
-    for i, lights in enumerate(frames_lights):
-        p, e, a = point_light_tensors(lights)
-        pos[i, : len(lights)] = p
-        inten[i, : len(lights)] = e
-        att[i, : len(lights)] = a
-    return pos, inten, att
-
-
-def shade_samples(gb: GBuffer, albedo: torch.Tensor, roughness: torch.Tensor,
-                  normal: torch.Tensor, light_pos: torch.Tensor, light_int: torch.Tensor,
-                  material: dict, light_att: torch.Tensor | None = None) -> torch.Tensor:
-    """Radiance ``[N, Fr, 3]`` of every sample for ``Fr`` frames with lights
-    ``[Fr, K, 3]`` (each frame sums its K lights; ``light_att`` is ``(kc, kl, kq)``)."""
-    brdf = get_brdf(material.get("model", "lambert_ggx"))
-    fr, k = light_pos.shape[:2]
-    params = {"albedo": albedo, "roughness": roughness,
-              "k_s": float(material.get("k_s", 0.0))}
-    rad = shade_point_lights(brdf, gb.position, normal, gb.normal, gb.view_dir,
-                             light_pos.reshape(fr * k, 3), light_int.reshape(fr * k, 3),
-                             params, None if light_att is None else light_att.reshape(fr * k, 3),
-                             per_light=True)
-    return rad.view(-1, fr, k, 3).sum(2)
-
-
-def resolve(gb: GBuffer, radiance: torch.Tensor) -> torch.Tensor:
-    """Box-filter sample radiance ``[N, Fr, 3]`` into images ``[Fr, H·W, 3]``."""
-    fr = radiance.shape[1]
-    out = radiance.new_zeros(gb.height * gb.width, fr * 3)
-    out = out.index_add(0, gb.pixel, radiance.reshape(-1, fr * 3) * gb.weight)
-    return out.view(-1, fr, 3).permute(1, 0, 2)
-
-
-def render(mesh: Mesh, maps: MaterialMaps, camera: Camera, lights: Sequence[PointLight],
-           material: dict, supersample: int = 2) -> torch.Tensor:
-    """Render one image ``[H, W, 3]`` of ``mesh`` with ``maps`` under ``lights`` (summed).
-
-    This is the PyTorch counterpart of the Mitsuba dataset renderer: direct lighting
-    from point lights, no shadows, box-filtered pixels with ``supersample²`` samples.
-    """
-    gb = build_gbuffer(mesh, camera, supersample)
-    albedo, rough, n = sample_material(gb, maps)
-    pos, inten, att = frame_lights([list(lights)])
-    rad = shade_samples(gb, albedo, rough, n, pos, inten, material, att)
-    return resolve(gb, rad)[0].view(camera.height, camera.width, 3)
-
-
 @dataclass
 class SampleBatch:
     """The G-buffers of several cameras concatenated into one flat batch, with the
-    frames of each camera padded to ``F`` (and their lights to ``K``).
+    frames of each camera padded to ``F``.
 
     Shading all samples of all frames at once keeps the tensor shapes fixed, so the
     whole step compiles into a few fused kernels.
@@ -163,9 +98,9 @@ class SampleBatch:
     Attributes:
         uv ``[N, 2]``; position, normal, tangent, bitangent, view_dir ``[N, 3]``;
         sample_camera ``[N]`` and sample_pixel ``[N]`` (index into the ``P`` covered
-        pixels); light_pos, light_int, light_att ``[C, F, K, 3]``; targets ``[P, F, 3]``;
-        frame_valid ``[P, F]`` (1 where the pixel's camera has that frame);
-        frame_ids ``[C][F]`` dataset frame indices (``-1`` for padding);
+        pixels); lights: per camera, per frame, the lights that were on;
+        targets ``[P, F, 3]``; frame_valid ``[P, F]`` (1 where the pixel's camera has
+        that frame); frame_ids ``[C][F]`` dataset frame indices (``-1`` for padding);
         pixel_camera, pixel_index ``[P]`` (camera and ``row·W + col`` of each pixel).
     """
 
@@ -177,9 +112,7 @@ class SampleBatch:
     view_dir: torch.Tensor
     sample_camera: torch.Tensor
     sample_pixel: torch.Tensor
-    light_pos: torch.Tensor
-    light_int: torch.Tensor
-    light_att: torch.Tensor
+    lights: list[list[list[Light]]]
     targets: torch.Tensor
     frame_valid: torch.Tensor
     frame_ids: list[list[int]]
@@ -191,9 +124,13 @@ class SampleBatch:
     def num_samples(self) -> int:
         return int(self.uv.shape[0])
 
+    @property
+    def frames(self) -> int:
+        return int(self.frame_valid.shape[1])
+
 
 def make_batch(gbuffers: Sequence[GBuffer], frame_ids: Sequence[Sequence[int]],
-               lights: Sequence[Sequence[Sequence[PointLight]]],
+               lights: Sequence[Sequence[Sequence[Light]]],
                targets: Sequence[torch.Tensor] | None) -> SampleBatch:
     """Concatenate cameras' G-buffers and their frames.
 
@@ -206,20 +143,11 @@ def make_batch(gbuffers: Sequence[GBuffer], frame_ids: Sequence[Sequence[int]],
     if not gbuffers:
         raise ValueError("make_batch needs at least one camera")
     F_ = max(len(f) for f in frame_ids)
-    K = max(len(fl) for cam in lights for fl in cam)
-    C = len(gbuffers)
-    light_pos = torch.zeros(C, F_, K, 3)
-    light_int = torch.zeros(C, F_, K, 3)
-    light_att = torch.tensor([0.0, 0.0, 1.0]).repeat(C, F_, K, 1)
     parts: dict[str, list[torch.Tensor]] = {k: [] for k in (
         "uv", "position", "normal", "tangent", "bitangent", "view_dir", "sample_camera",
         "sample_pixel", "targets", "frame_valid", "pixel_camera", "pixel_index")}
     offset = 0
     for c, gb in enumerate(gbuffers):
-        pos, inten, att = frame_lights(lights[c])
-        light_pos[c, : pos.shape[0], : pos.shape[1]] = pos
-        light_int[c, : pos.shape[0], : pos.shape[1]] = inten
-        light_att[c, : pos.shape[0], : pos.shape[1]] = att
         pix = torch.nonzero(gb.coverage > 0).squeeze(1)
         compact = torch.full((gb.height * gb.width,), -1, dtype=torch.long)
         compact[pix] = torch.arange(len(pix)) + offset
@@ -240,8 +168,7 @@ def make_batch(gbuffers: Sequence[GBuffer], frame_ids: Sequence[Sequence[int]],
         offset += len(pix)
     cat = {k: torch.cat(v) for k, v in parts.items()}
     ids = [list(f) + [-1] * (F_ - len(f)) for f in frame_ids]
-    return SampleBatch(light_pos=light_pos, light_int=light_int, light_att=light_att,
-                       frame_ids=ids,
+    return SampleBatch(lights=[[list(fl) for fl in cam] for cam in lights], frame_ids=ids,
                        weight=gbuffers[0].weight, **cat)
 
 
@@ -249,13 +176,14 @@ def make_batch(gbuffers: Sequence[GBuffer], frame_ids: Sequence[Sequence[int]],
 class FixedShading:
     """Everything of a :class:`SampleBatch` that stays constant while only the maps
     change: the bilinear lookups as a sparse operator, the box filter as a sparse
-    operator, and per (sample, frame·light) the unit light direction and the
-    incident-radiance factor ``I / (kc + kl·d + kq·d²)`` (zero where light or viewer is below the
-    geometric normal).
+    operator, and per (sample, frame, light sample) the unit direction toward the light
+    and the incident factor ``E`` (a point light's ``I / (kc + kl·d + kq·d²)``, a
+    directional light's irradiance, an area or volume light's stratified sample
+    weights; zero where light or viewer is below the geometric normal).
 
     Attributes:
         lookup: ``[N, R·R]`` operator; resolve: ``[P, N]`` operator (weights ``1/s²``).
-        light_dir, light_scale: ``[N, F·K, 3]``.
+        light_dir, light_scale: ``[N, F·K, 3]`` (``K`` light samples per frame, padded).
     """
 
     lookup: LinearOperator
@@ -270,29 +198,75 @@ class FixedShading:
     lights: int
 
 
-def prepare_fixed(batch: SampleBatch, map_size: tuple[int, int], wrap: str = "clamp"
-                  ) -> FixedShading:
-    """Precompute the fixed parts of shading ``batch`` with maps of ``map_size``."""
+def prepare_fixed(batch: SampleBatch, map_size: tuple[int, int], wrap: str = "clamp",
+                  light_samples: int = 16) -> FixedShading:
+    """Precompute the fixed parts of shading ``batch`` with maps of ``map_size``.
+
+    Args:
+        light_samples: stratified samples per point for area and volume lights.
+    Raises:
+        InvrenderError: a frame has an ambient light (not modelled by the fit yet).
+    """
     b = batch
-    _, F_, K, _ = b.light_pos.shape
-    lp = b.light_pos[b.sample_camera].view(-1, F_ * K, 3)
-    li = b.light_int[b.sample_camera].view(-1, F_ * K, 3)
-    kc, kl, kq = b.light_att[b.sample_camera].view(-1, F_ * K, 3).unbind(-1)
-    to_light = lp - b.position[:, None]
-    d2 = (to_light * to_light).sum(-1, keepdim=True).clamp_min(1e-12)
-    l = to_light * torch.rsqrt(d2)
-    falloff = 1.0 / (kc[..., None] + kl[..., None] * d2.sqrt() + kq[..., None] * d2
-                     ).clamp_min(1e-12)
-    above = ((b.normal[:, None] * l).sum(-1, keepdim=True) > 0) & (
-        (b.normal * b.view_dir).sum(-1, keepdim=True)[:, None] > 0)
-    scale = torch.where(above, li * falloff, torch.zeros_like(li))
+    F_ = b.frames
+    per_camera: list[list[tuple[torch.Tensor, torch.Tensor]]] = []
+    K = 1
+    for c, cam_lights in enumerate(b.lights):
+        x = b.position[b.sample_camera == c]
+        frames = []
+        for lights in cam_lights:
+            if any(isinstance(lt, AmbientLight) for lt in lights):
+                raise InvrenderError("the fit does not model ambient lights yet; remove the "
+                                     "'ambient' entries from the dataset's lights")
+            inc = [incident(lt, x, light_samples) for lt in lights]
+            d = torch.cat([i.direction for i in inc], dim=1)
+            e = torch.cat([i.radiance for i in inc], dim=1)
+            frames.append((d, e))
+            K = max(K, d.shape[1])
+        per_camera.append(frames)
     n = b.num_samples
+    light_dir = torch.zeros(n, F_, K, 3)
+    light_scale = torch.zeros(n, F_, K, 3)
+    for c, frames in enumerate(per_camera):
+        idx = torch.nonzero(b.sample_camera == c).squeeze(1)
+        for f, (d, e) in enumerate(frames):
+            light_dir[idx, f, : d.shape[1]] = d
+            light_scale[idx, f, : e.shape[1]] = e
+    above = ((b.normal[:, None, None] * light_dir).sum(-1, keepdim=True) > 0) & (
+        (b.normal * b.view_dir).sum(-1, keepdim=True)[:, None, None] > 0)
+    light_scale = torch.where(above, light_scale, torch.zeros_like(light_scale))
     P = b.targets.shape[0]
     resolve = LinearOperator(b.sample_pixel, torch.arange(n),
                              torch.full((n,), float(b.weight)), (P, n))
     return FixedShading(bilinear_operator(b.uv, map_size, wrap), resolve, b.tangent,
-                        b.bitangent, b.normal, b.view_dir, l.contiguous(), scale.contiguous(),
-                        F_, K)
+                        b.bitangent, b.normal, b.view_dir,
+                        light_dir.view(n, F_ * K, 3).contiguous(),
+                        light_scale.view(n, F_ * K, 3).contiguous(), F_, K)
+
+
+def render(mesh: Mesh, maps: MaterialMaps | dict[str, torch.Tensor], camera: Camera,
+           lights: Sequence[Light], material: dict, supersample: int = 2,
+           light_samples: int = 16) -> torch.Tensor:
+    """Render one image ``[H, W, 3]`` of ``mesh`` with ``maps`` under ``lights`` (summed).
+
+    The PyTorch counterpart of the Mitsuba dataset renderer (direct lighting, no
+    shadows, box-filtered pixels with ``supersample²`` samples), through the same fixed
+    shading path as the fit.
+
+    Args:
+        maps: :class:`MaterialMaps` (``lambert_ggx``) or ``{param: [R, R, C], "normal":
+            [R, R, 3]}`` for any registered model.
+    """
+    values = maps.as_dict() if isinstance(maps, MaterialMaps) else maps
+    spec = get_model(material.get("model", "lambert_ggx"))
+    gb = build_gbuffer(mesh, camera, supersample)
+    batch = make_batch([gb], [[0]], [[list(lights)]], None)
+    size = tuple(values["normal"].shape[:2])
+    fixed = prepare_fixed(batch, size, light_samples=light_samples)
+    pix = render_fixed(stack_maps(values, spec), fixed, material)[:, 0]
+    out = pix.new_zeros(camera.height * camera.width, 3)
+    out[batch.pixel_index] = pix
+    return out.view(camera.height, camera.width, 3)
 
 
 def stack_maps(values: dict[str, torch.Tensor], spec: ModelSpec) -> torch.Tensor:

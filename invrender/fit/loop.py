@@ -58,7 +58,7 @@ class FrameSet:
 
 
 def build_frame_set(dataset: Dataset, mesh: Mesh, frame_ids: list[int], supersample: int,
-                    map_size: tuple[int, int]) -> FrameSet | None:
+                    map_size: tuple[int, int], light_samples: int = 16) -> FrameSet | None:
     """Rasterize each distinct camera of ``frame_ids`` once and load the images."""
     if not frame_ids:
         return None
@@ -73,7 +73,8 @@ def build_frame_set(dataset: Dataset, mesh: Mesh, frame_ids: list[int], supersam
         targets.append(torch.stack([torch.from_numpy(dataset.load_image(i)).reshape(-1, 3)
                                     for i in fids]))
     batch = make_batch(gbs, ids, lights, targets)
-    return FrameSet(batch, prepare_fixed(batch, map_size), len(gbs))
+    return FrameSet(batch, prepare_fixed(batch, map_size, light_samples=light_samples),
+                    len(gbs))
 
 
 def masked_psnr(pred: torch.Tensor, fs: FrameSet) -> float:
@@ -194,9 +195,9 @@ class Fitter:
         self.curve_rows: list[dict] = []
         t0 = time.perf_counter()
         self.train = build_frame_set(dataset, self.mesh, dataset.split["train"],
-                                     cfg.supersample, resolution)
+                                     cfg.supersample, resolution, cfg.light_samples)
         self.test = build_frame_set(dataset, self.mesh, dataset.split["test"],
-                                    cfg.supersample, resolution)
+                                    cfg.supersample, resolution, cfg.light_samples)
         self.setup_seconds = time.perf_counter() - t0
         self.constrained = (constrained_texels(self.train, self.true, self.material)
                             if self.true is not None else None)
