@@ -56,7 +56,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
                              "--dataset DIR")
     with stage_directory(out, args.overwrite, args.resume):
         fit_stage(cfg, dataset, out, resume=args.resume)
-    _save_config(cfg, out.parent)
+    # A fit into a folder of its own keeps its config there, not over the run's.
+    _save_config(cfg, out if args.out else cfg.run_dir)
     print(f"maps written to {out / 'maps'}")
     return 0
 

@@ -119,6 +119,11 @@ class FitConfig:
                           "Mitsuba)", min=1, max=8)
     compile: bool = _f(True, "fuse the per-sample shading with torch.compile (falls back "
                        "to eager when no compiler works)")
+    mip: str = _f("linear", "map lookups: 'linear' = trilinear mipmapping over each "
+                  "sample's footprint (the pyramid is skipped when no sample is minified), "
+                  "'nearest' = nearest level, 'none' = bilinear only",
+                  choices=["none", "nearest", "linear"])
+    max_anisotropy: int = _f(16, "anisotropic probes at most (1 = isotropic)", min=1, max=16)
     light_samples: int = _f(16, "stratified samples per point for area and volume lights "
                             "(a fixed set, so the loss is smooth)", min=1, max=1024)
     pyramid_levels: int = _f(5, "levels of the multi-resolution map parameterisation "

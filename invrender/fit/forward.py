@@ -15,7 +15,12 @@ import torch
 
 from invrender.errors import InvrenderError
 from invrender.ops.raster import interpolate, rasterize
-from invrender.ops.texture import LinearOperator, bilinear_operator
+from invrender.ops.texture import (
+    LinearOperator,
+    bilinear_operator,
+    max_minification,
+    texture_operator,
+)
 from invrender.scene.camera import Camera
 from invrender.scene.lights import AmbientLight, Light
 from invrender.scene.maps import MaterialMaps
@@ -31,14 +36,17 @@ class GBuffer:
 
     Attributes:
         pixel: ``[N]`` int64 index of the output pixel (``row · W + col``).
-        uv: ``[N, 2]``; position, normal, tangent, bitangent, view_dir: ``[N, 3]``
-            (unit shading frame; ``bitangent = w · normal × tangent``).
+        uv: ``[N, 2]``; uv_grad: ``[N, 4]`` ``(du/dx, dv/dx, du/dy, dv/dy)`` per
+            sub-pixel (the footprint each sample is prefiltered over when mipmapping);
+            position, normal, tangent, bitangent, view_dir: ``[N, 3]`` (unit shading
+            frame; ``bitangent = w · normal × tangent``).
         weight: box-filter weight of one sample, ``1/s²``.
         coverage: ``[H·W]`` fraction of each pixel's samples on the mesh.
     """
 
     pixel: torch.Tensor
     uv: torch.Tensor
+    uv_grad: torch.Tensor
     position: torch.Tensor
     normal: torch.Tensor
     tangent: torch.Tensor
@@ -68,9 +76,11 @@ def build_gbuffer(mesh: Mesh, camera: Camera, supersample: int = 2) -> GBuffer:
     attrs = torch.cat([mesh.uvs, mesh.positions, mesh.normals, mesh.tangents], dim=1)
     rast.bary = rast.bary.float()
     a = interpolate(attrs.float(), rast, mesh.faces)[0].view(-1, attrs.shape[1])
+    _, uv_grad = interpolate(mesh.uvs.double(), rast, mesh.faces, with_grad=True)
     covered = rast.mask[0].view(-1)
     idx = torch.nonzero(covered).squeeze(1)
     a = a[idx]
+    uv_grad = uv_grad[0].reshape(-1, 4)[idx].float()
     uv, p, n, t = a[:, 0:2], a[:, 2:5], a[:, 5:8], a[:, 8:12]
     n = safe_normalize(n)
     tan = safe_normalize(t[:, :3] - n * (n * t[:, :3]).sum(-1, keepdim=True))
@@ -83,7 +93,7 @@ def build_gbuffer(mesh: Mesh, camera: Camera, supersample: int = 2) -> GBuffer:
     pixel = (row // s) * camera.width + (col // s)
     coverage = torch.zeros(camera.height * camera.width).index_add_(
         0, pixel, torch.full((len(pixel),), 1.0 / (s * s)))
-    return GBuffer(pixel, uv, p, n, tan, bit, view, 1.0 / (s * s), coverage,
+    return GBuffer(pixel, uv, uv_grad, p, n, tan, bit, view, 1.0 / (s * s), coverage,
                    camera.height, camera.width)
 
 
@@ -96,15 +106,16 @@ class SampleBatch:
     whole step compiles into a few fused kernels.
 
     Attributes:
-        uv ``[N, 2]``; position, normal, tangent, bitangent, view_dir ``[N, 3]``;
-        sample_camera ``[N]`` and sample_pixel ``[N]`` (index into the ``P`` covered
-        pixels); lights: per camera, per frame, the lights that were on;
+        uv ``[N, 2]``; uv_grad ``[N, 4]``; position, normal, tangent, bitangent,
+        view_dir ``[N, 3]``; sample_camera ``[N]`` and sample_pixel ``[N]`` (index into
+        the ``P`` covered pixels); lights: per camera, per frame, the lights that were on;
         targets ``[P, F, 3]``; frame_valid ``[P, F]`` (1 where the pixel's camera has
         that frame); frame_ids ``[C][F]`` dataset frame indices (``-1`` for padding);
         pixel_camera, pixel_index ``[P]`` (camera and ``row·W + col`` of each pixel).
     """
 
     uv: torch.Tensor
+    uv_grad: torch.Tensor
     position: torch.Tensor
     normal: torch.Tensor
     tangent: torch.Tensor
@@ -144,14 +155,15 @@ def make_batch(gbuffers: Sequence[GBuffer], frame_ids: Sequence[Sequence[int]],
         raise ValueError("make_batch needs at least one camera")
     F_ = max(len(f) for f in frame_ids)
     parts: dict[str, list[torch.Tensor]] = {k: [] for k in (
-        "uv", "position", "normal", "tangent", "bitangent", "view_dir", "sample_camera",
-        "sample_pixel", "targets", "frame_valid", "pixel_camera", "pixel_index")}
+        "uv", "uv_grad", "position", "normal", "tangent", "bitangent", "view_dir",
+        "sample_camera", "sample_pixel", "targets", "frame_valid", "pixel_camera",
+        "pixel_index")}
     offset = 0
     for c, gb in enumerate(gbuffers):
         pix = torch.nonzero(gb.coverage > 0).squeeze(1)
         compact = torch.full((gb.height * gb.width,), -1, dtype=torch.long)
         compact[pix] = torch.arange(len(pix)) + offset
-        for k in ("uv", "position", "normal", "tangent", "bitangent", "view_dir"):
+        for k in ("uv", "uv_grad", "position", "normal", "tangent", "bitangent", "view_dir"):
             parts[k].append(getattr(gb, k))
         parts["sample_camera"].append(torch.full((gb.num_samples,), c, dtype=torch.long))
         parts["sample_pixel"].append(compact[gb.pixel])
@@ -196,13 +208,34 @@ class FixedShading:
     light_scale: torch.Tensor
     frames: int
     lights: int
+    minification: float = 0.0
+    mipmapped: bool = False
 
 
-def prepare_fixed(batch: SampleBatch, map_size: tuple[int, int], wrap: str = "clamp",
-                  light_samples: int = 16) -> FixedShading:
+@dataclass(frozen=True)
+class TextureFilter:
+    """How the fit looks up its maps (OpenGL semantics, see :func:`invrender.ops.sample`).
+
+    ``mip="linear"`` prefilters every sample over its sub-pixel footprint (trilinear,
+    anisotropic up to ``max_anisotropy`` probes where the footprint is elongated); the
+    pyramid is skipped when no sample is minified (then all modes read level 0).
+    """
+
+    mip: str = "linear"
+    max_anisotropy: int = 16
+    wrap: str = "clamp"
+
+
+DEFAULT_TEXTURE = TextureFilter()
+
+
+def prepare_fixed(batch: SampleBatch, map_size: tuple[int, int],
+                  texture: TextureFilter = DEFAULT_TEXTURE, light_samples: int = 16
+                  ) -> FixedShading:
     """Precompute the fixed parts of shading ``batch`` with maps of ``map_size``.
 
     Args:
+        texture: the lookup filter (mipmapping only where some sample is minified).
         light_samples: stratified samples per point for area and volume lights.
     Raises:
         InvrenderError: a frame has an ambient light (not modelled by the fit yet).
@@ -238,15 +271,21 @@ def prepare_fixed(batch: SampleBatch, map_size: tuple[int, int], wrap: str = "cl
     P = b.targets.shape[0]
     resolve = LinearOperator(b.sample_pixel, torch.arange(n),
                              torch.full((n,), float(b.weight)), (P, n))
-    return FixedShading(bilinear_operator(b.uv, map_size, wrap), resolve, b.tangent,
-                        b.bitangent, b.normal, b.view_dir,
+    rho = max_minification(b.uv_grad, map_size) if b.num_samples else 0.0
+    mipmapped = texture.mip != "none" and rho > 1.0
+    if mipmapped:
+        lookup = texture_operator(b.uv, b.uv_grad, map_size, filter="linear", mip=texture.mip,
+                                  wrap=texture.wrap, max_anisotropy=texture.max_anisotropy)
+    else:
+        lookup = bilinear_operator(b.uv, map_size, texture.wrap)
+    return FixedShading(lookup, resolve, b.tangent, b.bitangent, b.normal, b.view_dir,
                         light_dir.view(n, F_ * K, 3).contiguous(),
-                        light_scale.view(n, F_ * K, 3).contiguous(), F_, K)
+                        light_scale.view(n, F_ * K, 3).contiguous(), F_, K, rho, mipmapped)
 
 
 def render(mesh: Mesh, maps: MaterialMaps | dict[str, torch.Tensor], camera: Camera,
            lights: Sequence[Light], material: dict, supersample: int = 2,
-           light_samples: int = 16) -> torch.Tensor:
+           light_samples: int = 16, texture: TextureFilter = DEFAULT_TEXTURE) -> torch.Tensor:
     """Render one image ``[H, W, 3]`` of ``mesh`` with ``maps`` under ``lights`` (summed).
 
     The PyTorch counterpart of the Mitsuba dataset renderer (direct lighting, no
@@ -262,7 +301,7 @@ def render(mesh: Mesh, maps: MaterialMaps | dict[str, torch.Tensor], camera: Cam
     gb = build_gbuffer(mesh, camera, supersample)
     batch = make_batch([gb], [[0]], [[list(lights)]], None)
     size = tuple(values["normal"].shape[:2])
-    fixed = prepare_fixed(batch, size, light_samples=light_samples)
+    fixed = prepare_fixed(batch, size, texture, light_samples)
     pix = render_fixed(stack_maps(values, spec), fixed, material)[:, 0]
     out = pix.new_zeros(camera.height * camera.width, 3)
     out[batch.pixel_index] = pix

@@ -20,8 +20,10 @@ from invrender.config import FitConfig
 from invrender.data.dataset import Dataset
 from invrender.errors import InvrenderError
 from invrender.fit.forward import (
+    DEFAULT_TEXTURE,
     FixedShading,
     SampleBatch,
+    TextureFilter,
     build_gbuffer,
     make_batch,
     prepare_fixed,
@@ -58,7 +60,8 @@ class FrameSet:
 
 
 def build_frame_set(dataset: Dataset, mesh: Mesh, frame_ids: list[int], supersample: int,
-                    map_size: tuple[int, int], light_samples: int = 16) -> FrameSet | None:
+                    map_size: tuple[int, int], light_samples: int = 16,
+                    texture: TextureFilter = DEFAULT_TEXTURE) -> FrameSet | None:
     """Rasterize each distinct camera of ``frame_ids`` once and load the images."""
     if not frame_ids:
         return None
@@ -73,8 +76,7 @@ def build_frame_set(dataset: Dataset, mesh: Mesh, frame_ids: list[int], supersam
         targets.append(torch.stack([torch.from_numpy(dataset.load_image(i)).reshape(-1, 3)
                                     for i in fids]))
     batch = make_batch(gbs, ids, lights, targets)
-    return FrameSet(batch, prepare_fixed(batch, map_size, light_samples=light_samples),
-                    len(gbs))
+    return FrameSet(batch, prepare_fixed(batch, map_size, texture, light_samples), len(gbs))
 
 
 def masked_psnr(pred: torch.Tensor, fs: FrameSet) -> float:
@@ -194,10 +196,11 @@ class Fitter:
         self.elapsed = 0.0
         self.curve_rows: list[dict] = []
         t0 = time.perf_counter()
+        texture = TextureFilter(cfg.mip, cfg.max_anisotropy)
         self.train = build_frame_set(dataset, self.mesh, dataset.split["train"],
-                                     cfg.supersample, resolution, cfg.light_samples)
+                                     cfg.supersample, resolution, cfg.light_samples, texture)
         self.test = build_frame_set(dataset, self.mesh, dataset.split["test"],
-                                    cfg.supersample, resolution, cfg.light_samples)
+                                    cfg.supersample, resolution, cfg.light_samples, texture)
         self.setup_seconds = time.perf_counter() - t0
         self.constrained = (constrained_texels(self.train, self.true, self.material)
                             if self.true is not None else None)
@@ -340,6 +343,8 @@ class Fitter:
                 self.test.cameras if self.test is not None else 0),
             "shaded_samples_per_step": self.train.batch.num_samples * self.train.fixed.frames,
             "compiled": self.shade_fn is not shade_fixed_samples,
+            "max_minification": round(self.train.fixed.minification, 3),
+            "mipmapped": self.train.fixed.mipmapped,
             "resolution": list(self.resolution),
             "height_scale": self.height_scale,
             "uv_scale": list(self.uv_scale),
