@@ -18,8 +18,8 @@ from invrender.ops.raster import interpolate, rasterize
 from invrender.ops.texture import (
     LinearOperator,
     bilinear_operator,
+    build_mips,
     max_minification,
-    texture_operator,
 )
 from invrender.scene.camera import Camera
 from invrender.scene.lights import AmbientLight, Light
@@ -209,7 +209,19 @@ class FixedShading:
     frames: int
     lights: int
     minification: float = 0.0
-    mipmapped: bool = False
+    map_size: tuple[int, int] | None = None  # set when ``lookup`` reads the pyramid
+
+    @property
+    def mipmapped(self) -> bool:
+        return self.map_size is not None
+
+    def look_up(self, texels_table: torch.Tensor) -> torch.Tensor:
+        """``[N, C]`` map values at the samples from the ``[R·R, C]`` texel table
+        (through the pyramid when mipmapped)."""
+        if self.map_size is not None:
+            h, w = self.map_size
+            texels_table = pyramid_table(build_mips(texels_table.reshape(h, w, -1)))
+        return self.lookup(texels_table)
 
 
 @dataclass(frozen=True)
@@ -227,6 +239,58 @@ class TextureFilter:
 
 
 DEFAULT_TEXTURE = TextureFilter()
+
+
+def pyramid_operator(uv: torch.Tensor, uv_grad: torch.Tensor, size: tuple[int, int],
+                     texture: TextureFilter) -> LinearOperator:
+    """Mipmapped lookups at fixed ``uv`` ``[N, 2]`` / ``uv_grad`` ``[N, 4]`` as a sparse
+    ``[N, M]`` map of the concatenated pyramid (``M`` texels of all levels, level after
+    level, each row-major): ``op(pyramid_table(build_mips(tex)))`` equals
+    ``sample(build_mips(tex), uv, uv_grad, mip=..., max_anisotropy=...)``.
+
+    Unlike :func:`invrender.ops.texture.texture_operator`, which folds the pyramid into
+    the weights (``O(ρ²)`` base texels per row), each row keeps only the trilinear taps of
+    its probes (at most ``8 × max_anisotropy``), and the pyramid itself is rebuilt from
+    the maps at every step, which costs one box filter per level.
+    """
+    from invrender.ops import texture as tx
+
+    H, W = size
+    n_levels = len(tx.mip_sizes((H, W)))
+    with torch.no_grad():
+        uvd = uv.detach().reshape(-1, 2).double()
+        g = uv_grad.detach().reshape(-1, 4).double()
+        S = uvd.shape[0]
+        bias = tx._bias_tensor(0.0, (S,), S, torch.float64, "cpu")
+        plan = tx._plan(uvd, g, None, (H, W), n_levels, texture.mip, texture.max_anisotropy,
+                        bias, "gl")
+        pyr = tx._Pyramid([torch.empty(1, h, w, 1) for h, w in tx.mip_sizes((H, W))])
+        P = plan.uv.shape[0]
+        prow = plan.probe_sample if plan.probe_sample is not None else torch.arange(P)
+        pw = plan.probe_weight if plan.probe_weight is not None else torch.ones(
+            P, dtype=torch.float64)
+        rows, cols, vals = [], [], []
+        for lv, lw in plan.lookups:
+            idx, weight, mask = tx._taps(pyr, plan.uv, lv, None, "linear", texture.wrap)
+            K = idx.shape[1]
+            w = torch.ones(P, K, dtype=torch.float64) if weight is None else weight
+            w = w * pw[:, None]
+            if lw is not None:
+                w = w * lw[:, None]
+            if mask is not None:
+                w = w * mask
+            keep = w != 0
+            rows.append(prow[:, None].expand(P, K)[keep])
+            cols.append(idx[keep])
+            vals.append(w[keep])
+    dtype = uv.dtype if uv.dtype.is_floating_point else torch.float32
+    return LinearOperator(torch.cat(rows), torch.cat(cols), torch.cat(vals).to(dtype),
+                          (S, pyr.count))
+
+
+def pyramid_table(levels: list[torch.Tensor]) -> torch.Tensor:
+    """``[M, C]``: the texels of every pyramid level ``[H_l, W_l, C]``, level after level."""
+    return torch.cat([lv.reshape(-1, lv.shape[-1]) for lv in levels], 0)
 
 
 def prepare_fixed(batch: SampleBatch, map_size: tuple[int, int],
@@ -274,13 +338,13 @@ def prepare_fixed(batch: SampleBatch, map_size: tuple[int, int],
     rho = max_minification(b.uv_grad, map_size) if b.num_samples else 0.0
     mipmapped = texture.mip != "none" and rho > 1.0
     if mipmapped:
-        lookup = texture_operator(b.uv, b.uv_grad, map_size, filter="linear", mip=texture.mip,
-                                  wrap=texture.wrap, max_anisotropy=texture.max_anisotropy)
-    else:
+        lookup = pyramid_operator(b.uv, b.uv_grad, map_size, texture)
+    else:  # nothing minified: every mip mode reads level 0 only
         lookup = bilinear_operator(b.uv, map_size, texture.wrap)
     return FixedShading(lookup, resolve, b.tangent, b.bitangent, b.normal, b.view_dir,
                         light_dir.view(n, F_ * K, 3).contiguous(),
-                        light_scale.view(n, F_ * K, 3).contiguous(), F_, K, rho, mipmapped)
+                        light_scale.view(n, F_ * K, 3).contiguous(), F_, K, rho,
+                        tuple(map_size) if mipmapped else None)
 
 
 def render(mesh: Mesh, maps: MaterialMaps | dict[str, torch.Tensor], camera: Camera,
@@ -354,7 +418,7 @@ def render_fixed(texels_table: torch.Tensor, fixed: FixedShading, material: dict
     """
     fx = fixed
     spec = get_model(material.get("model", "lambert_ggx"))
-    tex = fx.lookup(texels_table)
+    tex = fx.look_up(texels_table)
     rad = shade_fn(tex, fx.tangent, fx.bitangent, fx.normal, fx.view_dir, fx.light_dir,
                    fx.light_scale, fx.frames, fx.lights, spec.name,
                    spec.resolve_constants(material))

@@ -104,7 +104,7 @@ def constrained_texels(fs: FrameSet, true: dict[str, torch.Tensor], material: di
     args = (fx.tangent, fx.bitangent, fx.normal, fx.view_dir, fx.light_dir, fx.light_scale,
             fx.frames, fx.lights, spec.name, constants)
     with torch.no_grad():
-        base = shade_fixed_samples(fx.lookup(stack_maps(true, spec)), *args)
+        base = shade_fixed_samples(fx.look_up(stack_maps(true, spec)), *args)
         base = base.view(-1, fx.frames, 3).sum(-1)
         change = torch.zeros_like(base)
         for sign in (-1.0, 1.0):
@@ -113,7 +113,7 @@ def constrained_texels(fs: FrameSet, true: dict[str, torch.Tensor], material: di
                 if p.lobe:
                     moved[p.name] = (true[p.name] + sign * step * (p.hi - p.lo)).clamp(
                         p.lo, p.hi)
-            other = shade_fixed_samples(fx.lookup(stack_maps(moved, spec)), *args)
+            other = shade_fixed_samples(fx.look_up(stack_maps(moved, spec)), *args)
             other = other.view(-1, fx.frames, 3).sum(-1)
             change = torch.maximum(change, (other - base).abs())
         frac = (change / base.clamp_min(1e-8)).amax(1)
