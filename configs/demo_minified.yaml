@@ -22,5 +22,5 @@ render:
   elevations_deg: [10.0, 14.0, 18.0, 24.0]
   spp: 256
 fit:
-  steps: 300
+  steps: 120
   supersample: 2

@@ -28,8 +28,15 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--models", nargs="*", default=DEFAULT_MODELS)
     ap.add_argument("--out", default="runs/models")
+    ap.add_argument("--table-only", action="store_true",
+                    help="print the table of every finished model under --out, run nothing")
     args = ap.parse_args()
     rows = []
+    if args.table_only:
+        for path in sorted(Path(args.out).glob("*/fit/metrics.json")):
+            rows.append((path.parent.parent.name, json.loads(path.read_text())))
+        print_table(rows)
+        return 0
     for model in args.models:
         common = ["configs/demo.yaml", f"output_dir={args.out}", f"name={model}",
                   f"material.model={model}", "scene.map_resolution=64", "render.width=128",
@@ -45,16 +52,20 @@ def main() -> int:
             m = json.loads((Path(args.out) / model / "fit" / "metrics.json").read_text())
             m["wall_seconds"] = time.perf_counter() - t0
             rows.append((model, m))
-    keys = sorted({k for _, m in rows for k in m if k.endswith(("_rmse", "_rmse_all",
-                                                                "_rmse_constrained"))})
-    head = ["model", *keys, "normal_mae_deg", "psnr_test", "seconds_per_step", "fit_seconds"]
+    print_table(rows)
+    return 0
+
+
+def print_table(rows: list[tuple[str, dict]]) -> None:
+    keys = sorted({k for _, m in rows for k in m if "_rmse" in k and "world" not in k})
+    head = ["model", *keys, "normal_mae_deg", "psnr_test", "steps", "seconds_per_step",
+            "fit_seconds"]
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
     for model, m in rows:
-        cells = [model] + [f"{m[k]:.4g}" if isinstance(m.get(k), float) else "" for k in
-                           head[1:]]
+        cells = [model] + [f"{m[k]:.4g}" if isinstance(m.get(k), int | float) else "—"
+                           for k in head[1:]]
         print("| " + " | ".join(cells) + " |")
-    return 0
 
 
 if __name__ == "__main__":
