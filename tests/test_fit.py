@@ -126,26 +126,6 @@ def test_fit_forward_model_matches_the_shading_renderer_for_all_light_types(mode
     torch.testing.assert_close(ours, theirs, rtol=2e-3, atol=2e-5)
 
 
-@pytest.mark.parametrize("mip, aniso", [("linear", 1), ("linear", 16), ("nearest", 4)])
-def test_pyramid_operator_equals_mipmapped_sample(mip, aniso):
-    from invrender.fit.forward import TextureFilter, pyramid_operator, pyramid_table
-    from invrender.ops.texture import build_mips, sample
-
-    torch.manual_seed(0)
-    tex = torch.rand(37, 50, 4, dtype=torch.float64, requires_grad=True)
-    uv = torch.rand(400, 2, dtype=torch.float64)
-    grad = torch.randn(400, 4, dtype=torch.float64) * 0.15
-    op = pyramid_operator(uv, grad, (37, 50), TextureFilter(mip, aniso, "clamp"))
-    ours = op(pyramid_table(build_mips(tex)))
-    ref = sample(build_mips(tex), uv, grad, filter="linear", mip=mip, wrap="clamp",
-                 max_anisotropy=aniso)
-    torch.testing.assert_close(ours, ref)
-    cot = torch.randn_like(ours)
-    g_ours, = torch.autograd.grad((ours * cot).sum(), tex)
-    g_ref, = torch.autograd.grad((ref * cot).sum(), tex)
-    torch.testing.assert_close(g_ours, g_ref)
-
-
 def test_fit_skips_the_pyramid_when_nothing_is_minified(dataset, tmp_path):
     f = Fitter(dataset, FitConfig(steps=0, compile=False, map_resolution=16), tmp_path / "f")
     assert f.train.fixed.minification < 1 and not f.train.fixed.mipmapped

@@ -20,6 +20,8 @@ from invrender.ops.texture import (
     bilinear_operator,
     build_mips,
     max_minification,
+    mip_operator,
+    mip_table,
 )
 from invrender.scene.camera import Camera
 from invrender.scene.lights import AmbientLight, Light
@@ -220,7 +222,7 @@ class FixedShading:
         (through the pyramid when mipmapped)."""
         if self.map_size is not None:
             h, w = self.map_size
-            texels_table = pyramid_table(build_mips(texels_table.reshape(h, w, -1)))
+            texels_table = mip_table(build_mips(texels_table.reshape(h, w, -1)))
         return self.lookup(texels_table)
 
 
@@ -239,58 +241,6 @@ class TextureFilter:
 
 
 DEFAULT_TEXTURE = TextureFilter()
-
-
-def pyramid_operator(uv: torch.Tensor, uv_grad: torch.Tensor, size: tuple[int, int],
-                     texture: TextureFilter) -> LinearOperator:
-    """Mipmapped lookups at fixed ``uv`` ``[N, 2]`` / ``uv_grad`` ``[N, 4]`` as a sparse
-    ``[N, M]`` map of the concatenated pyramid (``M`` texels of all levels, level after
-    level, each row-major): ``op(pyramid_table(build_mips(tex)))`` equals
-    ``sample(build_mips(tex), uv, uv_grad, mip=..., max_anisotropy=...)``.
-
-    Unlike :func:`invrender.ops.texture.texture_operator`, which folds the pyramid into
-    the weights (``O(ρ²)`` base texels per row), each row keeps only the trilinear taps of
-    its probes (at most ``8 × max_anisotropy``), and the pyramid itself is rebuilt from
-    the maps at every step, which costs one box filter per level.
-    """
-    from invrender.ops import texture as tx
-
-    H, W = size
-    n_levels = len(tx.mip_sizes((H, W)))
-    with torch.no_grad():
-        uvd = uv.detach().reshape(-1, 2).double()
-        g = uv_grad.detach().reshape(-1, 4).double()
-        S = uvd.shape[0]
-        bias = tx._bias_tensor(0.0, (S,), S, torch.float64, "cpu")
-        plan = tx._plan(uvd, g, None, (H, W), n_levels, texture.mip, texture.max_anisotropy,
-                        bias, "gl")
-        pyr = tx._Pyramid([torch.empty(1, h, w, 1) for h, w in tx.mip_sizes((H, W))])
-        P = plan.uv.shape[0]
-        prow = plan.probe_sample if plan.probe_sample is not None else torch.arange(P)
-        pw = plan.probe_weight if plan.probe_weight is not None else torch.ones(
-            P, dtype=torch.float64)
-        rows, cols, vals = [], [], []
-        for lv, lw in plan.lookups:
-            idx, weight, mask = tx._taps(pyr, plan.uv, lv, None, "linear", texture.wrap)
-            K = idx.shape[1]
-            w = torch.ones(P, K, dtype=torch.float64) if weight is None else weight
-            w = w * pw[:, None]
-            if lw is not None:
-                w = w * lw[:, None]
-            if mask is not None:
-                w = w * mask
-            keep = w != 0
-            rows.append(prow[:, None].expand(P, K)[keep])
-            cols.append(idx[keep])
-            vals.append(w[keep])
-    dtype = uv.dtype if uv.dtype.is_floating_point else torch.float32
-    return LinearOperator(torch.cat(rows), torch.cat(cols), torch.cat(vals).to(dtype),
-                          (S, pyr.count))
-
-
-def pyramid_table(levels: list[torch.Tensor]) -> torch.Tensor:
-    """``[M, C]``: the texels of every pyramid level ``[H_l, W_l, C]``, level after level."""
-    return torch.cat([lv.reshape(-1, lv.shape[-1]) for lv in levels], 0)
 
 
 def prepare_fixed(batch: SampleBatch, map_size: tuple[int, int],
@@ -338,7 +288,8 @@ def prepare_fixed(batch: SampleBatch, map_size: tuple[int, int],
     rho = max_minification(b.uv_grad, map_size) if b.num_samples else 0.0
     mipmapped = texture.mip != "none" and rho > 1.0
     if mipmapped:
-        lookup = pyramid_operator(b.uv, b.uv_grad, map_size, texture)
+        lookup = mip_operator(b.uv, b.uv_grad, map_size, filter="linear", mip=texture.mip,
+                              wrap=texture.wrap, max_anisotropy=texture.max_anisotropy)
     else:  # nothing minified: every mip mode reads level 0 only
         lookup = bilinear_operator(b.uv, map_size, texture.wrap)
     return FixedShading(lookup, resolve, b.tangent, b.bitangent, b.normal, b.view_dir,
