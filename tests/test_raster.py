@@ -9,8 +9,9 @@ import torch
 import trimesh
 from scipy.spatial import Delaunay
 
-from invrender.ops.raster import interpolate, rasterize
+from invrender.ops.raster import Rasterization, interpolate, rasterize
 from invrender.scene import Camera, look_at
+from invrender.scene.camera import pixel_rays
 from tests.reference.raster_reference import rasterize_reference
 
 
@@ -37,7 +38,9 @@ def random_soup(seed: int, n_tris: int, height: int, width: int):
     z = rng.uniform(-0.95, 0.95, (n_tris, 3))
     w = rng.uniform(0.4, 3.0, (n_tris, 3))
     xy[0, 2] = 0.5 * (xy[0, 0] + xy[0, 1])  # zero area
-    w[1, 1] = -0.5  # a vertex behind the eye: the triangle is dropped
+    # A vertex behind the eye (w < 0, outside the near plane z = −w, inside the far one as
+    # any projection puts it): the triangle is clipped at the near plane.
+    w[1, 1], z[1, 1] = -0.5, 1.6  # clip z = −0.8
     clip = clip_from_screen(xy[..., 0].ravel(), xy[..., 1].ravel(), z.ravel(), w.ravel(),
                             height, width)
     tris = torch.arange(3 * n_tris).view(n_tris, 3)
@@ -302,3 +305,201 @@ def test_interpolated_position_lies_on_the_pixel_ray():
     assert torch.allclose(sx, cols.double() + 0.5, atol=1e-9)
     assert torch.allclose(sy, rows.double() + 0.5, atol=1e-9)
     assert torch.allclose(rast.depth[0][rast.mask[0]], c[:, 3], rtol=1e-12)
+
+
+# --------------------------------------------------------------------------- clipping
+
+
+def _box_room(subdivisions: int = 1) -> trimesh.Trimesh:
+    """A closed box, subdivided so that clipped triangles share clipped edges."""
+    mesh = trimesh.creation.box(extents=(4.0, 3.0, 5.0))
+    for _ in range(subdivisions):
+        mesh = mesh.subdivide()
+    return mesh
+
+
+@pytest.mark.parametrize("near", [0.01, 0.6])
+def test_camera_inside_closed_box_sees_every_pixel_once(near):
+    """From inside a closed box every pixel ray leaves it exactly once, so the triangles
+    (many of which cross the near plane and reach behind the eye) cover every pixel
+    exactly once, each rasterized alone: clipping keeps the mesh watertight."""
+    mesh = _box_room()
+    size = 20
+    cam = Camera.from_fov(look_at([0.3, 0.2, 0.4], [1.0, -0.4, -1.5]), size, size, 100.0)
+    v = np.concatenate([mesh.vertices, np.ones((len(mesh.vertices), 1))], 1)
+    clip = torch.tensor(v @ cam.world_to_clip(near=near).T)
+    tris = torch.tensor(np.asarray(mesh.faces))
+    w = clip[:, 3][tris]
+    crossing = ((clip[:, 2] + clip[:, 3] < 0)[tris].any(1) & (clip[:, 2] + clip[:, 3] >= 0)[
+        tris].any(1))
+    assert int(crossing.sum()) >= 8 and bool((w < 0).any())  # clipping is exercised
+    counts = coverage_counts(clip, tris, size)
+    assert counts.min() == 1 and counts.max() == 1, (
+        f"missed {(counts == 0).sum()}, double {(counts > 1).sum()}")
+    rast, _ = assert_matches_reference(clip, tris, size, size)
+    assert rast.mask.all()
+    # Depth is the view distance of the hit along the camera axis, at least `near`.
+    assert float(rast.depth.min()) >= near * (1 - 1e-9)
+
+
+def test_ground_plane_clipped_at_the_near_plane_matches_ray_casting():
+    """A ground quad that runs under and behind the camera, with a far-away near plane
+    that cuts its visible part: covered pixels are those whose ray meets the quad at a
+    view depth ≥ near; positions and depth are the ray hits."""
+    H, W = 24, 32
+    near = 1.5
+    cam = Camera.from_fov(look_at([0.0, 1.0, 0.0], [0.0, 0.2, -3.0]), W, H, 90.0)
+    n = 4
+    g = np.linspace(-8.0, 8.0, n + 1)
+    X, Z = np.meshgrid(g, g)
+    pos = np.stack([X.ravel(), np.zeros(X.size), Z.ravel()], 1)
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    faces = np.concatenate([np.stack([idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(),
+                                      idx[1:, 1:].ravel()], 1),
+                            np.stack([idx[:-1, :-1].ravel(), idx[1:, 1:].ravel(),
+                                      idx[:-1, 1:].ravel()], 1)])
+    clip = torch.tensor(np.concatenate([pos, np.ones((len(pos), 1))], 1)
+                        @ cam.world_to_clip(near=near).T)
+    tris = torch.tensor(faces)
+    rast, ref_id = assert_matches_reference(clip, tris, H, W)
+    assert bool((clip[:, 3] < 0).any())  # part of the plane lies behind the eye
+    # Ray casting through the pixel centres.
+    eye, d = pixel_rays(cam, torch.float64)
+    t = -eye[1] / d[..., 1]
+    hit = eye + t[..., None] * d
+    fwd = -torch.as_tensor(cam.camera_to_world[:3, 2])
+    depth = (hit - eye) @ fwd
+    inside = (d[..., 1] < 0) & (hit[..., 0].abs() < 8) & (hit[..., 2].abs() < 8)
+    want = (inside & (depth >= near)).numpy()
+    got = rast.mask[0].numpy()
+    # Agreement everywhere but on pixels within rounding of the near-plane line.
+    differ = got != want
+    on_line = (np.abs(depth.numpy() - near) < 1e-9)
+    assert not (differ & ~on_line).any(), f"{int(differ.sum())} pixels differ"
+    assert want.sum() > 150 and (~want & inside.numpy()).sum() > 60  # the cut is visible
+    p = interpolate(torch.tensor(pos), rast, tris)[0]
+    m = rast.mask[0]
+    assert torch.allclose(p[m], hit[m], atol=1e-9)
+    assert torch.allclose(rast.depth[0][m], depth[m], rtol=1e-12)
+
+
+# --------------------------------------------------------------------------- derivatives
+
+
+def _shifted(clip: torch.Tensor, dx: float, dy: float, height: int, width: int):
+    """Clip coordinates of the geometry moved by (−dx, −dy) pixels on screen, i.e. pixel
+    centres sampling the original image at (x + dx, y + dy)."""
+    c = clip.clone()
+    c[..., 0] -= dx * (2.0 / width) * c[..., 3]
+    c[..., 1] += dy * (2.0 / height) * c[..., 3]
+    return c
+
+
+def _sphere_scene(size: int = 48):
+    from tests.test_render_mitsuba import uv_sphere
+
+    mesh = uv_sphere(16, 32)
+    cam = Camera.from_fov(look_at([1.1, 1.4, 2.4]), size + 8, size, 45.0)
+    ph = torch.cat([mesh.positions.double(), torch.ones(len(mesh.positions), 1,
+                                                        dtype=torch.float64)], 1)
+    clip = ph @ torch.tensor(cam.world_to_clip()).T
+    return mesh, cam, clip
+
+
+def test_bary_grad_matches_subpixel_finite_differences():
+    """The analytic derivatives are those of the rasterized barycentrics (and uv) at the
+    pixel centre: central differences over ±1e-4 px agree to ~1e-7 relative."""
+    mesh, cam, clip = _sphere_scene()
+    H, W = cam.height, cam.width
+    tris = mesh.faces
+    rast = rasterize(clip[None], tris, (H, W))
+    uv, uv_grad = interpolate(mesh.uvs.double(), rast, tris, with_grad=True)
+    assert uv_grad.shape == (1, H, W, 4) and rast.bary_grad.shape == (1, H, W, 4)
+    h = 1e-4
+    worst = {}
+    for axis, (dx, dy) in enumerate([(h, 0.0), (0.0, h)]):
+        plus = rasterize(_shifted(clip, dx, dy, H, W)[None], tris, (H, W))
+        minus = rasterize(_shifted(clip, -dx, -dy, H, W)[None], tris, (H, W))
+        same = (plus.tri_id == rast.tri_id) & (minus.tri_id == rast.tri_id) & rast.mask
+        fd_bary = (plus.bary - minus.bary) / (2 * h)
+        an_bary = rast.bary_grad[..., 2 * axis:2 * axis + 2]
+        fd_uv = (interpolate(mesh.uvs.double(), plus, tris)
+                 - interpolate(mesh.uvs.double(), minus, tris)) / (2 * h)
+        an_uv = uv_grad[..., 2 * axis:2 * axis + 2]
+        for name, fd, an in (("bary", fd_bary, an_bary), ("uv", fd_uv, an_uv)):
+            err = (fd - an)[same].abs().max() / an[same].abs().max()
+            worst[f"{name}_{'xy'[axis]}"] = float(err)
+        assert same.sum() > 0.9 * rast.mask.sum()
+    print(f"\nsub-pixel FD relative errors: {worst}")
+    assert max(worst.values()) < 1e-6
+    assert torch.all(rast.bary_grad[~rast.mask] == 0) and torch.all(uv_grad[~rast.mask] == 0)
+
+
+@pytest.mark.parametrize("scene", ["quad", "sphere"])
+def test_uv_grad_matches_neighbour_differences(scene, record_property):
+    """Central differences of the interpolated uv between the left/right (up/down)
+    neighbours vs the analytic ∂uv/∂x (∂uv/∂y) at pixels whose neighbours lie on the same
+    triangle: they differ by the third-order term only."""
+    from invrender.scene import make_quad
+
+    if scene == "quad":  # a strongly foreshortened quad: uv is far from affine
+        mesh = make_quad()
+        cam = Camera.from_fov(look_at([0.4, 0.9, 1.9], [0.0, 0.0, -0.2]), 64, 48, 70.0)
+        ph = torch.cat([mesh.positions.double(), torch.ones(len(mesh.positions), 1,
+                                                            dtype=torch.float64)], 1)
+        clip = ph @ torch.tensor(cam.world_to_clip()).T
+    else:
+        mesh, cam, clip = _sphere_scene(64)
+    H, W = cam.height, cam.width
+    rast = rasterize(clip[None], mesh.faces, (H, W))
+    uv, g = interpolate(mesh.uvs.double(), rast, mesh.faces, with_grad=True)
+    uv, g, tid = uv[0], g[0], rast.tri_id[0]
+    c = tid[1:-1, 1:-1]
+    same = ((tid[1:-1, 2:] == c) & (tid[1:-1, :-2] == c) & (tid[2:, 1:-1] == c)
+            & (tid[:-2, 1:-1] == c) & (c >= 0))
+    fd_x = 0.5 * (uv[1:-1, 2:] - uv[1:-1, :-2])
+    fd_y = 0.5 * (uv[2:, 1:-1] - uv[:-2, 1:-1])
+    an_x, an_y = g[1:-1, 1:-1, 0:2], g[1:-1, 1:-1, 2:4]
+    scale = torch.cat([an_x[same], an_y[same]]).abs().max()
+    err = max(float((fd_x - an_x)[same].abs().max()), float((fd_y - an_y)[same].abs().max()))
+    rel = err / float(scale)
+    # Second differences: how far from affine uv is over the stencil (FD error bound).
+    curv = max(float((uv[1:-1, 2:] - 2 * uv[1:-1, 1:-1] + uv[1:-1, :-2])[same].abs().max()),
+               float((uv[2:, 1:-1] - 2 * uv[1:-1, 1:-1] + uv[:-2, 1:-1])[same].abs().max()))
+    print(f"\n[{scene}] {int(same.sum())} px: max |FD − analytic| = {err:.2e} uv/px "
+          f"({rel:.2e} of max |∂uv|), max second difference {curv:.2e}")
+    record_property(f"{scene}_uv_grad_fd_rel_err", rel)
+    assert same.sum() > 300
+    assert curv > 1e-4  # not affine: the test can tell
+    assert rel < 1e-2
+    assert err < 0.1 * curv  # a third-order residue, not a first- or second-order one
+
+
+def test_interpolate_with_grad_returns_value_and_derivatives():
+    H, W = 16, 20
+    clip, tris = random_soup(4, 15, H, W)
+    rast = rasterize(clip[None], tris, (H, W))
+    attr = torch.randn(clip.shape[0], 3, dtype=torch.float64)
+    plain = interpolate(attr, rast, tris)
+    assert isinstance(plain, torch.Tensor)
+    out, grad = interpolate(attr, rast, tris, with_grad=True)
+    assert torch.equal(out, plain) and grad.shape == (1, H, W, 6)
+    # Layout: (∂a/∂x for each channel, then ∂a/∂y for each channel).
+    b = rast.bary_grad[0]
+    f = tris[rast.tri_id[0].clamp_min(0)]
+    a0, a1, a2 = attr[f[..., 0]], attr[f[..., 1]], attr[f[..., 2]]
+    want_x = b[..., 0:1] * (a0 - a2) + b[..., 1:2] * (a1 - a2)
+    want_y = b[..., 2:3] * (a0 - a2) + b[..., 3:4] * (a1 - a2)
+    m = rast.mask[0]
+    assert torch.allclose(grad[0][m][:, :3], want_x[m]) and torch.allclose(
+        grad[0][m][:, 3:], want_y[m])
+    # Differentiable with respect to the attributes and to clip_pos.
+    x = clip.clone().requires_grad_(True)
+    a = attr.clone().requires_grad_(True)
+    r = rasterize(x[None], tris, (H, W))
+    _, gr = interpolate(a, r, tris, with_grad=True)
+    gr.square().sum().backward()
+    assert x.grad.abs().max() > 0 and a.grad.abs().max() > 0
+    stale = Rasterization(rast.tri_id, rast.bary, rast.depth)
+    with pytest.raises(ValueError, match="bary_grad"):
+        interpolate(attr, stale, tris, with_grad=True)

@@ -1,6 +1,8 @@
 """Differentiable primitives, functions first: rasterize, interpolate, sample."""
 
 from invrender.ops.raster import Rasterization, interpolate, rasterize
-from invrender.ops.texture import sample
+from invrender.ops.soft_raster import SoftRasterization, soft_aggregate, soft_rasterize
+from invrender.ops.texture import build_mips, sample
 
-__all__ = ["Rasterization", "rasterize", "interpolate", "sample"]
+__all__ = ["Rasterization", "rasterize", "interpolate", "SoftRasterization", "soft_rasterize",
+           "soft_aggregate", "sample", "build_mips"]
