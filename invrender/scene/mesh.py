@@ -60,7 +60,7 @@ class Mesh:
             n = vertex_normals(p, f)
         else:
             n = torch.nn.functional.normalize(
-                torch.as_tensor(np.asarray(normals), dtype=torch.float32), dim=-1, eps=1e-12)
+                torch.tensor(np.asarray(normals), dtype=torch.float32), dim=-1, eps=1e-12)
         t = vertex_tangents(p, f, uv, n)
         return Mesh(p, f, uv, n, t)
 
