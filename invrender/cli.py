@@ -23,6 +23,11 @@ def _config(args: argparse.Namespace) -> Config:
     return load_config(args.config, args.overrides)
 
 
+def _folder(given: str | None, cfg: Config, stage: str) -> Path:
+    """A folder given on the command line, else the run directory's ``stage`` folder."""
+    return Path(given) if given else cfg.run_dir / stage
+
+
 def _save_config(cfg: Config, run_dir: Path) -> None:
     write_text(run_dir / "config.yaml", to_yaml(cfg))
 
@@ -37,7 +42,7 @@ def cmd_render(args: argparse.Namespace) -> int:
     from invrender.pipeline import render_stage, stage_directory
 
     cfg = _config(args)
-    out = Path(args.out) if args.out else cfg.run_dir / "dataset"
+    out = _folder(args.out, cfg, "dataset")
     with stage_directory(out, args.overwrite, args.resume):
         render_stage(cfg, out)
     _save_config(cfg, cfg.run_dir)
@@ -49,8 +54,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
     from invrender.pipeline import fit_stage, stage_directory
 
     cfg = _config(args)
-    dataset = Path(args.dataset) if args.dataset else cfg.run_dir / "dataset"
-    out = Path(args.out) if args.out else cfg.run_dir / "fit"
+    dataset = _folder(args.dataset, cfg, "dataset")
+    out = _folder(args.out, cfg, "fit")
     if not (dataset / "transforms.json").is_file():
         raise InvrenderError(f"no dataset at {dataset}; run `invrender render` first or pass "
                              "--dataset DIR")
@@ -66,9 +71,9 @@ def cmd_export(args: argparse.Namespace) -> int:
     from invrender.pipeline import export_stage, stage_directory
 
     cfg = _config(args)
-    dataset = Path(args.dataset) if args.dataset else cfg.run_dir / "dataset"
-    fit_dir = Path(args.fit) if args.fit else cfg.run_dir / "fit"
-    out = Path(args.out) if args.out else cfg.run_dir / "export"
+    dataset = _folder(args.dataset, cfg, "dataset")
+    fit_dir = _folder(args.fit, cfg, "fit")
+    out = _folder(args.out, cfg, "export")
     if not (fit_dir / "metrics.json").is_file():
         raise InvrenderError(f"no finished fit in {fit_dir}; run `invrender fit` first")
     with stage_directory(out, args.overwrite, args.resume):
@@ -81,9 +86,9 @@ def cmd_view(args: argparse.Namespace) -> int:
     from invrender.pipeline import stage_directory, view_camera_index, view_stage
 
     cfg = _config(args)
-    dataset = Path(args.dataset) if args.dataset else cfg.run_dir / "dataset"
-    package = Path(args.package) if args.package else cfg.run_dir / "export"
-    out = Path(args.out) if args.out else cfg.run_dir / "viewer"
+    dataset = _folder(args.dataset, cfg, "dataset")
+    package = _folder(args.package, cfg, "export")
+    out = _folder(args.out, cfg, "viewer")
     if not (package / "manifest.json").is_file():
         raise InvrenderError(f"no package in {package}; run `invrender export` first")
     if args.window:
