@@ -73,7 +73,7 @@ def test_round_trip_maps_mesh_material(exported):
     out, mesh, maps, manifest = exported
     pkg = load_package(out)
     for name in ("albedo", "roughness", "height", "normal"):
-        got, want = getattr(pkg.maps, name), getattr(maps, name)
+        got, want = pkg.maps[name], getattr(maps, name)
         assert got.dtype == torch.float32 and got.shape == want.shape, name
         torch.testing.assert_close(got, want, atol=1e-6, rtol=0, msg=name)
     torch.testing.assert_close(pkg.mesh.positions, mesh.positions, atol=1e-6, rtol=0)
@@ -295,7 +295,7 @@ def test_failed_export_keeps_the_old_package(exported, monkeypatch, step):
     assert calls == [step]  # it did fail midway, after writing the EXRs
     assert snapshot(out) == before
     pkg = load_package(out)
-    torch.testing.assert_close(pkg.maps.albedo, maps.albedo, atol=1e-6, rtol=0)
+    torch.testing.assert_close(pkg.maps["albedo"], maps.albedo, atol=1e-6, rtol=0)
     assert pkg.manifest == manifest
     assert sorted(p.name for p in out.parent.iterdir()) == ["pkg"]  # no staging left over
 
@@ -316,7 +316,7 @@ def test_re_export_replaces_package_and_keeps_foreign_files(exported):
     new = random_maps(seed=3, mesh=mesh)
     export_package(out, mesh, new, {"model": "lambert_ggx", "k_s": 0.5}, 0.1)
     pkg = load_package(out)
-    torch.testing.assert_close(pkg.maps.albedo, new.albedo, atol=1e-6, rtol=0)
+    torch.testing.assert_close(pkg.maps["albedo"], new.albedo, atol=1e-6, rtol=0)
     assert pkg.material["k_s"] == 0.5 and pkg.height_scale == 0.1
     assert (out / "notes.txt").read_text() == "mine"
     assert (out / "extra" / "a.txt").read_text() == "a"
@@ -338,3 +338,139 @@ def test_refuses_to_replace_a_non_package_directory(tmp_path):
 def test_files_constant_matches_written_files(exported):
     out = exported[0]
     assert sorted(FILES.values()) == sorted(p.name for p in out.iterdir())
+
+
+# --------------------------------------------------------------------------- models, alpha
+
+
+def phong_maps(mesh: Mesh, h: int = 12, w: int = 16, seed: int = 5) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    base = random_maps(h, w, seed, mesh)
+    return {"albedo": base.albedo, "specular": torch.rand(h, w, 3, generator=g) * 0.5,
+            "shininess": 5.0 + 200.0 * torch.rand(h, w, 1, generator=g),
+            "height": base.height, "normal": base.normal}
+
+
+def test_any_model_round_trips_its_parameter_maps(tmp_path):
+    from invrender.export.package import expected_channels, map_file
+
+    mesh = wavy_mesh()
+    maps = phong_maps(mesh)
+    manifest = export_package(tmp_path / "p", mesh, maps, {"model": "phong"}, HEIGHT_SCALE)
+    assert manifest["model"] == "phong" and manifest["constants"] == {}
+    assert manifest["parameters"] == ["albedo", "specular", "shininess"]
+    assert manifest["diffuse_param"] == "albedo"
+    assert manifest["files"]["maps"] == {k: map_file(k) for k in maps}
+    assert {k: v["channels"] for k, v in manifest["maps"].items()} == \
+        {k: c for k, c in expected_channels("phong").items() if k in maps}
+    assert "roughness.exr" not in {p.name for p in (tmp_path / "p").iterdir()}
+    pkg = load_package(tmp_path / "p")
+    assert list(pkg.params) == ["albedo", "specular", "shininess"]
+    for k, v in maps.items():
+        torch.testing.assert_close(pkg.maps[k], v, atol=1e-5, rtol=1e-6, msg=k)
+    assert pkg.alpha is None and pkg.lightmap is None and pkg.alpha_mode == "opaque"
+    # a model's constants get their defaults
+    ct = {k: maps[k] for k in ("albedo", "height", "normal")}
+    ct["roughness"] = maps["shininess"] / 400
+    m = export_package(tmp_path / "ct", mesh, ct, {"model": "cook_torrance_ggx_smith_dielectric"},
+                       HEIGHT_SCALE)
+    assert m["constants"] == {"k_s": 0.5, "eta": 1.5}
+    assert load_package(tmp_path / "ct").constants == {"k_s": 0.5, "eta": 1.5}
+
+
+def test_missing_or_foreign_maps_are_errors(tmp_path):
+    mesh = wavy_mesh()
+    maps = phong_maps(mesh)
+    del maps["specular"]
+    with pytest.raises(InvrenderError, match="specular") as e:
+        export_package(tmp_path / "p", mesh, maps, {"model": "phong"}, HEIGHT_SCALE)
+    assert "\n" not in str(e.value)
+    with pytest.raises(InvrenderError, match="sigma"):
+        export_package(tmp_path / "p", mesh, {**phong_maps(mesh), "sigma": maps["height"]},
+                       {"model": "phong"}, HEIGHT_SCALE)
+    with pytest.raises(ValueError, match=r"\[H, W, 1\]"):
+        export_package(tmp_path / "p", mesh, random_maps(mesh=mesh), MATERIAL, HEIGHT_SCALE,
+                       alpha=torch.ones(12, 16, 3))
+    with pytest.raises(InvrenderError, match="alpha_mode"):
+        export_package(tmp_path / "p", mesh, random_maps(mesh=mesh), MATERIAL, HEIGHT_SCALE,
+                       alpha=torch.ones(12, 16, 1), alpha_mode="premultiplied")
+    assert not (tmp_path / "p").exists()
+
+
+def test_alpha_and_light_map_round_trip(tmp_path):
+    mesh = wavy_mesh()
+    maps = random_maps(mesh=mesh)
+    g = torch.Generator().manual_seed(11)
+    alpha = torch.rand(12, 16, 1, generator=g)
+    light = 2.0 * torch.rand(24, 32, 3, generator=g)  # its own resolution
+    manifest = export_package(tmp_path / "p", mesh, maps, MATERIAL, HEIGHT_SCALE, alpha=alpha,
+                              lightmap=light, alpha_mode="test", alpha_cutoff=0.3)
+    assert manifest["alpha"]["mode"] == "test" and manifest["alpha"]["cutoff"] == 0.3
+    assert "straight" in manifest["alpha"]["convention"]
+    assert manifest["lightmap"]["multiplies"] == "albedo"
+    assert "rho_d(uv) * lightmap(uv)" in manifest["lightmap"]["convention"]
+    assert manifest["map_resolution"]["lightmap"] == [24, 32]
+    assert manifest["maps"]["alpha"]["role"] == "alpha"
+    pkg = load_package(tmp_path / "p")
+    torch.testing.assert_close(pkg.alpha, alpha, atol=0, rtol=0)
+    torch.testing.assert_close(pkg.lightmap, light, atol=0, rtol=0)
+    assert pkg.alpha_mode == "test" and pkg.alpha_cutoff == 0.3
+    # the glb carries the alpha map in baseColor's A, as MASK with the cutoff
+    tree, _ = read_glb(tmp_path / "p" / "material.glb")
+    mat = tree["materials"][0]
+    assert mat["alphaMode"] == "MASK" and mat["alphaCutoff"] == pytest.approx(0.3)
+    import trimesh
+
+    tm = trimesh.load(tmp_path / "p" / "material.glb", force="mesh", process=False)
+    rgba = np.asarray(tm.visual.material.baseColorTexture.convert("RGBA"), dtype=np.float64)
+    assert np.abs(rgba[..., 3] - np.round(alpha[..., 0].numpy() * 255)).max() <= 1
+    # blend is glTF's BLEND
+    export_package(tmp_path / "b", mesh, maps, MATERIAL, HEIGHT_SCALE, alpha=alpha)
+    tree, _ = read_glb(tmp_path / "b" / "material.glb")
+    assert tree["materials"][0]["alphaMode"] == "BLEND"
+    assert load_package(tmp_path / "b").alpha_mode == "blend"
+
+
+def test_glb_roughness_and_metallic_of_other_models(tmp_path):
+    import trimesh
+
+    from invrender.export.package import gltf_roughness
+
+    mesh = wavy_mesh()
+    maps = phong_maps(mesh)
+    export_package(tmp_path / "p", mesh, maps, {"model": "blinn_phong"}, HEIGHT_SCALE)
+    tm = trimesh.load(tmp_path / "p" / "material.glb", force="mesh", process=False)
+    mr = np.asarray(tm.visual.material.metallicRoughnessTexture.convert("RGB"), np.float64)
+    want = np.round(255 * (2.0 / (maps["shininess"].numpy() + 2.0)) ** 0.25)[..., 0]
+    assert np.abs(mr[..., 1] - want).max() <= 1 and (mr[..., 2] == 0).all()
+    assert gltf_roughness({"roughness": np.full((2, 2, 1), 0.3)}).max() == 0.3
+    base = random_maps(mesh=mesh)
+    metal = torch.linspace(0, 1, 12 * 16).reshape(12, 16, 1)
+    export_package(tmp_path / "m", mesh, {"base_color": base.albedo, "roughness": base.roughness,
+                                          "metallic": metal, "height": base.height,
+                                          "normal": base.normal},
+                   {"model": "principled"}, HEIGHT_SCALE)
+    tm = trimesh.load(tmp_path / "m" / "material.glb", force="mesh", process=False)
+    mr = np.asarray(tm.visual.material.metallicRoughnessTexture.convert("RGB"), np.float64)
+    assert np.abs(mr[..., 2] - np.round(metal[..., 0].numpy() * 255)).max() <= 1
+
+
+def test_re_export_of_another_model_drops_the_old_maps(exported):
+    out, mesh, _, _ = exported
+    (out / "notes.txt").write_text("mine")
+    export_package(out, mesh, phong_maps(mesh), {"model": "phong"}, HEIGHT_SCALE)
+    names = {p.name for p in out.iterdir()}
+    assert "roughness.exr" not in names and {"specular.exr", "notes.txt"} <= names
+    assert load_package(out).model == "phong"
+
+
+def test_format_version_1_packages_still_load(exported):
+    out, _, maps, manifest = exported
+    m = dict(manifest)
+    m["format_version"] = 1
+    for key in ("maps", "parameters", "diffuse_param"):  # keys a version-1 writer lacks
+        m.pop(key)
+    write_json(out / "manifest.json", m)
+    pkg = load_package(out)
+    torch.testing.assert_close(pkg.maps["roughness"], maps.roughness, atol=1e-6, rtol=0)
+    assert pkg.model == "lambert_ggx" and pkg.constants == {"k_s": 0.25}
