@@ -238,7 +238,7 @@ def reference_pixels(pkg: Package, cam: Camera, lights: list[PointLight], techni
     uv = torch.from_numpy(uv0)
     eye = torch.from_numpy(cam.position)
     view = torch.nn.functional.normalize(eye - p, dim=-1)
-    maps = {k: v.double() for k, v in pkg.maps.as_dict().items()}
+    maps = {k: v.double() for k, v in pkg.maps.items()}
     if technique == "parallax":
         h = sample(maps["height"], uv, filter="linear", wrap="clamp")
         vt = torch.stack([(view * t).sum(-1), (view * b).sum(-1)], -1)
@@ -325,7 +325,7 @@ def test_viewer_matches_pytorch_render(gl_ctx, tmp_path):
     with Viewer(pkg, SIZE, SIZE, ctx=gl_ctx, supersample=2) as viewer:
         rgba = viewer.render_rgba(cam, LIGHTS, "normal")
     with torch.no_grad():
-        ref = forward.render(pkg.mesh, pkg.maps, cam, LIGHTS, pkg.material,
+        ref = forward.render(pkg.mesh, MaterialMaps(**pkg.maps), cam, LIGHTS, pkg.material,
                              supersample=2).numpy()
     assert ref.shape == (SIZE, SIZE, 3)
     covered = (rgba[..., 3] > 0) | (ref.max(-1) > 0)

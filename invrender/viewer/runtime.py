@@ -1,5 +1,6 @@
-"""The moderngl real-time runtime: the same ``lambert_ggx`` model as the PyTorch side,
-in GLSL, with normal / parallax mapping, offscreen (EGL) or in a window.
+"""The moderngl real-time runtime: the shading models of the PyTorch side in GLSL,
+with normal / parallax mapping, light maps and alpha maps, offscreen (EGL) or in a
+window.
 
 Orientation, once (DESIGN.md):
 
@@ -16,6 +17,34 @@ Techniques live in one registry, :data:`TECHNIQUES`: each is a GLSL file under
 maps at and the world shading normal), spliced into ``mesh.frag.glsl`` at
 ``#include <technique>``. POM, relief or displacement mapping plug in by adding a
 file and a :func:`register_technique` call.
+
+Shading models live in :data:`SHADER_MODELS` (:func:`register_shader_model`): each
+names the GLSL function of one registered :class:`~invrender.shading.models.ModelSpec`,
+whose arguments are ``(n, l, v)``, then the model's parameters in ``ParamSpec`` order
+(``vec3`` for 3 channels, ``float`` for 1), then its constants in ``ModelSpec``
+order (``float``), then ``vec3 tangent`` for models that need one. The glue — one
+sampler ``u_map_<param>`` per parameter map, one ``uniform float u_c_<constant>`` per
+constant, ``struct Params``, ``read_params(uv, frame)``, ``brdf(n, l, v, params)`` and
+``diffuse_reflectance(params)`` — is generated from the ``ModelSpec`` by
+:func:`model_glsl`, so a model's maps are bound by name from the package. The 29
+Cook-Torrance configurations share one GLSL function; their wrappers are generated
+from :data:`~invrender.shading.microfacet.CONFIGURATIONS`.
+
+Alpha and light maps (conventions in :mod:`invrender.export.package`):
+
+- ``alpha_mode="test"``: fragments with ``α < alpha_cutoff`` are discarded (the
+  background shows), the rest are opaque.
+- ``alpha_mode="blend"``: the fragment shader writes premultiplied colour
+  ``(α·L, α)`` and the framebuffer blends with ``glBlendFunc(ONE,
+  ONE_MINUS_SRC_ALPHA)`` over the cleared background ``(background, 0)``: straight
+  alpha composited "over", ``α·L + (1 − α)·background``. A depth pre-pass first
+  keeps only the nearest surface of each sample, which then blends over the
+  background — as :func:`invrender.shading.render.render` does. Surfaces behind a
+  transparent one are therefore *not* seen through it: that needs the transparent
+  triangles sorted back to front (or order-independent transparency), which this
+  runtime does not do.
+- light map: ``L += ρ_d(uv) · lightmap(uv)`` (the model's ``diffuse_param`` map),
+  added to the direct light of the point lights, read at the technique's uv.
 """
 
 from __future__ import annotations
@@ -40,8 +69,8 @@ from invrender.scene.camera import Camera, look_at
 from invrender.scene.lights import PointLight
 
 DEFAULT_MAX_LIGHTS = 8
-VIEWER_MODELS = ("lambert_ggx",)  # material models the GLSL side implements
 GL_REQUIRE = 330
+ALPHA_MODES = ("opaque", "test", "blend")
 
 
 # --------------------------------------------------------------------------- techniques
@@ -91,6 +120,151 @@ def get_technique(name: str) -> Technique:
                              f"{', '.join(TECHNIQUES)}") from None
 
 
+# --------------------------------------------------------------------------- models
+
+
+@dataclass(frozen=True)
+class ShaderModel:
+    """The GLSL side of a registered shading model.
+
+    Attributes:
+        name: the :class:`~invrender.shading.models.ModelSpec` name.
+        shader: the GLSL file (in ``shaders/``) with the model's function.
+        function: the GLSL function, called as ``function(n, l, v, <parameters in
+            ParamSpec order>, <constants in ModelSpec order>[, tangent])``.
+        body: generated GLSL defining ``function`` (spliced after ``shader``), or "".
+    """
+
+    name: str
+    shader: str
+    function: str
+    body: str = ""
+
+
+SHADER_MODELS: dict[str, ShaderModel] = {}
+
+
+def register_shader_model(model: ShaderModel) -> ShaderModel:
+    """Add a model to :data:`SHADER_MODELS` (its ``ModelSpec`` must be registered)."""
+    from invrender.shading.models import get_model
+
+    get_model(model.name)
+    if model.name in SHADER_MODELS:
+        raise ValueError(f"shader model {model.name!r} is already registered")
+    SHADER_MODELS[model.name] = model
+    return model
+
+
+def _glsl_type(channels: int) -> str:
+    if channels == 3:
+        return "vec3"
+    if channels == 1:
+        return "float"
+    raise ValueError(f"GLSL parameters have 1 or 3 channels, not {channels}")
+
+
+def _cook_torrance_wrapper(name: str, dist: str, geom: str, fres: str) -> str:
+    """The GLSL wrapper of one Cook-Torrance configuration: its ``ModelSpec``'s
+    arguments, forwarded to ``cook_torrance(...)`` with ``D, G, F`` fixed."""
+    from invrender.shading.models import get_model
+
+    spec = get_model(name)
+    args = [f"{_glsl_type(p.channels)} {p.name}" for p in spec.params]
+    args += [f"float {c}" for c in spec.constants]
+    names = {p.name: p.name for p in spec.params} | {c: f"vec3({c})" for c in spec.constants}
+    f0 = names.get("f0", "vec3(0.04)")
+    eta = names.get("eta", "vec3(1.5)")
+    k = names.get("k", "vec3(0.0)")
+    return (f"vec3 brdf_{name}(vec3 n, vec3 l, vec3 v, {', '.join(args)}) {{\n"
+            f"    return cook_torrance(n, l, v, albedo, roughness, k_s, {f0}, {eta}, {k}, "
+            f"D_{dist.upper()}, G_{geom.upper()}, F_{fres.upper()});\n}}\n")
+
+
+def _register_shader_models() -> None:
+    from invrender.shading.microfacet import CONFIGURATIONS
+
+    register_shader_model(ShaderModel("lambert_ggx", "lambert_ggx.glsl", "brdf_lambert_ggx"))
+    for name in ("lambert", "phong", "phong_normalized", "blinn_phong",
+                 "blinn_phong_normalized", "oren_nayar", "oren_nayar_qualitative"):
+        register_shader_model(ShaderModel(name, "classic.glsl", f"brdf_{name}"))
+    for name, (dist, geom, fres) in CONFIGURATIONS.items():
+        register_shader_model(ShaderModel(name, "microfacet.glsl", f"brdf_{name}",
+                                          _cook_torrance_wrapper(name, dist, geom, fres)))
+    for name in ("gaussian", "ward", "principled"):
+        register_shader_model(ShaderModel(name, "microfacet.glsl", f"brdf_{name}"))
+
+
+_register_shader_models()
+
+#: Models the viewer shades (every registered ModelSpec with a GLSL function).
+VIEWER_MODELS: tuple[str, ...] = tuple(SHADER_MODELS)
+
+
+def get_shader_model(name: str) -> ShaderModel:
+    """The GLSL model ``name``; an :class:`InvrenderError` says which models exist."""
+    try:
+        return SHADER_MODELS[name]
+    except KeyError:
+        raise InvrenderError(f"the viewer has no GLSL version of model {name!r}; it shades "
+                             f"{', '.join(SHADER_MODELS)}") from None
+
+
+def model_glsl(name: str) -> str:
+    """The GLSL block generated from model ``name``'s ``ModelSpec``: the parameter
+    samplers ``u_map_<param>``, the constants ``u_c_<constant>``, ``struct Params``,
+    ``Params read_params(vec2 uv, Frame f)``, ``vec3 brdf(n, l, v, Params)`` and
+    ``vec3 diffuse_reflectance(Params)`` (the ``diffuse_param`` map, 0 without one)."""
+    from invrender.shading.models import get_model
+
+    spec = get_model(name)
+    sm = get_shader_model(name)
+    lines = [f"// generated from ModelSpec {name!r} (invrender.viewer.runtime.model_glsl)"]
+    lines += [f"uniform sampler2D u_map_{p.name};  // {p.channels} channel(s), "
+              f"[{p.lo:g}, {p.hi:g}]" for p in spec.params]
+    lines += [f"uniform float u_c_{c};" for c in spec.constants]
+    lines.append("struct Params {")
+    lines += [f"    {_glsl_type(p.channels)} {p.name};" for p in spec.params]
+    lines.append("    vec3 tangent;  // T of the frame (dp/du orthogonal to the normal)")
+    lines.append("};")
+    lines.append("Params read_params(vec2 uv, Frame f) {")
+    lines.append("    Params p;")
+    for prm in spec.params:
+        swz = "rgb" if prm.channels == 3 else "r"
+        lines.append(f"    p.{prm.name} = texture(u_map_{prm.name}, uv).{swz};")
+    lines.append("    p.tangent = f.T;")
+    lines.append("    return p;")
+    lines.append("}")
+    if sm.body:
+        lines.append(sm.body)
+    args = ["n", "l", "v"] + [f"p.{prm.name}" for prm in spec.params]
+    args += [f"u_c_{c}" for c in spec.constants]
+    if spec.needs_tangent:
+        args.append("p.tangent")
+    lines.append("vec3 brdf(vec3 n, vec3 l, vec3 v, Params p) {")
+    lines.append(f"    return {sm.function}({', '.join(args)});")
+    lines.append("}")
+    d = next((prm for prm in spec.params if prm.name == spec.diffuse_param), None)
+    rho = "vec3(0.0)" if d is None else (f"p.{d.name}" if d.channels == 3 else
+                                         f"vec3(p.{d.name})")
+    lines.append(f"vec3 diffuse_reflectance(Params p) {{ return {rho}; }}")
+    return "\n".join(lines) + "\n"
+
+
+def gauss_legendre_glsl() -> str:
+    """GLSL constants of the Gaussian distribution's quadrature, from
+    :mod:`invrender.shading.terms` (the same nodes and weights)."""
+    from invrender.shading import terms
+
+    def arr(xs) -> str:
+        return ", ".join(f"{x:.9e}" for x in xs)
+
+    n = len(terms.GL_NODES)
+    return (f"const int GL_N = {n};\n"
+            f"const float GL_NODES[{n}] = float[{n}]({arr(terms.GL_NODES)});\n"
+            f"const float GL_WEIGHTS[{n}] = float[{n}]({arr(terms.GL_WEIGHTS)});\n"
+            f"const float GAUSSIAN_CUTOFF = {terms.GAUSSIAN_CUTOFF:.9e};\n")
+
+
 # --------------------------------------------------------------------------- shaders
 
 
@@ -106,15 +280,27 @@ def shader_source(name: str) -> str:
 
 
 def assemble_shader(name: str, technique: Technique | None = None,
-                    defines: dict[str, Any] | None = None) -> tuple[str, list[str]]:
-    """Resolve ``#include "file.glsl"`` (each file once) and ``#include <technique>``.
+                    defines: dict[str, Any] | None = None, model: str | None = None
+                    ) -> tuple[str, list[str]]:
+    """Resolve ``#include "file.glsl"`` (each file once) and the runtime's blocks:
+    ``#include <technique>`` (the technique's file), ``<brdf>`` (the model's GLSL
+    file), ``<model>`` (:func:`model_glsl`) and ``<gauss_legendre>``.
 
     Returns:
         ``(source, files)``: the GLSL 330 source with a ``#line 1 k`` before the text
-        of ``files[k]``, so compiler messages name ``k:line``.
+        of ``files[k]`` (generated blocks appear as ``<name>``), so compiler messages
+        name ``k:line``.
     """
     files: list[str] = []
     seen: set[str] = set()
+    blocks: dict[str, str] = {"gauss_legendre": "<gauss_legendre>"}
+    generated: dict[str, str] = {"<gauss_legendre>": gauss_legendre_glsl()}
+    if technique is not None:
+        blocks["technique"] = technique.shader
+    if model is not None:
+        blocks["brdf"] = get_shader_model(model).shader
+        blocks["model"] = "<model>"
+        generated["<model>"] = model_glsl(model)
 
     def expand(fname: str) -> str:
         if fname in seen:
@@ -123,16 +309,17 @@ def assemble_shader(name: str, technique: Technique | None = None,
         index = len(files)
         files.append(fname)
         out = [f"#line 1 {index}"]
-        for lineno, line in enumerate(shader_source(fname).splitlines(), start=1):
+        text = generated[fname] if fname in generated else shader_source(fname)
+        for lineno, line in enumerate(text.splitlines(), start=1):
             m = _INCLUDE.match(line)
             if m is None:
                 out.append(line)
                 continue
             target = m.group(1)
             if m.group(2) is not None:
-                if m.group(2) != "technique" or technique is None:
+                if m.group(2) not in blocks:
                     raise ValueError(f"{fname}:{lineno}: unknown include <{m.group(2)}>")
-                target = technique.shader
+                target = blocks[m.group(2)]
             out.append(expand(target))
             out.append(f"#line {lineno + 1} {index}")
         return "\n".join(out)
@@ -194,15 +381,17 @@ def fit_camera(camera: Camera, width: int, height: int) -> Camera:
 
 
 class Viewer:
-    """Render a :class:`~invrender.export.Package` with moderngl.
+    """Render a :class:`~invrender.export.package.Package` with moderngl.
 
-    The mesh is uploaded once (positions, normals, tangents with ``w``, uv) and the
-    maps as float textures (RGBA32F / R32F, ``GL_LINEAR``, ``GL_CLAMP_TO_EDGE``, no
-    mipmaps: the PyTorch reference samples bilinear with clamp). Each frame is drawn
-    at ``supersample ×`` the size into an RGBA32F framebuffer and box-downsampled.
+    The mesh is uploaded once (positions, normals, tangents with ``w``, uv) and every
+    map of the package as a float texture (RGBA32F / R32F, ``GL_LINEAR``,
+    ``GL_CLAMP_TO_EDGE``, no mipmaps: the PyTorch reference samples bilinear with
+    clamp). Each frame is drawn at ``supersample ×`` the size into an RGBA32F
+    framebuffer and box-downsampled.
 
     Args:
-        package: the loaded package (model ``lambert_ggx``; ``k_s`` from its material).
+        package: the loaded package (any model of :data:`VIEWER_MODELS`; constants from
+            its material, defaults from the ``ModelSpec``).
         width, height: output image size in pixels.
         backend: moderngl standalone backend (``"egl"`` offscreen); ignored with ``ctx``.
         supersample: samples per pixel along each axis (``s × s`` box filter).
@@ -210,6 +399,11 @@ class Viewer:
         ctx: an existing moderngl context to use (not released by :meth:`release`).
         parallax_bias: the lecture notes' ``b`` in ``h_n = s·h − b`` (0: the mesh is
             the ``height = 0`` surface).
+        alpha_mode: ``"opaque"``, ``"test"`` or ``"blend"`` (see the module docstring);
+            None: the package's (``"opaque"`` without an alpha map).
+        alpha_cutoff: the alpha-test threshold; None: the package's (0.5).
+        lightmap: add the package's light map; None: when it has one.
+        background: linear RGB behind the mesh (and behind transparent texels).
 
     ``last_info`` holds the timings of the latest frame (``draw_ms``: draw and
     ``glFinish``; ``frame_ms``: also readback and downsampling).
@@ -217,7 +411,9 @@ class Viewer:
 
     def __init__(self, package: Package, width: int, height: int, backend: str | None = "egl",
                  supersample: int = 2, max_lights: int = DEFAULT_MAX_LIGHTS, ctx=None,
-                 parallax_bias: float = 0.0) -> None:
+                 parallax_bias: float = 0.0, alpha_mode: str | None = None,
+                 alpha_cutoff: float | None = None, lightmap: bool | None = None,
+                 background: Sequence[float] = (0.0, 0.0, 0.0)) -> None:
         if int(width) < 1 or int(height) < 1:
             raise ValueError(f"width and height must be >= 1, got {width}x{height}")
         if int(supersample) < 1:
@@ -225,13 +421,35 @@ class Viewer:
         if package.model not in VIEWER_MODELS:
             raise InvrenderError(f"the viewer shades {', '.join(VIEWER_MODELS)} only; the "
                                  f"package's model is {package.model!r}")
+        mode = package.alpha_mode if alpha_mode is None else str(alpha_mode)
+        if mode not in ALPHA_MODES:
+            raise InvrenderError(f"alpha_mode must be one of {', '.join(ALPHA_MODES)}, got "
+                                 f"{mode!r}")
+        if mode != "opaque" and package.alpha is None:
+            raise InvrenderError(f"alpha_mode {mode!r} needs an alpha map, and the package has "
+                                 "none: export one (export_package(..., alpha=...))")
+        use_lightmap = package.lightmap is not None if lightmap is None else bool(lightmap)
+        if use_lightmap and package.lightmap is None:
+            raise InvrenderError("lightmap=True, but the package has no light map: export one "
+                                 "(export_package(..., lightmap=...))")
+        bg = tuple(float(x) for x in background)
+        if len(bg) != 3:
+            raise ValueError(f"background must be 3 numbers (linear RGB), got {background!r}")
         self.package = package
         self.width, self.height = int(width), int(height)
         self.supersample = int(supersample)
         self.max_lights = int(max_lights)
         self.parallax_bias = float(parallax_bias)
-        self.k_s = float(package.material.get("k_s", package.manifest.get("constants", {})
-                                              .get("k_s", 0.0)))
+        self.alpha_mode = mode
+        self.alpha_cutoff = float(package.alpha_cutoff if alpha_cutoff is None else alpha_cutoff)
+        self.use_lightmap = use_lightmap
+        self.background = bg
+        self.constants = package.constants
+        self.spec = package.spec
+        # texture units: geometry, alpha, light map, then the model's parameters
+        self._units = {"height": 0, "normal": 1, "alpha": 2, "lightmap": 3}
+        for k, prm in enumerate(self.spec.params):
+            self._units[prm.name] = 4 + k
         self._own_ctx = ctx is None
         self.ctx = create_gl_context(backend) if ctx is None else ctx
         self._programs: dict[str, Any] = {}
@@ -239,8 +457,8 @@ class Viewer:
         self.last_info: dict[str, Any] = {}
         try:
             self._upload_mesh()
-            self._textures = {name: self._upload_map(getattr(package.maps, name))
-                              for name in ("albedo", "roughness", "height", "normal")}
+            self._textures = {name: self._upload_map(package.maps[name])
+                              for name in self._units if name in package.maps}
             self._make_framebuffer()
         except BaseException:
             self.release()
@@ -295,20 +513,25 @@ class Viewer:
         """The compiled program of ``technique`` (compiled on first use)."""
         tech = get_technique(technique)
         if tech.name not in self._programs:
-            defines = {"MAX_LIGHTS": self.max_lights}
+            defines = {"MAX_LIGHTS": self.max_lights,
+                       "ALPHA_MODE": ALPHA_MODES.index(self.alpha_mode),
+                       "HAS_LIGHTMAP": int(self.use_lightmap)}
             vs, vfiles = assemble_shader("mesh.vert.glsl")
-            fs, ffiles = assemble_shader("mesh.frag.glsl", tech, defines)
+            fs, ffiles = assemble_shader("mesh.frag.glsl", tech, defines, self.package.model)
             try:
                 prog = self.ctx.program(vertex_shader=vs, fragment_shader=fs)
             except Exception as e:
-                raise RuntimeError(f"GLSL of technique {tech.name!r} does not compile "
+                raise RuntimeError(f"GLSL of technique {tech.name!r}, model "
+                                   f"{self.package.model!r} does not compile "
                                    f"(vertex files {vfiles}, fragment files {ffiles}; "
                                    f"errors are 'file_index:line'):\n{e}") from None
-            self._set_if(prog, "u_albedo", 0)
-            self._set_if(prog, "u_roughness", 1)
-            self._set_if(prog, "u_height", 2)
-            self._set_if(prog, "u_normal", 3)
-            self._set_if(prog, "u_k_s", self.k_s)
+            for name, unit in self._units.items():
+                sampler = f"u_{name}" if name in ("height", "normal", "alpha", "lightmap") \
+                    else f"u_map_{name}"
+                self._set_if(prog, sampler, unit)
+            for name, value in self.constants.items():
+                self._set_if(prog, f"u_c_{name}", float(value))
+            self._set_if(prog, "u_alpha_cutoff", self.alpha_cutoff)
             self._set_if(prog, "u_height_scale", float(self.package.height_scale))
             self._set_if(prog, "u_uv_scale", tuple(float(x) for x in self.package.uv_scale))
             self._set_if(prog, "u_parallax_bias", self.parallax_bias)
@@ -365,13 +588,37 @@ class Viewer:
         prog["u_world_to_clip"].write(cam.world_to_clip(near, far).T.astype("f4").tobytes())
         self._set_if(prog, "u_eye", tuple(float(x) for x in cam.position))
         self._set_lights(prog, lights)
-        for unit, name in enumerate(("albedo", "roughness", "height", "normal")):
-            self._textures[name].use(location=unit)
+        for name, tex in self._textures.items():
+            tex.use(location=self._units[name])
         self.fbo.use()
         self.ctx.viewport = (0, 0, self.width * self.supersample, self.height * self.supersample)
-        self.ctx.enable_only(moderngl.DEPTH_TEST)  # no culling: back faces shade dark
-        self.fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
-        self._vaos[get_technique(technique).name].render(moderngl.TRIANGLES)
+        self.fbo.clear(*self.background, 0.0, depth=1.0)
+        vao = self._vaos[get_technique(technique).name]
+        if self.alpha_mode != "blend":
+            self.ctx.enable_only(moderngl.DEPTH_TEST)  # no culling: back faces shade dark
+            vao.render(moderngl.TRIANGLES)
+            return
+        # blend: a depth pre-pass keeps the nearest surface of each sample; it alone
+        # is then composited over the background (premultiplied "over"). moderngl
+        # applies a framebuffer's masks when it is bound: hence the use() calls.
+        self.ctx.enable_only(moderngl.DEPTH_TEST)
+        self.fbo.color_mask = (False, False, False, False)
+        self.fbo.use()
+        vao.render(moderngl.TRIANGLES)
+        self.fbo.color_mask = (True, True, True, True)
+        self.fbo.depth_mask = False
+        self.fbo.use()
+        self.ctx.depth_func = "<="
+        self.ctx.enable_only(moderngl.DEPTH_TEST | moderngl.BLEND)
+        self.ctx.blend_func = moderngl.ONE, moderngl.ONE_MINUS_SRC_ALPHA
+        try:
+            vao.render(moderngl.TRIANGLES)
+        finally:
+            self.fbo.color_mask = (True, True, True, True)
+            self.fbo.depth_mask = True
+            self.fbo.use()
+            self.ctx.depth_func = "<"
+            self.ctx.enable_only(moderngl.DEPTH_TEST)
 
     def _read_image(self) -> np.ndarray:
         """The framebuffer as ``[H·s, W·s, 4]`` float32, row 0 at the top: the one
@@ -383,8 +630,9 @@ class Viewer:
 
     def render_rgba(self, camera: Camera, lights: Sequence[PointLight],
                     technique: str = "normal") -> np.ndarray:
-        """One frame as ``[H, W, 4]`` float32: linear radiance and coverage (alpha in
-        [0, 1], the fraction of the ``s × s`` samples that hit the mesh)."""
+        """One frame as ``[H, W, 4]`` float32: linear radiance composited over the
+        background, and alpha in [0, 1]: the mean over the ``s × s`` samples of
+        coverage × the alpha map (coverage alone when opaque)."""
         t0 = time.perf_counter()
         self.draw(camera, lights, technique)
         self.ctx.finish()
@@ -404,7 +652,7 @@ class Viewer:
                technique: str = "normal") -> np.ndarray:
         """One frame as ``[H, W, 3]`` float32 linear radiance, row 0 at the top.
 
-        Uncovered pixels are 0.
+        Uncovered pixels are the background (0 by default).
         """
         return self.render_rgba(camera, lights, technique)[..., :3].copy()
 

@@ -1,13 +1,12 @@
-// Inputs shared by every technique: interpolated surface data, the maps and the
-// material / camera uniforms, and the per-fragment tangent frame.
+// Inputs shared by every technique: interpolated surface data, the geometry maps
+// (height, normal) and the camera uniforms, and the per-fragment tangent frame. The
+// model's parameter maps are declared by the generated <model> block (runtime.py).
 
 in vec3 v_position;
 in vec3 v_normal;
 in vec4 v_tangent;
 in vec2 v_uv;
 
-uniform sampler2D u_albedo;     // RGBA32F, rgb = linear albedo
-uniform sampler2D u_roughness;  // R32F, perceptual roughness
 uniform sampler2D u_height;     // R32F, height in [0, 1]
 uniform sampler2D u_normal;     // RGBA32F, xyz = unit tangent-space normal (not encoded)
 

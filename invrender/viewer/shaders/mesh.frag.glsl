@@ -1,11 +1,26 @@
-// Mesh fragment shader: the technique picks the uv and the shading normal, then
-// lambert_ggx under the point lights. Output: linear radiance, alpha 1 (coverage).
-// `#include <technique>` is replaced by the chosen technique's file (runtime.py).
+// Mesh fragment shader: the technique picks the uv and the shading normal, the model
+// block reads the parameter maps there, then the model's BRDF under the point lights,
+// plus the light map, and the alpha map.
+//
+// `#include <name>` blocks are supplied by the runtime (runtime.py): <technique> the
+// chosen technique's file, <brdf> the model's GLSL file, <model> the block generated
+// from the model's ModelSpec (struct Params, read_params, brdf, diffuse_reflectance).
+// ALPHA_MODE (0 opaque, 1 test, 2 blend) and HAS_LIGHTMAP are #defined by the runtime.
+//
+// Output: premultiplied colour (alpha * L, alpha): the framebuffer composites it with
+// glBlendFunc(ONE, ONE_MINUS_SRC_ALPHA), i.e. straight alpha "over" the background.
+// Opaque and alpha-tested fragments have alpha 1 (coverage).
 
 #include "common.glsl"
-#include "lambert_ggx.glsl"
+#include "brdf_common.glsl"
+#include <brdf>
+#include <model>
 #include "point_lights.glsl"
 #include <technique>
+
+uniform sampler2D u_alpha;      // R32F, straight alpha in [0, 1]
+uniform sampler2D u_lightmap;   // RGBA32F, rgb = incident diffuse light (radiance units)
+uniform float u_alpha_cutoff;   // alpha test: fragments with alpha < cutoff are discarded
 
 out vec4 frag_color;
 
@@ -13,8 +28,21 @@ void main() {
     Frame f = surface_frame();
     vec3 v = normalize(u_eye - v_position);
     Surface s = technique(f, v);
-    vec3 albedo = texture(u_albedo, s.uv).rgb;
-    float roughness = texture(u_roughness, s.uv).r;
-    vec3 radiance = shade_point_lights(v_position, s.normal, f.N, v, albedo, roughness);
-    frag_color = vec4(radiance, 1.0);
+    float alpha = 1.0;
+#if ALPHA_MODE != 0
+    alpha = clamp(texture(u_alpha, s.uv).r, 0.0, 1.0);
+#if ALPHA_MODE == 1
+    if (alpha < u_alpha_cutoff) {
+        discard;
+    }
+    alpha = 1.0;
+#endif
+#endif
+    Params prm = read_params(s.uv, f);
+    vec3 radiance = shade_point_lights(v_position, s.normal, f.N, v, prm);
+#if HAS_LIGHTMAP
+    // baked light: diffuse reflectance times the light map, added to the direct light
+    radiance += diffuse_reflectance(prm) * texture(u_lightmap, s.uv).rgb;
+#endif
+    frag_color = vec4(radiance * alpha, alpha);
 }
