@@ -176,17 +176,19 @@ def export_stage(cfg: Config, dataset_dir: Path, fit_dir: Path, out: Path, log=p
     from invrender.data.dataset import read_dataset
     from invrender.export.package import export_package
     from invrender.io import read_exr
-    from invrender.scene.maps import MaterialMaps, decode_normal
+    from invrender.scene.maps import decode_normal
+    from invrender.shading.models import get_model
 
     ds = read_dataset(dataset_dir)
     fm = read_json(fit_dir / "metrics.json")
     maps_dir = fit_dir / "maps"
+    spec = get_model(str(ds.material.get("model", cfg.material.model)))
     m = {k: torch.from_numpy(read_exr(maps_dir / f"{k}.exr"))
-         for k in ("albedo", "roughness", "height", "normal")}
+         for k in [p.name for p in spec.params] + ["height", "normal"]}
     height, height_scale = normalize_height(m["height"][..., :1],
                                             float(fm.get("height_scale", ds.height_scale)))
-    maps = MaterialMaps(m["albedo"][..., :3], m["roughness"][..., :1], height,
-                        decode_normal(m["normal"][..., :3]))
+    maps = {p.name: m[p.name][..., :p.channels] for p in spec.params}
+    maps.update(height=height, normal=decode_normal(m["normal"][..., :3]))
     manifest = export_package(out, ds.load_mesh(), maps, dict(ds.material), height_scale)
     mark_done(out, {"files": len(manifest.get("files", {}))})
     log(f"[export] package -> {out}")
