@@ -360,6 +360,8 @@ def test_view_package_writes_screenshots_and_timings(gl_ctx, tmp_path):
     assert set(info["ms_per_frame"]) == {"none", "normal", "parallax"}
     assert all(ms > 0 for ms in info["ms_per_frame"].values())
     assert info["width"] == 48 and info["supersample"] == 2 and info["device"]
+    assert info["model"] == "lambert_ggx" and info["alpha_mode"] == "opaque"
+    assert info["lightmap"] is False
     # several cameras: one file per camera, other size
     two = view_package(pkg_dir, [cam, oblique_camera(48, eye=(-1, 2, 1))], LIGHTS,
                        tmp_path / "two", techniques=("normal",), width=24, height=16,

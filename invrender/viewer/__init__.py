@@ -2,26 +2,37 @@
 
 Public API (see :mod:`invrender.viewer.runtime`):
 
-- :class:`Viewer` ``(package, width, height, backend="egl", supersample=2, ...)`` with
+- :class:`Viewer` ``(package, width, height, backend="egl", supersample=2, ...,
+  alpha_mode=None, alpha_cutoff=None, lightmap=None, background=(0, 0, 0))`` with
   ``render(camera, lights, technique) -> [H, W, 3]`` float32 linear radiance
 - :data:`TECHNIQUES` / :func:`register_technique`: ``"none"``, ``"normal"``, ``"parallax"``
+- :data:`VIEWER_MODELS`: every registered shading model; :data:`SHADER_MODELS` /
+  :func:`register_shader_model` hold their GLSL functions, :func:`model_glsl` the glue
+  generated from each ``ModelSpec``
 - :func:`view_package` ``(package_dir, cameras, lights, out_dir, ...)``: screenshots
 - :func:`run_window`: interactive window (needs a display and ``glfw``)
 - :func:`screenshot` ``(path, image)``: ``.png`` (sRGB) or ``.exr`` (linear)
 """
 
 from invrender.viewer.runtime import (
+    SHADER_MODELS,
     TECHNIQUES,
+    VIEWER_MODELS,
+    ShaderModel,
     Technique,
     Viewer,
     create_gl_context,
     get_technique,
     has_display,
+    model_glsl,
+    register_shader_model,
     register_technique,
     run_window,
     screenshot,
     view_package,
 )
 
-__all__ = ["TECHNIQUES", "Technique", "Viewer", "create_gl_context", "get_technique",
-           "has_display", "register_technique", "run_window", "screenshot", "view_package"]
+__all__ = ["SHADER_MODELS", "TECHNIQUES", "VIEWER_MODELS", "ShaderModel", "Technique", "Viewer",
+           "create_gl_context", "get_technique", "has_display", "model_glsl",
+           "register_shader_model", "register_technique", "run_window", "screenshot",
+           "view_package"]

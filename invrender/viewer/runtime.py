@@ -726,7 +726,8 @@ def view_package(package_dir: str | os.PathLike, cameras: Camera | Sequence[Came
 
     Writes ``out_dir/<technique>.png`` (sRGB) and ``.exr`` (linear) — with several
     cameras ``<technique>_<k:03d>.*`` — and ``out_dir/view.json`` with the device,
-    the size and the median ms per frame of each technique.
+    the size, the model, the alpha mode and light-map use (the package's defaults)
+    and the median ms per frame of each technique.
 
     Args:
         package_dir: a directory written by :func:`invrender.export.export_package`.
@@ -754,6 +755,8 @@ def view_package(package_dir: str | os.PathLike, cameras: Camera | Sequence[Came
     with Viewer(package, width, height, backend=backend, supersample=supersample,
                 max_lights=max(DEFAULT_MAX_LIGHTS, len(lights))) as viewer:
         info["device"] = viewer.device
+        info.update(model=package.model, alpha_mode=viewer.alpha_mode,
+                    lightmap=viewer.use_lightmap)
         for tech in techs:
             for k, cam in enumerate(cams):
                 name = tech if len(cams) == 1 else f"{tech}_{k:03d}"
