@@ -1,17 +1,20 @@
-# Strong minification: 256x256 maps seen by low cameras at 128x128, so far texels are
-# many times smaller than a pixel. Fit it twice to see what mipmapping does:
+# Strong minification: 256x256 maps seen by low cameras at 128x128 (2x2 samples per
+# pixel in the fit), so far texels are up to 11x smaller than a sub-pixel and a far
+# pixel covers about 3 x 20 texels. The material is diffuse (k_s = 0) with a shallow
+# normal map, so the shading model is not the bottleneck and the comparison is about
+# the albedo lookups. Fit it twice to see what mipmapping does:
 #   invrender run configs/demo_minified.yaml                 (fit.mip: linear, default)
-#   invrender run configs/demo_minified.yaml name=demo_minified_bilinear fit.mip=none
+#   invrender fit configs/demo_minified.yaml fit.mip=none --out runs/demo_minified/fit_bilinear
 # experiments/minification/ has the comparison.
 name: demo_minified
 output_dir: runs
 scene:
   mesh: quad
   map_resolution: 256
-  height_scale: 0.02
+  height_scale: 0.003
 material:
   model: lambert_ggx
-  k_s: 0.2
+  k_s: 0.0     # diffuse: the roughness map is not seen (its scores mean nothing here)
 render:
   views: 10
   test_views: 2
@@ -24,3 +27,4 @@ render:
 fit:
   steps: 120
   supersample: 2
+  threads: 1   # the shared 2-core machine: one thread per fit is the fastest there
