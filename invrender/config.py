@@ -126,6 +126,9 @@ class FitConfig:
     max_anisotropy: int = _f(16, "anisotropic probes at most (1 = isotropic)", min=1, max=16)
     light_samples: int = _f(16, "stratified samples per point for area and volume lights "
                             "(a fixed set, so the loss is smooth)", min=1, max=1024)
+    ambient_samples: int = _f(256, "cosine-weighted hemisphere samples per point for an "
+                              "ambient light (a uniform environment, as Mitsuba's constant "
+                              "emitter; glossy lobes need many)", min=1, max=65536)
     pyramid_levels: int = _f(5, "levels of the multi-resolution map parameterisation "
                              "(1 = plain per-texel)", min=1, max=12)
     loss: str = _f("log_l1", "image loss: 'log_l1' (L1 of log(1+x/c), robust to "
@@ -137,6 +140,16 @@ class FitConfig:
                                   min=0.0)
     roughness_init: float = _f(0.5, "initial roughness", min=0.01, max=1.0)
     albedo_init: float = _f(0.5, "initial albedo", min=0.0, max=1.0)
+    refine_cameras: bool = _f(False, "also refine the train cameras' poses (rotation and "
+                              "translation per camera); each step then rasterizes the "
+                              "train views again")
+    refine_vertices: bool = _f(False, "also refine the vertex positions (smoothed by "
+                               "vertex_smoothness); each step then rasterizes the train "
+                               "views again")
+    geometry_lr: float = _f(1e-3, "Adam learning rate of the pose (radians, scene units) "
+                            "and vertex parameters", min=0.0, max=1.0)
+    vertex_smoothness: float = _f(10.0, "weight of the squared uniform Laplacian of the "
+                                  "vertex offsets", min=0.0)
     eval_every: int = _f(50, "steps between map-error evaluations in curve.csv", min=1)
     checkpoint_every: int = _f(50, "steps between checkpoints", min=1)
     threads: int = _f(0, "torch CPU threads (0 = torch's default)", min=0)

@@ -189,7 +189,9 @@ def export_stage(cfg: Config, dataset_dir: Path, fit_dir: Path, out: Path, log=p
                                             float(fm.get("height_scale", ds.height_scale)))
     maps = {p.name: m[p.name][..., :p.channels] for p in spec.params}
     maps.update(height=height, normal=decode_normal(m["normal"][..., :3]))
-    manifest = export_package(out, ds.load_mesh(), maps, dict(ds.material), height_scale)
+    refined = fit_dir / "mesh.obj"  # written by fit.refine_vertices
+    mesh = load_mesh(refined) if refined.is_file() else ds.load_mesh()
+    manifest = export_package(out, mesh, maps, dict(ds.material), height_scale)
     mark_done(out, {"files": len(manifest.get("files", {}))})
     log(f"[export] package -> {out}")
     return manifest

@@ -188,3 +188,35 @@ def test_dataset_writer_renders_each_plugin_model_as_torch_does(mi, scenes, mode
     p = psnr(img, ref)
     print(f"\n[{model} on {scene_name}] PSNR {p:.2f} dB, peak {ref.max():.3f}")
     assert p >= 40.0
+
+
+def test_fit_ambient_term_matches_mitsuba_constant_emitter_on_a_glossy_sphere(mi, scenes):
+    """The fit models an ambient light as Mitsuba's ``constant`` emitter (a uniform
+    environment, :func:`~invrender.shading.lights.ambient_incident`): on a glossy
+    ``lambert_ggx`` sphere its render (``fit.forward.render``, 4×4 sub-pixel samples ×
+    4096 hemisphere samples) matches Mitsuba's 512-spp ``direct`` render on the fully
+    covered pixels (≥ 40 dB; the fit's default 256 samples, ~27 dB here, err at grazing
+    views, printed), where the classic ``ρ L_a`` term misses the glossy lobe's share."""
+    from invrender.fit.forward import build_gbuffer
+    from invrender.fit.forward import render as fit_render
+
+    mesh, cam = scenes["sphere"]
+    light = L.AmbientLight([0.5, 0.6, 0.7])
+    params = {"albedo": ALBEDO, "roughness": 0.3}
+    material = {"model": "lambert_ggx", "k_s": 0.5}
+    maps = const_maps(params)
+    maps["normal"] = torch.tensor([0.0, 0.0, 1.0]).expand(4, 4, 3).clone()
+    img = fit_render(mesh, maps, cam, [light], material, supersample=4,
+                     ambient_samples=4096).numpy()
+    img_default = fit_render(mesh, maps, cam, [light], material, supersample=4).numpy()
+    ref = mitsuba_image(mi, mesh, cam, material_bsdf(mi, const_maps(params), material), light,
+                        512, {"type": "direct", "emitter_samples": 1, "bsdf_samples": 1})
+    inside = (build_gbuffer(mesh, cam, 4).coverage >= 1.0).view(RES, RES).numpy()
+    classic = np.asarray(ALBEDO, np.float32) * np.asarray(light.radiance, np.float32)
+    p = psnr(img[inside], ref[inside])
+    p_classic = psnr(np.broadcast_to(classic, ref[inside].shape), ref[inside])
+    p_default = psnr(img_default[inside], ref[inside])
+    print(f"\n[fit ambient on sphere] PSNR {p:.2f} dB at 4096 samples, {p_default:.2f} dB at "
+          f"256 (classic rho*L_a: {p_classic:.2f} dB)")
+    assert p >= 40.0
+    assert p > p_classic + 5.0

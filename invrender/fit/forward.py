@@ -13,7 +13,6 @@ from dataclasses import dataclass
 
 import torch
 
-from invrender.errors import InvrenderError
 from invrender.ops.raster import interpolate, rasterize
 from invrender.ops.texture import (
     LinearOperator,
@@ -28,7 +27,7 @@ from invrender.scene.lights import AmbientLight, Light
 from invrender.scene.maps import MaterialMaps
 from invrender.scene.mesh import Mesh
 from invrender.shading.brdf import safe_normalize
-from invrender.shading.lights import incident
+from invrender.shading.lights import ambient_incident, incident
 from invrender.shading.models import ModelSpec, get_model
 
 
@@ -64,31 +63,47 @@ class GBuffer:
         return int(self.pixel.shape[0])
 
 
-def build_gbuffer(mesh: Mesh, camera: Camera, supersample: int = 2) -> GBuffer:
-    """Rasterize ``mesh`` for ``camera`` at ``supersample²`` samples per pixel."""
+def build_gbuffer(mesh: Mesh, camera: Camera, supersample: int = 2, *,
+                  positions: torch.Tensor | None = None, normals: torch.Tensor | None = None,
+                  world_to_camera: torch.Tensor | None = None) -> GBuffer:
+    """Rasterize ``mesh`` for ``camera`` at ``supersample²`` samples per pixel.
+
+    Args:
+        positions, normals: ``[V, 3]`` vertex positions and normals to use instead of the
+            mesh's (the refined geometry of :mod:`invrender.fit.geometry`).
+        world_to_camera: ``[4, 4]`` pose to use instead of the camera's (its
+            intrinsics are kept).
+    Returns:
+        The covered samples; differentiable with respect to ``positions``, ``normals``
+        and ``world_to_camera`` (through the barycentrics; coverage is not).
+    """
     if supersample < 1:
         raise ValueError(f"supersample must be >= 1, got {supersample}")
     s = supersample
     big = camera.scaled(s)
-    clip_m = torch.as_tensor(big.world_to_clip(), dtype=torch.float64)
-    pos_h = torch.cat([mesh.positions.double(), torch.ones(len(mesh.positions), 1,
-                                                           dtype=torch.float64)], 1)
+    pos = mesh.positions if positions is None else positions
+    nrm = mesh.normals if normals is None else normals
+    w2c = (torch.as_tensor(camera.world_to_camera(), dtype=torch.float64)
+           if world_to_camera is None else world_to_camera.double())
+    clip_m = torch.as_tensor(big.projection(), dtype=torch.float64) @ w2c
+    pos_h = torch.cat([pos.double(), torch.ones(len(pos), 1, dtype=torch.float64)], 1)
     clip = (pos_h @ clip_m.T)[None]
     rast = rasterize(clip, mesh.faces, (big.height, big.width))
-    attrs = torch.cat([mesh.uvs, mesh.positions, mesh.normals, mesh.tangents], dim=1)
-    rast.bary = rast.bary.float()
-    a = interpolate(attrs.float(), rast, mesh.faces)[0].view(-1, attrs.shape[1])
-    _, uv_grad = interpolate(mesh.uvs.double(), rast, mesh.faces, with_grad=True)
     covered = rast.mask[0].view(-1)
     idx = torch.nonzero(covered).squeeze(1)
-    a = a[idx]
+    attrs = torch.cat([mesh.uvs.to(pos.dtype), pos, nrm.to(pos.dtype),
+                       mesh.tangents.to(pos.dtype)], dim=1).float()
+    rast.bary = rast.bary.float()
+    a = interpolate(attrs, rast, mesh.faces)[0].view(-1, attrs.shape[1])[idx]
+    rast.bary = rast.bary.double()
+    _, uv_grad = interpolate(mesh.uvs.double(), rast, mesh.faces, with_grad=True)
     uv_grad = uv_grad[0].reshape(-1, 4)[idx].float()
     uv, p, n, t = a[:, 0:2], a[:, 2:5], a[:, 5:8], a[:, 8:12]
     n = safe_normalize(n)
     tan = safe_normalize(t[:, :3] - n * (n * t[:, :3]).sum(-1, keepdim=True))
     sign = torch.where(t[:, 3:4] < 0, -1.0, 1.0)
     bit = sign * torch.linalg.cross(n, tan)
-    eye = torch.as_tensor(camera.position, dtype=torch.float32)
+    eye = torch.linalg.inv(w2c)[:3, 3].float()
     view = safe_normalize(eye - p)
     row = idx // big.width
     col = idx % big.width
@@ -97,6 +112,45 @@ def build_gbuffer(mesh: Mesh, camera: Camera, supersample: int = 2) -> GBuffer:
         0, pixel, torch.full((len(pixel),), 1.0 / (s * s)))
     return GBuffer(pixel, uv, uv_grad, p, n, tan, bit, view, 1.0 / (s * s), coverage,
                    camera.height, camera.width)
+
+
+def light_tables(position: torch.Tensor, normal: torch.Tensor, view_dir: torch.Tensor,
+                 frame_lights: Sequence[Sequence[Light]], light_samples: int = 16,
+                 ambient_samples: int = 256) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per sample and frame, the light sample directions and incident factors.
+
+    Args:
+        position, normal, view_dir: ``[N, 3]`` of one camera's samples (``normal`` is
+            the interpolated surface normal that decides what is above the horizon).
+        frame_lights: per frame, the lights that were on.
+        light_samples: stratified samples per point for area and volume lights.
+        ambient_samples: cosine-weighted hemisphere samples for an ambient light (a
+            uniform environment, :func:`~invrender.shading.lights.ambient_incident`;
+            glossy lobes need many: 256 is within 2 % of the converged directional albedo
+            of GGX at roughness 0.3 except at grazing views).
+    Returns:
+        ``(light_dir, light_scale)``, both ``[N, F, K, 3]`` (``K`` = the most light samples
+        of any frame; padding and samples below the horizon, or seen from below, have a
+        zero scale). Differentiable with respect to the inputs.
+    """
+    frames = []
+    for lights in frame_lights:
+        inc = [ambient_incident(lt, normal, ambient_samples) if isinstance(lt, AmbientLight)
+               else incident(lt, position, light_samples) for lt in lights]
+        if not inc:
+            z = position.new_zeros(len(position), 1, 3)
+            frames.append((z, z))
+            continue
+        frames.append((torch.cat([i.direction for i in inc], 1),
+                       torch.cat([i.radiance for i in inc], 1)))
+    K = max([d.shape[1] for d, _ in frames], default=1)
+    pad = [(torch.nn.functional.pad(d, (0, 0, 0, K - d.shape[1])),
+            torch.nn.functional.pad(e, (0, 0, 0, K - e.shape[1]))) for d, e in frames]
+    light_dir = torch.stack([d for d, _ in pad], 1)
+    light_scale = torch.stack([e for _, e in pad], 1)
+    above = ((normal[:, None, None] * light_dir).sum(-1, keepdim=True) > 0) & (
+        (normal * view_dir).sum(-1, keepdim=True)[:, None, None] > 0)
+    return light_dir, torch.where(above, light_scale, torch.zeros_like(light_scale))
 
 
 @dataclass
@@ -244,44 +298,29 @@ DEFAULT_TEXTURE = TextureFilter()
 
 
 def prepare_fixed(batch: SampleBatch, map_size: tuple[int, int],
-                  texture: TextureFilter = DEFAULT_TEXTURE, light_samples: int = 16
-                  ) -> FixedShading:
+                  texture: TextureFilter = DEFAULT_TEXTURE, light_samples: int = 16,
+                  ambient_samples: int = 256) -> FixedShading:
     """Precompute the fixed parts of shading ``batch`` with maps of ``map_size``.
 
     Args:
         texture: the lookup filter (mipmapping only where some sample is minified).
-        light_samples: stratified samples per point for area and volume lights.
-    Raises:
-        InvrenderError: a frame has an ambient light (not modelled by the fit yet).
+        light_samples, ambient_samples: see :func:`light_tables`.
     """
     b = batch
     F_ = b.frames
-    per_camera: list[list[tuple[torch.Tensor, torch.Tensor]]] = []
-    K = 1
+    per_camera = []
     for c, cam_lights in enumerate(b.lights):
-        x = b.position[b.sample_camera == c]
-        frames = []
-        for lights in cam_lights:
-            if any(isinstance(lt, AmbientLight) for lt in lights):
-                raise InvrenderError("the fit does not model ambient lights yet; remove the "
-                                     "'ambient' entries from the dataset's lights")
-            inc = [incident(lt, x, light_samples) for lt in lights]
-            d = torch.cat([i.direction for i in inc], dim=1)
-            e = torch.cat([i.radiance for i in inc], dim=1)
-            frames.append((d, e))
-            K = max(K, d.shape[1])
-        per_camera.append(frames)
+        sel = b.sample_camera == c
+        per_camera.append(light_tables(b.position[sel], b.normal[sel], b.view_dir[sel],
+                                       cam_lights, light_samples, ambient_samples))
+    K = max([d.shape[2] for d, _ in per_camera], default=1)
     n = b.num_samples
     light_dir = torch.zeros(n, F_, K, 3)
     light_scale = torch.zeros(n, F_, K, 3)
-    for c, frames in enumerate(per_camera):
+    for c, (d, e) in enumerate(per_camera):
         idx = torch.nonzero(b.sample_camera == c).squeeze(1)
-        for f, (d, e) in enumerate(frames):
-            light_dir[idx, f, : d.shape[1]] = d
-            light_scale[idx, f, : e.shape[1]] = e
-    above = ((b.normal[:, None, None] * light_dir).sum(-1, keepdim=True) > 0) & (
-        (b.normal * b.view_dir).sum(-1, keepdim=True)[:, None, None] > 0)
-    light_scale = torch.where(above, light_scale, torch.zeros_like(light_scale))
+        light_dir[idx, : d.shape[1], : d.shape[2]] = d
+        light_scale[idx, : e.shape[1], : e.shape[2]] = e
     P = b.targets.shape[0]
     resolve = LinearOperator(b.sample_pixel, torch.arange(n),
                              torch.full((n,), float(b.weight)), (P, n))
@@ -300,7 +339,8 @@ def prepare_fixed(batch: SampleBatch, map_size: tuple[int, int],
 
 def render(mesh: Mesh, maps: MaterialMaps | dict[str, torch.Tensor], camera: Camera,
            lights: Sequence[Light], material: dict, supersample: int = 2,
-           light_samples: int = 16, texture: TextureFilter = DEFAULT_TEXTURE) -> torch.Tensor:
+           light_samples: int = 16, texture: TextureFilter = DEFAULT_TEXTURE,
+           ambient_samples: int = 256) -> torch.Tensor:
     """Render one image ``[H, W, 3]`` of ``mesh`` with ``maps`` under ``lights`` (summed).
 
     The PyTorch counterpart of the Mitsuba dataset renderer (direct lighting, no
@@ -316,7 +356,7 @@ def render(mesh: Mesh, maps: MaterialMaps | dict[str, torch.Tensor], camera: Cam
     gb = build_gbuffer(mesh, camera, supersample)
     batch = make_batch([gb], [[0]], [[list(lights)]], None)
     size = tuple(values["normal"].shape[:2])
-    fixed = prepare_fixed(batch, size, texture, light_samples)
+    fixed = prepare_fixed(batch, size, texture, light_samples, ambient_samples)
     pix = render_fixed(stack_maps(values, spec), fixed, material)[:, 0]
     out = pix.new_zeros(camera.height * camera.width, 3)
     out[batch.pixel_index] = pix

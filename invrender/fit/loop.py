@@ -1,7 +1,9 @@
 """The deferred fit: rasterize each camera once, then optimise the maps with Adam.
 
-All frames seen from one camera share that camera's G-buffer (the geometry and the
-cameras are fixed, so nothing is re-rasterized during the fit).
+All frames seen from one camera share that camera's G-buffer. With the geometry and
+the cameras fixed (the default) nothing is re-rasterized during the fit; with
+``fit.refine_cameras`` or ``fit.refine_vertices`` every step rasterizes the train
+cameras again (:mod:`invrender.fit.geometry`).
 """
 
 from __future__ import annotations
@@ -31,12 +33,13 @@ from invrender.fit.forward import (
     shade_fixed_samples,
     stack_maps,
 )
+from invrender.fit.geometry import GeometryParams, ViewTarget, render_view, texel_levels
 from invrender.fit.losses import image_loss
 from invrender.fit.metrics import map_errors
 from invrender.fit.params import MaterialParams, laplacian_penalty
 from invrender.io import atomic_path, write_exr, write_json, write_png, write_text
 from invrender.scene.maps import encode_normal
-from invrender.scene.mesh import Mesh
+from invrender.scene.mesh import Mesh, save_obj
 from invrender.shading.models import ModelSpec, get_model
 
 
@@ -53,30 +56,54 @@ class FrameSet:
     batch: SampleBatch
     fixed: FixedShading
     cameras: int
+    coverage: list[torch.Tensor] | None = None  # per camera ``[H·W]`` at the start
 
     @property
     def frames(self) -> int:
         return int(sum(1 for cam in self.batch.frame_ids for i in cam if i >= 0))
 
 
-def build_frame_set(dataset: Dataset, mesh: Mesh, frame_ids: list[int], supersample: int,
-                    map_size: tuple[int, int], light_samples: int = 16,
-                    texture: TextureFilter = DEFAULT_TEXTURE) -> FrameSet | None:
-    """Rasterize each distinct camera of ``frame_ids`` once and load the images."""
-    if not frame_ids:
-        return None
+def group_by_camera(dataset: Dataset, frame_ids: list[int]) -> list[list[int]]:
+    """``frame_ids`` grouped by their camera (first-seen order)."""
     by_cam: dict[tuple, list[int]] = {}
     for i in frame_ids:
         by_cam.setdefault(_camera_key(dataset.frames[i].camera), []).append(i)
+    return list(by_cam.values())
+
+
+def build_views(dataset: Dataset, groups: list[list[int]], first_index: int,
+                coverage: list[torch.Tensor]) -> list[ViewTarget]:
+    """The re-rasterizing path's cameras: per group, its images and the loss mask
+    (pixels fully covered at the start, ``coverage [H·W]`` from the fixed G-buffer)."""
+    views = []
+    for k, fids in enumerate(groups):
+        targets = torch.stack([torch.from_numpy(dataset.load_image(i)).reshape(-1, 3)
+                               for i in fids])
+        views.append(ViewTarget(dataset.frames[fids[0]].camera, first_index + k,
+                                [dataset.frames[i].lights for i in fids], targets,
+                                coverage[k] >= 1.0 - 1e-6))
+    return views
+
+
+def build_frame_set(dataset: Dataset, mesh: Mesh, frame_ids: list[int], supersample: int,
+                    map_size: tuple[int, int], light_samples: int = 16,
+                    texture: TextureFilter = DEFAULT_TEXTURE, ambient_samples: int = 256
+                    ) -> FrameSet | None:
+    """Rasterize each distinct camera of ``frame_ids`` once and load the images."""
+    if not frame_ids:
+        return None
     gbs, ids, lights, targets = [], [], [], []
-    for fids in by_cam.values():
+    for fids in group_by_camera(dataset, frame_ids):
         gbs.append(build_gbuffer(mesh, dataset.frames[fids[0]].camera, supersample))
         ids.append(fids)
         lights.append([dataset.frames[i].lights for i in fids])
         targets.append(torch.stack([torch.from_numpy(dataset.load_image(i)).reshape(-1, 3)
                                     for i in fids]))
     batch = make_batch(gbs, ids, lights, targets)
-    return FrameSet(batch, prepare_fixed(batch, map_size, texture, light_samples), len(gbs))
+    fs = FrameSet(batch, prepare_fixed(batch, map_size, texture, light_samples,
+                                       ambient_samples), len(gbs))
+    fs.coverage = [gb.coverage for gb in gbs]
+    return fs
 
 
 def masked_psnr(pred: torch.Tensor, fs: FrameSet) -> float:
@@ -191,16 +218,35 @@ class Fitter:
             if p.lobe:
                 group.update(factor=cfg.roughness_lr_factor, delay=cfg.roughness_delay)
             groups.append(group)
-        self.opt = torch.optim.Adam(groups, lr=cfg.lr)
         self.step = 0
         self.elapsed = 0.0
         self.curve_rows: list[dict] = []
         t0 = time.perf_counter()
         texture = TextureFilter(cfg.mip, cfg.max_anisotropy)
         self.train = build_frame_set(dataset, self.mesh, dataset.split["train"],
-                                     cfg.supersample, resolution, cfg.light_samples, texture)
+                                     cfg.supersample, resolution, cfg.light_samples, texture,
+                                     cfg.ambient_samples)
         self.test = build_frame_set(dataset, self.mesh, dataset.split["test"],
-                                    cfg.supersample, resolution, cfg.light_samples, texture)
+                                    cfg.supersample, resolution, cfg.light_samples, texture,
+                                    cfg.ambient_samples)
+        self.rasterizations = self.train.cameras + (self.test.cameras if self.test else 0)
+        self.texture = texture
+        self.geometry: GeometryParams | None = None
+        self.views: list[ViewTarget] = []
+        self.test_views: list[ViewTarget] = []
+        if cfg.refine_cameras or cfg.refine_vertices:
+            train_groups = group_by_camera(dataset, dataset.split["train"])
+            test_groups = group_by_camera(dataset, dataset.split["test"])
+            cams = [dataset.frames[g[0]].camera for g in train_groups + test_groups]
+            self.geometry = GeometryParams(self.mesh, cams, cfg.refine_vertices,
+                                           cfg.refine_cameras)
+            self.views = build_views(dataset, train_groups, 0, self.train.coverage)
+            if self.test is not None:
+                self.test_views = build_views(dataset, test_groups, len(train_groups),
+                                              self.test.coverage)
+            geo = [t for t in self.geometry.parameters() if t.requires_grad]
+            groups.append({"params": geo, "factor": cfg.geometry_lr / max(cfg.lr, 1e-12)})
+        self.opt = torch.optim.Adam(groups, lr=cfg.lr)
         self.setup_seconds = time.perf_counter() - t0
         self.constrained = (constrained_texels(self.train, self.true, self.material)
                             if self.true is not None else None)
@@ -215,7 +261,10 @@ class Fitter:
 
     def save_checkpoint(self) -> None:
         state = {"step": self.step, "elapsed": self.elapsed, "params": self.params.state_dict(),
-                 "opt": self.opt.state_dict(), "curve": self.curve_rows}
+                 "opt": self.opt.state_dict(), "curve": self.curve_rows,
+                 "rasterizations": self.rasterizations}
+        if self.geometry is not None:
+            state["geometry"] = self.geometry.state_dict()
         with atomic_path(self.checkpoint_path) as tmp:
             torch.save(state, tmp)
 
@@ -225,6 +274,8 @@ class Fitter:
         try:
             state = torch.load(self.checkpoint_path, weights_only=False)
             self.params.load_state_dict(state["params"])
+            if self.geometry is not None:
+                self.geometry.load_state_dict(state["geometry"])
             self.opt.load_state_dict(state["opt"])
         except Exception as e:
             raise InvrenderError(f"cannot resume from {self.checkpoint_path} ({e}); "
@@ -232,6 +283,7 @@ class Fitter:
         self.step = int(state["step"])
         self.elapsed = float(state["elapsed"])
         self.curve_rows = list(state["curve"])
+        self.rasterizations = int(state.get("rasterizations", self.rasterizations))
         return True
 
     # -- optimisation ---------------------------------------------------------------
@@ -240,13 +292,51 @@ class Fitter:
         return render_fixed(stack_maps(maps, self.spec), fs.fixed, self.material,
                             self.shade_fn)
 
+    def render_views(self, views: list[ViewTarget], maps: dict[str, torch.Tensor]
+                     ) -> list[torch.Tensor]:
+        """Re-rasterize ``views`` with the current geometry: per view ``[F, H·W, 3]``."""
+        assert self.geometry is not None
+        levels = texel_levels(stack_maps(maps, self.spec), self.resolution, self.cfg.mip)
+        positions = self.geometry.positions()
+        normals = self.geometry.normals(positions)
+        constants = self.spec.resolve_constants(self.material)
+        out = []
+        for v in views:
+            img, _ = render_view(self.geometry, v, levels, self.spec, constants, self.texture,
+                                 self.cfg.supersample, self.cfg.light_samples,
+                                 self.cfg.ambient_samples, positions, normals)
+            out.append(img)
+        self.rasterizations += len(views)
+        return out
+
+    def views_psnr(self, views: list[ViewTarget], maps: dict[str, torch.Tensor]) -> float:
+        """PSNR (clip to [0, 1]) over the loss pixels of every frame of ``views``."""
+        se, count = 0.0, 0
+        for v, img in zip(views, self.render_views(views, maps), strict=True):
+            d = (img[:, v.mask].clamp(0, 1) - v.targets[:, v.mask].clamp(0, 1)) ** 2
+            se += float(d.mean(-1).sum())
+            count += int(d.shape[0] * d.shape[1])
+        mse = se / max(count, 1)
+        return float("inf") if mse <= 0 else -10 * math.log10(mse)
+
     def loss(self, maps: dict[str, torch.Tensor]) -> torch.Tensor:
         cfg = self.cfg
-        fs = self.train
-        pred = self.render(fs, maps)
-        valid = fs.batch.frame_valid[..., None]
-        per = image_loss(pred, fs.batch.targets, cfg.loss, cfg.loss_scale, reduce=False)
-        loss = (per * valid).sum() / (valid.sum() * 3)
+        if self.geometry is not None:
+            total, count = 0.0, 0
+            for v, img in zip(self.views, self.render_views(self.views, maps), strict=True):
+                per = image_loss(img[:, v.mask], v.targets[:, v.mask], cfg.loss,
+                                 cfg.loss_scale, reduce=False)
+                total = total + per.sum()
+                count += per.numel()
+            loss = total / max(count, 1)
+            if cfg.refine_vertices and cfg.vertex_smoothness > 0:
+                loss = loss + cfg.vertex_smoothness * self.geometry.smoothness()
+        else:
+            fs = self.train
+            pred = self.render(fs, maps)
+            valid = fs.batch.frame_valid[..., None]
+            per = image_loss(pred, fs.batch.targets, cfg.loss, cfg.loss_scale, reduce=False)
+            loss = (per * valid).sum() / (valid.sum() * 3)
         if cfg.height_smoothness > 0:
             loss = loss + cfg.height_smoothness * laplacian_penalty(maps["height"])
         return loss
@@ -259,9 +349,20 @@ class Fitter:
                 out.update(map_errors(maps, self.true, self.spec, self.constrained,
                                       self.height_scale))
             if with_images:
-                for name, fs in (("train", self.train), ("test", self.test)):
-                    if fs is not None:
-                        out[f"psnr_{name}"] = masked_psnr(self.render(fs, maps), fs)
+                out.update(self.image_scores(maps, ""))
+        return out
+
+    def image_scores(self, maps: dict[str, torch.Tensor], suffix: str) -> dict[str, float]:
+        """``psnr_train<suffix>`` / ``psnr_test<suffix>`` of ``maps``."""
+        out = {}
+        if self.geometry is not None:
+            for name, views in (("train", self.views), ("test", self.test_views)):
+                if views:
+                    out[f"psnr_{name}{suffix}"] = self.views_psnr(views, maps)
+            return out
+        for name, fs in (("train", self.train), ("test", self.test)):
+            if fs is not None:
+                out[f"psnr_{name}{suffix}"] = masked_psnr(self.render(fs, maps), fs)
         return out
 
     def run(self, resume: bool = False, progress: bool = True) -> dict:
@@ -307,6 +408,18 @@ class Fitter:
             bar.close()
         return self.finish()
 
+    def save_geometry(self) -> None:
+        """``mesh.obj`` (refined vertices) and ``cameras.json`` (refined train and
+        held-out camera poses, per frame) next to the maps."""
+        assert self.geometry is not None
+        if self.cfg.refine_vertices:
+            save_obj(self.geometry.refined_mesh(), self.out_dir / "mesh.obj")
+        groups = (group_by_camera(self.dataset, self.dataset.split["train"])
+                  + group_by_camera(self.dataset, self.dataset.split["test"]))
+        with torch.no_grad():
+            rows = _camera_rows(self.dataset, groups, self.geometry)
+        write_json(self.out_dir / "cameras.json", {"frames": rows})
+
     def write_curve(self) -> None:
         keys: list[str] = []
         for r in self.curve_rows:
@@ -324,13 +437,11 @@ class Fitter:
         save_maps(self.out_dir / "maps", maps, self.spec)
         metrics = self.evaluate(with_images=True)
         if self.true is not None:
-            floor = {}
             with torch.no_grad():
-                for name, fs in (("train", self.train), ("test", self.test)):
-                    if fs is not None:
-                        floor[f"psnr_{name}_true_maps"] = masked_psnr(
-                            self.render(fs, self.true), fs)
-            metrics.update(floor)
+                metrics.update(self.image_scores(self.true, "_true_maps"))
+        if self.geometry is not None:
+            self.save_geometry()
+            metrics.update({k: round(v, 6) for k, v in self.geometry.pose_change().items()})
         metrics.update({
             "model": self.spec.name,
             "steps": self.step,
@@ -341,6 +452,9 @@ class Fitter:
             "test_frames": self.test.frames if self.test is not None else 0,
             "cameras_rasterized": self.train.cameras + (
                 self.test.cameras if self.test is not None else 0),
+            "rasterizations": self.rasterizations,
+            "refined": [k for k, on in (("cameras", self.cfg.refine_cameras),
+                                        ("vertices", self.cfg.refine_vertices)) if on],
             "shaded_samples_per_step": self.train.batch.num_samples * self.train.fixed.frames,
             "compiled": self.shade_fn is not shade_fixed_samples,
             "max_minification": round(self.train.fixed.minification, 3),
@@ -356,6 +470,23 @@ class Fitter:
         write_json(self.out_dir / "metrics.json", metrics)
         self.write_curve()
         return metrics
+
+
+def _relative(path: Path, root: Path) -> str:
+    try:
+        return Path(path).relative_to(root).as_posix()
+    except ValueError:
+        return str(path)
+
+
+def _camera_rows(dataset: Dataset, groups: list[list[int]], geometry: GeometryParams
+                 ) -> list[dict]:
+    rows = []
+    for k, fids in enumerate(groups):
+        c2w = geometry.camera_to_world(k).detach().numpy()
+        rows += [{"frame": i, "file_path": _relative(dataset.frames[i].image_path, dataset.root),
+                  "transform_matrix": c2w.tolist()} for i in fids]
+    return rows
 
 
 def _compiled_shading():

@@ -16,8 +16,12 @@
 - box / sphere volume (optically thin, uniform emission ``ε``): stratified directions
   in the cone of the volume's bounding sphere, ``E_j = ε · chord(x, l_j) · Ω / S``
   (the radiance along a ray through such a volume is ``ε`` times the chord length);
-- ambient: no directions; :func:`shade` adds ``L_a · ρ_d`` (the model's diffuse
-  reflectance), and skips it when ``L_a = 0``.
+- ambient: :func:`shade` adds the classic ``L_a · ρ_d`` (the model's diffuse
+  reflectance; the lecture notes' ambient term), and skips it when ``L_a = 0``.
+  :func:`ambient_incident` gives instead the sample set of a uniform environment of
+  radiance ``L_a`` (what Mitsuba's ``constant`` emitter is): stratified cosine-weighted
+  directions about the normal, ``E_j = π L_a / (S cos θ_j)``, so that every model's
+  glossy lobe sees it too (for a Lambertian surface both agree). The fit uses this one.
 
 The sample sets are deterministic (a fixed ``k × k`` grid, ``k = round(√samples)``)
 so the rendered image is a smooth function of every parameter (no noise in the loss).
@@ -45,8 +49,8 @@ from invrender.scene.lights import (
 )
 from invrender.shading.brdf import safe_normalize
 
-__all__ = ["IncidentLight", "incident", "shade", "ambient_radiance", "grid", "orthonormal_basis",
-           "DEFAULT_SAMPLES"]
+__all__ = ["IncidentLight", "incident", "ambient_incident", "shade", "ambient_radiance", "grid",
+           "orthonormal_basis", "DEFAULT_SAMPLES"]
 
 DEFAULT_SAMPLES = 64
 
@@ -251,6 +255,27 @@ def incident(light: Light, position: torch.Tensor,
         return _volume(light, position, samples)
     raise TypeError(f"no incident samples for {type(light).__name__}; ambient light is added "
                     "by shade()")
+
+
+def ambient_incident(light: AmbientLight, normal: torch.Tensor,
+                     samples: int = DEFAULT_SAMPLES) -> IncidentLight:
+    """A uniform environment of radiance ``L_a`` over the hemisphere of ``normal``
+    ``[..., 3]`` (unit) as ``S`` stratified cosine-weighted samples (Malley's method on
+    the concentric disk): ``l_j`` and ``E_j = π L_a / (S max(n·l_j, 10⁻⁴))``, so that
+    ``Σ_j f_r E_j (n·l_j) → ∫ f_r L_a cos θ dω`` (Pharr et al., PBRT 13.6.3).
+
+    Args:
+        samples: rounded to a square ``k²`` as :func:`grid` does.
+    """
+    s, t = grid(samples, normal.dtype, normal.device)
+    dx, dy = concentric_disk(s, t)
+    dz = torch.sqrt((1.0 - dx * dx - dy * dy).clamp_min(1e-8))
+    a, b = orthonormal_basis(normal)
+    l = (dx[:, None] * a[..., None, :] + dy[:, None] * b[..., None, :]
+         + dz[:, None] * normal[..., None, :])
+    weight = (math.pi / s.shape[0]) / dz.clamp_min(1e-4)
+    e = _t(light.radiance, normal) * weight[:, None]
+    return IncidentLight(l, e.expand(*l.shape[:-1], e.shape[-1]))
 
 
 def ambient_radiance(lights: Sequence[Light], like: torch.Tensor) -> torch.Tensor | None:

@@ -1,0 +1,221 @@
+"""Geometry and camera refinement: the fit's re-rasterizing path.
+
+When no geometry or camera parameter requires a gradient the fit rasterizes each
+camera once (:mod:`invrender.fit.forward`'s fixed path). When the user refines vertex
+positions (``fit.refine_vertices``) or camera poses (``fit.refine_cameras``), every
+step rasterizes the train cameras again with the current parameters and shades the
+samples with the differentiable sampler (:func:`invrender.ops.texture.sample`), so
+that gradients reach the vertices and poses through the barycentrics (the positions,
+uv, normals and view directions they interpolate) as in nvdiffrast's ``rasterize``.
+Coverage itself is not differentiated: silhouette pixels are left out of the loss
+(the soft rasterizer, :mod:`invrender.ops.soft_raster`, is the tool for silhouettes).
+
+Pose parameterisation: ``world_to_camera = [exp(ω^) | t] · world_to_camera_0``
+(rotation ``ω`` as an axis-angle vector in radians, translation ``t`` in scene units,
+both zero at the start), applied on the camera side so that ``ω`` rotates about the
+camera's own centre. The first train camera is the reference and stays fixed: the
+maps are free too, so moving all cameras together (with the texture sliding along the
+surface) would otherwise be a direction no image constrains — as in bundle
+adjustment. Vertex offsets are regularised by the squared uniform Laplacian (so the
+surface moves smoothly, Sorkine 2005) times ``vertex_smoothness``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+
+from invrender.fit.forward import (
+    TextureFilter,
+    build_gbuffer,
+    light_tables,
+    shade_fixed_samples,
+)
+from invrender.ops.texture import build_mips, max_minification, sample
+from invrender.scene.camera import Camera
+from invrender.scene.lights import Light
+from invrender.scene.mesh import Mesh, vertex_normals
+from invrender.shading.models import ModelSpec
+
+
+def skew(w: torch.Tensor) -> torch.Tensor:
+    """``[..., 3, 3]`` cross-product matrix of ``w`` ``[..., 3]``."""
+    z = torch.zeros_like(w[..., 0])
+    x, y, zz = w.unbind(-1)
+    return torch.stack([torch.stack([z, -zz, y], -1), torch.stack([zz, z, -x], -1),
+                        torch.stack([-y, x, z], -1)], -2)
+
+
+def pose_delta(rotation: torch.Tensor, translation: torch.Tensor) -> torch.Tensor:
+    """``[..., 4, 4]`` rigid transform ``[exp(ω^) | t]`` from ``ω`` and ``t`` ``[..., 3]``
+    (``matrix_exp`` is smooth at ``ω = 0``, where Rodrigues' formula divides by |ω|)."""
+    r = torch.linalg.matrix_exp(skew(rotation))
+    top = torch.cat([r, translation[..., None]], -1)
+    bottom = torch.zeros(*rotation.shape[:-1], 1, 4, dtype=r.dtype, device=r.device)
+    bottom[..., 0, 3] = 1.0
+    return torch.cat([top, bottom], -2)
+
+
+def mesh_edges(faces: torch.Tensor) -> torch.Tensor:
+    """``[E, 2]`` the undirected edges of a triangle mesh, each once (``i < j``)."""
+    f = faces.long()
+    e = torch.cat([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    return torch.unique(torch.sort(e, dim=1).values, dim=0)
+
+
+def uniform_laplacian(x: torch.Tensor, edges: torch.Tensor) -> torch.Tensor:
+    """``L·x = x − mean of the neighbours' x`` ``[V, C]`` over the edge graph ``[E, 2]``
+    (a vertex without neighbours gets 0)."""
+    i = torch.cat([edges[:, 0], edges[:, 1]])
+    j = torch.cat([edges[:, 1], edges[:, 0]])
+    deg = torch.zeros(len(x), dtype=x.dtype).index_add_(0, i, torch.ones(len(i), dtype=x.dtype))
+    total = torch.zeros_like(x).index_add(0, i, x[j])
+    return torch.where(deg[:, None] > 0, x - total / deg.clamp_min(1.0)[:, None],
+                       torch.zeros_like(x))
+
+
+class GeometryParams(torch.nn.Module):
+    """The refinable geometry: per-vertex offsets and per-camera pose corrections.
+
+    Args:
+        mesh: the dataset's mesh (its positions are the starting point).
+        cameras: the train cameras, in the order the fit groups them.
+        vertices, poses: which of the two to refine.
+    """
+
+    def __init__(self, mesh: Mesh, cameras: Sequence[Camera], vertices: bool, poses: bool):
+        super().__init__()
+        self.mesh = mesh
+        self.cameras = list(cameras)
+        self.refine_vertices = vertices
+        self.refine_poses = poses
+        V, C = len(mesh.positions), len(self.cameras)
+        self.offset = torch.nn.Parameter(torch.zeros(V, 3, dtype=torch.float64),
+                                         requires_grad=vertices)
+        self.rotation = torch.nn.Parameter(torch.zeros(C, 3, dtype=torch.float64),
+                                           requires_grad=poses)
+        self.translation = torch.nn.Parameter(torch.zeros(C, 3, dtype=torch.float64),
+                                              requires_grad=poses)
+        self.register_buffer("base_world_to_camera", torch.stack([
+            torch.as_tensor(c.world_to_camera(), dtype=torch.float64) for c in self.cameras]))
+        self.first_fixed = poses
+        self._edges = mesh_edges(mesh.faces) if vertices else None
+
+    @property
+    def requires_grad(self) -> bool:
+        return self.refine_vertices or self.refine_poses
+
+    def positions(self) -> torch.Tensor:
+        """``[V, 3]`` float64 current vertex positions."""
+        return self.mesh.positions.double() + self.offset
+
+    def normals(self, positions: torch.Tensor) -> torch.Tensor:
+        """``[V, 3]`` vertex normals of the current geometry (the mesh's own when the
+        vertices are not refined, so imported normals are kept)."""
+        if not self.refine_vertices:
+            return self.mesh.normals.double()
+        return vertex_normals(positions, self.mesh.faces.long())
+
+    def world_to_camera(self, index: int) -> torch.Tensor:
+        """``[4, 4]`` float64 current pose of train camera ``index``."""
+        rot, trans = self.rotation[index], self.translation[index]
+        if self.first_fixed and index == 0:
+            rot, trans = rot.detach() * 0, trans.detach() * 0
+        return pose_delta(rot, trans) @ self.base_world_to_camera[index]
+
+    def camera_to_world(self, index: int) -> torch.Tensor:
+        return torch.linalg.inv(self.world_to_camera(index))
+
+    def smoothness(self) -> torch.Tensor:
+        """``Σ |L·offset|²`` over the vertices (0 when the vertices are fixed)."""
+        if self._edges is None:
+            return self.offset.new_zeros(())
+        lo = uniform_laplacian(self.offset, self._edges)
+        return (lo * lo).sum()
+
+    def refined_mesh(self) -> Mesh:
+        """The mesh with the current positions and normals (uvs and faces unchanged)."""
+        with torch.no_grad():
+            p = self.positions()
+            return Mesh.from_arrays(p.float(), self.mesh.faces, self.mesh.uvs,
+                                    self.normals(p).float())
+
+    def pose_change(self) -> dict[str, float]:
+        """Largest rotation (degrees) and translation (scene units) applied so far."""
+        with torch.no_grad():
+            rot = float(self.rotation.norm(dim=-1).max()) if len(self.cameras) else 0.0
+            tr = float(self.translation.norm(dim=-1).max()) if len(self.cameras) else 0.0
+            off = float(self.offset.norm(dim=-1).max()) if len(self.offset) else 0.0
+        return {"max_rotation_deg": rot * 57.29577951308232, "max_translation": tr,
+                "max_vertex_offset": off}
+
+
+@dataclass
+class ViewTarget:
+    """One train camera of the re-rasterizing path.
+
+    Attributes:
+        camera: intrinsics (and the starting pose); index: its row in
+            :class:`GeometryParams`; lights: per frame, the lights that were on;
+        targets: ``[F, H·W, 3]`` images; mask: ``[H·W]`` pixels the loss uses (fully
+            covered at the start: interior pixels).
+    """
+
+    camera: Camera
+    index: int
+    lights: list[list[Light]]
+    targets: torch.Tensor
+    mask: torch.Tensor
+
+
+def render_view(geometry: GeometryParams, view: ViewTarget, levels: list[torch.Tensor],
+                spec: ModelSpec, constants: dict[str, float], texture: TextureFilter,
+                supersample: int, light_samples: int, ambient_samples: int = 256,
+                positions: torch.Tensor | None = None,
+                normals: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rasterize one camera with the current geometry and shade all its frames.
+
+    Args:
+        levels: the texel table as an image ``[R, R, C + 3]`` (:func:`stack_maps`
+            reshaped) and, when mipmapping, its further pyramid levels.
+        positions, normals: ``[V, 3]`` current geometry (computed when omitted).
+    Returns:
+        ``(image [F, H·W, 3], coverage [H·W])``.
+    """
+    if positions is None:
+        positions = geometry.positions()
+    if normals is None:
+        normals = geometry.normals(positions)
+    cam = view.camera
+    gb = build_gbuffer(geometry.mesh, cam, supersample, positions=positions,
+                       normals=normals, world_to_camera=geometry.world_to_camera(view.index))
+    F = len(view.lights)
+    out = gb.uv.new_zeros(cam.height * cam.width, F * 3)
+    if gb.num_samples == 0:
+        return out.view(-1, F, 3).transpose(0, 1), gb.coverage
+    size = tuple(levels[0].shape[:2])
+    minified = (texture.mip != "none" and len(levels) > 1
+                and max_minification(gb.uv_grad.detach(), size) > 1.0)
+    if minified:
+        texels = sample(levels, gb.uv, gb.uv_grad, filter="linear", mip=texture.mip,
+                        wrap=texture.wrap, max_anisotropy=texture.max_anisotropy)
+    else:
+        texels = sample(levels[0], gb.uv, filter="linear", wrap=texture.wrap)
+    light_dir, light_scale = light_tables(gb.position, gb.normal, gb.view_dir, view.lights,
+                                          light_samples, ambient_samples)
+    K = light_dir.shape[2]
+    rad = shade_fixed_samples(texels, gb.tangent, gb.bitangent, gb.normal, gb.view_dir,
+                              light_dir.reshape(len(texels), F * K, 3),
+                              light_scale.reshape(len(texels), F * K, 3), F, K, spec.name,
+                              constants)
+    out = out.index_add(0, gb.pixel, rad * gb.weight)
+    return out.view(-1, F, 3).transpose(0, 1), gb.coverage
+
+
+def texel_levels(table: torch.Tensor, size: tuple[int, int], mip: str) -> list[torch.Tensor]:
+    """The texel table ``[R·R, C]`` as an image and (unless ``mip == "none"``) its
+    pyramid, differentiable back to the table."""
+    img = table.reshape(size[0], size[1], -1)
+    return [img] if mip == "none" else build_mips(img)

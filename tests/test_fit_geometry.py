@@ -1,0 +1,288 @@
+"""The fit's re-rasterizing path (camera and vertex refinement) and its caching rule."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from invrender.config import FitConfig
+from invrender.data.dataset import read_dataset
+from invrender.data.procedural import procedural_maps
+from invrender.fit import forward
+from invrender.fit.forward import DEFAULT_TEXTURE, TextureFilter, render, stack_maps
+from invrender.fit.geometry import (
+    GeometryParams,
+    ViewTarget,
+    mesh_edges,
+    pose_delta,
+    render_view,
+    texel_levels,
+    uniform_laplacian,
+)
+from invrender.fit.loop import Fitter
+from invrender.scene import PointLight, make_quad, orbit_cameras
+from invrender.scene.camera import Camera
+from invrender.scene.lights import AmbientLight, RectangleLight
+from invrender.scene.mesh import Mesh, load_mesh
+from invrender.shading.models import get_model
+
+LIGHTS = [PointLight([1.7, 1.6, 1.1], [7.0, 7.0, 7.0]),
+          RectangleLight([0.0, 2.0, 0.5], [0.3, 0.0, 0.0], [0.0, 0.2, 0.2], [2.0, 2.0, 2.0]),
+          AmbientLight([0.1, 0.1, 0.1])]
+MATERIAL = {"model": "lambert_ggx", "k_s": 0.2}
+
+
+def grid_mesh(n: int = 6) -> Mesh:
+    """A gently curved ``n × n`` grid over ``[-1, 1]²`` (y up), uv over ``[0, 1]²``."""
+    t = torch.linspace(-1, 1, n)
+    z, x = torch.meshgrid(t, t, indexing="ij")
+    y = 0.1 * torch.cos(1.5 * x) * torch.cos(1.5 * z)
+    p = torch.stack([x, y, z], -1).reshape(-1, 3)
+    uv = torch.stack([(x + 1) / 2, (z + 1) / 2], -1).reshape(-1, 2)
+    faces = []
+    for i in range(n - 1):
+        for j in range(n - 1):
+            a, b, c, d = i * n + j, i * n + j + 1, (i + 1) * n + j, (i + 1) * n + j + 1
+            faces += [[a, c, b], [b, c, d]]
+    return Mesh.from_arrays(p, torch.tensor(faces), uv)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    mesh = grid_mesh()
+    maps = procedural_maps(32, 0.02, mesh.uv_scale(), seed=1)
+    cams = orbit_cameras(3, 3.4, [25.0, 60.0], 40, 40, 40.0, 10.0)
+    return mesh, maps, cams
+
+
+@pytest.mark.parametrize("mip", ["none", "linear"])
+def test_rerasterized_render_equals_the_fixed_path_at_the_start(scene, mip):
+    """Zero offsets: the differentiable path renders what the cached one does."""
+    mesh, maps, cams = scene
+    spec = get_model("lambert_ggx")
+    geo = GeometryParams(mesh, cams, vertices=True, poses=True)
+    texture = TextureFilter(mip=mip)
+    levels = texel_levels(stack_maps(maps.as_dict(), spec), (32, 32), mip)
+    for c, cam in enumerate(cams):
+        ref = render(mesh, maps, cam, LIGHTS, MATERIAL, 2, texture=texture)
+        view = ViewTarget(cam, c, [LIGHTS], torch.zeros(1), torch.zeros(1))
+        with torch.no_grad():
+            img, cov = render_view(geo, view, levels, spec, spec.resolve_constants(MATERIAL),
+                                   texture, 2, 16)
+        assert img.shape == (1, cam.height * cam.width, 3)
+        assert cov.shape == (cam.height * cam.width,)
+        err = float((img[0].view_as(ref) - ref).abs().max())
+        assert err <= 2e-4 * float(ref.max())
+
+
+def test_pose_and_vertex_gradients_match_finite_differences(scene):
+    """Directional derivatives of a smooth image loss with respect to the rotation,
+    translation and vertex offsets agree with central differences (interior pixels:
+    coverage is held fixed, as the fit's loss mask does)."""
+    mesh, maps, cams = scene
+    spec = get_model("lambert_ggx")
+    cam = cams[1]
+    levels = [lv.detach() for lv in texel_levels(stack_maps(maps.as_dict(), spec), (32, 32),
+                                                 "none")]
+    geo = GeometryParams(mesh, [cams[0], cam], vertices=True, poses=True)
+    view = ViewTarget(cam, 1, [LIGHTS[:1]], torch.zeros(1), torch.zeros(1))
+    with torch.no_grad():
+        _, cov0 = render_view(geo, view, levels, spec, spec.resolve_constants(MATERIAL),
+                              DEFAULT_TEXTURE, 2, 16)
+    full = (cov0 >= 1.0).view(cam.height, cam.width)
+    inner = full.clone()  # one pixel away from the silhouette: no sample crosses it
+    inner[1:-1, 1:-1] &= full[:-2, 1:-1] & full[2:, 1:-1] & full[1:-1, :-2] & full[1:-1, 2:]
+    inner[[0, -1]] = False
+    inner[:, [0, -1]] = False
+    inner = inner.view(-1)
+    weights = torch.rand(int(inner.sum()), 3, generator=torch.Generator().manual_seed(0))
+
+    def loss() -> torch.Tensor:
+        img, _ = render_view(geo, view, levels, spec, spec.resolve_constants(MATERIAL),
+                             DEFAULT_TEXTURE, 2, 16)
+        return (img[0][inner] * weights).sum()
+
+    gen = torch.Generator().manual_seed(1)
+    for param, eps in ((geo.rotation, 2e-4), (geo.translation, 2e-4), (geo.offset, 2e-4)):
+        direction = torch.randn(param.shape, dtype=torch.float64, generator=gen)
+        if param is not geo.offset:
+            direction[0] = 0.0  # the first camera is the fixed reference
+        geo.zero_grad()
+        loss().backward()
+        analytic = float((param.grad * direction).sum())
+        with torch.no_grad():
+            param += eps * direction
+            up = float(loss())
+            param -= 2 * eps * direction
+            down = float(loss())
+            param += eps * direction
+        numeric = (up - down) / (2 * eps)
+        assert math.isfinite(analytic)
+        assert abs(analytic - numeric) <= 0.05 * abs(numeric) + 1e-3, (eps, analytic, numeric)
+    assert float(geo.rotation.grad[0].abs().max()) == 0.0
+
+
+def test_pose_delta_and_laplacian_basics():
+    w = torch.tensor([0.1, -0.2, 0.3], dtype=torch.float64)
+    t = torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)
+    m = pose_delta(w, t)
+    r = m[:3, :3]
+    assert torch.allclose(r @ r.T, torch.eye(3, dtype=torch.float64), atol=1e-12)
+    assert torch.allclose(m[:3, 3], t) and torch.allclose(m[3], torch.tensor([0., 0, 0, 1],
+                                                                              dtype=m.dtype))
+    assert torch.allclose(pose_delta(torch.zeros(3, dtype=torch.float64), torch.zeros(3,
+                          dtype=torch.float64)), torch.eye(4, dtype=torch.float64))
+    mesh = grid_mesh(4)
+    edges = mesh_edges(mesh.faces)
+    assert len(edges) == 3 * 9 + 3 + 3  # 9 quads' diagonal + sides of a 4×4 grid
+    # the Laplacian of an affine field vanishes at interior vertices
+    x = mesh.positions.double() @ torch.tensor([[1.0, 2.0], [0.0, 0.0], [3.0, -1.0]],
+                                               dtype=torch.float64)
+    lap = uniform_laplacian(x, edges)
+    interior = [5, 6, 9, 10]
+    assert float(lap[interior].abs().max()) < 1e-6  # float32 grid positions
+
+
+def _count_rasterizations(monkeypatch) -> list[int]:
+    calls = [0]
+    real = forward.rasterize
+
+    def counting(*args, **kwargs):
+        calls[0] += 1
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(forward, "rasterize", counting)
+    return calls
+
+
+def test_fixed_geometry_rasterizes_each_camera_once(synthetic_dataset, tmp_path, monkeypatch):
+    calls = _count_rasterizations(monkeypatch)
+    ds = read_dataset(synthetic_dataset)
+    m = Fitter(ds, FitConfig(steps=4, compile=False, eval_every=2), tmp_path / "fit").run(
+        progress=False)
+    assert m["cameras_rasterized"] == 3 and m["rasterizations"] == 3
+    assert calls[0] == 3  # 2 train cameras + 1 held-out, however many steps
+    assert m["refined"] == []
+
+
+def test_refinement_rasterizes_every_step(synthetic_dataset, tmp_path, monkeypatch):
+    calls = _count_rasterizations(monkeypatch)
+    ds = read_dataset(synthetic_dataset)
+    cfg = FitConfig(steps=3, compile=False, eval_every=10, refine_cameras=True)
+    m = Fitter(ds, cfg, tmp_path / "fit").run(progress=False)
+    # setup: 3 cameras; each step: 2 train views; finish: train + test views, twice
+    # (fitted maps and true maps)
+    assert calls[0] == 3 + 3 * 2 + 2 * 3
+    assert m["rasterizations"] == calls[0]
+    assert m["refined"] == ["cameras"]
+    rows = json.loads((tmp_path / "fit" / "cameras.json").read_text())["frames"]
+    assert len(rows) == len(ds.frames)
+
+
+def _perturb_poses(root, scale: float, seed: int = 0) -> dict[str, np.ndarray]:
+    """Move every camera but the first by a random small rigid motion; returns the
+    true camera_to_world per image file."""
+    tj = json.loads((root / "transforms.json").read_text())
+    rng = np.random.default_rng(seed)
+    moved: dict[str, np.ndarray] = {}
+    true = {}
+    for fr in tj["frames"]:
+        key = str(fr["transform_matrix"])
+        c2w = np.array(fr["transform_matrix"])
+        true[fr["file_path"]] = c2w
+        if key not in moved:
+            if not moved:
+                moved[key] = c2w
+            else:
+                d = pose_delta(torch.tensor(rng.normal(0, scale, 3)),
+                               torch.tensor(rng.normal(0, scale, 3))).numpy()
+                moved[key] = np.linalg.inv(d @ np.linalg.inv(c2w))
+        fr["transform_matrix"] = moved[key].tolist()
+    (root / "transforms.json").write_text(json.dumps(tj))
+    return true
+
+
+def _reprojection_px(c2w: np.ndarray, true_c2w: np.ndarray, like: Camera) -> float:
+    """Largest image distance (pixels) between where the two poses see a grid of points
+    on the quad."""
+    g = np.linspace(-1, 1, 9)
+    x, z = np.meshgrid(g, g)
+    pts = np.stack([x.ravel(), np.zeros(x.size), z.ravel(), np.ones(x.size)], 1)
+
+    def project(m):
+        cam = Camera(np.asarray(m), like.width, like.height, like.fl_x, like.fl_y, like.cx,
+                     like.cy)
+        q = (cam.world_to_clip() @ pts.T).T
+        return q[:, :2] / q[:, 3:4] * (like.width / 2)
+
+    return float(np.abs(project(c2w) - project(true_c2w)).max())
+
+
+@pytest.mark.slow
+def test_camera_refinement_recovers_perturbed_poses(tmp_path):
+    """Cameras moved by ~0.6° and 1 % of the distance: refining them brings every train
+    camera's reprojection error well below a tenth of a pixel and lowers the map errors,
+    where the fixed-camera fit cannot."""
+    from tests.synthetic import write_torch_dataset
+
+    root = write_torch_dataset(tmp_path / "ds", map_res=32, image=48, views=4)
+    true = _perturb_poses(root, 0.01)
+    ds = read_dataset(root)
+    fixed = Fitter(ds, FitConfig(steps=100, compile=False, eval_every=50),
+                   tmp_path / "fixed").run(progress=False)
+    refined = Fitter(ds, FitConfig(steps=100, compile=False, eval_every=50,
+                                   refine_cameras=True, geometry_lr=2e-3),
+                     tmp_path / "refined").run(progress=False)
+    rows = json.loads((tmp_path / "refined" / "cameras.json").read_text())["frames"]
+    cam = ds.frames[0].camera
+    train = set(ds.split["train"])
+    before = {r["file_path"]: _reprojection_px(ds.frames[r["frame"]].camera.camera_to_world,
+                                               true[r["file_path"]], cam) for r in rows}
+    after = {r["file_path"]: _reprojection_px(np.array(r["transform_matrix"]),
+                                              true[r["file_path"]], cam) for r in rows}
+    moved = [r["file_path"] for r in rows if r["frame"] in train and before[r["file_path"]] > 0]
+    print(f"\nreprojection px before {[round(before[k], 3) for k in moved]}, after "
+          f"{[round(after[k], 3) for k in moved]}; albedo RMSE fixed "
+          f"{fixed['albedo_rmse']:.4f} refined {refined['albedo_rmse']:.4f}; PSNR train "
+          f"{fixed['psnr_train']:.2f} -> {refined['psnr_train']:.2f}")
+    assert moved and all(after[k] < 0.1 and after[k] < 0.3 * before[k] for k in moved)
+    assert refined["albedo_rmse"] < 0.6 * fixed["albedo_rmse"]
+    assert refined["psnr_train"] > fixed["psnr_train"] + 5.0
+
+
+def test_vertex_refinement_writes_the_refined_mesh(tmp_path):
+    """A grid mesh fitted with refine_vertices: finite loss, the offsets move, and
+    ``mesh.obj`` holds the refined positions with the original uvs."""
+    from invrender.data.dataset import write_transforms
+    from invrender.io import write_exr
+    from invrender.scene.mesh import save_obj
+
+    root = tmp_path / "ds"
+    mesh = grid_mesh(5)
+    maps = procedural_maps(16, 0.0, mesh.uv_scale(), seed=2)
+    cams = orbit_cameras(3, 3.4, [40.0, 70.0], 32, 32, 40.0, 10.0)
+    frames = []
+    bumped = Mesh.from_arrays(mesh.positions + torch.tensor([0.0, 0.05, 0.0]), mesh.faces,
+                              mesh.uvs)
+    for c, cam in enumerate(cams):
+        img = render(bumped, maps, cam, LIGHTS[:1], MATERIAL, 2).numpy()
+        write_exr(root / f"images/{c}.exr", img)
+        frames.append({"file_path": f"images/{c}.exr",
+                       "transform_matrix": cam.camera_to_world.tolist(),
+                       "lights": [LIGHTS[0].to_json()]})
+    save_obj(mesh, root / "mesh.obj")
+    write_transforms(root, frames, "mesh.obj", MATERIAL, 0.0, {"train": [0, 1], "test": [2]},
+                     {}, extra={"camera_angle_x": math.radians(40.0), "w": 32, "h": 32})
+    ds = read_dataset(root)
+    cfg = FitConfig(steps=20, compile=False, eval_every=10, refine_vertices=True,
+                    geometry_lr=5e-3, map_resolution=16)
+    m = Fitter(ds, cfg, tmp_path / "fit").run(progress=False)
+    assert math.isfinite(m["psnr_train"]) and m["max_vertex_offset"] > 1e-3
+    out = load_mesh(tmp_path / "fit" / "mesh.obj")
+    assert out.positions.shape == mesh.positions.shape
+    assert torch.allclose(out.uvs, mesh.uvs, atol=1e-6)
+    assert float((out.positions - mesh.positions).abs().max()) > 1e-3
