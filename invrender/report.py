@@ -31,17 +31,38 @@ def _tile(img: np.ndarray, srgb: bool) -> np.ndarray:
     return linear_to_srgb(img) if srgb else img
 
 
+def _param_tile(x: np.ndarray, param) -> np.ndarray:
+    """A parameter map scaled into [0, 1] by its declared range (log for log-scale
+    parameters such as shininess); colour maps shown in sRGB."""
+    if param.srgb:
+        return _tile(x, True)
+    lo, hi = float(param.lo), float(param.hi)
+    if param.log and lo > 0:
+        x, lo, hi = np.log(np.maximum(x, lo)), np.log(lo), np.log(hi)
+    return _tile((x - lo) / (hi - lo) if hi > lo else x, False)
+
+
 def maps_figure(run_dir: Path, out: Path) -> Path | None:
-    """True maps (top row) over recovered maps (bottom row): albedo, roughness, normal,
-    height, plus the mask of texels whose roughness some frame constrains."""
+    """True maps (top row) over recovered maps (bottom row): every parameter map of the
+    dataset's model, normal, height, plus the mask of texels whose lobe parameters some
+    frame constrains."""
+    from invrender.shading.models import get_model
+
     gt, fit = run_dir / "dataset" / "gt", run_dir / "fit" / "maps"
-    if not (gt / "albedo.exr").is_file() or not (fit / "albedo.exr").is_file():
+    material = _load(run_dir / "dataset" / "transforms.json").get("material", {})
+    try:
+        spec = get_model(str(material.get("model", "lambert_ggx")))
+    except KeyError:
+        return None
+    params = [p for p in spec.params if (gt / f"{p.name}.exr").is_file()
+              and (fit / f"{p.name}.exr").is_file()]
+    if not params or not (gt / "normal.exr").is_file() or not (fit / "normal.exr").is_file():
         return None
     rows = []
     for src in (gt, fit):
-        tiles = [_tile(read_exr(src / "albedo.exr"), True),
-                 _tile(read_exr(src / "roughness.exr"), False),
-                 _tile(read_exr(src / "normal.exr"), False)]
+        tiles = [_param_tile(read_exr(src / f"{p.name}.exr")[..., :p.channels], p)
+                 for p in params]
+        tiles.append(_tile(read_exr(src / "normal.exr"), False))
         h = read_exr(src / "height.exr")[..., 0]
         tiles.append(_tile((h - h.min()) / max(float(h.max() - h.min()), 1e-9), False))
         rows.append(tiles)

@@ -24,6 +24,24 @@ def _error_line(err: str) -> str:
 @pytest.mark.mitsuba
 @pytest.mark.gl
 @pytest.mark.slow
+@pytest.mark.parametrize("model", ["phong", "oren_nayar"])
+def test_run_end_to_end_for_a_model_without_roughness(tmp_path, capsys, tiny_overrides, model,
+                                                      mitsuba_or_skip, gl_or_skip):
+    """Models whose parameters are not albedo + roughness go through every stage,
+    report included (the maps figure shows the model's own parameter maps)."""
+    args = ["run", f"configs/model_{model}.yaml", f"output_dir={tmp_path}", "name=m",
+            *tiny_overrides]
+    code, out, err = _run(args, capsys)
+    assert code == 0, err
+    run = tmp_path / "m"
+    for rel in ["report.md", "report/maps.png", "export/manifest.json", "viewer/normal.png"]:
+        assert (run / rel).is_file(), rel
+    assert json.loads((run / "fit/metrics.json").read_text())["model"] == model
+
+
+@pytest.mark.mitsuba
+@pytest.mark.gl
+@pytest.mark.slow
 def test_two_step_run_end_to_end(tmp_path, capsys, tiny_overrides, mitsuba_or_skip, gl_or_skip):
     args = ["run", "configs/demo.yaml", f"output_dir={tmp_path}", "name=tiny", *tiny_overrides]
     code, out, err = _run(args, capsys)
