@@ -24,7 +24,7 @@ from invrender.fit.geometry import (
     uniform_laplacian,
 )
 from invrender.fit.loop import Fitter
-from invrender.scene import PointLight, make_quad, orbit_cameras
+from invrender.scene import PointLight, orbit_cameras
 from invrender.scene.camera import Camera
 from invrender.scene.lights import AmbientLight, RectangleLight
 from invrender.scene.mesh import Mesh, load_mesh

@@ -29,6 +29,9 @@ def test_matches_per_pixel_reference(case):
     if case == "soup":
         H, W = 12, 15
         clip, tris = random_soup(7, 10, H, W)
+        # the reference drops triangles that cross the near plane (the fast path clips
+        # them: tested against the hard rasterizer below)
+        tris = tris[~((clip[tris, 2] + clip[tris, 3]) < 0).any(1)]
         sigma, gamma, k = 2e-3, 1e-2, 2
     else:
         clip, tris, cam = small_mesh_clip()
@@ -213,3 +216,69 @@ def test_bad_inputs_raise_value_error():
         soft_aggregate(torch.rand(2, 3, 2), soft, tris)
     with pytest.raises(ValueError, match="background"):
         soft_aggregate(torch.rand(3, 2), soft, tris, background=torch.zeros(3))
+
+
+def _ground_crossing_near_plane(eye_height: float = 0.3, eye_z: float = 4.0):
+    """A 10 × 10 ground quad seen from a low camera standing on it: two of its vertices
+    lie behind the camera, so both triangles cross the near plane."""
+    p = torch.tensor([[-5, 0, -5], [5, 0, -5], [5, 0, 5], [-5, 0, 5]], dtype=torch.float64)
+    tris = torch.tensor([[0, 3, 2], [0, 2, 1]])
+    uv = torch.tensor([[0, 0], [1, 0], [1, 1], [0, 1]], dtype=torch.float64)
+    cam = Camera.from_fov(look_at([0, eye_height, eye_z], [0, 0, 0]), 48, 48, 60.0)
+    m = torch.as_tensor(cam.world_to_clip(near=0.5, far=50.0), dtype=torch.float64)
+    clip = torch.cat([p, torch.ones(4, 1, dtype=torch.float64)], 1) @ m.T
+    return clip, tris, uv
+
+
+def test_near_plane_clipping_matches_the_hard_rasterizer():
+    """Triangles crossing the near plane are clipped, not dropped: the sharp silhouette
+    equals the hard rasterizer's coverage, face ids name the original triangles, and the
+    interpolated uv agrees on the interior to a tenth of a pixel's uv footprint."""
+    clip, tris, uv = _ground_crossing_near_plane()
+    assert bool((clip[:, 2] + clip[:, 3] < 0).any())
+    H = W = 48
+    hard = rasterize(clip[None], tris, (H, W))
+    soft = soft_rasterize(clip[None], tris, (H, W), sigma=1e-6)
+    cover = hard.mask[0]
+    assert int(cover.sum()) > 0.3 * H * W
+    assert int((cover ^ (soft.alpha[0] > 0.5)).sum()) == 0
+    ids = soft.face_ids[soft.face_ids >= 0]
+    assert int(ids.min()) >= 0 and int(ids.max()) <= 1
+    uv_h, uv_grad = raster.interpolate(uv, hard, tris, with_grad=True)
+    uv_s = soft_aggregate(uv, soft, tris)[0] / soft.alpha[0][..., None].clamp_min(1e-12)
+    inner = cover & (soft.alpha[0] > 0.999)
+    err = (uv_h[0] - uv_s).abs().amax(-1)
+    footprint = uv_grad[0].abs().amax(-1).clamp_min(1e-12)
+    assert float((err / footprint)[inner].max()) < 0.1
+
+
+def test_near_plane_clipped_gradients_match_finite_differences():
+    clip, tris, uv = _ground_crossing_near_plane()
+    H = W = 32
+    weights = torch.rand(H, W, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+
+    def loss(c: torch.Tensor) -> torch.Tensor:
+        s = soft_rasterize(c[None], tris, (H, W), sigma=1e-4)
+        return (s.alpha[0] * weights).sum() + soft_aggregate(uv, s, tris).sum()
+
+    c = clip.clone().requires_grad_(True)
+    loss(c).backward()
+    d = torch.randn(clip.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    eps = 1e-6
+    with torch.no_grad():
+        numeric = (float(loss(clip + eps * d)) - float(loss(clip - eps * d))) / (2 * eps)
+    analytic = float((c.grad * d).sum())
+    assert abs(analytic - numeric) <= 1e-4 * abs(numeric) + 1e-6, (analytic, numeric)
+
+
+def test_near_plane_clipping_per_view_in_a_batch():
+    """A batch with one clipped and one unclipped view gives each view's own result."""
+    near, tris, uv = _ground_crossing_near_plane()
+    far, _, _ = _ground_crossing_near_plane(3.0, 12.0)
+    both = soft_rasterize(torch.stack([near, far]), tris, (24, 24), sigma=1e-5)
+    for b, clip in enumerate((near, far)):
+        one = soft_rasterize(clip[None], tris, (24, 24), sigma=1e-5)
+        assert torch.equal(both.face_ids[b], one.face_ids[0])
+        assert torch.allclose(both.alpha[b], one.alpha[0], atol=1e-12)
+        assert torch.allclose(soft_aggregate(uv, both, tris)[b],
+                              soft_aggregate(uv, one, tris)[0], atol=1e-12)

@@ -97,7 +97,8 @@ def _lerp_in_out(v_in: torch.Tensor, v_out: torch.Tensor, plane: int) -> torch.T
 
 
 def _clip_plane(v: torch.Tensor, plane: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Clip triangles ``v [N, 3, 4]`` (clip space, float64) against the near or far plane.
+    """Clip triangles ``v [N, 3, 4 + A]`` (clip space, then any attributes that are
+    interpolated along with it, e.g. parent barycentrics) against the near or far plane.
 
     Returns ``(tris [M, 3, 4], parent [M])``: the triangles entirely inside unchanged,
     those that cross the plane as one or two sub-triangles with the parent's winding (a
@@ -117,7 +118,7 @@ def _clip_plane(v: torch.Tensor, plane: int) -> tuple[torch.Tensor, torch.Tensor
         # Rotate (winding kept) so that the odd vertex out comes first.
         first = (ins if count == 1 else ~ins).long().argmax(1)
         perm = (first[:, None] + k3) % 3
-        va, vb, vc = v[idx].gather(1, perm[..., None].expand(-1, -1, 4)).unbind(1)
+        va, vb, vc = v[idx].gather(1, perm[..., None].expand(-1, -1, v.shape[-1])).unbind(1)
         if count == 1:  # a inside: polygon (a, I_ab, I_ac)
             out_v.append(torch.stack([va, _lerp_in_out(va, vb, plane),
                                       _lerp_in_out(va, vc, plane)], 1))

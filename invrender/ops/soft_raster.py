@@ -21,8 +21,11 @@ and with a running top-K so that memory stays bounded. That selection is discret
 gradient); the probabilities, depths and barycentrics of the selected pairs are
 recomputed with autograd from ``clip_pos``.
 
-Triangles with a vertex outside the near plane (clip ``z < −w``) are dropped (no
-clipping here); there is no far-plane test.
+Triangles that cross the near plane (clip ``z = −w``) are clipped to it, as the hard
+rasterizer does, differentiably: each piece's vertices are clip-space interpolations of
+its triangle's, so gradients reach the original vertices, and the barycentrics are
+mapped back to the original triangle (``face_ids`` name it). Pieces (and triangles)
+entirely in front of the near plane are dropped; there is no far-plane test.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ import math
 import torch
 import torch.utils.checkpoint
 
-from invrender.ops.raster import _check_clip_tris
+from invrender.ops.raster import _check_clip_tris, _clip_plane
 
 _CANDIDATE_BUDGET = 1 << 19  # (pixel, triangle) pairs evaluated per block
 _PRIM_CHUNK = 1 << 18  # (view, triangle) primitives set up at once
@@ -191,7 +194,8 @@ def _select_chunk(clip: torch.Tensor, ft: torch.Tensor, f0: int, height: int, wi
     v = clip[:, ft].reshape(-1, 3, 4)  # primitive = (view, face), view-major
     nf = ft.shape[0]
     w = v[..., 3]
-    front = ((v[..., 2] + w) >= 0).all(1) & (w > 0).all(1)
+    # (near-plane pieces have vertices on the plane up to rounding)
+    front = ((v[..., 2] + w) >= -1e-6 * w.abs()).all(1) & (w > 0).all(1)
     sx, sy = _screen(v, height, width)
     area = ((sx[:, 1] - sx[:, 0]) * (sy[:, 2] - sy[:, 0])
             - (sx[:, 2] - sx[:, 0]) * (sy[:, 1] - sy[:, 0]))
@@ -356,6 +360,57 @@ def soft_rasterize(clip_pos: torch.Tensor, tris: torch.Tensor, resolution: tuple
         raise ValueError(f"need sigma > 0, gamma > 0, faces_per_pixel >= 1, z_far > z_near; "
                          f"got sigma={sigma}, gamma={gamma}, faces_per_pixel="
                          f"{faces_per_pixel}, z_near={z_near}, z_far={z_far}")
+    settings = dict(sigma=sigma, gamma=gamma, faces_per_pixel=faces_per_pixel, z_near=z_near,
+                    z_far=z_far, eps=eps, cull_backfaces=cull_backfaces)
+    with torch.no_grad():
+        crossing = bool((clip_pos[:, tris, 2] + clip_pos[:, tris, 3] < 0).any()) if len(
+            tris) else False
+    if crossing:
+        return _soft_rasterize_clipped(clip_pos, tris, height, width, settings)
+    return _soft_rasterize(clip_pos, tris, height, width, **settings)
+
+
+def _soft_rasterize_clipped(clip_pos: torch.Tensor, tris: torch.Tensor, height: int,
+                            width: int, settings: dict) -> SoftRasterization:
+    """:func:`soft_rasterize` of views where some triangle crosses the near plane: per
+    view, the triangles are clipped (each vertex carrying its barycentric coordinates in
+    its parent), the pieces soft-rasterized, and the slots mapped back to the parents."""
+    results = []
+    eye = torch.eye(3, dtype=clip_pos.dtype, device=clip_pos.device)
+    for b in range(clip_pos.shape[0]):
+        v = clip_pos[b].index_select(0, tris.reshape(-1)).view(-1, 3, 4)
+        aug = torch.cat([v, eye.expand(v.shape[0], 3, 3)], -1)  # [F, 3, 7]
+        pieces, parent = _clip_plane(aug, 1)
+        keep = (pieces[..., 3] > 0).all(1)
+        pieces, parent = pieces[keep], parent[keep]
+        sub_clip = pieces[..., :4].reshape(1, -1, 4)
+        sub_tris = torch.arange(sub_clip.shape[1], device=tris.device).view(-1, 3)
+        r = _soft_rasterize(sub_clip, sub_tris, height, width, **settings)
+        coef = pieces[..., 4:]  # [M, 3, 3]: piece vertex -> parent barycentrics
+        fr = r.face_ids.view(-1, r.face_ids.shape[-1]).index_select(0, r.pixels)  # [P, K]
+        has = fr >= 0
+        safe = fr.clamp_min(0)
+        r.blocks["bary"] = torch.where(
+            has[..., None], torch.einsum("pki,pkij->pkj", r.blocks["bary"], coef[safe]),
+            torch.zeros_like(r.blocks["bary"]))
+        face = r.face_ids
+        r.face_ids = torch.where(face >= 0, parent[face.clamp_min(0)], face)
+        results.append(r)
+    if len(results) == 1:
+        return results[0]
+    hw = height * width
+    return SoftRasterization(
+        torch.cat([r.face_ids for r in results]), torch.cat([r.alpha for r in results]),
+        torch.cat([r.bg_weight for r in results]),
+        torch.cat([r.pixels + b * hw for b, r in enumerate(results)]),
+        {k: torch.cat([r.blocks[k] for r in results]) for k in results[0].blocks})
+
+
+def _soft_rasterize(clip_pos: torch.Tensor, tris: torch.Tensor, height: int, width: int,
+                    sigma: float, gamma: float, faces_per_pixel: int, z_near: float,
+                    z_far: float, eps: float, cull_backfaces: bool) -> SoftRasterization:
+    """:func:`soft_rasterize` once the inputs are checked and nothing crosses the near
+    plane."""
     B, V = clip_pos.shape[:2]
     K = int(faces_per_pixel)
     hw = height * width
