@@ -272,3 +272,32 @@ def test_ward_gets_the_tangent_frame_from_the_mesh():
     assert (a - b).abs().max() > 1e-3  # anisotropy follows the mesh's tangent
     assert torch.isfinite(a).all()
     assert get_brdf("lambert_ggx") is lambert_ggx
+
+
+def test_environment_ambient_is_one_convention_in_both_renderers():
+    """``ambient="environment"`` of the reference renderer equals the fit's ambient (the
+    same uniform environment, same samples) on a glossy model; for Lambert it equals
+    the classic ``ρ_d L_a``; on the glossy model the classic term is smaller (it leaves
+    out the lobe)."""
+    from invrender.fit.forward import render as fit_render
+
+    quad = make_quad(2.0)
+    cam = quad_camera(16)
+    amb = [L.AmbientLight([0.4, 0.5, 0.6])]
+    alb = torch.tensor([0.6, 0.4, 0.2])
+    maps = {"albedo": alb.expand(4, 4, 3).clone(), "roughness": torch.full((4, 4, 1), 0.4),
+            "normal": torch.tensor([0.0, 0.0, 1.0]).expand(4, 4, 3).clone()}
+    prm = {"albedo": alb, "roughness": torch.tensor([0.4]), "k_s": 0.5}
+    env = render(quad, cam, "lambert_ggx", prm, amb, samples=64, ambient="environment")
+    fit = fit_render(quad, maps, cam, amb, {"model": "lambert_ggx", "k_s": 0.5},
+                     ambient_samples=64)
+    covered = env[..., 3] > 0.999
+    assert int(covered.sum()) > 50
+    assert torch.allclose(env[..., :3][covered], fit[covered], rtol=1e-4, atol=1e-6)
+    classic = render(quad, cam, "lambert_ggx", prm, amb, samples=64)
+    assert bool((classic[..., :3][covered] < env[..., :3][covered] - 1e-3).all())
+    lam_env = render(quad, cam, "lambert", {"albedo": alb}, amb, ambient="environment")
+    lam_classic = render(quad, cam, "lambert", {"albedo": alb}, amb)
+    assert torch.allclose(lam_env[covered], lam_classic[covered], rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="ambient"):
+        render(quad, cam, "lambert", {"albedo": alb}, amb, ambient="sky")

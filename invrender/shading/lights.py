@@ -298,10 +298,15 @@ def _expand(x):
 def shade(brdf: Callable[..., torch.Tensor], params: dict, position: torch.Tensor,
           normal: torch.Tensor, view_dir: torch.Tensor, lights: Sequence[Light], *,
           geometric_normal: torch.Tensor | None = None, samples: int = DEFAULT_SAMPLES,
-          diffuse: torch.Tensor | None = None, per_light: bool = False) -> torch.Tensor:
+          diffuse: torch.Tensor | None = None, per_light: bool = False,
+          ambient: str = "classic") -> torch.Tensor:
     """Reflected radiance ``[..., C]`` toward the viewer from any lights (no shadows).
 
-    ``L_o = Σ_lights Σ_j f_r(n, l_j, v) E_j max(n·l_j, 0) + L_ambient · ρ_d``.
+    ``L_o = Σ_lights Σ_j f_r(n, l_j, v) E_j max(n·l_j, 0) + ambient term``, the ambient
+    term being ``L_a · ρ_d`` (``ambient="classic"``, the lecture notes' and the real-time
+    viewer's) or the uniform environment ``∫ f_r L_a cos θ dω`` over ``samples``
+    cosine-weighted directions (``ambient="environment"``: Mitsuba's ``constant``
+    emitter, what the fit assumes; :func:`ambient_incident`). Both agree for Lambert.
     A sample is dark where ``l_j`` or ``v`` is below ``geometric_normal`` (default: the
     shading normal), as in :func:`~invrender.shading.shade.shade_point_lights`.
 
@@ -314,7 +319,10 @@ def shade(brdf: Callable[..., torch.Tensor], params: dict, position: torch.Tenso
         diffuse: ``[..., C]`` diffuse reflectance for the ambient term (skipped when
             None or when no ambient light is non-zero).
         per_light: return ``[..., K, C]`` (one per non-ambient light, ambient last if any).
+        ambient: ``"classic"`` or ``"environment"`` (above).
     """
+    if ambient not in ("classic", "environment"):
+        raise ValueError(f"ambient must be 'classic' or 'environment', got {ambient!r}")
     for name, t in (("position", position), ("normal", normal), ("view_dir", view_dir)):
         if t.shape[-1:] != (3,):
             raise ValueError(f"{name} must be [..., 3], got {tuple(t.shape)}")
@@ -326,15 +334,19 @@ def shade(brdf: Callable[..., torch.Tensor], params: dict, position: torch.Tenso
     out = []
     for light in lights:
         if isinstance(light, AmbientLight):
-            continue
-        inc = incident(light, position, samples)
+            if ambient == "classic" or light.is_zero:
+                continue
+            inc = ambient_incident(light, ng, samples)
+        else:
+            inc = incident(light, position, samples)
         l = inc.direction
         f = brdf(n, l, v, **p)
         cos_l = (n * l).sum(-1, keepdim=True).clamp_min(0.0)
         above = ((ng[..., None, :] * l).sum(-1, keepdim=True) > 0) & view_ok
         rad = torch.where(above, f * inc.radiance * cos_l, torch.zeros_like(f))
         out.append(rad.sum(-2))
-    amb = ambient_radiance(lights, position) if diffuse is not None else None
+    amb = (ambient_radiance(lights, position) if diffuse is not None and ambient == "classic"
+           else None)
     if amb is not None:
         d = diffuse * amb
         out.append(torch.where(view_ok[..., 0, :], d, torch.zeros_like(d)))

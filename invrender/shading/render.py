@@ -71,7 +71,7 @@ def render(mesh: Mesh, camera: Camera, brdf: str | Callable[..., torch.Tensor], 
            light_map: torch.Tensor | None = None, alpha_map: torch.Tensor | None = None,
            alpha_mode: str = "blend", alpha_cutoff: float = 0.5, background=(0.0, 0.0, 0.0),
            diffuse_param: str | None = None, needs_tangent: bool | None = None,
-           wrap: str = "clamp") -> torch.Tensor:
+           wrap: str = "clamp", ambient: str = "classic") -> torch.Tensor:
     """Render ``mesh`` seen by ``camera`` under ``lights``.
 
     Args:
@@ -84,6 +84,10 @@ def render(mesh: Mesh, camera: Camera, brdf: str | Callable[..., torch.Tensor], 
         normal_map: ``[H, W, 3]`` unit tangent-space normals (optional).
         light_map: ``[H, W, 3]`` (optional); alpha_map: ``[H, W, 1]`` (optional).
         diffuse_param: the parameter that ambient light and light maps multiply.
+        ambient: ``"classic"`` (``L_a · ρ_d``, as the real-time viewer) or
+            ``"environment"`` (a uniform environment over ``samples`` directions, as
+            Mitsuba's ``constant`` emitter and the fit), see
+            :func:`invrender.shading.lights.shade`.
     Returns:
         ``[H, W, 4]``: linear RGB composited over ``background``, and coverage × alpha.
     """
@@ -137,7 +141,8 @@ def render(mesh: Mesh, camera: Camera, brdf: str | Callable[..., torch.Tensor], 
         view = safe_normalize(eye - p)
         return shade(fn, prm, p, ns, view, lights,
                      geometric_normal=n if n_geo is None else n_geo, samples=samples,
-                     diffuse=diffuse if isinstance(diffuse, torch.Tensor) else None)
+                     diffuse=diffuse if isinstance(diffuse, torch.Tensor) else None,
+                     ambient=ambient)
 
     if frequency == "phong":
         # The interpolated normal shades; the face normal decides what is dark (as a
