@@ -363,7 +363,26 @@ def _build(mi) -> dict[str, type]:  # noqa: C901 (one closure per plugin)
         def to_string(self):
             return "InvrenderWard[]"
 
-    class AttenuatedPoint(mi.Emitter):
+    class _SampledEmitter(mi.Emitter):
+        """An emitter reached only through ``sample_direction`` (a delta position or
+        an invisible volume): no pdf for other strategies, nothing seen by rays."""
+
+        def pdf_direction(self, it, ds, active=True):
+            return Float(0.0)
+
+        def eval_direction(self, it, ds, active=True):
+            return mi.Color3f(0.0)
+
+        def eval(self, si, active=True):
+            return mi.Color3f(0.0)
+
+        def traverse(self, callback):
+            pass
+
+        def parameters_changed(self, keys=None):
+            pass
+
+    class AttenuatedPoint(_SampledEmitter):
         def __init__(self, props):
             mi.Emitter.__init__(self, props)
             p = props.get("position")
@@ -393,28 +412,13 @@ def _build(mi) -> dict[str, type]:  # noqa: C901 (one closure per plugin)
             falloff = 1.0 / dr.maximum(self.kc + self.kl * dist + self.kq * d2, 1e-12)
             return ds, dr.select(active, inten * falloff, 0.0)
 
-        def pdf_direction(self, it, ds, active=True):
-            return Float(0.0)
-
-        def eval_direction(self, it, ds, active=True):
-            return mi.Color3f(0.0)
-
-        def eval(self, si, active=True):
-            return mi.Color3f(0.0)
-
-        def traverse(self, callback):
-            pass
-
-        def parameters_changed(self, keys=None):
-            pass
-
         def bbox(self):
             return mi.ScalarBoundingBox3f(self.position)
 
         def to_string(self):
             return (f"InvrenderPoint[kc={self.kc}, kl={self.kl}, kq={self.kq}]")
 
-    class Volume(mi.Emitter):
+    class Volume(_SampledEmitter):
         def __init__(self, props):
             mi.Emitter.__init__(self, props)
             self.shape = str(props.get("shape", "sphere"))
@@ -480,21 +484,6 @@ def _build(mi) -> dict[str, type]:  # noqa: C901 (one closure per plugin)
             si = zeros(mi.SurfaceInteraction3f)
             w = self.emission.eval(si, active) * (length / dr.maximum(pdf, TINY))
             return ds, dr.select(active & (length > 0), w, 0.0)
-
-        def pdf_direction(self, it, ds, active=True):
-            return Float(0.0)
-
-        def eval_direction(self, it, ds, active=True):
-            return mi.Color3f(0.0)
-
-        def eval(self, si, active=True):
-            return mi.Color3f(0.0)
-
-        def traverse(self, callback):
-            pass
-
-        def parameters_changed(self, keys=None):
-            pass
 
         def bbox(self):
             c, h = self.center, self.half
