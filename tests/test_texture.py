@@ -13,6 +13,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from invrender.ops import texture, texture_kernel
 from invrender.ops.texture import (
     FILTERS,
     MIPS,
@@ -34,6 +35,19 @@ from tests.reference.texture_reference import (
 
 GL_FILTERS = ("nearest", "linear")
 GL_WRAPS = ("repeat", "mirror", "clamp")
+
+
+@pytest.fixture(autouse=True, params=["kernel", "torch"])
+def lookups(request, monkeypatch):
+    """Every test runs on both implementations of the lookups: the fused CPU kernel
+    (``ops.texture_kernel``, skipped where it does not build) and the PyTorch one (its
+    fallback, and the path on other devices)."""
+    if request.param == "kernel":
+        if not texture_kernel.available():
+            pytest.skip(f"texture kernel unavailable: {texture_kernel._failed}")
+    else:
+        monkeypatch.setattr(texture, "_USE_KERNEL", False)
+    return request.param
 
 
 def random_uv(n: int, seed: int, lo: float = -1.3, hi: float = 2.4) -> torch.Tensor:

@@ -50,14 +50,20 @@ covers — the 2×2 mean for even sizes, 3 taps ``(1 − j/m, 1, (j+1)/m) / (2 +
 an odd size ``2m + 1``. It is linear in the base texture, which
 :func:`texture_operator` uses.
 
-Implementation: bilinear lookups (``filter="linear"``, alone, per mip level and per
-anisotropic probe) run as one ``torch.nn.functional.grid_sample`` call on an atlas of
-all levels, each padded by one texel of its wrap mode (the coordinates are first mapped
-into the base period, so that the padding reproduces ``GL_REPEAT`` /
-``GL_MIRRORED_REPEAT`` / ``CLAMP_TO_EDGE`` / ``CLAMP_TO_BORDER`` exactly); a single level
-with ``"clamp"`` / ``"mirror"`` uses grid_sample's own ``border`` / ``reflection``
-padding, which are those modes. The nearest and cubic filters gather their taps
-explicitly. At an exact texel centre the bilinear interpolant has a kink; its uv
+Implementation: on the CPU every lookup runs in the fused kernel of
+:mod:`invrender.ops.texture_kernel` (level of detail, level choice, the taps of one or two
+levels, wrap and blend in one pass per sample; its backward recomputes the taps instead
+of keeping them), compiled on first use; anisotropic probes are placed and averaged in
+PyTorch around it. Two exceptions: a forward-only bilinear lookup of one level with
+``"clamp"`` / ``"mirror"`` calls ``torch.nn.functional.grid_sample`` (its ``border`` /
+``reflection`` padding are exactly those modes), and where the kernel does not build
+(or on other devices) the same lookups run as PyTorch operations: bilinear ones as one
+``grid_sample`` call on an atlas of all levels, each padded by one texel of its wrap
+mode (the coordinates are first mapped into the base period, so that the padding
+reproduces ``GL_REPEAT`` / ``GL_MIRRORED_REPEAT`` / ``CLAMP_TO_EDGE`` /
+``CLAMP_TO_BORDER`` exactly; one level with ``"border"`` is grid_sample's zero padding
+of the texture minus the border colour, plus the colour), the nearest and cubic filters
+by explicit gathers. At an exact texel centre the bilinear interpolant has a kink; its uv
 gradient there is one of the two one-sided derivatives (decided by rounding), as with
 any implementation of ``floor``.
 """
@@ -72,11 +78,17 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from invrender.ops import texture_kernel
+
 FILTERS = ("nearest", "linear", "cubic", "bspline")
 MIPS = ("none", "nearest", "linear")
 WRAPS = ("repeat", "mirror", "clamp", "border")
 LODS = ("gl", "area")
 MAX_ANISOTROPY = 16
+
+# Whether sample() may use the fused CPU kernel where it is available (tests switch it
+# off to hold the PyTorch lookups to the reference too).
+_USE_KERNEL = True
 
 # Mitchell–Netravali (B, C) of the cubic filters.
 CUBIC_BC = {"cubic": (0.0, 0.5), "bspline": (1.0, 0.0)}
@@ -156,6 +168,10 @@ class _Box2x2(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x):
+        if _USE_KERNEL:
+            out = texture_kernel.box2x2(x)
+            if out is not None:
+                return out
         a = x[..., 0::2, 0::2, :] + x[..., 1::2, 0::2, :]
         a = a + x[..., 0::2, 1::2, :]
         return (a + x[..., 1::2, 1::2, :]) * 0.25
@@ -291,28 +307,39 @@ def _lod_and_probes(uv: torch.Tensor, uv_grad: torch.Tensor, size: tuple[int, in
     return lam, n, (major if n is not None else None)
 
 
+def _probes(uv: torch.Tensor, uv_grad: torch.Tensor, batch: torch.Tensor | None,
+            size: tuple[int, int], max_anisotropy: int, lod_bias: torch.Tensor | float,
+            lod: str):
+    """The anisotropic probes of ``S`` samples: ``(uv [P, 2], batch [P] or None,
+    probe_sample [P] or None, probe_weight [P] or None, λ [P])`` (``P = S`` and None
+    for the sample index / weight where every footprint is isotropic)."""
+    S = uv.shape[0]
+    lam, n, major = _lod_and_probes(uv, uv_grad, size, max_anisotropy, lod_bias, lod)
+    if n is None:
+        return uv, batch, None, None, lam
+    counts = n.long()
+    probe_sample = torch.repeat_interleave(torch.arange(S, device=uv.device), counts)
+    first = torch.cumsum(counts, 0) - counts
+    i = (torch.arange(probe_sample.shape[0], device=uv.device)
+         - first.index_select(0, probe_sample) + 1).to(uv.dtype)
+    n_p = n.index_select(0, probe_sample)
+    offset = i / (n_p + 1) - 0.5
+    uv = torch.addcmul(uv.index_select(0, probe_sample), offset[:, None],
+                       major.index_select(0, probe_sample))
+    lam = lam.index_select(0, probe_sample)
+    if batch is not None:
+        batch = batch.index_select(0, probe_sample)
+    return uv, batch, probe_sample, 1.0 / n_p, lam
+
+
 def _plan(uv: torch.Tensor, uv_grad: torch.Tensor | None, batch: torch.Tensor | None,
           size: tuple[int, int], levels: int, mip: str, max_anisotropy: int,
           lod_bias: torch.Tensor | float, lod: str) -> _Plan:
     S = uv.shape[0]
     if uv_grad is None:
         return _Plan(uv, batch, None, None, [(None, None)], S)
-    lam, n, major = _lod_and_probes(uv, uv_grad, size, max_anisotropy, lod_bias, lod)
-    probe_sample = probe_weight = None
-    if n is not None:
-        counts = n.long()
-        probe_sample = torch.repeat_interleave(torch.arange(S, device=uv.device), counts)
-        first = torch.cumsum(counts, 0) - counts
-        i = (torch.arange(probe_sample.shape[0], device=uv.device)
-             - first.index_select(0, probe_sample) + 1).to(uv.dtype)
-        n_p = n.index_select(0, probe_sample)
-        offset = i / (n_p + 1) - 0.5
-        uv = torch.addcmul(uv.index_select(0, probe_sample), offset[:, None],
-                           major.index_select(0, probe_sample))
-        lam = lam.index_select(0, probe_sample)
-        probe_weight = 1.0 / n_p
-        if batch is not None:
-            batch = batch.index_select(0, probe_sample)
+    uv, batch, probe_sample, probe_weight, lam = _probes(
+        uv, uv_grad, batch, size, max_anisotropy, lod_bias, lod)
     q = levels - 1
     if mip == "none" or q == 0:
         lookups = [(None, None)]
@@ -580,12 +607,20 @@ def _grid_lookup(pyr: _Pyramid, uv: torch.Tensor, levels: list[torch.Tensor | No
     level 0), all in one ``grid_sample`` call: ``[C, P, K]`` for ``K = len(levels)``."""
     single = len(pyr.levels) == 1 or all(lv is None for lv in levels)
     P, K = uv.shape[0], len(levels)
-    if single and pyr.B == 1 and wrap in ("clamp", "mirror"):
-        # grid_sample's own padding is CLAMP_TO_EDGE / MIRRORED_REPEAT for bilinear taps.
+    if single and pyr.B == 1 and wrap in ("clamp", "mirror", "border"):
+        # grid_sample's own padding is CLAMP_TO_EDGE / MIRRORED_REPEAT for bilinear taps;
+        # CLAMP_TO_BORDER is its zero padding of (texture − border colour), plus the colour
+        # (taps outside read the colour: Σ_in w (τ − b) + b = Σ_in w τ + (1 − Σ_in w) b).
         grid = (2.0 * uv - 1.0).view(1, P, 1, 2)
-        img = pyr.levels[0].permute(0, 3, 1, 2)
-        pad = "border" if wrap == "clamp" else "reflection"
-        out = F.grid_sample(img, grid, mode="bilinear", padding_mode=pad, align_corners=False)
+        img = pyr.levels[0]
+        zero_border = border is None or (not border.requires_grad and not bool(border.any()))
+        if wrap == "border" and not zero_border:
+            img = img - border
+        pad = {"clamp": "border", "mirror": "reflection", "border": "zeros"}[wrap]
+        out = F.grid_sample(img.permute(0, 3, 1, 2), grid, mode="bilinear", padding_mode=pad,
+                            align_corners=False)
+        if wrap == "border" and not zero_border:
+            out = out + border[None, :, None, None]
         return out[0].expand(-1, -1, K)
     atlas = _Atlas(pyr if not single else _Pyramid(pyr.levels[:1]), wrap, border)
     img = atlas.image.permute(2, 0, 1)[None]
@@ -731,10 +766,14 @@ def sample(tex_or_mips: torch.Tensor | Sequence[torch.Tensor], uv: torch.Tensor,
     batch = None
     if batched:
         batch = torch.arange(B, device=dev).repeat_interleave(S // B)
-    plan = _plan(uvf, g, batch, (H, W), len(levels), mip, max_anisotropy, bias, lod)
-    pyr = _Pyramid(levels)
     if S == 0:
         return levels[0].new_zeros(*lead, C)
+    if _kernel_applies(levels, uvf, filter, mip, wrap):
+        out = _sample_with_kernel(levels, uvf, g, batch, filter, mip, wrap, border_t,
+                                  max_anisotropy, bias, lod)
+        return out.reshape(*lead, C)
+    plan = _plan(uvf, g, batch, (H, W), len(levels), mip, max_anisotropy, bias, lod)
+    pyr = _Pyramid(levels)
     weights = [w for _, w in plan.lookups]
     if filter == "linear":
         v = _grid_lookup(pyr, plan.uv, [lv for lv, _ in plan.lookups], plan.batch, wrap,
@@ -751,6 +790,54 @@ def sample(tex_or_mips: torch.Tensor | Sequence[torch.Tensor], uv: torch.Tensor,
         out = out.new_zeros(S, C).index_add(0, plan.probe_sample,
                                             out * plan.probe_weight[:, None])
     return out.reshape(*lead, C)
+
+
+def _kernel_applies(levels: list[torch.Tensor], uv: torch.Tensor, filter: str, mip: str,
+                    wrap: str) -> bool:
+    """Whether :func:`sample` uses the fused kernel (:mod:`.texture_kernel`): on the CPU,
+    where it is built, except for a forward-only bilinear lookup of one level with
+    ``"clamp"`` / ``"mirror"`` (grid_sample's own padding is exactly those modes, and as
+    fast; its backward is the slower one)."""
+    if not _USE_KERNEL or not texture_kernel.supports(levels, uv):
+        return False
+    single = mip == "none" or len(levels) == 1
+    if (single and filter == "linear" and wrap in ("clamp", "mirror")
+            and levels[0].shape[0] == 1):
+        grads = torch.is_grad_enabled() and (levels[0].requires_grad or uv.requires_grad)
+        if not grads:
+            return False
+    return texture_kernel.available()
+
+
+def _sample_with_kernel(levels: list[torch.Tensor], uv: torch.Tensor, g: torch.Tensor | None,
+                        batch: torch.Tensor | None, filter: str, mip: str, wrap: str,
+                        border: torch.Tensor | None, max_anisotropy: int,
+                        bias: torch.Tensor | float, lod: str) -> torch.Tensor:
+    """``[S, C]``: :func:`sample`'s lookups of ``uv [S, 2]`` (``g [S, 4]`` or None,
+    ``batch [S]`` or None) through the fused kernel; anisotropic probes are placed here
+    and averaged after it."""
+    B, H, W, C = levels[0].shape
+    S = uv.shape[0]
+    per_item = S // B if B > 1 else 0
+    single = mip == "none" or len(levels) == 1
+    if g is None or (max_anisotropy == 1 and single):
+        return texture_kernel.sample_kernel(levels[:1], uv, None, 0.0, None, per_item, border,
+                                            filter=filter, mip="none", wrap=wrap, lod="gl")
+    if max_anisotropy == 1:
+        return texture_kernel.sample_kernel(levels, uv, g, bias, None, per_item, border,
+                                            filter=filter, mip=mip, wrap=wrap, lod=lod)
+    uv_p, batch_p, probe_sample, probe_weight, lam = _probes(
+        uv, g, batch, (H, W), max_anisotropy, bias, lod)
+    per_batch = 0  # probe p reads batch_p[p] (None: the one texture)
+    if probe_sample is None:  # every footprint isotropic: probe p is sample p
+        batch_p, per_batch = None, per_item
+    out = texture_kernel.sample_kernel(
+        levels if not single else levels[:1], uv_p, None if single else lam, 0.0, batch_p,
+        per_batch, border, filter=filter, mip="none" if single else mip, wrap=wrap,
+        lod="given")
+    if probe_sample is None:
+        return out
+    return out.new_zeros(S, C).index_add(0, probe_sample, out * probe_weight[:, None])
 
 
 def _border_tensor(border, C: int, dtype, device) -> torch.Tensor:
