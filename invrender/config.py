@@ -148,6 +148,9 @@ class FitConfig:
                                "views again")
     geometry_lr: float = _f(1e-3, "Adam learning rate of the pose (radians, scene units) "
                             "and vertex parameters", min=0.0, max=1.0)
+    test_pose_steps: int = _f(50, "with refine_cameras: Adam steps that align the held-out "
+                              "cameras' poses (maps frozen) before they are scored",
+                              min=0, max=100_000)
     vertex_smoothness: float = _f(10.0, "weight of the squared uniform Laplacian of the "
                                   "vertex offsets", min=0.0)
     eval_every: int = _f(50, "steps between map-error evaluations in curve.csv", min=1)

@@ -172,11 +172,12 @@ def test_fixed_geometry_rasterizes_each_camera_once(synthetic_dataset, tmp_path,
 def test_refinement_rasterizes_every_step(synthetic_dataset, tmp_path, monkeypatch):
     calls = _count_rasterizations(monkeypatch)
     ds = read_dataset(synthetic_dataset)
-    cfg = FitConfig(steps=3, compile=False, eval_every=10, refine_cameras=True)
+    cfg = FitConfig(steps=3, compile=False, eval_every=10, refine_cameras=True,
+                    test_pose_steps=4)
     m = Fitter(ds, cfg, tmp_path / "fit").run(progress=False)
-    # setup: 3 cameras; each step: 2 train views; finish: train + test views, twice
-    # (fitted maps and true maps)
-    assert calls[0] == 3 + 3 * 2 + 2 * 3
+    # setup: 3 cameras; each step: 2 train views; held-out alignment: the test view once
+    # before and once per step; then train + test views, twice (fitted and true maps)
+    assert calls[0] == 3 + 3 * 2 + (1 + 4) + 2 * 3
     assert m["rasterizations"] == calls[0]
     assert m["refined"] == ["cameras"]
     rows = json.loads((tmp_path / "fit" / "cameras.json").read_text())["frames"]
@@ -235,7 +236,8 @@ def test_camera_refinement_recovers_perturbed_poses(tmp_path):
     fixed = Fitter(ds, FitConfig(steps=100, compile=False, eval_every=50),
                    tmp_path / "fixed").run(progress=False)
     refined = Fitter(ds, FitConfig(steps=100, compile=False, eval_every=50,
-                                   refine_cameras=True, geometry_lr=2e-3),
+                                   refine_cameras=True, geometry_lr=2e-3,
+                                   test_pose_steps=30),
                      tmp_path / "refined").run(progress=False)
     rows = json.loads((tmp_path / "refined" / "cameras.json").read_text())["frames"]
     cam = ds.frames[0].camera
@@ -248,10 +250,14 @@ def test_camera_refinement_recovers_perturbed_poses(tmp_path):
     print(f"\nreprojection px before {[round(before[k], 3) for k in moved]}, after "
           f"{[round(after[k], 3) for k in moved]}; albedo RMSE fixed "
           f"{fixed['albedo_rmse']:.4f} refined {refined['albedo_rmse']:.4f}; PSNR train "
-          f"{fixed['psnr_train']:.2f} -> {refined['psnr_train']:.2f}")
+          f"{fixed['psnr_train']:.2f} -> {refined['psnr_train']:.2f}; PSNR test "
+          f"{fixed['psnr_test']:.2f}, refined {refined['psnr_test_before_alignment']:.2f} "
+          f"-> aligned {refined['psnr_test']:.2f}")
     assert moved and all(after[k] < 0.1 and after[k] < 0.3 * before[k] for k in moved)
     assert refined["albedo_rmse"] < 0.6 * fixed["albedo_rmse"]
     assert refined["psnr_train"] > fixed["psnr_train"] + 5.0
+    # the held-out camera (moved too) is aligned with the maps frozen before scoring
+    assert refined["psnr_test"] > refined["psnr_test_before_alignment"] + 3.0
 
 
 def test_vertex_refinement_writes_the_refined_mesh(tmp_path):

@@ -101,6 +101,9 @@ class GeometryParams(torch.nn.Module):
         self.register_buffer("base_world_to_camera", torch.stack([
             torch.as_tensor(c.world_to_camera(), dtype=torch.float64) for c in self.cameras]))
         self.first_fixed = poses
+        # index -> (rotation, translation) used instead of the parameters (to optimise
+        # some poses with everything else frozen)
+        self.pose_override: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
         self._edges = mesh_edges(mesh.faces) if vertices else None
 
     @property
@@ -120,7 +123,8 @@ class GeometryParams(torch.nn.Module):
 
     def world_to_camera(self, index: int) -> torch.Tensor:
         """``[4, 4]`` float64 current pose of train camera ``index``."""
-        rot, trans = self.rotation[index], self.translation[index]
+        rot, trans = self.pose_override.get(index, (self.rotation[index],
+                                                    self.translation[index]))
         if self.first_fixed and index == 0:
             rot, trans = rot.detach() * 0, trans.detach() * 0
         return pose_delta(rot, trans) @ self.base_world_to_camera[index]

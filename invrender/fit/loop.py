@@ -312,10 +312,11 @@ class Fitter:
     def views_psnr(self, views: list[ViewTarget], maps: dict[str, torch.Tensor]) -> float:
         """PSNR (clip to [0, 1]) over the loss pixels of every frame of ``views``."""
         se, count = 0.0, 0
-        for v, img in zip(views, self.render_views(views, maps), strict=True):
-            d = (img[:, v.mask].clamp(0, 1) - v.targets[:, v.mask].clamp(0, 1)) ** 2
-            se += float(d.mean(-1).sum())
-            count += int(d.shape[0] * d.shape[1])
+        with torch.no_grad():
+            for v, img in zip(views, self.render_views(views, maps), strict=True):
+                d = (img[:, v.mask].clamp(0, 1) - v.targets[:, v.mask].clamp(0, 1)) ** 2
+                se += float(d.mean(-1).sum())
+                count += int(d.shape[0] * d.shape[1])
         mse = se / max(count, 1)
         return float("inf") if mse <= 0 else -10 * math.log10(mse)
 
@@ -431,11 +432,49 @@ class Fitter:
             w.writerow(r)
         write_text(self.out_dir / "curve.csv", buf.getvalue())
 
+    def align_test_cameras(self, maps: dict[str, torch.Tensor]) -> dict[str, float]:
+        """Refine the held-out cameras' poses against their images with the fitted maps
+        and geometry frozen (``fit.test_pose_steps`` Adam steps), so that the held-out
+        PSNR scores the maps rather than the held-out poses' calibration error (the
+        protocol of pose-refining NeRFs). Returns the PSNR before the alignment."""
+        assert self.geometry is not None
+        before = {"psnr_test_before_alignment": self.views_psnr(self.test_views, maps)}
+        rows = torch.tensor([v.index for v in self.test_views])
+        rot = self.geometry.rotation.detach()[rows].clone().requires_grad_(True)
+        tr = self.geometry.translation.detach()[rows].clone().requires_grad_(True)
+        opt = torch.optim.Adam([rot, tr], lr=self.cfg.geometry_lr)
+        geo = self.geometry
+        frozen = {k: m.detach() for k, m in maps.items()}
+        for _ in range(self.cfg.test_pose_steps):
+            opt.zero_grad(set_to_none=True)
+            geo.pose_override = {int(r): (rot[k], tr[k]) for k, r in enumerate(rows)}
+            try:
+                total, count = 0.0, 0
+                for v, img in zip(self.test_views, self.render_views(self.test_views, frozen),
+                                  strict=True):
+                    per = image_loss(img[:, v.mask], v.targets[:, v.mask], self.cfg.loss,
+                                     self.cfg.loss_scale, reduce=False)
+                    total = total + per.sum()
+                    count += per.numel()
+                (total / max(count, 1)).backward()
+            finally:
+                geo.pose_override = {}
+            opt.step()
+        with torch.no_grad():
+            geo.rotation[rows] = rot.detach()
+            geo.translation[rows] = tr.detach()
+        return before
+
     def finish(self) -> dict:
         with torch.no_grad():
             maps = self.params()
         save_maps(self.out_dir / "maps", maps, self.spec)
+        aligned = {}
+        if (self.geometry is not None and self.cfg.refine_cameras and self.test_views
+                and self.cfg.test_pose_steps > 0):
+            aligned = self.align_test_cameras(maps)
         metrics = self.evaluate(with_images=True)
+        metrics.update(aligned)
         if self.true is not None:
             with torch.no_grad():
                 metrics.update(self.image_scores(self.true, "_true_maps"))
