@@ -16,10 +16,18 @@ if [ ! -x "$VENV/bin/python" ]; then
 fi
 PY="$VENV/bin/python"
 
+# The texture sampler's C++ kernel is compiled on first use and cached (about a
+# minute the first time); build it here so that no test or demo stage pays for it.
+# Without a compiler the PyTorch lookups are used (same results, slower).
+build_kernel() {
+  "$PY" -c "from invrender.ops import texture_kernel as k; print('[setup] texture kernel:', 'built' if k.available() else 'unavailable, using the PyTorch lookups')" 2>/dev/null || true
+}
+
 # The stamp records the hash of the inputs of the last successful set-up.
 want=$(cat pyproject.toml scripts/setup.sh | sha1sum | cut -d' ' -f1)
 if [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$want" ]; then
   echo "[setup] $VENV is up to date"
+  build_kernel
   exit 0
 fi
 
@@ -48,4 +56,5 @@ if ! probe; then
   fi
 fi
 "$PY" -m invrender.data.mitsuba_variant --report
+build_kernel
 echo "$want" > "$STAMP"

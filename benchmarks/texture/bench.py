@@ -19,7 +19,8 @@ Run from the repository root: ``.venv/bin/python -m benchmarks.texture.bench``
 - Time: the minimum over repetitions, each mode interleaved with a grid_sample run so
   that both see the same machine load. Memory: the peak of live tensor bytes allocated
   during the call (profiler allocation events; inputs excluded), forward alone vs
-  forward+backward.
+  forward+backward; and the same with the inputs the call reads (texture or pyramid,
+  uv, uv_grad) counted, as a GPU allocator's peak would count them.
 """
 
 from __future__ import annotations
@@ -102,6 +103,17 @@ class Timer:
         return time.perf_counter() - t0
 
 
+def input_memory(timer: Timer) -> float:
+    """MiB of the inputs the call reads (texture or prebuilt pyramid, uv, uv_grad)."""
+    if timer.mode < 0:
+        ts = [timer.tex, timer.uv]
+    else:
+        _, _, needs_grad, _, prebuilt = MODES[timer.mode]
+        ts = ([*timer.mips] if prebuilt else [timer.tex]) + [timer.uv]
+        ts += [timer.uv_grad] if needs_grad else []
+    return sum(t.numel() * t.element_size() for t in ts) / 2 ** 20
+
+
 def peak_memory(timer: Timer, backward: bool) -> float:
     """Peak bytes (MiB) of tensors allocated and alive at once during one call, from the
     profiler's allocation events (inputs excluded)."""
@@ -135,7 +147,7 @@ def main() -> None:
     rows = []
     gs_mem = (None, None)
     if not args.no_memory:
-        gs_mem = (peak_memory(ref, False), peak_memory(ref, True))
+        gs_mem = (peak_memory(ref, False), peak_memory(ref, True), input_memory(ref))
     for k, (name, *_rest) in enumerate(MODES):
         if args.only and args.only not in name:
             continue
@@ -150,26 +162,29 @@ def main() -> None:
             best["fb"] = min(best["fb"], t(True))
         mem = (None, None)
         if not args.no_memory:
-            mem = (peak_memory(t, False), peak_memory(t, True))
+            mem = (peak_memory(t, False), peak_memory(t, True), input_memory(t))
         rows.append((name, best, mem))
         print(f"  {name}: fwd {best['f'] * 1e3:.1f} ms (grid_sample {best['gf'] * 1e3:.1f}), "
               f"fwd+bwd {best['fb'] * 1e3:.1f} ms (grid_sample {best['gfb'] * 1e3:.1f}), "
               f"memory {mem}", file=sys.stderr, flush=True)
     print("| mode | forward (M samples/s) | × grid_sample time | forward+backward "
           "(M samples/s) | × grid_sample time | peak memory fwd / fwd+bwd (MiB) "
-          "| bwd / fwd |")
-    print("|---|---|---|---|---|---|---|")
+          "| bwd / fwd | with inputs fwd / fwd+bwd (MiB) | bwd / fwd |")
+    print("|---|---|---|---|---|---|---|---|---|")
     gf = min(r[1]["gf"] for r in rows)
     gfb = min(r[1]["gfb"] for r in rows)
-    gm = (f"{gs_mem[0]:.0f} / {gs_mem[1]:.0f}" if gs_mem[0] is not None else "–")
-    gr = (f"{gs_mem[1] / gs_mem[0]:.2f}" if gs_mem[0] else "–")
+    def mem_cells(mem) -> str:
+        if mem[0] is None:
+            return "– | – | – | –"
+        f, fb, i = mem
+        return (f"{f:.0f} / {fb:.0f} | {fb / f:.2f} | {f + i:.0f} / {fb + i:.0f} | "
+                f"{(fb + i) / (f + i):.2f}")
+
     print(f"| grid_sample (bilinear, border) | {n / gf / 1e6:.1f} | 1.00 | "
-          f"{n / gfb / 1e6:.2f} | 1.00 | {gm} | {gr} |")
+          f"{n / gfb / 1e6:.2f} | 1.00 | {mem_cells(gs_mem)} |")
     for name, b, mem in rows:
-        m = f"{mem[0]:.0f} / {mem[1]:.0f}" if mem[0] is not None else "–"
-        r = f"{mem[1] / mem[0]:.2f}" if mem[0] else "–"
         print(f"| {name} | {n / b['f'] / 1e6:.2f} | {b['f'] / b['gf']:.2f} | "
-              f"{n / b['fb'] / 1e6:.2f} | {b['fb'] / b['gfb']:.2f} | {m} | {r} |")
+              f"{n / b['fb'] / 1e6:.2f} | {b['fb'] / b['gfb']:.2f} | {mem_cells(mem)} |")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"rows": [(nm, b, m) for nm, b, m in rows], "gs_mem": gs_mem,
