@@ -362,9 +362,9 @@ def soft_rasterize(clip_pos: torch.Tensor, tris: torch.Tensor, resolution: tuple
                          f"{faces_per_pixel}, z_near={z_near}, z_far={z_far}")
     settings = dict(sigma=sigma, gamma=gamma, faces_per_pixel=faces_per_pixel, z_near=z_near,
                     z_far=z_far, eps=eps, cull_backfaces=cull_backfaces)
-    with torch.no_grad():
-        crossing = bool((clip_pos[:, tris, 2] + clip_pos[:, tris, 3] < 0).any()) if len(
-            tris) else False
+    with torch.no_grad():  # per vertex first: no vertex outside, no triangle crosses
+        outside = clip_pos[..., 2] + clip_pos[..., 3] < 0  # [B, V]
+        crossing = bool(outside.any()) and len(tris) > 0 and bool(outside[:, tris].any())
     if crossing:
         return _soft_rasterize_clipped(clip_pos, tris, height, width, settings)
     return _soft_rasterize(clip_pos, tris, height, width, **settings)
