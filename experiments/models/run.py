@@ -22,10 +22,16 @@ DEFAULT_MODELS = ["lambert", "lambert_ggx", "phong_normalized", "blinn_phong_nor
                   "cook_torrance_beckmann_vcavity_dielectric", "ward", "gaussian",
                   "principled"]
 
+# Models whose fit needs more than --steps: principled's metallic and base colour are
+# coupled (only the specular colour tells them apart), and on its low-roughness texels
+# they converge about 3x slower than the other models' maps (README.md here).
+STEPS_FACTOR = {"principled": 3}
+
 
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--steps", type=int, default=200,
+                    help="Adam steps (times STEPS_FACTOR for the models listed there)")
     ap.add_argument("--models", nargs="*", default=DEFAULT_MODELS)
     ap.add_argument("--out", default="runs/models")
     ap.add_argument("--table-only", action="store_true",
@@ -41,7 +47,8 @@ def main() -> int:
         common = ["configs/demo.yaml", f"output_dir={args.out}", f"name={model}",
                   f"material.model={model}", "scene.map_resolution=64", "render.width=128",
                   "render.height=128", "render.views=8", "render.test_views=2",
-                  "render.spp=64", f"fit.steps={args.steps}", "fit.eval_every=50"]
+                  "render.spp=64", f"fit.steps={args.steps * STEPS_FACTOR.get(model, 1)}",
+                  "fit.eval_every=50"]
         t0 = time.perf_counter()
         for cmd in ("render", "fit"):
             code = cli([cmd, *common, "--overwrite"])

@@ -163,7 +163,10 @@ def _register_all() -> None:
                              needs_tangent=True, diffuse_param="albedo"))
     register_model(ModelSpec("principled", microfacet.principled,
                              (ParamSpec("base_color", 3, 0.0, 1.0, 0.5, srgb=True),
-                              roughness, ParamSpec("metallic", 1, 0.0, 1.0, 0.0)),
+                              # metallic starts mid-range: at 0 (its bound) the fit's
+                              # sigmoid logit starts at -9.2 and Adam needs more steps
+                              # than a fit has to reach the map (about lr per step).
+                              roughness, ParamSpec("metallic", 1, 0.0, 1.0, 0.5)),
                              {"specular": 0.5},
                              doc="Mitsuba 3 principled, opaque subset (base colour, "
                                  "roughness, metallic, specular)", diffuse_param="base_color"))
