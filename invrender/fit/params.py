@@ -76,6 +76,10 @@ class MaterialParams(torch.nn.Module):
             v = min(max(init.get(p.name, p.default), p.lo), p.hi)
             lo, hi, v = _scaled(p, p.lo), _scaled(p, p.hi), _scaled(p, v)
             t = (v - lo) / (hi - lo) if hi > lo else 0.5
+            # a start on (or next to) a bound would sit deep in the sigmoid's flat tail
+            # (logit ±9.2), further than Adam moves it in a whole fit: start within
+            # [2 %, 98 %] of the range (logit ±3.9)
+            t = min(max(t, 0.02), 0.98)
             self.maps[p.name] = PyramidImage(h, w, p.channels, levels, _logit(t))
         self.height = PyramidImage(h, w, 1, levels, 0.5)
 
