@@ -141,3 +141,16 @@ def test_resume_continues_from_checkpoint(tmp_path, dataset, capsys):
     assert "resumed at step 2/4" in out
     rows = (tmp_path / "f" / "fit" / "curve.csv").read_text().strip().splitlines()
     assert [r.split(",")[0] for r in rows[1:]] == ["1", "2", "3", "4"]
+
+
+def test_overrides_may_follow_the_options(tmp_path, dataset, capsys):
+    """``fit CONFIG --dataset D --out O key=value``: the overrides after the options
+    apply; an unknown option is still a usage error."""
+    out = tmp_path / "fit_here"
+    code, _, err = _run(["fit", "configs/demo.yaml", "--dataset", dataset, "--out", out,
+                         "fit.steps=2", "fit.compile=false"], capsys)
+    assert code == 0, err
+    assert json.loads((out / "metrics.json").read_text())["steps"] == 2
+    with pytest.raises(SystemExit) as exc:
+        main(["fit", "configs/demo.yaml", "--bogus"])
+    assert exc.value.code == 2
