@@ -148,6 +148,13 @@ class FitConfig:
                                "views again")
     geometry_lr: float = _f(1e-3, "Adam learning rate of the pose (radians, scene units) "
                             "and vertex parameters", min=0.0, max=1.0)
+    silhouette_weight: float = _f(1.0, "with refine_cameras or refine_vertices: weight of "
+                                  "the squared difference between the soft silhouette of "
+                                  "the current geometry and the dataset's masks (frames "
+                                  "with a 'mask_path'; 0 = interior shading only)", min=0.0)
+    silhouette_sigma: float = _f(1e-5, "sharpness sigma of the soft silhouette (NDC units "
+                                 "squared of the image's shorter side; 1e-5 blurs about a "
+                                 "pixel at 256x256)", min=1e-9, max=1.0)
     test_pose_steps: int = _f(50, "with refine_cameras: Adam steps that align the held-out "
                               "cameras' poses (maps frozen) before they are scored",
                               min=0, max=100_000)

@@ -81,7 +81,7 @@ def scene_lights(cfg: Config) -> list[PointLight]:
 def render_stage(cfg: Config, out: Path, log=print) -> dict:
     """Build the scene from ``cfg`` and render the dataset into ``out`` with Mitsuba."""
     from invrender.data.dataset import write_transforms
-    from invrender.data.mitsuba_scene import RenderJob, render_frames
+    from invrender.data.mitsuba_scene import RenderJob, render_frames, render_masks
     from invrender.data.mitsuba_variant import choose_variant
     from invrender.data.procedural import procedural_param_maps
     from invrender.shading.models import get_model
@@ -103,7 +103,8 @@ def render_stage(cfg: Config, out: Path, log=print) -> dict:
             jobs.append(RenderJob(c, [light]))
             frames_json.append({"file_path": f"images/cam{c:03d}_light{k}.exr",
                                 "transform_matrix": cam.camera_to_world.tolist(),
-                                "lights": [light.to_json()]})
+                                "lights": [light.to_json()],
+                                "mask_path": f"masks/cam{c:03d}.exr"})
             (train if c < n_train_cams else test).append(idx)
     material = cfg.material.as_material()
     from tqdm import tqdm
@@ -114,6 +115,8 @@ def render_stage(cfg: Config, out: Path, log=print) -> dict:
     bar.close()
     for fr, img in zip(frames_json, images, strict=True):
         write_exr(out / fr["file_path"], img)
+    for c, mask in enumerate(render_masks(mesh, cameras, rc.spp, rc.seed)):
+        write_exr(out / f"masks/cam{c:03d}.exr", mask)
     # Noise: the first held-out frame rendered again with another seed.
     probe = test[0] if test else 0
     again = render_frames(mesh, maps, material, cameras, [jobs[probe]], rc.spp, rc.seed + 1)[0]

@@ -292,3 +292,74 @@ def test_vertex_refinement_writes_the_refined_mesh(tmp_path):
     assert out.positions.shape == mesh.positions.shape
     assert torch.allclose(out.uvs, mesh.uvs, atol=1e-6)
     assert float((out.positions - mesh.positions).abs().max()) > 1e-3
+
+
+def _scaled_quad_dataset(root, scale: float, with_masks: bool):
+    """Images and silhouettes of the quad scaled by ``scale``; the dataset's mesh is the
+    unscaled quad (a geometry error the fit should correct)."""
+    from invrender.data.dataset import write_transforms
+    from invrender.fit.forward import build_gbuffer
+    from invrender.io import write_exr
+    from invrender.scene.mesh import make_quad, save_obj
+
+    quad = make_quad()
+    big = Mesh.from_arrays(quad.positions * scale, quad.faces, quad.uvs)
+    maps = procedural_maps(16, 0.0, quad.uv_scale(), seed=3)
+    cams = orbit_cameras(4, 3.4, [35.0, 65.0], 32, 32, 40.0, 10.0)
+    frames = []
+    for c, cam in enumerate(cams):
+        write_exr(root / f"images/{c}.exr", render(big, maps, cam, LIGHTS[:1], MATERIAL,
+                                                   2).numpy())
+        frame = {"file_path": f"images/{c}.exr",
+                 "transform_matrix": cam.camera_to_world.tolist(),
+                 "lights": [LIGHTS[0].to_json()]}
+        if with_masks:
+            cov = build_gbuffer(big, cam, 8).coverage.view(cam.height, cam.width)
+            write_exr(root / f"masks/{c}.exr", cov.numpy())
+            frame["mask_path"] = f"masks/{c}.exr"
+        frames.append(frame)
+    save_obj(quad, root / "mesh.obj")
+    write_transforms(root, frames, "mesh.obj", MATERIAL, 0.0,
+                     {"train": [0, 1, 2], "test": [3]}, {},
+                     extra={"camera_angle_x": math.radians(40.0), "w": 32, "h": 32})
+    return quad.positions * scale
+
+
+def test_silhouette_term_moves_the_outline_to_the_masks(tmp_path):
+    """The quad is 6 % too small in the dataset: with the masks' silhouette term the
+    refined corners land near the true ones; without masks they stay far."""
+    errors = {}
+    for with_masks in (False, True):
+        root = tmp_path / f"ds{int(with_masks)}"
+        true = _scaled_quad_dataset(root, 1.06, with_masks)
+        ds = read_dataset(root)
+        assert (ds.load_mask(0) is not None) == with_masks
+        cfg = FitConfig(steps=60, compile=False, eval_every=60, refine_vertices=True,
+                        vertex_smoothness=0.0, geometry_lr=3e-3, map_resolution=16,
+                        silhouette_sigma=3e-4)
+        Fitter(ds, cfg, tmp_path / f"fit{int(with_masks)}").run(progress=False)
+        out = load_mesh(tmp_path / f"fit{int(with_masks)}" / "mesh.obj")
+        errors[with_masks] = float((out.positions - true).norm(dim=-1).max())
+    start = 0.06 * math.sqrt(2)
+    print(f"\ncorner error: start {start:.4f}, without masks {errors[False]:.4f}, with "
+          f"{errors[True]:.4f}")
+    assert errors[True] < 0.3 * start
+    assert errors[True] < 0.5 * errors[False]
+
+
+def test_bad_masks_are_one_line_errors(tmp_path):
+    from invrender.errors import InvrenderError
+    from invrender.io import write_exr
+
+    root = tmp_path / "ds"
+    _scaled_quad_dataset(root, 1.0, True)
+    write_exr(root / "masks/1.exr", np.full((32, 32), 2.0, np.float32))
+    ds = read_dataset(root)
+    with pytest.raises(InvrenderError, match=r"\[0, 1\]"):
+        ds.load_mask(1)
+    write_exr(root / "masks/1.exr", np.zeros((8, 8), np.float32))
+    with pytest.raises(InvrenderError, match="8x8"):
+        ds.load_mask(1)
+    (root / "masks/2.exr").unlink()
+    with pytest.raises(InvrenderError, match="mask not found"):
+        read_dataset(root)

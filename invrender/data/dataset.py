@@ -12,10 +12,14 @@
   "maps": {"albedo": "gt/albedo.exr", ...},          # optional true maps
   "frames": [{"file_path": "images/000.exr",
               "transform_matrix": [[...4x4 camera-to-world, OpenGL axes...]],
-              "lights": [...]}]                      # optional per-frame lights
+              "lights": [...],                       # optional per-frame lights
+              "mask_path": "masks/000.exr"}]         # optional silhouette
 }
 ```
-Intrinsic keys may also appear per frame (they override the top-level ones).
+Intrinsic keys may also appear per frame (they override the top-level ones). A mask is
+the fraction of each pixel the object covers, in ``[0, 1]`` (single-channel EXR, or a
+PNG's first channel / 255); the fit's silhouette term (``fit.silhouette_weight``) uses
+it when it refines the geometry or the cameras.
 """
 
 from __future__ import annotations
@@ -43,6 +47,7 @@ class Frame:
     image_path: Path
     camera: Camera
     lights: list[PointLight]
+    mask_path: Path | None = None
 
 
 @dataclass
@@ -86,6 +91,27 @@ class Dataset:
             raise InvrenderError(f"{path}: {int((img < 0).any(-1).sum())} pixels are negative; "
                                  "images must be linear radiance >= 0")
         return img
+
+    def load_mask(self, index: int) -> np.ndarray | None:
+        """Frame ``index``'s silhouette ``[H, W]`` float32 in ``[0, 1]``, or None.
+
+        Raises:
+            InvrenderError: unreadable file, wrong size, or values outside ``[0, 1]``.
+        """
+        frame = self.frames[index]
+        path = frame.mask_path
+        if path is None:
+            return None
+        m = read_png(path) if path.suffix.lower() == ".png" else read_exr(path)
+        m = np.asarray(m, np.float32)
+        m = m[..., 0] if m.ndim == 3 else m
+        cam = frame.camera
+        if m.shape != (cam.height, cam.width):
+            raise InvrenderError(f"{path}: mask is {m.shape[1]}x{m.shape[0]} but the camera "
+                                 f"says {cam.width}x{cam.height}")
+        if not np.isfinite(m).all() or m.min() < -1e-6 or m.max() > 1 + 1e-6:
+            raise InvrenderError(f"{path}: mask values must be coverage fractions in [0, 1]")
+        return np.clip(m, 0.0, 1.0)
 
     def load_maps(self, names: list[str] | tuple[str, ...]) -> dict | None:
         """The true maps ``names`` as ``{name: [H, W, C] tensor}`` (a ``normal`` map is
@@ -192,7 +218,12 @@ def read_dataset(root: str | Path) -> Dataset:
             path = path.with_suffix(".exr")
         if not path.is_file():
             raise InvrenderError(f"{fw}: image not found: {path}")
-        frames.append(Frame(path, cam, lights))
+        mask = None
+        if fr.get("mask_path"):
+            mask = root / fr["mask_path"]
+            if not mask.is_file():
+                raise InvrenderError(f"{fw}: mask not found: {mask}")
+        frames.append(Frame(path, cam, lights, mask))
     n = len(frames)
     if n == 0:
         raise InvrenderError(f"{where}: 'frames' is empty")

@@ -133,15 +133,16 @@ def mitsuba_mesh(mi, mesh: Mesh, bsdf: dict | None, name: str = "mesh"):
     return m
 
 
-def sensor_dict(mi, camera: Camera, spp: int, seed: int = 0) -> dict:
-    """A Mitsuba ``perspective`` sensor with a box pixel filter."""
+def sensor_dict(mi, camera: Camera, spp: int, seed: int = 0, alpha: bool = False) -> dict:
+    """A Mitsuba ``perspective`` sensor with a box pixel filter (an RGBA film with
+    ``alpha``: the fourth channel is the covered fraction of each pixel)."""
     if abs(camera.fl_x - camera.fl_y) > 1e-6 * camera.fl_x:
         raise InvrenderError("Mitsuba's perspective sensor needs square pixels (fl_x == fl_y)")
     d = {"type": "perspective", "fov": camera.fov_x_deg, "fov_axis": "x",
          "near_clip": 1e-3, "far_clip": 1e4,
          "to_world": mi.ScalarTransform4f(mitsuba_to_world(camera).tolist()),
          "film": {"type": "hdrfilm", "width": camera.width, "height": camera.height,
-                  "rfilter": {"type": "box"}, "pixel_format": "rgb"},
+                  "rfilter": {"type": "box"}, "pixel_format": "rgba" if alpha else "rgb"},
          "sampler": {"type": "stratified", "sample_count": spp, "seed": seed}}
     ox = (camera.cx - camera.width / 2) / camera.width
     oy = (camera.cy - camera.height / 2) / camera.height
@@ -268,6 +269,21 @@ def render_frames(mesh: Mesh, maps: MaterialMaps, material: dict, cameras: Seque
             out[j] += np.asarray(img, dtype=np.float32)[..., :3]
             if progress is not None:
                 progress()
+    return out
+
+
+def render_masks(mesh: Mesh, cameras: Sequence[Camera], spp: int, seed: int = 0
+                 ) -> list[np.ndarray]:
+    """Silhouettes: per camera ``[H, W]`` float32, the fraction of each pixel the mesh
+    covers (the alpha of an RGBA film with the box filter, ``spp`` samples)."""
+    mi = load_mitsuba()
+    scene = mi.load_dict({"type": "scene", "integrator": {"type": "direct"},
+                          "shape": mitsuba_mesh(mi, mesh, {"type": "diffuse"})})
+    out = []
+    for cam in cameras:
+        sensor = mi.load_dict(sensor_dict(mi, cam, spp, seed, alpha=True))
+        img = np.asarray(mi.render(scene, sensor=sensor, spp=spp, seed=seed), np.float32)
+        out.append(np.clip(img[..., 3], 0.0, 1.0))
     return out
 
 

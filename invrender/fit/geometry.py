@@ -164,7 +164,8 @@ class ViewTarget:
         camera: intrinsics (and the starting pose); index: its row in
             :class:`GeometryParams`; lights: per frame, the lights that were on;
         targets: ``[F, H·W, 3]`` images; mask: ``[H·W]`` pixels the loss uses (fully
-            covered at the start: interior pixels).
+            covered at the start: interior pixels); silhouette: the object's coverage
+            in the image, when the dataset has a mask for it.
     """
 
     camera: Camera
@@ -172,6 +173,7 @@ class ViewTarget:
     lights: list[list[Light]]
     targets: torch.Tensor
     mask: torch.Tensor
+    silhouette: torch.Tensor | None = None  # ``[H, W]`` the dataset's coverage mask
 
 
 def render_view(geometry: GeometryParams, view: ViewTarget, levels: list[torch.Tensor],
@@ -216,6 +218,24 @@ def render_view(geometry: GeometryParams, view: ViewTarget, levels: list[torch.T
                               constants)
     out = out.index_add(0, gb.pixel, rad * gb.weight)
     return out.view(-1, F, 3).transpose(0, 1), gb.coverage
+
+
+def soft_silhouette(geometry: GeometryParams, view: ViewTarget, sigma: float,
+                    positions: torch.Tensor | None = None) -> torch.Tensor:
+    """``[H, W]`` soft coverage (SoftRas ``A = 1 − Π(1 − D)``) of the current geometry in
+    ``view``'s camera, differentiable with respect to the vertices and the pose."""
+    from invrender.ops.soft_raster import soft_rasterize
+
+    if positions is None:
+        positions = geometry.positions()
+    cam = view.camera
+    clip_m = (torch.as_tensor(cam.projection(), dtype=torch.float64)
+              @ geometry.world_to_camera(view.index))
+    pos_h = torch.cat([positions.double(),
+                       torch.ones(len(positions), 1, dtype=torch.float64)], 1)
+    soft = soft_rasterize((pos_h @ clip_m.T)[None], geometry.mesh.faces,
+                          (cam.height, cam.width), sigma=sigma, faces_per_pixel=4)
+    return soft.alpha[0]
 
 
 def texel_levels(table: torch.Tensor, size: tuple[int, int], mip: str) -> list[torch.Tensor]:

@@ -33,7 +33,13 @@ from invrender.fit.forward import (
     shade_fixed_samples,
     stack_maps,
 )
-from invrender.fit.geometry import GeometryParams, ViewTarget, render_view, texel_levels
+from invrender.fit.geometry import (
+    GeometryParams,
+    ViewTarget,
+    render_view,
+    soft_silhouette,
+    texel_levels,
+)
 from invrender.fit.losses import image_loss
 from invrender.fit.metrics import map_errors
 from invrender.fit.params import MaterialParams, laplacian_penalty
@@ -79,9 +85,11 @@ def build_views(dataset: Dataset, groups: list[list[int]], first_index: int,
     for k, fids in enumerate(groups):
         targets = torch.stack([torch.from_numpy(dataset.load_image(i)).reshape(-1, 3)
                                for i in fids])
+        mask = next((m for m in (dataset.load_mask(i) for i in fids) if m is not None), None)
         views.append(ViewTarget(dataset.frames[fids[0]].camera, first_index + k,
                                 [dataset.frames[i].lights for i in fids], targets,
-                                coverage[k] >= 1.0 - 1e-6))
+                                coverage[k] >= 1.0 - 1e-6,
+                                None if mask is None else torch.from_numpy(mask).double()))
     return views
 
 
@@ -330,6 +338,12 @@ class Fitter:
                 total = total + per.sum()
                 count += per.numel()
             loss = total / max(count, 1)
+            with_masks = [v for v in self.views if v.silhouette is not None]
+            if cfg.silhouette_weight > 0 and with_masks:
+                sil = sum(((soft_silhouette(self.geometry, v, cfg.silhouette_sigma)
+                            - v.silhouette) ** 2).mean() for v in with_masks)
+                loss = loss + cfg.silhouette_weight * sil / len(with_masks)
+                self.rasterizations += len(with_masks)
             if cfg.refine_vertices and cfg.vertex_smoothness > 0:
                 loss = loss + cfg.vertex_smoothness * self.geometry.smoothness()
         else:
