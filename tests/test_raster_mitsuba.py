@@ -176,3 +176,22 @@ def test_rasterizer_matches_mitsuba_aovs(mi, name, record_property):
         assert ng_err <= 1e-5, (name, ci)
     for k, v in worst.items():
         record_property(f"{name}_{k}", v)
+
+
+def test_mitsuba_masks_are_the_rasterizers_coverage(mi):
+    """``render_masks`` (the dataset's silhouettes: the alpha of Mitsuba's RGBA film,
+    box filter) equals the pixel coverage of the rasterizer at 8×8 samples per pixel
+    up to the sample counts' quantisation (non-square image, off-centre view)."""
+    from invrender.data.mitsuba_scene import render_masks
+    from invrender.fit.forward import build_gbuffer
+
+    mesh = uv_sphere()
+    cam = Camera.from_fov(look_at([0.7, 1.1, 2.9], [0.2, 0.0, 0.0]), 40, 30, 45.0)
+    mask = render_masks(mesh, [cam], 256)[0]
+    cov = build_gbuffer(mesh, cam, 8).coverage.view(cam.height, cam.width).numpy()
+    edge = (cov > 0) & (cov < 1)
+    print(f"\n[masks] max |mask - coverage| {np.abs(mask - cov).max():.4f}, mean on edge "
+          f"pixels {np.abs(mask - cov)[edge].mean():.4f}")
+    assert np.array_equal(mask[~edge] > 0.5, cov[~edge] > 0.5)
+    assert np.abs(mask - cov).max() < 0.1
+    assert np.abs(mask - cov)[edge].mean() < 0.03
