@@ -44,7 +44,28 @@ Alpha and light maps (conventions in :mod:`invrender.export.package`):
   triangles sorted back to front (or order-independent transparency), which this
   runtime does not do.
 - light map: ``L += ρ_d(uv) · lightmap(uv)`` (the model's ``diffuse_param`` map),
-  added to the direct light of the point lights, read at the technique's uv.
+  added to the direct light, read at the technique's uv.
+
+Lights (``shaders/lights.glsl``, one GLSL function per type): every light of
+:mod:`invrender.scene.lights`, with the sample sets of
+:func:`invrender.shading.lights.incident` point for point — point (``kc, kl, kq``),
+directional, rectangle and disk (area sampling on the midpoints of a ``k × k`` grid,
+the concentric map for the disk), sphere (uniform cone sampling), box and sphere
+volumes (cone of the bounding sphere, chord lengths) and ambient. ``k =
+round(√light_samples)`` for area and volume lights. Ambient light follows
+``ambient``: ``"environment"`` (the default: a uniform environment of radiance
+``L_a`` as ``k × k`` cosine-weighted samples about the geometric normal, ``k =
+round(√ambient_samples)``, every model's glossy lobe sees it; what Mitsuba's
+``constant`` emitter renders and the fit assumes, so the viewer shows what the dataset
+shows) or ``"classic"`` (``L_a · ρ_d``, the lecture notes' ambient term). Both sample
+counts default to :data:`~invrender.shading.lights.DEFAULT_SAMPLES` (64), the default
+of :func:`invrender.shading.render.render`; the fit uses 16 and 256
+(``fit.light_samples``, ``fit.ambient_samples``). As on the PyTorch side no shadows are
+traced: a sample is dark where ``l`` or ``v`` is below the geometric normal, the
+triangle's face normal (each vertex carries it: the mesh is drawn unindexed).
+The lights are uploaded as one packed uniform array of ``max_lights`` entries (type,
+position, colour, two axes, radius) and shaded in one loop, so any mix of types costs
+no recompile.
 """
 
 from __future__ import annotations
@@ -66,11 +87,37 @@ from invrender.errors import InvrenderError
 from invrender.export.package import Package, load_package
 from invrender.io import write_exr, write_json, write_png
 from invrender.scene.camera import Camera, look_at
-from invrender.scene.lights import PointLight
+from invrender.scene.lights import (
+    LIGHT_TYPES,
+    AmbientLight,
+    BoxVolumeLight,
+    DirectionalLight,
+    DiskLight,
+    Light,
+    PointLight,
+    RectangleLight,
+    SphereLight,
+    SphereVolumeLight,
+)
+from invrender.shading.lights import DEFAULT_SAMPLES
 
 DEFAULT_MAX_LIGHTS = 8
 GL_REQUIRE = 330
 ALPHA_MODES = ("opaque", "test", "blend")
+AMBIENT_MODES = ("classic", "environment")
+DEFAULT_AMBIENT = "environment"
+#: The shader's light type codes (``LIGHT_*`` in ``shaders/lights.glsl``).
+LIGHT_CODES = {name: k for k, name in enumerate(LIGHT_TYPES)}
+_LIGHT_CLASSES = {"point": PointLight, "directional": DirectionalLight,
+                  "rectangle": RectangleLight, "disk": DiskLight, "sphere": SphereLight,
+                  "box_volume": BoxVolumeLight, "sphere_volume": SphereVolumeLight,
+                  "ambient": AmbientLight}
+
+
+def grid_size(samples: int) -> int:
+    """``k`` of the ``k × k`` sample grid for ``samples``, as
+    :func:`invrender.shading.lights.grid` rounds it."""
+    return max(1, int(round(math.sqrt(samples))))
 
 
 # --------------------------------------------------------------------------- techniques
@@ -404,16 +451,25 @@ class Viewer:
         alpha_cutoff: the alpha-test threshold; None: the package's (0.5).
         lightmap: add the package's light map; None: when it has one.
         background: linear RGB behind the mesh (and behind transparent texels).
+        ambient: ``"environment"`` (default) or ``"classic"``: how ambient lights shade
+            (see the module docstring and :func:`invrender.shading.lights.shade`).
+        light_samples: samples per area or volume light and fragment (rounded to a
+            square ``k²``; :func:`invrender.shading.render.render`'s ``samples``).
+        ambient_samples: cosine-weighted samples per ambient light and fragment with
+            ``ambient="environment"`` (rounded to a square ``k²``).
 
-    ``last_info`` holds the timings of the latest frame (``draw_ms``: draw and
-    ``glFinish``; ``frame_ms``: also readback and downsampling).
+    ``ambient``, ``light_samples`` and ``ambient_samples`` are uniforms: they may be
+    changed between frames. ``last_info`` holds the timings of the latest frame
+    (``draw_ms``: draw and ``glFinish``; ``frame_ms``: also readback and downsampling).
     """
 
     def __init__(self, package: Package, width: int, height: int, backend: str | None = "egl",
                  supersample: int = 2, max_lights: int = DEFAULT_MAX_LIGHTS, ctx=None,
                  parallax_bias: float = 0.0, alpha_mode: str | None = None,
                  alpha_cutoff: float | None = None, lightmap: bool | None = None,
-                 background: Sequence[float] = (0.0, 0.0, 0.0)) -> None:
+                 background: Sequence[float] = (0.0, 0.0, 0.0),
+                 ambient: str = DEFAULT_AMBIENT, light_samples: int = DEFAULT_SAMPLES,
+                 ambient_samples: int = DEFAULT_SAMPLES) -> None:
         if int(width) < 1 or int(height) < 1:
             raise ValueError(f"width and height must be >= 1, got {width}x{height}")
         if int(supersample) < 1:
@@ -435,6 +491,10 @@ class Viewer:
         bg = tuple(float(x) for x in background)
         if len(bg) != 3:
             raise ValueError(f"background must be 3 numbers (linear RGB), got {background!r}")
+        self.ambient = ambient
+        self.light_samples = light_samples
+        self.ambient_samples = ambient_samples
+        self._check_sampling()
         self.package = package
         self.width, self.height = int(width), int(height)
         self.supersample = int(supersample)
@@ -467,11 +527,19 @@ class Viewer:
     # -- resources
 
     def _upload_mesh(self) -> None:
+        """The mesh, unindexed: three vertices per triangle (position, normal, tangent,
+        uv), each with the triangle's face normal
+        (:func:`invrender.shading.render.face_normals`, the geometric normal)."""
+        from invrender.shading.render import face_normals
+
         mesh = self.package.mesh
+        faces = mesh.faces.reshape(-1)
         attrs = np.concatenate([mesh.positions.numpy(), mesh.normals.numpy(),
-                                mesh.tangents.numpy(), mesh.uvs.numpy()], axis=1)
+                                mesh.tangents.numpy(), mesh.uvs.numpy()], axis=1)[faces.numpy()]
+        fn = np.repeat(face_normals(mesh).detach().cpu().float().numpy(), 3, axis=0)
+        attrs = np.concatenate([attrs, fn], axis=1)
         self._vbo = self.ctx.buffer(np.ascontiguousarray(attrs, dtype="f4").tobytes())
-        self._ibo = self.ctx.buffer(mesh.faces.numpy().astype("u4").tobytes())
+        self._num_vertices = int(faces.numel())
         p = mesh.positions.double().numpy()
         self._center = 0.5 * (p.min(0) + p.max(0))
         self._radius = float(np.linalg.norm(p - self._center, axis=1).max()) + 1e-6
@@ -535,12 +603,11 @@ class Viewer:
             self._set_if(prog, "u_height_scale", float(self.package.height_scale))
             self._set_if(prog, "u_uv_scale", tuple(float(x) for x in self.package.uv_scale))
             self._set_if(prog, "u_parallax_bias", self.parallax_bias)
-            names = [n for n in ("in_position", "in_normal", "in_tangent", "in_uv") if n in prog]
+            attrs = ("in_position", "in_normal", "in_tangent", "in_uv", "in_face_normal")
+            names = [n for n in attrs if n in prog]
             fmt = " ".join(f if n in names else f"{int(f[0]) * 4}x" for n, f in
-                           zip(("in_position", "in_normal", "in_tangent", "in_uv"),
-                               ("3f", "3f", "4f", "2f"), strict=True))
-            self._vaos[tech.name] = self.ctx.vertex_array(
-                prog, [(self._vbo, fmt, *names)], index_buffer=self._ibo, index_element_size=4)
+                           zip(attrs, ("3f", "3f", "4f", "2f", "3f"), strict=True))
+            self._vaos[tech.name] = self.ctx.vertex_array(prog, [(self._vbo, fmt, *names)])
             self._programs[tech.name] = prog
         return self._programs[tech.name]
 
@@ -551,33 +618,78 @@ class Viewer:
 
     # -- drawing
 
-    def _set_lights(self, prog, lights: Sequence[PointLight]) -> None:
+    def _check_sampling(self) -> None:
+        """Validate ``ambient``, ``light_samples`` and ``ambient_samples``."""
+        if self.ambient not in AMBIENT_MODES:
+            raise InvrenderError(f"ambient must be one of {', '.join(AMBIENT_MODES)}, got "
+                                 f"{self.ambient!r}")
+        for name in ("light_samples", "ambient_samples"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+                raise InvrenderError(f"{name} must be an integer >= 1, got {value!r}")
+
+    def _set_lights(self, prog, lights: Sequence[Light]) -> None:
+        """Pack ``lights`` into the shader's light array (see ``shaders/lights.glsl``)
+        and set the sample grids and the ambient mode."""
+        self._check_sampling()
+        lights = list(lights)
         if len(lights) > self.max_lights:
             raise InvrenderError(f"{len(lights)} lights, but the viewer was built for at most "
                                  f"{self.max_lights}: pass max_lights={len(lights)}")
-        pos = np.zeros((self.max_lights, 3), np.float32)
-        inten = np.zeros((self.max_lights, 3), np.float32)
-        att = np.zeros((self.max_lights, 3), np.float32)
-        att[:, 2] = 1.0
+        m = self.max_lights
+        kind = np.zeros(m, np.int32)
+        arrays = {name: np.zeros((m, 3), np.float64) for name in
+                  ("u_light_position", "u_light_color", "u_light_axis0", "u_light_axis1")}
+        pos, color, ax0, ax1 = arrays.values()
+        radius = np.zeros(m, np.float64)
         for k, lt in enumerate(lights):
-            if getattr(lt, "type", None) != "point" or not isinstance(lt, PointLight):
-                raise InvrenderError(f"light {k} is a {getattr(lt, 'type', type(lt).__name__)!r} "
-                                     "light; the viewer shades point lights only")
-            pos[k], inten[k] = lt.position, lt.intensity
-            att[k] = (lt.kc, lt.kl, lt.kq)
+            name = getattr(lt, "type", None)
+            if name not in _LIGHT_CLASSES or not isinstance(lt, _LIGHT_CLASSES[name]):
+                raise InvrenderError(f"light {k} is a {type(lt).__name__} object; the viewer "
+                                     f"shades lights of invrender.scene.lights "
+                                     f"({', '.join(LIGHT_TYPES)})")
+            kind[k] = LIGHT_CODES[name]
+            if isinstance(lt, PointLight):
+                pos[k], color[k], ax0[k] = lt.position, lt.intensity, (lt.kc, lt.kl, lt.kq)
+            elif isinstance(lt, DirectionalLight):
+                d = -np.asarray(lt.direction, np.float64)
+                color[k], ax0[k] = lt.irradiance, d / max(float(np.linalg.norm(d)), 1e-300)
+            elif isinstance(lt, RectangleLight):
+                pos[k], color[k] = lt.center, lt.radiance
+                ax0[k], ax1[k] = lt.u_axis, lt.v_axis
+            elif isinstance(lt, DiskLight):
+                nrm = np.asarray(lt.normal, np.float64)
+                pos[k], color[k], radius[k] = lt.center, lt.radiance, lt.radius
+                ax0[k] = nrm / max(float(np.linalg.norm(nrm)), 1e-300)
+            elif isinstance(lt, SphereLight):
+                pos[k], color[k], radius[k] = lt.center, lt.radiance, lt.radius
+            elif isinstance(lt, BoxVolumeLight):
+                pos[k], color[k], ax0[k] = lt.center, lt.emission, lt.half_size
+            elif isinstance(lt, SphereVolumeLight):
+                pos[k], color[k], radius[k] = lt.center, lt.emission, lt.radius
+            else:  # ambient
+                color[k] = lt.radiance
+        if not np.isfinite(np.concatenate([*arrays.values(), radius[:, None]], 1)).all():
+            raise InvrenderError("a light has a non-finite number (position, colour, axis or "
+                                 "radius)")
         self._set_if(prog, "u_num_lights", len(lights))
-        for name, arr in (("u_light_position", pos), ("u_light_intensity", inten),
-                          ("u_light_attenuation", att)):
+        if "u_light_type" in prog:
+            prog["u_light_type"].write(kind.tobytes())
+        for name, arr in (*arrays.items(), ("u_light_radius", radius)):
             if name in prog:
-                prog[name].write(arr.tobytes())
+                prog[name].write(arr.astype(np.float32).tobytes())
+        self._set_if(prog, "u_light_grid", grid_size(int(self.light_samples)))
+        self._set_if(prog, "u_ambient_grid", grid_size(int(self.ambient_samples)))
+        self._set_if(prog, "u_ambient_mode", AMBIENT_MODES.index(self.ambient))
 
-    def draw(self, camera: Camera, lights: Sequence[PointLight],
+    def draw(self, camera: Camera, lights: Sequence[Light],
              technique: str = "normal") -> None:
         """Draw one frame into the supersampled float framebuffer (no readback).
 
         Args:
             camera: any size; its intrinsics are rescaled to the viewer's size.
-            lights: at most ``max_lights`` point lights.
+            lights: at most ``max_lights`` lights of :mod:`invrender.scene.lights`, any
+                mix of types.
             technique: a key of :data:`TECHNIQUES`.
         """
         import moderngl
@@ -596,7 +708,7 @@ class Viewer:
         vao = self._vaos[get_technique(technique).name]
         if self.alpha_mode != "blend":
             self.ctx.enable_only(moderngl.DEPTH_TEST)  # no culling: back faces shade dark
-            vao.render(moderngl.TRIANGLES)
+            vao.render(moderngl.TRIANGLES, vertices=self._num_vertices)
             return
         # blend: a depth pre-pass keeps the nearest surface of each sample; it alone
         # is then composited over the background (premultiplied "over"). moderngl
@@ -604,7 +716,7 @@ class Viewer:
         self.ctx.enable_only(moderngl.DEPTH_TEST)
         self.fbo.color_mask = (False, False, False, False)
         self.fbo.use()
-        vao.render(moderngl.TRIANGLES)
+        vao.render(moderngl.TRIANGLES, vertices=self._num_vertices)
         self.fbo.color_mask = (True, True, True, True)
         self.fbo.depth_mask = False
         self.fbo.use()
@@ -612,7 +724,7 @@ class Viewer:
         self.ctx.enable_only(moderngl.DEPTH_TEST | moderngl.BLEND)
         self.ctx.blend_func = moderngl.ONE, moderngl.ONE_MINUS_SRC_ALPHA
         try:
-            vao.render(moderngl.TRIANGLES)
+            vao.render(moderngl.TRIANGLES, vertices=self._num_vertices)
         finally:
             self.fbo.color_mask = (True, True, True, True)
             self.fbo.depth_mask = True
@@ -628,7 +740,7 @@ class Viewer:
         img = np.frombuffer(data, dtype=np.float32).reshape(self.height * s, self.width * s, 4)
         return img[::-1]
 
-    def render_rgba(self, camera: Camera, lights: Sequence[PointLight],
+    def render_rgba(self, camera: Camera, lights: Sequence[Light],
                     technique: str = "normal") -> np.ndarray:
         """One frame as ``[H, W, 4]`` float32: linear radiance composited over the
         background, and alpha in [0, 1]: the mean over the ``s × s`` samples of
@@ -645,10 +757,11 @@ class Viewer:
         t2 = time.perf_counter()
         self.last_info = {"technique": technique, "width": self.width, "height": self.height,
                           "supersample": s, "lights": len(lights),
+                          "light_types": sorted({getattr(lt, "type", "?") for lt in lights}),
                           "draw_ms": 1e3 * (t1 - t0), "frame_ms": 1e3 * (t2 - t0)}
         return img
 
-    def render(self, camera: Camera, lights: Sequence[PointLight],
+    def render(self, camera: Camera, lights: Sequence[Light],
                technique: str = "normal") -> np.ndarray:
         """One frame as ``[H, W, 3]`` float32 linear radiance, row 0 at the top.
 
@@ -656,7 +769,7 @@ class Viewer:
         """
         return self.render_rgba(camera, lights, technique)[..., :3].copy()
 
-    def time_frames(self, camera: Camera, lights: Sequence[PointLight], technique: str,
+    def time_frames(self, camera: Camera, lights: Sequence[Light], technique: str,
                     frames: int = 5) -> dict[str, float]:
         """Median ``draw_ms`` / ``frame_ms`` over ``frames`` renders (after one warm-up)."""
         self.render_rgba(camera, lights, technique)
@@ -683,7 +796,7 @@ class Viewer:
             prog.release()
         for tex in getattr(self, "_textures", {}).values():
             tex.release()
-        for name in ("fbo", "_color", "_depth", "_vbo", "_ibo"):
+        for name in ("fbo", "_color", "_depth", "_vbo"):
             obj = getattr(self, name, None)
             if obj is not None:
                 obj.release()
@@ -718,22 +831,27 @@ def screenshot(path: str | os.PathLike, image: np.ndarray) -> Path:
 
 
 def view_package(package_dir: str | os.PathLike, cameras: Camera | Sequence[Camera],
-                 lights: Sequence[PointLight], out_dir: str | os.PathLike,
+                 lights: Sequence[Light], out_dir: str | os.PathLike,
                  techniques: Sequence[str] = ("none", "normal", "parallax"),
                  width: int | None = None, height: int | None = None, supersample: int = 2,
-                 backend: str | None = "egl", timing_frames: int = 3) -> dict[str, Path]:
+                 backend: str | None = "egl", timing_frames: int = 3,
+                 ambient: str = DEFAULT_AMBIENT, light_samples: int = DEFAULT_SAMPLES,
+                 ambient_samples: int = DEFAULT_SAMPLES) -> dict[str, Path]:
     """Offscreen screenshots of a package, one per technique (and camera).
 
     Writes ``out_dir/<technique>.png`` (sRGB) and ``.exr`` (linear) — with several
     cameras ``<technique>_<k:03d>.*`` — and ``out_dir/view.json`` with the device,
-    the size, the model, the alpha mode and light-map use (the package's defaults)
-    and the median ms per frame of each technique.
+    the size, the model, the alpha mode and light-map use (the package's defaults),
+    the light types, the ambient mode and sample counts, and the median ms per frame
+    of each technique.
 
     Args:
         package_dir: a directory written by :func:`invrender.export.export_package`.
         cameras: one camera or several; ``width``/``height`` default to the first's.
-        lights: point lights.
+        lights: any lights of :mod:`invrender.scene.lights` (a dataset frame's).
         techniques: keys of :data:`TECHNIQUES`.
+        ambient, light_samples, ambient_samples: as :class:`Viewer` (the default
+            ``"environment"`` shades ambient light as the dataset's renderer does).
     Returns:
         ``{name: png path}`` for each image (name = the file stem), plus ``"info"`` →
         the ``view.json`` path.
@@ -751,9 +869,13 @@ def view_package(package_dir: str | os.PathLike, cameras: Camera | Sequence[Came
     written: dict[str, Path] = {}
     info: dict[str, Any] = {"package": str(package_dir), "width": width, "height": height,
                             "supersample": supersample, "lights": len(lights),
+                            "light_types": [getattr(lt, "type", "?") for lt in lights],
+                            "ambient": ambient, "light_samples": light_samples,
+                            "ambient_samples": ambient_samples,
                             "cameras": len(cams), "techniques": {}, "files": {}}
     with Viewer(package, width, height, backend=backend, supersample=supersample,
-                max_lights=max(DEFAULT_MAX_LIGHTS, len(lights))) as viewer:
+                max_lights=max(DEFAULT_MAX_LIGHTS, len(lights)), ambient=ambient,
+                light_samples=light_samples, ambient_samples=ambient_samples) as viewer:
         info["device"] = viewer.device
         info.update(model=package.model, alpha_mode=viewer.alpha_mode,
                     lightmap=viewer.use_lightmap)
@@ -774,10 +896,12 @@ def view_package(package_dir: str | os.PathLike, cameras: Camera | Sequence[Came
 # --------------------------------------------------------------------------- window
 
 
-def run_window(package_dir: str | os.PathLike, camera: Camera, lights: Sequence[PointLight],
+def run_window(package_dir: str | os.PathLike, camera: Camera, lights: Sequence[Light],
                technique: str = "normal", width: int | None = None, height: int | None = None,
                supersample: int = 2, max_frames: int | None = None,
-               screenshot_path: str | os.PathLike | None = None) -> dict[str, Any]:
+               screenshot_path: str | os.PathLike | None = None,
+               ambient: str = DEFAULT_AMBIENT, light_samples: int = DEFAULT_SAMPLES,
+               ambient_samples: int = DEFAULT_SAMPLES) -> dict[str, Any]:
     """An interactive window (GLFW): orbit the camera around the mesh's centre, starting
     from ``camera``'s position (the view is re-aimed at the centre).
 
@@ -789,6 +913,7 @@ def run_window(package_dir: str | os.PathLike, camera: Camera, lights: Sequence[
         max_frames: stop after this many frames (``None``: until closed).
         screenshot_path: where ``S`` (and the last frame) is saved as the sRGB PNG
             shown on screen.
+        ambient, light_samples, ambient_samples: as :class:`Viewer`.
 
     Returns:
         ``{"frames": n, "ms_per_frame": mean, "technique": last technique}``.
@@ -828,7 +953,8 @@ def run_window(package_dir: str | os.PathLike, camera: Camera, lights: Sequence[
         ctx = moderngl.create_context(require=GL_REQUIRE)
         fb_w, fb_h = glfw.get_framebuffer_size(window)
         viewer = Viewer(package, fb_w, fb_h, ctx=ctx, supersample=supersample,
-                        max_lights=max(DEFAULT_MAX_LIGHTS, len(lights)))
+                        max_lights=max(DEFAULT_MAX_LIGHTS, len(lights)), ambient=ambient,
+                        light_samples=light_samples, ambient_samples=ambient_samples)
         vs, _ = assemble_shader("present.vert.glsl")
         fs, _ = assemble_shader("present.frag.glsl")
         present = ctx.program(vertex_shader=vs, fragment_shader=fs)

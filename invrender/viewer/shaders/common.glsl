@@ -6,6 +6,7 @@ in vec3 v_position;
 in vec3 v_normal;
 in vec4 v_tangent;
 in vec2 v_uv;
+flat in vec3 v_face_normal;     // unit face normal, oriented like the vertex normals
 
 uniform sampler2D u_height;     // R32F, height in [0, 1]
 uniform sampler2D u_normal;     // RGBA32F, xyz = unit tangent-space normal (not encoded)

@@ -1,6 +1,8 @@
 // Mesh fragment shader: the technique picks the uv and the shading normal, the model
-// block reads the parameter maps there, then the model's BRDF under the point lights,
-// plus the light map, and the alpha map.
+// block reads the parameter maps there, then the model's BRDF under every light
+// (lights.glsl: point, directional, area, volume and ambient lights), plus the light
+// map, and the alpha map. The geometric normal that decides what is dark is the
+// triangle's face normal (as in invrender.shading.render.render).
 //
 // `#include <name>` blocks are supplied by the runtime (runtime.py): <technique> the
 // chosen technique's file, <brdf> the model's GLSL file, <model> the block generated
@@ -15,7 +17,7 @@
 #include "brdf_common.glsl"
 #include <brdf>
 #include <model>
-#include "point_lights.glsl"
+#include "lights.glsl"
 #include <technique>
 
 uniform sampler2D u_alpha;      // R32F, straight alpha in [0, 1]
@@ -39,7 +41,8 @@ void main() {
 #endif
 #endif
     Params prm = read_params(s.uv, f);
-    vec3 radiance = shade_point_lights(v_position, s.normal, f.N, v, prm);
+    ShadePoint sp = ShadePoint(v_position, s.normal, v_face_normal, v);
+    vec3 radiance = shade_lights(sp, prm);
 #if HAS_LIGHTMAP
     // baked light: diffuse reflectance times the light map, added to the direct light
     radiance += diffuse_reflectance(prm) * texture(u_lightmap, s.uv).rgb;
