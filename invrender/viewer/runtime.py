@@ -442,7 +442,7 @@ class Viewer:
         width, height: output image size in pixels.
         backend: moderngl standalone backend (``"egl"`` offscreen); ignored with ``ctx``.
         supersample: samples per pixel along each axis (``s × s`` box filter).
-        max_lights: size of the shaders' point-light arrays.
+        max_lights: size of the shader's packed light array (lights of any type).
         ctx: an existing moderngl context to use (not released by :meth:`release`).
         parallax_bias: the lecture notes' ``b`` in ``h_n = s·h − b`` (0: the mesh is
             the ``height = 0`` surface).
