@@ -182,6 +182,13 @@ class ViewConfig:
     techniques: list[str] = _f(["none", "normal", "parallax"], "mapping techniques to "
                                "screenshot", choices=["none", "normal", "parallax"])
     supersample: int = _f(2, "supersampling of the screenshots", min=1, max=8)
+    ambient: str = _f("environment", "ambient light in the viewer: 'environment' (a uniform "
+                      "environment, as the dataset renderer and the fit) or 'classic' "
+                      "(L_a times the diffuse colour)", choices=["environment", "classic"])
+    light_samples: int = _f(64, "viewer samples per fragment for area and volume lights",
+                            min=1, max=1024)
+    ambient_samples: int = _f(64, "viewer hemisphere samples per fragment for ambient light",
+                              min=1, max=1024)
 
 
 @dataclass

@@ -217,9 +217,11 @@ def view_stage(cfg: Config, dataset_dir: Path, package_dir: Path, out: Path,
     ds = read_dataset(dataset_dir)
     idx = view_camera_index(cfg, ds)
     frame = ds.frames[idx]
+    vc = cfg.view
     info = view_package(package_dir, [frame.camera], frame.lights, out,
-                        techniques=tuple(cfg.view.techniques),
-                        supersample=cfg.view.supersample)
+                        techniques=tuple(vc.techniques), supersample=vc.supersample,
+                        ambient=vc.ambient, light_samples=vc.light_samples,
+                        ambient_samples=vc.ambient_samples)
     info = {"frame": idx, **{k: (str(v) if isinstance(v, Path) else v) for k, v in info.items()}}
     mark_done(out, info)
     log(f"[view] screenshots of frame {idx} -> {out}")

@@ -450,3 +450,29 @@ def test_run_window_shows_the_offscreen_image(gl_ctx, tmp_path):
     got = read_png(shot)[..., :3]
     assert got.shape == want.shape
     assert np.abs(got - want).max() <= 2.5 / 255
+
+
+@pytest.mark.gl
+def test_view_skips_parallax_without_relief(gl_ctx, tmp_path):
+    """No height relief: the parallax screenshot is drawn with normal mapping (the same
+    image, no height-field march) and view.json says so; with relief nothing is skipped."""
+    from invrender.viewer.runtime import has_relief
+
+    cam = oblique_camera(32)
+    flat_dir = tmp_path / "flat"
+    export_package(flat_dir, make_quad(2.0), bumpy_maps(32, zero_height=True),
+                   {"model": "lambert_ggx", "k_s": 0.3}, 0.1)
+    assert not has_relief(load_package(flat_dir))
+    written = view_package(flat_dir, cam, LIGHTS, tmp_path / "v_flat",
+                           techniques=("normal", "parallax"), timing_frames=1)
+    info = read_json(written["info"])
+    assert "parallax" in info["skipped"]
+    np.testing.assert_array_equal(read_exr(tmp_path / "v_flat" / "parallax.exr"),
+                                  read_exr(tmp_path / "v_flat" / "normal.exr"))
+    bumpy_dir = tmp_path / "bumpy"
+    export_package(bumpy_dir, make_quad(2.0), bumpy_maps(32), {"model": "lambert_ggx",
+                                                               "k_s": 0.3}, 0.1)
+    assert has_relief(load_package(bumpy_dir))
+    info = read_json(view_package(bumpy_dir, cam, LIGHTS, tmp_path / "v_bumpy",
+                                  techniques=("parallax",), timing_frames=1)["info"])
+    assert "skipped" not in info

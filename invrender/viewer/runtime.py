@@ -132,11 +132,15 @@ class Technique:
         shader: the GLSL file (in ``shaders/``) defining
             ``Surface technique(Frame f, vec3 v)``.
         description: one line for ``--help`` texts and reports.
+        needs_height: the technique displaces by the height map (parallax, POM,
+            relief, displacement); on a package without relief it is drawn as normal
+            mapping instead (the same image, none of the height-field work).
     """
 
     name: str
     shader: str
     description: str
+    needs_height: bool = False
 
 
 TECHNIQUES: dict[str, Technique] = {}
@@ -155,7 +159,8 @@ register_technique(Technique("none", "technique_none.glsl",
 register_technique(Technique("normal", "technique_normal.glsl",
                              "normal mapping (TBN from the vertex tangent and handedness)"))
 register_technique(Technique("parallax", "technique_parallax.glsl",
-                             "parallax mapping with offset limiting, then normal mapping"))
+                             "parallax mapping with offset limiting, then normal mapping",
+                             needs_height=True))
 
 
 def get_technique(name: str) -> Technique:
@@ -830,6 +835,15 @@ def screenshot(path: str | os.PathLike, image: np.ndarray) -> Path:
     return path
 
 
+def has_relief(package: Package) -> bool:
+    """Whether the package's height map displaces anything (a non-zero ``height_scale``
+    and a height map that is not constant)."""
+    h = package.maps.get("height")
+    if h is None or package.height_scale == 0:
+        return False
+    return float(h.max() - h.min()) * abs(package.height_scale) > 0.0
+
+
 def view_package(package_dir: str | os.PathLike, cameras: Camera | Sequence[Camera],
                  lights: Sequence[Light], out_dir: str | os.PathLike,
                  techniques: Sequence[str] = ("none", "normal", "parallax"),
@@ -879,14 +893,23 @@ def view_package(package_dir: str | os.PathLike, cameras: Camera | Sequence[Came
         info["device"] = viewer.device
         info.update(model=package.model, alpha_mode=viewer.alpha_mode,
                     lightmap=viewer.use_lightmap)
+        flat = not has_relief(package)
         for tech in techs:
+            drawn = tech
+            if flat and get_technique(tech).needs_height:
+                # nothing to displace: the same image as normal mapping, without the
+                # height-field march
+                drawn = "normal"
+                info.setdefault("skipped", {})[tech] = (
+                    "flat height map (or height_scale 0): drawn with normal mapping")
             for k, cam in enumerate(cams):
                 name = tech if len(cams) == 1 else f"{tech}_{k:03d}"
-                image = viewer.render(cam, lights, tech)
+                image = viewer.render(cam, lights, drawn)
                 written[name] = screenshot(out / f"{name}.png", image)
                 screenshot(out / f"{name}.exr", image)
                 info["files"][name] = {"png": f"{name}.png", "exr": f"{name}.exr"}
-            info["techniques"][tech] = viewer.time_frames(cams[0], lights, tech, timing_frames)
+            info["techniques"][tech] = viewer.time_frames(cams[0], lights, drawn,
+                                                          timing_frames)
     info["ms_per_frame"] = {t: v["frame_ms"] for t, v in info["techniques"].items()}
     write_json(out / "view.json", info)
     written["info"] = out / "view.json"
