@@ -100,7 +100,7 @@ def cmd_view(args: argparse.Namespace) -> int:
         run_window(package, frame.camera, frame.lights, technique=cfg.view.techniques[-1])
         return 0
     with stage_directory(out, args.overwrite, args.resume):
-        view_stage(cfg, dataset, package, out)
+        view_stage(cfg, dataset, package, out, fit_dir=cfg.run_dir / "fit")
     print(f"screenshots written to {out}")
     return 0
 
@@ -131,7 +131,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         "export": lambda: export_stage(cfg, stages["dataset"], stages["fit"],
                                        stages["export"]),
         "viewer": lambda: view_stage(cfg, stages["dataset"], stages["export"],
-                                     stages["viewer"]),
+                                     stages["viewer"], fit_dir=stages["fit"]),
     }
     from invrender.viewer.runtime import VIEWER_MODELS
 

@@ -19,7 +19,7 @@ import torch
 from invrender.config import Config
 from invrender.errors import InvrenderError
 from invrender.io import read_json, write_exr, write_json
-from invrender.scene.camera import orbit_cameras
+from invrender.scene.camera import Camera, orbit_cameras
 from invrender.scene.lights import PointLight
 from invrender.scene.maps import encode_normal
 from invrender.scene.mesh import load_mesh, make_quad, save_obj
@@ -210,19 +210,30 @@ def view_camera_index(cfg: Config, ds) -> int:
 
 
 def view_stage(cfg: Config, dataset_dir: Path, package_dir: Path, out: Path,
-               window: bool = False, log=print) -> dict:
+               window: bool = False, log=print, fit_dir: Path | None = None) -> dict:
+    """Screenshots of the package from a dataset frame's camera under its lights; where
+    ``fit_dir`` holds refined poses (``cameras.json``, ``fit.refine_cameras``) the
+    frame's refined pose is used."""
     from invrender.data.dataset import read_dataset
     from invrender.viewer.runtime import view_package
 
     ds = read_dataset(dataset_dir)
     idx = view_camera_index(cfg, ds)
     frame = ds.frames[idx]
+    camera = frame.camera
+    refined = Path(fit_dir) / "cameras.json" if fit_dir is not None else None
+    if refined is not None and refined.is_file():
+        rows = {r["frame"]: r["transform_matrix"] for r in read_json(refined)["frames"]}
+        if idx in rows:
+            camera = Camera(np.asarray(rows[idx], dtype=np.float64), camera.width,
+                            camera.height, camera.fl_x, camera.fl_y, camera.cx, camera.cy)
     vc = cfg.view
-    info = view_package(package_dir, [frame.camera], frame.lights, out,
+    info = view_package(package_dir, [camera], frame.lights, out,
                         techniques=tuple(vc.techniques), supersample=vc.supersample,
                         ambient=vc.ambient, light_samples=vc.light_samples,
                         ambient_samples=vc.ambient_samples)
-    info = {"frame": idx, **{k: (str(v) if isinstance(v, Path) else v) for k, v in info.items()}}
+    info = {"frame": idx, "refined_pose": camera is not frame.camera,
+            **{k: (str(v) if isinstance(v, Path) else v) for k, v in info.items()}}
     mark_done(out, info)
     log(f"[view] screenshots of frame {idx} -> {out}")
     return info

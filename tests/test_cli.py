@@ -42,6 +42,23 @@ def test_run_end_to_end_for_a_model_without_roughness(tmp_path, capsys, tiny_ove
 @pytest.mark.mitsuba
 @pytest.mark.gl
 @pytest.mark.slow
+def test_run_with_camera_refinement_views_from_the_refined_pose(tmp_path, capsys,
+                                                                tiny_overrides,
+                                                                mitsuba_or_skip, gl_or_skip):
+    args = ["run", "configs/demo.yaml", f"output_dir={tmp_path}", "name=r", *tiny_overrides,
+            "fit.refine_cameras=true", "fit.test_pose_steps=2"]
+    code, _, err = _run(args, capsys)
+    assert code == 0, err
+    run = tmp_path / "r"
+    metrics = json.loads((run / "fit/metrics.json").read_text())
+    assert metrics["refined"] == ["cameras"] and metrics["rasterizations"] > 3
+    assert (run / "fit/cameras.json").is_file()
+    assert json.loads((run / "viewer/.done").read_text())["refined_pose"] is True
+
+
+@pytest.mark.mitsuba
+@pytest.mark.gl
+@pytest.mark.slow
 def test_two_step_run_end_to_end(tmp_path, capsys, tiny_overrides, mitsuba_or_skip, gl_or_skip):
     args = ["run", "configs/demo.yaml", f"output_dir={tmp_path}", "name=tiny", *tiny_overrides]
     code, out, err = _run(args, capsys)
