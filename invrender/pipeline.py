@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import shutil
 import time
 from collections.abc import Iterator
@@ -19,7 +20,7 @@ import torch
 from invrender.config import Config
 from invrender.errors import InvrenderError
 from invrender.io import read_json, write_exr, write_json
-from invrender.scene.camera import Camera, orbit_cameras
+from invrender.scene.camera import orbit_cameras
 from invrender.scene.lights import PointLight
 from invrender.scene.maps import encode_normal
 from invrender.scene.mesh import load_mesh, make_quad, save_obj
@@ -225,8 +226,8 @@ def view_stage(cfg: Config, dataset_dir: Path, package_dir: Path, out: Path,
     if refined is not None and refined.is_file():
         rows = {r["frame"]: r["transform_matrix"] for r in read_json(refined)["frames"]}
         if idx in rows:
-            camera = Camera(np.asarray(rows[idx], dtype=np.float64), camera.width,
-                            camera.height, camera.fl_x, camera.fl_y, camera.cx, camera.cy)
+            camera = dataclasses.replace(
+                camera, camera_to_world=np.asarray(rows[idx], dtype=np.float64))
     vc = cfg.view
     info = view_package(package_dir, [camera], frame.lights, out,
                         techniques=tuple(vc.techniques), supersample=vc.supersample,

@@ -328,16 +328,23 @@ class Fitter:
         mse = se / max(count, 1)
         return float("inf") if mse <= 0 else -10 * math.log10(mse)
 
+    def views_loss(self, views: list[ViewTarget], maps: dict[str, torch.Tensor]
+                   ) -> torch.Tensor:
+        """The image loss over the loss pixels of every frame of ``views``, re-rasterized
+        with the current geometry (mean over pixels, frames and channels)."""
+        cfg = self.cfg
+        total, count = 0.0, 0
+        for v, img in zip(views, self.render_views(views, maps), strict=True):
+            per = image_loss(img[:, v.mask], v.targets[:, v.mask], cfg.loss, cfg.loss_scale,
+                             reduce=False)
+            total = total + per.sum()
+            count += per.numel()
+        return total / max(count, 1)
+
     def loss(self, maps: dict[str, torch.Tensor]) -> torch.Tensor:
         cfg = self.cfg
         if self.geometry is not None:
-            total, count = 0.0, 0
-            for v, img in zip(self.views, self.render_views(self.views, maps), strict=True):
-                per = image_loss(img[:, v.mask], v.targets[:, v.mask], cfg.loss,
-                                 cfg.loss_scale, reduce=False)
-                total = total + per.sum()
-                count += per.numel()
-            loss = total / max(count, 1)
+            loss = self.views_loss(self.views, maps)
             with_masks = [v for v in self.views if v.silhouette is not None]
             if cfg.silhouette_weight > 0 and with_masks:
                 sil = sum(((soft_silhouette(self.geometry, v, cfg.silhouette_sigma)
@@ -463,14 +470,7 @@ class Fitter:
             opt.zero_grad(set_to_none=True)
             geo.pose_override = {int(r): (rot[k], tr[k]) for k, r in enumerate(rows)}
             try:
-                total, count = 0.0, 0
-                for v, img in zip(self.test_views, self.render_views(self.test_views, frozen),
-                                  strict=True):
-                    per = image_loss(img[:, v.mask], v.targets[:, v.mask], self.cfg.loss,
-                                     self.cfg.loss_scale, reduce=False)
-                    total = total + per.sum()
-                    count += per.numel()
-                (total / max(count, 1)).backward()
+                self.views_loss(self.test_views, frozen).backward()
             finally:
                 geo.pose_override = {}
             opt.step()

@@ -751,12 +751,7 @@ def sample(tex_or_mips: torch.Tensor | Sequence[torch.Tensor], uv: torch.Tensor,
                          f"got uv {tuple(uv.shape)}")
     lead = uv.shape[:-1]
     need_grad = (mip != "none" and len(levels) > 1) or max_anisotropy > 1
-    if uv_grad is not None and tuple(uv_grad.shape) != (*lead, 4):
-        raise ValueError(f"uv_grad must be {(*lead, 4)} for uv {tuple(uv.shape)}, got "
-                         f"{tuple(uv_grad.shape)}")
-    if need_grad and uv_grad is None:
-        raise ValueError(f"mip={mip!r} / max_anisotropy={max_anisotropy} need uv_grad "
-                         f"[..., 4] (uv {tuple(uv.shape)})")
+    _check_uv_grad(uv, uv_grad, need_grad, mip, max_anisotropy)
     dtype, dev = levels[0].dtype, levels[0].device
     S = math.prod(lead)
     uvf = uv.reshape(S, 2).to(dtype)
@@ -1020,13 +1015,21 @@ def _check_operator_inputs(uv, uv_grad, size, filter, mip, wrap, max_anisotropy,
     lead = uv.shape[:-1]
     n_levels = len(mip_sizes((H, W), max_levels)) if mip != "none" else 1
     need_grad = (mip != "none" and n_levels > 1) or max_anisotropy > 1
+    _check_uv_grad(uv, uv_grad, need_grad, mip, max_anisotropy)
+    return H, W, math.prod(lead), n_levels, need_grad
+
+
+def _check_uv_grad(uv: torch.Tensor, uv_grad: torch.Tensor | None, need_grad: bool, mip: str,
+                   max_anisotropy: int) -> None:
+    """``uv_grad`` must be ``[..., 4]`` with ``uv``'s leading shape, and is required where
+    a pyramid or anisotropy needs footprints."""
+    lead = uv.shape[:-1]
     if uv_grad is not None and tuple(uv_grad.shape) != (*lead, 4):
         raise ValueError(f"uv_grad must be {(*lead, 4)} for uv {tuple(uv.shape)}, got "
                          f"{tuple(uv_grad.shape)}")
     if need_grad and uv_grad is None:
         raise ValueError(f"mip={mip!r} / max_anisotropy={max_anisotropy} need uv_grad "
                          f"[..., 4] (uv {tuple(uv.shape)})")
-    return H, W, math.prod(lead), n_levels, need_grad
 
 
 def mip_table(levels: Sequence[torch.Tensor]) -> torch.Tensor:
