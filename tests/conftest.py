@@ -28,6 +28,14 @@ def gl_or_skip():
     return gl_utils.require_gl_context()
 
 
+@pytest.fixture(scope="session")
+def gl_ctx():
+    """The shared moderngl EGL context (the test is skipped, saying why, without one)."""
+    from tests import gl_utils
+
+    return gl_utils.require_gl_context()
+
+
 @pytest.fixture
 def mitsuba_or_skip():
     """Skips (with the reason) where Mitsuba 3 cannot be imported."""

@@ -1,19 +1,16 @@
 """Shared OpenGL context for the GL tests: created once per session, or a skip that
 says why.
 
-A GL test module defines its fixture from :func:`require_gl_context`::
-
-    @pytest.fixture
-    def gl_ctx():
-        return gl_utils.require_gl_context()
-
-and marks its tests ``@pytest.mark.gl``.
+GL tests take the ``gl_ctx`` fixture of ``tests/conftest.py`` (built on
+:func:`require_gl_context`) and are marked ``@pytest.mark.gl``.
 """
 
 from __future__ import annotations
 
 import functools
+import math
 
+import numpy as np
 import pytest
 
 
@@ -35,3 +32,10 @@ def require_gl_context():
     if ctx is None:
         pytest.skip(reason)
     return ctx
+
+
+def psnr_peak(got: np.ndarray, want: np.ndarray) -> float:
+    """PSNR in dB with the reference's peak as the signal (no clipping)."""
+    mse = float(np.mean((np.asarray(got, np.float64) - np.asarray(want, np.float64)) ** 2))
+    peak = float(np.abs(want).max())
+    return 10.0 * math.log10(peak * peak / max(mse, 1e-30))

@@ -306,11 +306,6 @@ SMOOTH_SIZE = (64, 48)
 
 
 @pytest.fixture(scope="module")
-def gl_ctx():
-    return gl_utils.require_gl_context()
-
-
-@pytest.fixture(scope="module")
 def random_pyramid(gl_ctx):
     levels = build_mips(random_texture(SIZE, 0))
     glsamp = GLSampler(gl_ctx, levels)

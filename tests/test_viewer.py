@@ -22,17 +22,10 @@ from invrender.scene.mesh import make_quad
 from invrender.shading.brdf import lambert_ggx
 from invrender.shading.shade import shade_point_lights
 from invrender.viewer import TECHNIQUES, Viewer, run_window, view_package
-from tests import gl_utils
 
 SIZE = 64
 LIGHTS = [PointLight([0.8, 1.5, 0.6], [4.0, 4.0, 4.0]),
           PointLight([-1.0, 1.2, -0.5], [1.5, 2.0, 2.5])]
-
-
-@pytest.fixture
-def gl_ctx():
-    """The shared EGL context (the test is skipped, saying why, without one)."""
-    return gl_utils.require_gl_context()
 
 
 def oblique_camera(size: int = SIZE, eye=(0.6, 2.2, 1.8)) -> Camera:

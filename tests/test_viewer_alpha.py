@@ -19,7 +19,7 @@ from invrender.scene.lights import PointLight
 from invrender.scene.mesh import Mesh, make_quad
 from invrender.shading.render import render as torch_render
 from invrender.viewer.runtime import Viewer
-from tests import gl_utils
+from tests.gl_utils import psnr_peak
 from tests.test_viewer import bumpy_maps, interior, oblique_camera, plane_hits, texel_grid
 
 SIZE = 48
@@ -38,19 +38,6 @@ PSNR_ALPHA_TEST_DB = 100.0
 PSNR_BLEND_DB = 120.0
 PSNR_LAYERS_DB = 110.0
 PSNR_LIGHTMAP_DB = 120.0
-
-
-@pytest.fixture
-def gl_ctx():
-    """The shared EGL context (the test is skipped, saying why, without one)."""
-    return gl_utils.require_gl_context()
-
-
-def psnr_peak(got: np.ndarray, want: np.ndarray) -> float:
-    """PSNR in dB with the reference's peak as the signal (no clipping)."""
-    mse = float(np.mean((np.asarray(got, np.float64) - np.asarray(want, np.float64)) ** 2))
-    peak = float(np.abs(want).max())
-    return 10.0 * math.log10(peak * peak / max(mse, 1e-30))
 
 
 def block_alpha(res: int = 32) -> torch.Tensor:

@@ -30,7 +30,7 @@ from invrender.scene.lights import (
 from invrender.scene.mesh import Mesh, make_quad
 from invrender.shading.render import render as torch_render
 from invrender.viewer.runtime import Viewer, grid_size
-from tests import gl_utils
+from tests.gl_utils import psnr_peak
 from tests.test_viewer import bumpy_maps, oblique_camera
 from tests.test_viewer_models import model_maps
 
@@ -93,19 +93,6 @@ SPHERE_LIGHTS: dict[str, list[Light]] = {
     "sphere_volume": [SphereVolumeLight([-0.6, 1.0, 0.9], 0.3, [6.0, 5.0, 4.0])],
     "ambient_environment": LIGHT_SETS["ambient_environment"],
 }
-
-
-@pytest.fixture
-def gl_ctx():
-    """The shared EGL context (the test is skipped, saying why, without one)."""
-    return gl_utils.require_gl_context()
-
-
-def psnr_peak(got: np.ndarray, want: np.ndarray) -> float:
-    """PSNR in dB with the reference's peak as the signal (no clipping)."""
-    mse = float(np.mean((np.asarray(got, np.float64) - np.asarray(want, np.float64)) ** 2))
-    peak = float(np.abs(want).max())
-    return 10.0 * math.log10(peak * peak / max(mse, 1e-30))
 
 
 def uv_sphere(radius: float = 0.7, rows: int = 16, cols: int = 32) -> Mesh:

@@ -25,7 +25,7 @@ from invrender.viewer.runtime import (
     get_technique,
     model_glsl,
 )
-from tests import gl_utils
+from tests.gl_utils import psnr_peak
 from tests.test_viewer import oblique_camera, texel_grid
 
 SIZE = 48
@@ -43,19 +43,6 @@ LIGHTS = [PointLight([0.8, 1.5, 0.6], [4.0, 4.0, 4.0]),
 # transcendental functions differently; a wrong term or a parameter bound to the
 # wrong map costs far more (the cross-model checks below need a 30 dB drop).
 PSNR_DB = 100.0
-
-
-@pytest.fixture
-def gl_ctx():
-    """The shared EGL context (the test is skipped, saying why, without one)."""
-    return gl_utils.require_gl_context()
-
-
-def psnr_peak(got: np.ndarray, want: np.ndarray) -> float:
-    """PSNR in dB with the reference's peak as the signal (no clipping)."""
-    mse = float(np.mean((np.asarray(got, np.float64) - np.asarray(want, np.float64)) ** 2))
-    peak = float(np.abs(want).max())
-    return 10.0 * math.log10(peak * peak / max(mse, 1e-30))
 
 
 def model_maps(model: str, res: int = RES) -> dict[str, torch.Tensor]:
