@@ -18,14 +18,15 @@ from invrender.fit.geometry import (
     GeometryParams,
     ViewTarget,
     mesh_edges,
+    perturb_camera_poses,
     pose_delta,
     render_view,
+    reprojection_error_px,
     texel_levels,
     uniform_laplacian,
 )
 from invrender.fit.loop import Fitter
 from invrender.scene import PointLight, orbit_cameras
-from invrender.scene.camera import Camera
 from invrender.scene.lights import AmbientLight, RectangleLight
 from invrender.scene.mesh import Mesh, load_mesh
 from invrender.shading.models import get_model
@@ -184,43 +185,10 @@ def test_refinement_rasterizes_every_step(synthetic_dataset, tmp_path, monkeypat
     assert len(rows) == len(ds.frames)
 
 
-def _perturb_poses(root, scale: float, seed: int = 0) -> dict[str, np.ndarray]:
-    """Move every camera but the first by a random small rigid motion; returns the
-    true camera_to_world per image file."""
-    tj = json.loads((root / "transforms.json").read_text())
-    rng = np.random.default_rng(seed)
-    moved: dict[str, np.ndarray] = {}
-    true = {}
-    for fr in tj["frames"]:
-        key = str(fr["transform_matrix"])
-        c2w = np.array(fr["transform_matrix"])
-        true[fr["file_path"]] = c2w
-        if key not in moved:
-            if not moved:
-                moved[key] = c2w
-            else:
-                d = pose_delta(torch.tensor(rng.normal(0, scale, 3)),
-                               torch.tensor(rng.normal(0, scale, 3))).numpy()
-                moved[key] = np.linalg.inv(d @ np.linalg.inv(c2w))
-        fr["transform_matrix"] = moved[key].tolist()
-    (root / "transforms.json").write_text(json.dumps(tj))
-    return true
-
-
-def _reprojection_px(c2w: np.ndarray, true_c2w: np.ndarray, like: Camera) -> float:
-    """Largest image distance (pixels) between where the two poses see a grid of points
-    on the quad."""
-    g = np.linspace(-1, 1, 9)
+def _quad_points() -> np.ndarray:
+    g = np.linspace(-0.9, 0.9, 9)
     x, z = np.meshgrid(g, g)
-    pts = np.stack([x.ravel(), np.zeros(x.size), z.ravel(), np.ones(x.size)], 1)
-
-    def project(m):
-        cam = Camera(np.asarray(m), like.width, like.height, like.fl_x, like.fl_y, like.cx,
-                     like.cy)
-        q = (cam.world_to_clip() @ pts.T).T
-        return q[:, :2] / q[:, 3:4] * (like.width / 2)
-
-    return float(np.abs(project(c2w) - project(true_c2w)).max())
+    return np.stack([x.ravel(), np.zeros(x.size), z.ravel()], 1)
 
 
 @pytest.mark.slow
@@ -231,7 +199,7 @@ def test_camera_refinement_recovers_perturbed_poses(tmp_path):
     from tests.synthetic import write_torch_dataset
 
     root = write_torch_dataset(tmp_path / "ds", map_res=32, image=48, views=4)
-    true = _perturb_poses(root, 0.01)
+    true = perturb_camera_poses(root / "transforms.json", 0.01)
     ds = read_dataset(root)
     fixed = Fitter(ds, FitConfig(steps=100, compile=False, eval_every=50),
                    tmp_path / "fixed").run(progress=False)
@@ -242,10 +210,12 @@ def test_camera_refinement_recovers_perturbed_poses(tmp_path):
     rows = json.loads((tmp_path / "refined" / "cameras.json").read_text())["frames"]
     cam = ds.frames[0].camera
     train = set(ds.split["train"])
-    before = {r["file_path"]: _reprojection_px(ds.frames[r["frame"]].camera.camera_to_world,
-                                               true[r["file_path"]], cam) for r in rows}
-    after = {r["file_path"]: _reprojection_px(np.array(r["transform_matrix"]),
-                                              true[r["file_path"]], cam) for r in rows}
+    before = {r["file_path"]: reprojection_error_px(
+        cam, ds.frames[r["frame"]].camera.camera_to_world, true[r["file_path"]],
+        _quad_points()) for r in rows}
+    after = {r["file_path"]: reprojection_error_px(
+        cam, np.array(r["transform_matrix"]), true[r["file_path"]], _quad_points())
+        for r in rows}
     moved = [r["file_path"] for r in rows if r["frame"] in train and before[r["file_path"]] > 0]
     print(f"\nreprojection px before {[round(before[k], 3) for k in moved]}, after "
           f"{[round(after[k], 3) for k in moved]}; albedo RMSE fixed "

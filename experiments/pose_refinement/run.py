@@ -21,54 +21,22 @@ import shutil
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from invrender.config import load_config
 from invrender.data.dataset import read_dataset
-from invrender.fit.geometry import pose_delta
+from invrender.fit.geometry import perturb_camera_poses, reprojection_error_px
 from invrender.fit.loop import Fitter
 from invrender.pipeline import render_stage
-from invrender.scene.camera import Camera
 
 OVERRIDES = ["render.views=6", "render.test_views=1", "render.width=64", "render.height=64",
              "render.spp=64", "scene.map_resolution=64", "fit.compile=false"]
 
 
-def perturb(root: Path, sigma: float, seed: int) -> dict[str, np.ndarray]:
-    """Move every camera but the first in ``root/transforms.json``; returns the true
-    ``camera_to_world`` per image file."""
-    tj = json.loads((root / "transforms.json").read_text())
-    rng = np.random.default_rng(seed)
-    moved: dict[str, np.ndarray] = {}
-    true = {}
-    for fr in tj["frames"]:
-        key = json.dumps(fr["transform_matrix"])
-        c2w = np.array(fr["transform_matrix"])
-        true[fr["file_path"]] = c2w
-        if key not in moved:
-            if not moved:
-                moved[key] = c2w
-            else:
-                d = pose_delta(torch.tensor(rng.normal(0, sigma, 3)),
-                               torch.tensor(rng.normal(0, sigma, 3))).numpy()
-                moved[key] = np.linalg.inv(d @ np.linalg.inv(c2w))
-        fr["transform_matrix"] = moved[key].tolist()
-    (root / "transforms.json").write_text(json.dumps(tj, indent=1))
-    return true
-
-
-def reprojection_px(c2w: np.ndarray, true_c2w: np.ndarray, like: Camera) -> float:
+def quad_points() -> np.ndarray:
+    """``[81, 3]`` a 9×9 grid of points on the demo's quad (``y = 0``)."""
     g = np.linspace(-0.9, 0.9, 9)
     x, z = np.meshgrid(g, g)
-    pts = np.stack([x.ravel(), np.zeros(x.size), z.ravel(), np.ones(x.size)], 1)
-
-    def project(m):
-        cam = Camera(np.asarray(m), like.width, like.height, like.fl_x, like.fl_y, like.cx,
-                     like.cy)
-        q = (cam.world_to_clip() @ pts.T).T
-        return q[:, :2] / q[:, 3:4] * np.array([like.width / 2, like.height / 2])
-
-    return float(np.linalg.norm(project(c2w) - project(true_c2w), axis=1).max())
+    return np.stack([x.ravel(), np.zeros(x.size), z.ravel()], 1)
 
 
 def main() -> int:
@@ -85,7 +53,7 @@ def main() -> int:
     moved = args.out / f"dataset_sigma{args.sigma:g}"
     shutil.rmtree(moved, ignore_errors=True)
     shutil.copytree(clean, moved)
-    true = perturb(moved, args.sigma, args.seed)
+    true = perturb_camera_poses(moved / "transforms.json", args.sigma, args.seed)
     ds = read_dataset(moved)
     rows = {}
     for name, refine in (("cameras fixed", False), ("refine_cameras", True)):
@@ -101,8 +69,9 @@ def main() -> int:
                      json.loads((out / "cameras.json").read_text())["frames"]}
         else:
             poses = {i: f.camera.camera_to_world for i, f in enumerate(ds.frames)}
-        reproj = [reprojection_px(poses[i], true[ds.frames[i].image_path.relative_to(
-            moved).as_posix()], cam) for i in sorted(train)]
+        reproj = [reprojection_error_px(cam, poses[i], true[ds.frames[i].image_path
+                                                             .relative_to(moved).as_posix()],
+                                        quad_points()) for i in sorted(train)]
         rows[name] = dict(metrics, reprojection_px_max=max(reproj),
                           reprojection_px_mean=float(np.mean(reproj)))
     before = rows["cameras fixed"]

@@ -22,9 +22,13 @@ surface moves smoothly, Sorkine 2005) times ``vertex_smoothness``.
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
+import numpy as np
 import torch
 
 from invrender.fit.forward import (
@@ -56,6 +60,51 @@ def pose_delta(rotation: torch.Tensor, translation: torch.Tensor) -> torch.Tenso
     bottom = torch.zeros(*rotation.shape[:-1], 1, 4, dtype=r.dtype, device=r.device)
     bottom[..., 0, 3] = 1.0
     return torch.cat([top, bottom], -2)
+
+
+def perturb_camera_poses(transforms: str | Path, sigma: float, seed: int = 0
+                         ) -> dict[str, np.ndarray]:
+    """Move every camera of a dataset's ``transforms.json`` but the first by a random
+    rigid motion (rotation and translation with standard deviation ``sigma`` radians /
+    scene units per axis, applied on the camera side as the refinement's pose
+    parameters), as a calibration error would; frames that share a camera move
+    together. Rewrites the file; returns the true ``camera_to_world`` per
+    ``file_path``."""
+    path = Path(transforms)
+    tj = json.loads(path.read_text())
+    rng = np.random.default_rng(seed)
+    moved: dict[str, np.ndarray] = {}
+    true = {}
+    for fr in tj["frames"]:
+        key = json.dumps(fr["transform_matrix"])
+        c2w = np.array(fr["transform_matrix"], dtype=np.float64)
+        true[fr["file_path"]] = c2w
+        if key not in moved:
+            if not moved:
+                moved[key] = c2w
+            else:
+                d = pose_delta(torch.tensor(rng.normal(0, sigma, 3)),
+                               torch.tensor(rng.normal(0, sigma, 3))).numpy()
+                moved[key] = np.linalg.inv(d @ np.linalg.inv(c2w))
+        fr["transform_matrix"] = moved[key].tolist()
+    path.write_text(json.dumps(tj, indent=1))
+    return true
+
+
+def reprojection_error_px(camera: Camera, camera_to_world: np.ndarray,
+                          true_camera_to_world: np.ndarray, points: np.ndarray) -> float:
+    """The largest image distance (pixels) between where ``camera``'s intrinsics with
+    the pose ``camera_to_world`` and with ``true_camera_to_world`` see ``points``
+    ``[N, 3]`` (world space)."""
+    pts = np.concatenate([np.asarray(points, np.float64), np.ones((len(points), 1))], 1)
+
+    def project(c2w: np.ndarray) -> np.ndarray:
+        cam = dataclasses.replace(camera, camera_to_world=np.asarray(c2w, np.float64))
+        q = (cam.world_to_clip() @ pts.T).T
+        return q[:, :2] / q[:, 3:4] * np.array([camera.width / 2, camera.height / 2])
+
+    return float(np.linalg.norm(project(camera_to_world) - project(true_camera_to_world),
+                                axis=1).max())
 
 
 def mesh_edges(faces: torch.Tensor) -> torch.Tensor:
