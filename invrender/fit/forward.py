@@ -93,9 +93,7 @@ def build_gbuffer(mesh: Mesh, camera: Camera, supersample: int = 2, *,
     idx = torch.nonzero(covered).squeeze(1)
     attrs = torch.cat([mesh.uvs.to(pos.dtype), pos, nrm.to(pos.dtype),
                        mesh.tangents.to(pos.dtype)], dim=1).float()
-    rast.bary = rast.bary.float()
     a = interpolate(attrs, rast, mesh.faces)[0].view(-1, attrs.shape[1])[idx]
-    rast.bary = rast.bary.double()
     _, uv_grad = interpolate(mesh.uvs.double(), rast, mesh.faces, with_grad=True)
     uv_grad = uv_grad[0].reshape(-1, 4)[idx].float()
     uv, p, n, t = a[:, 0:2], a[:, 2:5], a[:, 5:8], a[:, 8:12]

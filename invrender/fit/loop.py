@@ -62,7 +62,9 @@ class FrameSet:
     batch: SampleBatch
     fixed: FixedShading
     cameras: int
-    coverage: list[torch.Tensor] | None = None  # per camera ``[H·W]`` at the start
+    groups: list[list[int]]  # per camera, its dataset frame indices
+    coverage: list[torch.Tensor]  # per camera ``[H·W]`` at the start
+    images: list[torch.Tensor] | None = None  # per camera ``[F, H·W, 3]`` if kept
 
     @property
     def frames(self) -> int:
@@ -77,41 +79,41 @@ def group_by_camera(dataset: Dataset, frame_ids: list[int]) -> list[list[int]]:
     return list(by_cam.values())
 
 
-def build_views(dataset: Dataset, groups: list[list[int]], first_index: int,
-                coverage: list[torch.Tensor]) -> list[ViewTarget]:
-    """The re-rasterizing path's cameras: per group, its images and the loss mask
-    (pixels fully covered at the start, ``coverage [H·W]`` from the fixed G-buffer)."""
+def build_views(dataset: Dataset, fs: FrameSet, first_index: int) -> list[ViewTarget]:
+    """The re-rasterizing path's cameras of a frame set built with ``keep_images``: per
+    camera, its images, the loss mask (pixels fully covered at the start) and the
+    dataset's silhouette where a frame has one."""
+    assert fs.images is not None
     views = []
-    for k, fids in enumerate(groups):
-        targets = torch.stack([torch.from_numpy(dataset.load_image(i)).reshape(-1, 3)
-                               for i in fids])
+    for k, fids in enumerate(fs.groups):
         mask = next((m for m in (dataset.load_mask(i) for i in fids) if m is not None), None)
         views.append(ViewTarget(dataset.frames[fids[0]].camera, first_index + k,
-                                [dataset.frames[i].lights for i in fids], targets,
-                                coverage[k] >= 1.0 - 1e-6,
+                                [dataset.frames[i].lights for i in fids], fs.images[k],
+                                fs.coverage[k] >= 1.0 - 1e-6,
                                 None if mask is None else torch.from_numpy(mask).double()))
     return views
 
 
 def build_frame_set(dataset: Dataset, mesh: Mesh, frame_ids: list[int], supersample: int,
                     map_size: tuple[int, int], light_samples: int = 16,
-                    texture: TextureFilter = DEFAULT_TEXTURE, ambient_samples: int = 256
-                    ) -> FrameSet | None:
-    """Rasterize each distinct camera of ``frame_ids`` once and load the images."""
+                    texture: TextureFilter = DEFAULT_TEXTURE, ambient_samples: int = 256,
+                    keep_images: bool = False) -> FrameSet | None:
+    """Rasterize each distinct camera of ``frame_ids`` once and load the images (kept
+    whole, per camera, with ``keep_images``: the re-rasterizing path needs them)."""
     if not frame_ids:
         return None
     gbs, ids, lights, targets = [], [], [], []
-    for fids in group_by_camera(dataset, frame_ids):
+    groups = group_by_camera(dataset, frame_ids)
+    for fids in groups:
         gbs.append(build_gbuffer(mesh, dataset.frames[fids[0]].camera, supersample))
         ids.append(fids)
         lights.append([dataset.frames[i].lights for i in fids])
         targets.append(torch.stack([torch.from_numpy(dataset.load_image(i)).reshape(-1, 3)
                                     for i in fids]))
     batch = make_batch(gbs, ids, lights, targets)
-    fs = FrameSet(batch, prepare_fixed(batch, map_size, texture, light_samples,
-                                       ambient_samples), len(gbs))
-    fs.coverage = [gb.coverage for gb in gbs]
-    return fs
+    return FrameSet(batch, prepare_fixed(batch, map_size, texture, light_samples,
+                                         ambient_samples), len(gbs), groups,
+                    [gb.coverage for gb in gbs], targets if keep_images else None)
 
 
 def masked_psnr(pred: torch.Tensor, fs: FrameSet) -> float:
@@ -231,27 +233,25 @@ class Fitter:
         self.curve_rows: list[dict] = []
         t0 = time.perf_counter()
         texture = TextureFilter(cfg.mip, cfg.max_anisotropy)
+        refining = cfg.refine_cameras or cfg.refine_vertices
         self.train = build_frame_set(dataset, self.mesh, dataset.split["train"],
                                      cfg.supersample, resolution, cfg.light_samples, texture,
-                                     cfg.ambient_samples)
+                                     cfg.ambient_samples, keep_images=refining)
         self.test = build_frame_set(dataset, self.mesh, dataset.split["test"],
                                     cfg.supersample, resolution, cfg.light_samples, texture,
-                                    cfg.ambient_samples)
+                                    cfg.ambient_samples, keep_images=refining)
         self.rasterizations = self.train.cameras + (self.test.cameras if self.test else 0)
         self.texture = texture
         self.geometry: GeometryParams | None = None
         self.views: list[ViewTarget] = []
         self.test_views: list[ViewTarget] = []
-        if cfg.refine_cameras or cfg.refine_vertices:
-            train_groups = group_by_camera(dataset, dataset.split["train"])
-            test_groups = group_by_camera(dataset, dataset.split["test"])
-            cams = [dataset.frames[g[0]].camera for g in train_groups + test_groups]
+        if refining:
+            cams = [dataset.frames[g[0]].camera for g in self.camera_groups]
             self.geometry = GeometryParams(self.mesh, cams, cfg.refine_vertices,
                                            cfg.refine_cameras)
-            self.views = build_views(dataset, train_groups, 0, self.train.coverage)
+            self.views = build_views(dataset, self.train, 0)
             if self.test is not None:
-                self.test_views = build_views(dataset, test_groups, len(train_groups),
-                                              self.test.coverage)
+                self.test_views = build_views(dataset, self.test, self.train.cameras)
             geo = [t for t in self.geometry.parameters() if t.requires_grad]
             groups.append({"params": geo, "factor": cfg.geometry_lr / max(cfg.lr, 1e-12)})
         self.opt = torch.optim.Adam(groups, lr=cfg.lr)
@@ -261,6 +261,12 @@ class Fitter:
         self.shade_fn = shade_fixed_samples
         if cfg.compile:
             self.shade_fn = _compiled_shading()
+
+    @property
+    def camera_groups(self) -> list[list[int]]:
+        """The frames of each train camera, then of each held-out camera (the rows of
+        :class:`GeometryParams`)."""
+        return self.train.groups + (self.test.groups if self.test is not None else [])
 
     # -- checkpoints ---------------------------------------------------------------
     @property
@@ -436,10 +442,8 @@ class Fitter:
         assert self.geometry is not None
         if self.cfg.refine_vertices:
             save_obj(self.geometry.refined_mesh(), self.out_dir / "mesh.obj")
-        groups = (group_by_camera(self.dataset, self.dataset.split["train"])
-                  + group_by_camera(self.dataset, self.dataset.split["test"]))
         with torch.no_grad():
-            rows = _camera_rows(self.dataset, groups, self.geometry)
+            rows = _camera_rows(self.dataset, self.camera_groups, self.geometry)
         write_json(self.out_dir / "cameras.json", {"frames": rows})
 
     def write_curve(self) -> None:
