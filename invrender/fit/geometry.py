@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -137,10 +138,9 @@ class GeometryParams(torch.nn.Module):
     def __init__(self, mesh: Mesh, cameras: Sequence[Camera], vertices: bool, poses: bool):
         super().__init__()
         self.mesh = mesh
-        self.cameras = list(cameras)
         self.refine_vertices = vertices
         self.refine_poses = poses
-        V, C = len(mesh.positions), len(self.cameras)
+        V, C = len(mesh.positions), len(cameras)
         self.offset = torch.nn.Parameter(torch.zeros(V, 3, dtype=torch.float64),
                                          requires_grad=vertices)
         self.rotation = torch.nn.Parameter(torch.zeros(C, 3, dtype=torch.float64),
@@ -148,16 +148,11 @@ class GeometryParams(torch.nn.Module):
         self.translation = torch.nn.Parameter(torch.zeros(C, 3, dtype=torch.float64),
                                               requires_grad=poses)
         self.register_buffer("base_world_to_camera", torch.stack([
-            torch.as_tensor(c.world_to_camera(), dtype=torch.float64) for c in self.cameras]))
-        self.first_fixed = poses
+            torch.as_tensor(c.world_to_camera(), dtype=torch.float64) for c in cameras]))
         # index -> (rotation, translation) used instead of the parameters (to optimise
         # some poses with everything else frozen)
         self.pose_override: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
         self._edges = mesh_edges(mesh.faces) if vertices else None
-
-    @property
-    def requires_grad(self) -> bool:
-        return self.refine_vertices or self.refine_poses
 
     def positions(self) -> torch.Tensor:
         """``[V, 3]`` float64 current vertex positions."""
@@ -171,11 +166,12 @@ class GeometryParams(torch.nn.Module):
         return vertex_normals(positions, self.mesh.faces.long())
 
     def world_to_camera(self, index: int) -> torch.Tensor:
-        """``[4, 4]`` float64 current pose of train camera ``index``."""
+        """``[4, 4]`` float64 current pose of camera ``index`` (camera 0, the reference,
+        keeps its pose)."""
+        if index == 0:
+            return self.base_world_to_camera[0]
         rot, trans = self.pose_override.get(index, (self.rotation[index],
                                                     self.translation[index]))
-        if self.first_fixed and index == 0:
-            rot, trans = rot.detach() * 0, trans.detach() * 0
         return pose_delta(rot, trans) @ self.base_world_to_camera[index]
 
     def camera_to_world(self, index: int) -> torch.Tensor:
@@ -198,10 +194,10 @@ class GeometryParams(torch.nn.Module):
     def pose_change(self) -> dict[str, float]:
         """Largest rotation (degrees) and translation (scene units) applied so far."""
         with torch.no_grad():
-            rot = float(self.rotation.norm(dim=-1).max()) if len(self.cameras) else 0.0
-            tr = float(self.translation.norm(dim=-1).max()) if len(self.cameras) else 0.0
+            rot = float(self.rotation.norm(dim=-1).max()) if len(self.rotation) else 0.0
+            tr = float(self.translation.norm(dim=-1).max()) if len(self.translation) else 0.0
             off = float(self.offset.norm(dim=-1).max()) if len(self.offset) else 0.0
-        return {"max_rotation_deg": rot * 57.29577951308232, "max_translation": tr,
+        return {"max_rotation_deg": math.degrees(rot), "max_translation": tr,
                 "max_vertex_offset": off}
 
 
