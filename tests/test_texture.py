@@ -1,7 +1,8 @@
-"""``ops.texture``: ``sample``, ``build_mips``, ``texture_operator`` and
-``bilinear_operator`` against the OpenGL 4.5 / EXT_texture_filter_anisotropic loop
-reference (forward and backward, every mode combination), ``torch.nn.functional
-.grid_sample`` where the two define the same lookup, and autograd's numerical gradients.
+"""``ops.texture``: ``sample``, ``build_mips`` and the fit's sparse operators
+(``bilinear_operator``, ``mip_operator``; the reference's unfactored ``texture_operator``)
+against the OpenGL 4.5 / EXT_texture_filter_anisotropic loop reference (forward and
+backward, every mode combination), ``torch.nn.functional.grid_sample`` where the two
+define the same lookup, and autograd's numerical gradients.
 """
 
 from __future__ import annotations
@@ -25,12 +26,12 @@ from invrender.ops.texture import (
     mip_sizes,
     mip_table,
     sample,
-    texture_operator,
 )
 from tests.reference.texture_reference import (
     build_mips_reference,
     sample_reference,
     sample_reference_full,
+    texture_operator,
 )
 
 GL_FILTERS = ("nearest", "linear")

@@ -1,12 +1,21 @@
 """``ops.texture_kernel``: the fused CPU kernel against ``sample``'s PyTorch lookups on
 larger inputs than the reference can take (every filter, mip and wrap mode; 1, 4 and 5
 channels; batched; per-sample LOD bias; anisotropic probes; float32 and float64; one
-and two threads), and the fallback where the kernel does not build."""
+and two threads), the fallback where the kernel does not build, and loading that never
+waits on a process killed mid-build."""
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -111,3 +120,130 @@ def test_fallback_where_the_kernel_does_not_build(monkeypatch):
     assert not texture_kernel.available()
     got = sample(tex, uv, uv_grad, mip="linear", wrap="repeat")
     assert torch.allclose(got, want, rtol=0, atol=1e-12)
+
+
+# --------------------------------------------------------------------------- loading
+
+_REPO = Path(__file__).resolve().parents[1]
+_AVAILABLE = "from invrender.ops import texture_kernel as k; print(k.available())"
+needs_proc = pytest.mark.skipif(not os.path.isdir("/proc"), reason="needs /proc")
+
+
+def _env(root: Path, **extra: str) -> dict[str, str]:
+    """This environment with the kernel cache in ``root``."""
+    env = {k: v for k, v in os.environ.items() if k != "INVRENDER_TEXTURE_NATIVE"}
+    env.update(TORCH_EXTENSIONS_DIR=str(root), **extra)
+    return env
+
+
+def _start(root: Path, **extra: str) -> subprocess.Popen:
+    """A fresh process calling ``texture_kernel.available()``, in a session of its own."""
+    return subprocess.Popen([sys.executable, "-c", _AVAILABLE], cwd=_REPO,
+                            env=_env(root, **extra), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+
+
+def _session(sid: int) -> list[int]:
+    """The live (not zombie) processes of session ``sid``."""
+    pids = []
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[3]) == sid and fields[0] != "Z":
+            pids.append(int(d))
+    return pids
+
+
+def _kill(proc: subprocess.Popen) -> None:
+    """SIGKILL ``proc`` and everything it started (ninja puts compilers in process groups
+    of their own, but they stay in ``proc``'s session)."""
+    for _ in range(100):
+        pids = _session(proc.pid)
+        if not pids:
+            break
+        for pid in pids:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        time.sleep(0.05)
+    proc.wait()
+
+
+def _locks(root: Path) -> list[Path]:
+    return list(root.rglob("lock"))
+
+
+def _wait_for_lock(proc: subprocess.Popen, root: Path, timeout: float) -> None:
+    """Until ``proc`` holds a build lock under ``root`` (it started a build)."""
+    t0 = time.monotonic()
+    while not _locks(root):
+        if proc.poll() is not None:
+            _, err = proc.communicate()
+            pytest.fail(f"the building process exited before taking the lock: {err[-2000:]}")
+        if time.monotonic() - t0 > timeout:
+            pytest.fail(f"no build lock under {root} after {timeout} s")
+        time.sleep(0.1)
+
+
+def _available_within(root: Path, timeout: float) -> str:
+    """``texture_kernel.available()`` of a fresh process, which must return in time."""
+    proc = _start(root)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        _kill(proc)
+        pytest.fail(f"texture_kernel.available() did not return within {timeout} s")
+    assert proc.returncode == 0, err
+    return out.strip()
+
+
+@needs_proc
+def test_a_process_killed_holding_the_build_lock_blocks_no_later_one(tmp_path):
+    """A process SIGKILLed mid-build, holding the build lock (its compiler here a stub
+    that never returns), must not block later processes: with a finished build in the
+    cache a fresh one loads it within seconds (torch's own loader waits on a stale lock
+    forever, finished build or not) and removes the dead process's build folder."""
+    if texture_kernel._build_dir is None:
+        pytest.skip("the kernel was not loaded from a build folder")
+    root = tmp_path / "extensions"
+    root.mkdir()
+    stub = tmp_path / "stub-c++"
+    stub.write_text("#!/bin/sh\nexec sleep 600\n")
+    stub.chmod(0o755)
+    builder = _start(root, CXX=str(stub))
+    try:
+        _wait_for_lock(builder, root, 60)
+    finally:
+        _kill(builder)
+    assert _locks(root), "the killed build should leave its lock behind"
+    build = Path(texture_kernel._build_dir)
+    shutil.copytree(build, root / build.name)  # the build of the same source and flags
+    assert _available_within(root, 30) == "True"
+    assert not _locks(root)
+    assert sorted(p.name for p in root.iterdir()) == [build.name]
+
+
+@needs_proc
+@pytest.mark.slow
+def test_a_build_killed_mid_compile_is_redone_by_the_next_process(tmp_path):
+    """The same with the real compiler and an empty cache: a process SIGKILLed while it
+    compiles leaves no finished build; the next process builds the kernel itself (about
+    a minute) instead of waiting on the dead one, and the one after loads it in
+    seconds."""
+    root = tmp_path / "extensions"
+    root.mkdir()
+    builder = _start(root)
+    try:
+        _wait_for_lock(builder, root, 60)
+        time.sleep(3)  # into the compile
+    finally:
+        _kill(builder)
+    assert all(p.name.startswith(".") for p in root.iterdir())  # nothing finished
+    assert _available_within(root, 600) == "True"
+    assert _available_within(root, 30) == "True"
+    assert not _locks(root)
+    assert [p.name for p in root.iterdir() if p.name.startswith(".")] == []

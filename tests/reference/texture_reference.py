@@ -20,6 +20,10 @@ With the texture ``[H, W, C]`` (``w_t = W`` texels along ``s``, ``h_t = H`` rows
 
 The texel ``τ_ij`` is row ``j`` (from ``v``), column ``i`` (from ``u``) of the array:
 ``uv = (0, 0)`` is the top-left corner of row 0 (DESIGN.md).
+
+Also here: :func:`texture_operator`, the fixed lookups as one sparse map of the base
+texture (the pyramid's box filter folded into every row), the unfactored counterpart of
+the library's ``mip_operator``.
 """
 
 from __future__ import annotations
@@ -27,6 +31,13 @@ from __future__ import annotations
 import math
 
 import torch
+
+from invrender.ops.texture_operators import (
+    LinearOperator,
+    _check_operator_inputs,
+    _lookup_entries,
+)
+from invrender.ops.texture_torch import _box_weights
 
 
 def _mod(a: int, b: int) -> int:
@@ -245,3 +256,122 @@ def sample_reference_full(levels: list[torch.Tensor], uv: torch.Tensor,
                                  border)
         out.append(acc / N)
     return torch.stack(out)
+
+
+# --------------------------------------------------------------------------------------
+# The lookups at fixed coordinates as one sparse map of the base texture (the unfactored
+# form of ``mip_operator``): the lookup weights of the library's plan and taps, composed
+# with the area-weighted box of every level.
+
+
+def _axis_pyramid(n: int, levels: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Per level ``l`` the 1-D map from base texels to level-``l`` texels as padded rows:
+    ``(cols [n_l, S_l] long, weights [n_l, S_l] float64)`` (zero weight = padding)."""
+    eye_c = torch.arange(n)[:, None]
+    out = [(eye_c, torch.ones(n, 1, dtype=torch.float64))]
+    cols, wts = out[0]
+    size = n
+    for _ in range(1, levels):
+        bw = _box_weights(size)
+        if bw is None:
+            out.append((cols, wts))
+            continue
+        m, starts, weights = bw
+        j = torch.arange(m)
+        new_c, new_w = [], []
+        for s, w in zip(starts, weights, strict=True):
+            src = s + 2 * j
+            new_c.append(cols[src])
+            new_w.append(wts[src] * w[:, None])
+        c = torch.cat(new_c, 1)
+        wv = torch.cat(new_w, 1)
+        # merge duplicate columns of each row (neighbouring supports overlap by one texel)
+        lo = c.min(1, keepdim=True).values
+        width = int((c.max(1).values - lo[:, 0]).max()) + 1
+        dense = torch.zeros(m, width, dtype=torch.float64)
+        dense.scatter_add_(1, c - lo, wv)
+        cols = lo + torch.arange(width)[None]
+        wts = dense
+        cols = torch.minimum(cols, torch.tensor(n - 1))
+        size = m
+        out.append((cols, wts))
+    return out
+
+
+
+def texture_operator(uv: torch.Tensor, uv_grad: torch.Tensor | None, size: tuple[int, int], *,
+                     filter: str = "linear", mip: str = "linear", wrap: str = "clamp",
+                     max_anisotropy: int = 1, lod_bias: float | torch.Tensor = 0.0,
+                     lod: str = "gl", max_levels: int | None = None) -> LinearOperator:
+    """Lookups at fixed ``uv`` ``[N, 2]`` / ``uv_grad`` ``[N, 4]`` as one sparse linear map
+    of the base texture: ``op(tex.reshape(H·W, C))`` equals
+    ``sample(build_mips(tex, max_levels), uv, uv_grad, filter=..., mip=..., ...)`` forward
+    and backward (with respect to ``tex``).
+
+    The per-level lookup weights are composed with the pyramid's (area-weighted box)
+    downsampling weights, so each row holds the base texels of the sample's footprint:
+    about ``(k·2^l)²`` entries at level ``l`` (``k`` = 2 for linear, 4 for cubic), i.e.
+    ``O(ρ²)`` for a minification ``ρ`` — the library's
+    :func:`~invrender.ops.texture_operators.mip_operator` is the factored form (taps over
+    the pyramid, which the fit rebuilds from the texture when it changes). Kept here as
+    a second, independent composition of the lookups with the box filter: it checks the
+    pyramid's linearity and the lookup weights against ``sample``.
+    ``wrap="border"`` uses border colour 0 (a colour ``b`` adds ``b · (1 − row sum)``).
+    Weights are computed in float64 and stored in ``uv``'s floating dtype (float32
+    otherwise).
+
+    Args:
+        uv, uv_grad: as :func:`sample` (flattened to ``N`` samples); ``uv_grad`` may be
+            None for ``mip="none"`` with ``max_anisotropy=1``.
+        size: ``(H, W)`` of the base texture.
+        filter, mip, wrap, max_anisotropy, lod_bias, lod: as :func:`sample`.
+        max_levels: as :func:`build_mips`.
+    Returns:
+        :class:`LinearOperator` ``[N, H·W]``.
+    """
+    H, W, S, n_levels, need_grad = _check_operator_inputs(
+        uv, uv_grad, size, filter, mip, wrap, max_anisotropy, lod, max_levels)
+    out_dtype = uv.dtype if uv.dtype.is_floating_point else torch.float32
+    with torch.no_grad():
+        entries, pyr = _lookup_entries(uv, uv_grad if need_grad else None, (H, W), n_levels,
+                                       filter, mip, wrap, max_anisotropy, lod_bias, lod,
+                                       max_levels)
+        ay = _axis_pyramid(H, n_levels)
+        ax = _axis_pyramid(W, n_levels)
+        rows, cols, vals = [], [], []
+        for lv, idx, wgt, r in entries:
+            P, K = idx.shape
+            level = torch.zeros(P, dtype=torch.long) if lv is None else lv
+            local = idx - pyr.base[level][:, None]
+            wl = pyr.w_i[level][:, None]
+            ti, tj = local // wl, local % wl
+            for l_ in range(n_levels):
+                sel = (level == l_).nonzero()[:, 0]
+                if sel.numel() == 0:
+                    continue
+                keep = wgt[sel] != 0
+                ri, ci = ti[sel][keep], tj[sel][keep]
+                rr, ww = r[sel][keep], wgt[sel][keep]
+                cy, wy = ay[l_]
+                cx, wx = ax[l_]
+                # chunk so that the expanded (taps × Sy × Sx) block stays bounded
+                per = cy.shape[1] * cx.shape[1]
+                step = max(1, (1 << 22) // per)
+                for s0 in range(0, rr.shape[0], step):
+                    sl = slice(s0, s0 + step)
+                    yy, wyy = cy[ri[sl]], wy[ri[sl]]
+                    xx, wxx = cx[ci[sl]], wx[ci[sl]]
+                    v = ww[sl][:, None, None] * wyy[:, :, None] * wxx[:, None, :]
+                    c = yy[:, :, None] * W + xx[:, None, :]
+                    nz = v != 0
+                    rows.append(rr[sl][:, None, None].expand_as(c)[nz])
+                    cols.append(c[nz])
+                    vals.append(v[nz])
+        if rows:
+            rows_t, cols_t, vals_t = torch.cat(rows), torch.cat(cols), torch.cat(vals)
+        else:
+            rows_t = cols_t = torch.zeros(0, dtype=torch.long)
+            vals_t = torch.zeros(0, dtype=torch.float64)
+        op = LinearOperator(rows_t.to(uv.device), cols_t.to(uv.device),
+                            vals_t.to(out_dtype).to(uv.device), (S, H * W))
+    return op

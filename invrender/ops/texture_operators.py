@@ -1,0 +1,205 @@
+"""The texture lookups of :func:`invrender.ops.texture.sample` at fixed coordinates as
+fixed sparse linear operators, for the fit (whose geometry, and so whose ``uv`` /
+``uv_grad``, does not change between steps): :func:`bilinear_operator` maps the texture,
+:func:`mip_operator` the concatenated pyramid (:func:`mip_table`) of any filter, mip
+mode, wrap mode and anisotropy. Both return a :class:`LinearOperator`: one sparse
+product forward, one with the stored transpose backward, instead of the gathers and
+scatter-adds of ``sample``. The weights are those of the PyTorch lookups (:mod:`.texture_torch`),
+computed in float64.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Sequence
+
+import torch
+
+from invrender.ops.texture import (
+    WRAPS,
+    _bias_tensor,
+    _check_options,
+    _check_uv_grad,
+    mip_sizes,
+)
+from invrender.ops.texture_torch import _plan, _Pyramid, _taps, _wrap_index
+
+
+class _SparseApply(torch.autograd.Function):
+    """``y = M @ x`` with a fixed sparse ``M`` and its precomputed transpose."""
+
+    @staticmethod
+    def forward(ctx, x, m, m_t):
+        ctx.m_t = m_t
+        return m @ x
+
+    @staticmethod
+    def backward(ctx, g):
+        return ctx.m_t @ g.contiguous(), None, None
+
+
+class LinearOperator:
+    """A fixed sparse linear map ``[rows, cols]`` (CSR) applied to ``[cols, C]`` tensors,
+    differentiable with respect to its input (the transpose is stored, so the backward
+    is one sparse product too). Duplicate ``(row, col)`` entries are summed."""
+
+    def __init__(self, rows: torch.Tensor, cols: torch.Tensor, values: torch.Tensor,
+                 shape: tuple[int, int]):
+        idx = torch.stack([rows, cols])
+        self.shape = shape
+        with warnings.catch_warnings():  # "sparse CSR support is in beta"
+            warnings.simplefilter("ignore", UserWarning)
+            self.matrix = torch.sparse_coo_tensor(
+                idx, values, shape, check_invariants=False).coalesce().to_sparse_csr()
+            self.matrix_t = torch.sparse_coo_tensor(
+                idx.flip(0), values, shape[::-1], check_invariants=False
+            ).coalesce().to_sparse_csr()
+
+    @property
+    def nnz(self) -> int:
+        """Stored entries (after summing duplicates)."""
+        return int(self.matrix.values().numel())
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        if x.shape[0] != self.shape[1]:
+            raise ValueError(f"operator takes [{self.shape[1]}, C], got {tuple(x.shape)}")
+        if x.dtype != self.matrix.dtype or x.device != self.matrix.device:
+            self.matrix = self.matrix.to(dtype=x.dtype, device=x.device)
+            self.matrix_t = self.matrix_t.to(dtype=x.dtype, device=x.device)
+        return _SparseApply.apply(x.contiguous(), self.matrix, self.matrix_t)
+
+
+def bilinear_operator(uv: torch.Tensor, size: tuple[int, int], wrap: str = "repeat"
+                      ) -> LinearOperator:
+    """Precompute bilinear lookups at fixed ``uv`` ``[N, 2]`` into a ``size = (H, W)``
+    texture as a sparse ``[N, H·W]`` operator: ``op(tex.reshape(H·W, C))`` equals
+    ``sample(tex, uv, filter="linear", wrap=wrap)`` (``"border"``: border colour 0). For
+    fixed geometry (the fit) this replaces four gathers and their scatter-add backward by
+    two sparse products."""
+    if wrap not in WRAPS:
+        raise ValueError(f"wrap must be one of {WRAPS}, got {wrap!r}")
+    H, W = size
+    dtype = uv.dtype if uv.dtype.is_floating_point else torch.float32
+    uv = uv.reshape(-1, 2).double()
+    x = uv[:, 0] * W - 0.5
+    y = uv[:, 1] * H - 0.5
+    x0f, y0f = torch.floor(x), torch.floor(y)
+    fx, fy = x - x0f, y - y0f
+    x0, y0 = x0f.long(), y0f.long()
+    n = uv.shape[0]
+    rows, cols, vals = [], [], []
+    for dy in (0, 1):
+        for dx in (0, 1):
+            i = _wrap_index(y0 + dy, H, wrap)
+            j = _wrap_index(x0 + dx, W, wrap)
+            v = (fx if dx else 1 - fx) * (fy if dy else 1 - fy)
+            r = torch.arange(n)
+            if wrap == "border":
+                keep = (i >= 0) & (i < H) & (j >= 0) & (j < W)
+                i, j, v, r = i[keep], j[keep], v[keep], r[keep]
+            rows.append(r)
+            cols.append(i * W + j)
+            vals.append(v)
+    return LinearOperator(torch.cat(rows), torch.cat(cols), torch.cat(vals).to(dtype),
+                          (n, H * W))
+
+
+def _lookup_entries(uv: torch.Tensor, uv_grad: torch.Tensor | None, size: tuple[int, int],
+                    n_levels: int, filter: str, mip: str, wrap: str, max_anisotropy: int,
+                    lod_bias, lod: str, max_levels: int | None, table_levels: int | None = None):
+    """Per mip lookup ``(level [P] or None, table index [P, K], weight [P, K] float64,
+    row [P, K])`` of the lookups at fixed ``uv`` / ``uv_grad`` (float64, on the CPU) into
+    the concatenated pyramid of a ``size`` texture; weights include probe and blend
+    weights, zero for border taps."""
+    H, W = size
+    lead = uv.shape[:-1]
+    S = math.prod(lead)
+    uvd = uv.detach().reshape(S, 2).double().cpu()
+    g = uv_grad.detach().reshape(S, 4).double().cpu() if uv_grad is not None else None
+    bias = _bias_tensor(lod_bias.detach().cpu() if isinstance(lod_bias, torch.Tensor)
+                        else lod_bias, lead, S, torch.float64, "cpu")
+    plan = _plan(uvd, g, None, (H, W), n_levels, mip, max_anisotropy, bias, lod)
+    sizes = mip_sizes((H, W), max_levels)[:table_levels or n_levels]
+    pyr = _Pyramid([torch.empty(1, h, w, 1) for h, w in sizes])
+    P = plan.uv.shape[0]
+    prow = plan.probe_sample if plan.probe_sample is not None else torch.arange(P)
+    pw = plan.probe_weight if plan.probe_weight is not None else torch.ones(
+        P, dtype=torch.float64)
+    out = []
+    for lv, lw in plan.lookups:
+        idx, weight, mask = _taps(pyr, plan.uv, lv, None, filter, wrap)
+        K = idx.shape[1]
+        wgt = torch.ones(P, K, dtype=torch.float64) if weight is None else weight
+        wgt = wgt * pw[:, None]
+        if lw is not None:
+            wgt = wgt * lw[:, None]
+        if mask is not None:
+            wgt = wgt * mask
+        out.append((lv, idx, wgt, prow[:, None].expand(P, K)))
+    return out, pyr
+
+
+def _check_operator_inputs(uv, uv_grad, size, filter, mip, wrap, max_anisotropy, lod,
+                           max_levels):
+    _check_options(filter, mip, wrap, max_anisotropy, lod)
+    if uv.shape[-1] != 2:
+        raise ValueError(f"uv must be [..., 2], got {tuple(uv.shape)}")
+    H, W = int(size[0]), int(size[1])
+    lead = uv.shape[:-1]
+    n_levels = len(mip_sizes((H, W), max_levels)) if mip != "none" else 1
+    need_grad = (mip != "none" and n_levels > 1) or max_anisotropy > 1
+    _check_uv_grad(uv, uv_grad, need_grad, mip, max_anisotropy)
+    return H, W, math.prod(lead), n_levels, need_grad
+
+
+def mip_table(levels: Sequence[torch.Tensor]) -> torch.Tensor:
+    """``[M, C]``: the texels of every level ``[H_l, W_l, C]`` (as :func:`build_mips`
+    returns them), level after level, each row-major — the input of :func:`mip_operator`."""
+    return torch.cat([lv.reshape(-1, lv.shape[-1]) for lv in levels], 0)
+
+
+def mip_operator(uv: torch.Tensor, uv_grad: torch.Tensor | None, size: tuple[int, int], *,
+                 filter: str = "linear", mip: str = "linear", wrap: str = "clamp",
+                 max_anisotropy: int = 1, lod_bias: float | torch.Tensor = 0.0,
+                 lod: str = "gl", max_levels: int | None = None) -> LinearOperator:
+    """Lookups at fixed ``uv`` ``[..., 2]`` / ``uv_grad`` ``[..., 4]`` (``S`` samples) as a
+    sparse map of the *pyramid*: ``op(mip_table(build_mips(tex, max_levels)))`` equals
+    ``sample(build_mips(tex, max_levels), uv, uv_grad, ...)`` (flattened to ``[S, C]``)
+    forward and backward, with respect to ``tex`` through the pyramid.
+
+    Each row keeps only the taps of its ``N`` probes (at most ``k² · 2 · N`` entries:
+    ``k = 1, 2, 4`` for nearest, linear, cubic), and the pyramid is rebuilt from the base
+    texture when it changes (one box filter per level); folding the box filter into the
+    weights instead, for one map of the base texture, would take ``O(ρ²)`` entries per
+    row at a minification ``ρ``. ``wrap="border"`` uses border colour 0 (a colour ``b``
+    adds ``b · (1 − row sum)``). Weights are computed in float64 and stored in ``uv``'s
+    floating dtype (float32 otherwise).
+
+    Args:
+        uv, uv_grad: as :func:`~invrender.ops.texture.sample`; ``uv_grad`` may be None
+            for ``mip="none"`` with ``max_anisotropy=1``.
+        size: ``(H, W)`` of the base texture.
+        filter, mip, wrap, max_anisotropy, lod_bias, lod: as ``sample``.
+        max_levels: as :func:`~invrender.ops.texture.build_mips`.
+    Returns:
+        :class:`LinearOperator` ``[S, M]``, ``M`` the texels of all
+        ``len(mip_sizes(size, max_levels))`` levels (also for ``mip="none"``, which reads
+        level 0 only).
+    """
+    H, W, S, n_levels, need_grad = _check_operator_inputs(
+        uv, uv_grad, size, filter, mip, wrap, max_anisotropy, lod, max_levels)
+    out_dtype = uv.dtype if uv.dtype.is_floating_point else torch.float32
+    with torch.no_grad():
+        entries, pyr = _lookup_entries(uv, uv_grad if need_grad else None, (H, W), n_levels,
+                                       filter, mip, wrap, max_anisotropy, lod_bias, lod,
+                                       max_levels, len(mip_sizes((H, W), max_levels)))
+        rows, cols, vals = [], [], []
+        for _, idx, wgt, r in entries:
+            keep = wgt != 0
+            rows.append(r[keep])
+            cols.append(idx[keep])
+            vals.append(wgt[keep])
+        return LinearOperator(torch.cat(rows).to(uv.device), torch.cat(cols).to(uv.device),
+                              torch.cat(vals).to(out_dtype).to(uv.device), (S, pyr.count))
+
