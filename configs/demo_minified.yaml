@@ -3,8 +3,8 @@
 # pixel covers about 3 x 20 texels. The material is diffuse (k_s = 0) with a shallow
 # normal map, so the shading model is not the bottleneck and the comparison is about
 # the albedo lookups. Fit it twice to see what mipmapping does:
-#   invrender run configs/demo_minified.yaml                 (fit.mip: linear, default)
-#   invrender fit configs/demo_minified.yaml fit.mip=none --out runs/demo_minified/fit_bilinear
+#   invrender run configs/demo_minified.yaml                 (fit.render.texture.mip: linear, default)
+#   invrender fit configs/demo_minified.yaml fit.render.texture.mip=none --out runs/demo_minified/fit_bilinear
 # experiments/minification/ has the comparison.
 name: demo_minified
 output_dir: runs
@@ -14,7 +14,7 @@ scene:
   height_scale: 0.003
 material:
   model: lambert_ggx
-  k_s: 0.0     # diffuse: the roughness map is not seen (its scores mean nothing here)
+  constants: {k_s: 0.0}     # diffuse: the roughness map is not seen (its scores mean nothing here)
 render:
   views: 10
   test_views: 2
@@ -25,6 +25,6 @@ render:
   elevations_deg: [10.0, 14.0, 18.0, 24.0]
   spp: 256
 fit:
-  steps: 120
-  supersample: 2
+  stop: {max_steps: 120, time_budget_s: 0}
+  render: {supersample: 2}
   threads: 1   # the shared 2-core machine: one thread per fit is the fastest there

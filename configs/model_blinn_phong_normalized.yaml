@@ -18,5 +18,5 @@ render:
   height: 256
   spp: 256
 fit:
-  steps: 300
-  supersample: 2
+  stop: {max_steps: 300, time_budget_s: 0}
+  render: {supersample: 2}

@@ -12,7 +12,7 @@ scene:
   seed: 0
 material:
   model: cook_torrance
-  k_s: 0.5
+  constants: {k_s: 0.5}
 render:
   views: 10
   test_views: 2
@@ -20,5 +20,5 @@ render:
   height: 256
   spp: 256
 fit:
-  steps: 300
-  supersample: 2
+  stop: {max_steps: 300, time_budget_s: 0}
+  render: {supersample: 2}

@@ -12,7 +12,7 @@ scene:
   seed: 0
 material:
   model: cook_torrance_beckmann_smith_dielectric
-  k_s: 0.5
+  constants: {k_s: 0.5}
   constants:
     eta: 1.5
 render:
@@ -22,5 +22,5 @@ render:
   height: 256
   spp: 256
 fit:
-  steps: 300
-  supersample: 2
+  stop: {max_steps: 300, time_budget_s: 0}
+  render: {supersample: 2}

@@ -18,12 +18,11 @@ from typing import Any
 import yaml
 
 from invrender.errors import InvrenderError
+from invrender.shading.models import DEFAULT_MODEL, Material
+from invrender.shading.settings import RenderSettings, setting
 
 
-def _f(default: Any, help: str, **meta: Any) -> Any:
-    if isinstance(default, list | dict):
-        return field(default_factory=lambda d=default: type(d)(d), metadata={"help": help, **meta})
-    return field(default=default, metadata={"help": help, **meta})
+_f = setting
 
 
 @dataclass
@@ -54,28 +53,18 @@ class SceneConfig:
 class MaterialConfig:
     """The reflectance model shared by the renderer and the fit."""
 
-    model: str = _f("lambert_ggx", "registered material model (see `invrender config`; "
+    model: str = _f(DEFAULT_MODEL, "registered material model (see `invrender config`; "
                     "invrender.shading.models.MODELS)")
-    k_s: float = _f(0.2, "specular weight k_s of the models that have one, e.g. lambert_ggx "
-                    "(f = (1-k_s) diffuse + k_s specular)", min=0.0, max=1.0)
-    constants: dict[str, float] = _f({}, "other constants of the model (name: value), "
-                                     "e.g. {eta: 1.5}; unset ones take the model's "
-                                     "defaults")
+    constants: dict[str, float] = _f({}, "constants of the model (name: value), e.g. "
+                                     "{k_s: 0.2} for lambert_ggx; unset ones take the "
+                                     "model's defaults")
 
-    def as_material(self) -> dict:
-        """The dataset's ``"material"`` entry: the model and all of its constants."""
-        from invrender.shading.models import get_model
-
-        spec = get_model(self.model)
-        unknown = sorted(set(self.constants) - set(spec.constants))
-        if unknown:
-            raise InvrenderError(f"config key 'material.constants' has {unknown}, which model "
-                                 f"{self.model!r} does not know; its constants: "
-                                 f"{sorted(spec.constants)}")
-        out: dict = {"model": self.model}
-        for k, default in spec.constants.items():
-            out[k] = float(self.constants.get(k, self.k_s if k == "k_s" else default))
-        return out
+    def as_material(self) -> Material:
+        """The :class:`Material` (model and every constant, defaults filled in)."""
+        try:
+            return Material(self.model, dict(self.constants))
+        except InvrenderError as e:
+            raise InvrenderError(f"config key 'material': {e}") from None
 
 
 @dataclass
@@ -100,58 +89,90 @@ class RenderConfig:
 
 
 @dataclass
-class FitConfig:
-    """The optimisation that recovers the maps."""
+class StopConfig:
+    """When the fit stops: at convergence, at the time budget or at the step limit,
+    whichever comes first. The learning rate decays over the budget (steps or seconds,
+    whichever runs out first)."""
 
-    steps: int = _f(300, "Adam steps", min=0, max=10_000_000)
-    map_resolution: int = _f(0, "resolution R of the recovered square maps (0 = that of the "
-                             "dataset's true maps, else 256)", min=0, max=8192)
-    lr: float = _f(0.03, "Adam learning rate of the map parameters", min=0.0, max=10.0)
-    roughness_lr_factor: float = _f(0.5, "learning rate of the roughness relative to lr",
-                                    min=0.0, max=10.0)
-    roughness_delay: float = _f(0.2, "fraction of the steps during which the roughness is "
-                                "held at its initial value (normals and albedo settle "
-                                "first, so misplaced highlights do not push the roughness "
-                                "into a saturated local minimum)", min=0.0, max=1.0)
-    lr_final_factor: float = _f(0.1, "learning rate at the last step relative to lr "
-                                "(cosine decay)", min=0.0, max=1.0)
-    supersample: int = _f(2, "s: s x s stratified samples per pixel (box filter, as "
-                          "Mitsuba)", min=1, max=8)
-    compile: bool = _f(True, "fuse the per-sample shading with torch.compile (falls back "
-                       "to eager when no compiler works)")
-    mip: str = _f("linear", "map lookups: 'linear' = trilinear mipmapping over each "
-                  "sample's footprint (the pyramid is skipped when no sample is minified), "
-                  "'nearest' = nearest level, 'none' = bilinear only",
-                  choices=["none", "nearest", "linear"])
-    max_anisotropy: int = _f(16, "anisotropic probes at most (1 = isotropic)", min=1, max=16)
-    light_samples: int = _f(16, "stratified samples per point for area and volume lights "
-                            "(a fixed set, so the loss is smooth)", min=1, max=1024)
-    ambient_samples: int = _f(256, "cosine-weighted hemisphere samples per point for an "
-                              "ambient light (a uniform environment, as Mitsuba's constant "
-                              "emitter; glossy lobes need many)", min=1, max=65536)
-    pyramid_levels: int = _f(5, "levels of the multi-resolution map parameterisation "
-                             "(1 = plain per-texel)", min=1, max=12)
-    loss: str = _f("log_l1", "image loss: 'log_l1' (L1 of log(1+x/c), robust to "
-                   "highlights), 'l1' or 'l2'", choices=["log_l1", "l1", "l2"])
-    loss_scale: float = _f(0.1, "c of log_l1: radiance where the log compression starts",
-                           min=1e-6)
-    height_smoothness: float = _f(1e-4, "weight of the height Laplacian penalty "
-                                  "(removes the null space of central differences)",
+    max_steps: int = _f(2000, "upper bound on the Adam steps", min=0, max=10_000_000)
+    time_budget_s: float = _f(120.0, "wall seconds of fitting, counted from the start of "
+                              "the fit (set-up and compilation included); 0 = no limit",
+                              min=0.0)
+    tolerance: float = _f(2e-4, "converged when the smoothed loss improved by less than "
+                          "this fraction over the last `patience` steps (0 = never)",
+                          min=0.0, max=1.0)
+    patience: int = _f(60, "steps over which the improvement is measured", min=1)
+
+
+@dataclass
+class OptimConfig:
+    """Adam on the map parameters."""
+
+    lr: float = _f(0.03, "learning rate of the map parameters", min=0.0, max=10.0)
+    lr_final_factor: float = _f(0.1, "learning rate at the end relative to lr (cosine "
+                                "decay)", min=0.0, max=1.0)
+    lobe_lr_factor: float = _f(0.5, "learning rate of the lobe parameters (roughness, "
+                               "shininess, sigma, ...) relative to lr", min=0.0, max=10.0)
+    lobe_delay: float = _f(0.2, "fraction of the fit during which the lobe parameters are "
+                           "held at their initial values (normals and albedo settle "
+                           "first, so misplaced highlights do not push the lobe into a "
+                           "saturated local minimum)", min=0.0, max=1.0)
+
+
+@dataclass
+class LossConfig:
+    """The image loss."""
+
+    kind: str = _f("log_l1", "'log_l1' (L1 of log(1+x/c), robust to highlights), 'l1' or "
+                   "'l2'", choices=["log_l1", "l1", "l2"])
+    scale: float = _f(0.1, "c of log_l1: radiance where the log compression starts",
+                      min=1e-6)
+
+
+@dataclass
+class PriorConfig:
+    """Priors that act where the images say little (weighted by each texel's
+    observation confidence) while well-observed texels follow the data."""
+
+    height_smoothness: float = _f(1e-4, "weight of the height Laplacian penalty on every "
+                                  "texel (removes the null space of central differences)",
                                   min=0.0)
-    roughness_init: float = _f(0.5, "initial roughness", min=0.01, max=1.0)
-    albedo_init: float = _f(0.5, "initial albedo", min=0.0, max=1.0)
+    confidence_pixels: float = _f(1.0, "pixels of observation at which a texel's "
+                                  "confidence is 1 - 1/e (confidence = 1 - exp(-pixels / "
+                                  "this))", min=1e-6)
+    weak_weight: float = _f(1.0, "weight of the priors on poorly observed texels: "
+                            "smoothness of every map and flatness of the height, times "
+                            "(1 - confidence)", min=0.0)
+    adaptive_resolution: bool = _f(True, "hold each texel's detail to the finest pyramid "
+                                   "level the pixels that see it can resolve (no texel is "
+                                   "fitted from less than about one pixel)")
+
+
+@dataclass
+class InitConfig:
+    """Initial values of the fitted maps."""
+
+    values: dict[str, float] = _f({}, "initial value per parameter (name: value), e.g. "
+                                  "{albedo: 0.5}; unset ones take the model's defaults "
+                                  "(ParamSpec.default)")
+
+
+@dataclass
+class GeometryConfig:
+    """Refinement of the cameras' poses and the vertex positions."""
+
     refine_cameras: bool = _f(False, "also refine the train cameras' poses (rotation and "
                               "translation per camera); each step then rasterizes the "
                               "train views again")
     refine_vertices: bool = _f(False, "also refine the vertex positions (smoothed by "
                                "vertex_smoothness); each step then rasterizes the train "
                                "views again")
-    geometry_lr: float = _f(1e-3, "Adam learning rate of the pose (radians, scene units) "
-                            "and vertex parameters", min=0.0, max=1.0)
-    silhouette_weight: float = _f(1.0, "with refine_cameras or refine_vertices: weight of "
-                                  "the squared difference between the soft silhouette of "
-                                  "the current geometry and the dataset's masks (frames "
-                                  "with a 'mask_path'; 0 = interior shading only)", min=0.0)
+    lr: float = _f(1e-3, "Adam learning rate of the pose (radians, scene units) and vertex "
+                   "parameters", min=0.0, max=1.0)
+    silhouette_weight: float = _f(1.0, "weight of the squared difference between the soft "
+                                  "silhouette of the current geometry and the dataset's "
+                                  "masks (frames with a 'mask_path'; 0 = interior shading "
+                                  "only)", min=0.0)
     silhouette_sigma: float = _f(1e-5, "sharpness sigma of the soft silhouette (NDC units "
                                  "squared of the image's shorter side; 1e-5 blurs about a "
                                  "pixel at 256x256)", min=1e-9, max=1.0)
@@ -160,10 +181,61 @@ class FitConfig:
                               min=0, max=100_000)
     vertex_smoothness: float = _f(10.0, "weight of the squared uniform Laplacian of the "
                                   "vertex offsets", min=0.0)
+
+
+@dataclass
+class FitConfig:
+    """The optimisation that recovers the maps."""
+
+    device: str = _f("cpu", "torch device of the fit: 'cpu', or 'cuda' / 'cuda:N' where "
+                     "torch has CUDA")
+    threads: int = _f(0, "torch CPU threads (0 = torch's default)", min=0)
+    seed: int = _f(0, "seed of the fit", min=0)
+    compile: bool = _f(True, "fuse the per-sample shading with torch.compile where that is "
+                       "faster end to end (falls back to eager when no compiler works)")
+    map_resolution: int = _f(0, "resolution R of the recovered square maps (0 = that of "
+                             "the dataset's true maps when it lists them, else chosen from "
+                             "the sampling density)", min=0, max=8192)
+    pyramid_levels: int = _f(5, "levels of the multi-resolution map parameterisation "
+                             "(1 = plain per-texel)", min=1, max=12)
     eval_every: int = _f(50, "steps between map-error evaluations in curve.csv", min=1)
     checkpoint_every: int = _f(50, "steps between checkpoints", min=1)
-    threads: int = _f(0, "torch CPU threads (0 = torch's default)", min=0)
-    seed: int = _f(0, "seed of frame sampling", min=0)
+    stop: StopConfig = field(default_factory=StopConfig, metadata={"help": "stopping"})
+    optim: OptimConfig = field(default_factory=OptimConfig, metadata={"help": "optimiser"})
+    render: RenderSettings = field(default_factory=RenderSettings,
+                                   metadata={"help": "the forward model's sampling"})
+    loss: LossConfig = field(default_factory=LossConfig, metadata={"help": "image loss"})
+    priors: PriorConfig = field(default_factory=PriorConfig, metadata={"help": "priors"})
+    init: InitConfig = field(default_factory=InitConfig, metadata={"help": "initial maps"})
+    geometry: GeometryConfig = field(default_factory=GeometryConfig,
+                                     metadata={"help": "camera and vertex refinement"})
+
+
+#: Keys of earlier releases → where they live now (a one-line error names the new place).
+MOVED_KEYS = {
+    "fit.steps": "fit.stop.max_steps", "fit.lr": "fit.optim.lr",
+    "fit.lr_final_factor": "fit.optim.lr_final_factor",
+    "fit.roughness_lr_factor": "fit.optim.lobe_lr_factor",
+    "fit.roughness_delay": "fit.optim.lobe_delay",
+    "fit.supersample": "fit.render.supersample", "fit.light_samples": "fit.render.light_samples",
+    "fit.ambient_samples": "fit.render.ambient_samples", "fit.mip": "fit.render.texture.mip",
+    "fit.max_anisotropy": "fit.render.texture.max_anisotropy",
+    "fit.loss_scale": "fit.loss.scale", "fit.height_smoothness": "fit.priors.height_smoothness",
+    "fit.roughness_init": "fit.init.values.roughness",
+    "fit.albedo_init": "fit.init.values.albedo",
+    "fit.refine_cameras": "fit.geometry.refine_cameras",
+    "fit.refine_vertices": "fit.geometry.refine_vertices", "fit.geometry_lr": "fit.geometry.lr",
+    "fit.silhouette_weight": "fit.geometry.silhouette_weight",
+    "fit.silhouette_sigma": "fit.geometry.silhouette_sigma",
+    "fit.test_pose_steps": "fit.geometry.test_pose_steps",
+    "fit.vertex_smoothness": "fit.geometry.vertex_smoothness",
+    "material.k_s": "material.constants.k_s",
+    "view.supersample": "view.render.supersample", "view.ambient": "view.render.ambient",
+    "view.light_samples": "view.render.light_samples",
+    "view.ambient_samples": "view.render.ambient_samples",
+}
+#: Keys that became sections: a plain value given for them names the field it went to.
+MOVED_VALUES = {"fit.loss": "fit.loss.kind"}
 
 
 @dataclass
@@ -180,15 +252,9 @@ class ViewConfig:
     camera: int = _f(-1, "dataset frame whose camera and lights the screenshots use "
                      "(-1 = first held-out frame, else first frame)")
     techniques: list[str] = _f(["none", "normal", "parallax"], "mapping techniques to "
-                               "screenshot", choices=["none", "normal", "parallax"])
-    supersample: int = _f(2, "supersampling of the screenshots", min=1, max=8)
-    ambient: str = _f("environment", "ambient light in the viewer: 'environment' (a uniform "
-                      "environment, as the dataset renderer and the fit) or 'classic' "
-                      "(L_a times the diffuse colour)", choices=["environment", "classic"])
-    light_samples: int = _f(64, "viewer samples per fragment for area and volume lights",
-                            min=1, max=1024)
-    ambient_samples: int = _f(64, "viewer hemisphere samples per fragment for ambient light",
-                              min=1, max=1024)
+                               "screenshot (invrender.mapping.techniques.TECHNIQUES)")
+    render: RenderSettings = field(default_factory=RenderSettings,
+                                   metadata={"help": "the viewer's sampling"})
 
 
 @dataclass
@@ -212,6 +278,8 @@ class Config:
 
 def _type_name(tp: Any) -> str:
     origin = typing.get_origin(tp)
+    if origin is tuple:
+        return f"list of {len(typing.get_args(tp))} numbers"
     if origin is list:
         (arg,) = typing.get_args(tp)
         return f"list of {_type_name(arg)}"
@@ -223,8 +291,19 @@ def _convert(value: Any, tp: Any, key: str, meta: dict) -> Any:
     origin = typing.get_origin(tp)
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
+            if key in MOVED_VALUES:
+                raise InvrenderError(f"config key '{key}' is a section now; set "
+                                     f"'{MOVED_VALUES[key]}' instead")
             raise InvrenderError(f"config key '{key}' must be a mapping, got {value!r}")
         return _build(tp, value, key)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, list | tuple) or len(value) != len(args):
+            raise InvrenderError(f"config key '{key}' must be a list of {len(args)} entries, "
+                                 f"got {value!r}")
+        item_meta = {k: v for k, v in meta.items() if k != "length"}
+        return tuple(_convert(v, a, f"{key}[{i}]", item_meta)
+                     for i, (v, a) in enumerate(zip(value, args, strict=True)))
     if origin is list:
         (arg,) = typing.get_args(tp)
         if not isinstance(value, list):
@@ -271,6 +350,8 @@ def _build(cls: type, data: dict, prefix: str = "") -> Any:
     for k in data:
         if k not in fields:
             where = f"{prefix}.{k}" if prefix else k
+            if where in MOVED_KEYS:
+                raise InvrenderError(f"config key '{where}' moved to '{MOVED_KEYS[where]}'")
             raise InvrenderError(f"unknown config key '{where}'; known keys here: "
                                  f"{', '.join(fields)}")
     kwargs = {}
@@ -278,7 +359,10 @@ def _build(cls: type, data: dict, prefix: str = "") -> Any:
         if name in data:
             key = f"{prefix}.{name}" if prefix else name
             kwargs[name] = _convert(data[name], hints[name], key, dict(f.metadata))
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except InvrenderError as e:  # a settings object's own cross-field checks
+        raise InvrenderError(f"config section '{prefix or cls.__name__}': {e}") from None
 
 
 def _set_dotted(d: dict, dotted: str, value: Any) -> None:
@@ -350,21 +434,39 @@ def validate(cfg: Config) -> None:
     if cfg.render.test_views >= cfg.render.views:
         raise InvrenderError(f"config key 'render.test_views' must be < render.views "
                              f"({cfg.render.views}), got {cfg.render.test_views}")
+    from invrender.mapping.techniques import TECHNIQUES
     from invrender.shading.models import MODELS
 
     if cfg.material.model not in MODELS:
         raise InvrenderError(f"config key 'material.model' must be one of {sorted(MODELS)}, "
                              f"got {cfg.material.model!r}")
     cfg.material.as_material()  # unknown constants
+    bad = [t for t in cfg.view.techniques if t not in TECHNIQUES]
+    if bad:
+        raise InvrenderError(f"config key 'view.techniques' has {bad}; known techniques: "
+                             f"{', '.join(TECHNIQUES)}")
+    dev = cfg.fit.device
+    if dev != "cpu" and not (dev == "cuda" or (dev.startswith("cuda:")
+                                               and dev[5:].isdigit())):
+        raise InvrenderError(f"config key 'fit.device' must be 'cpu', 'cuda' or 'cuda:N', "
+                             f"got {dev!r}")
     lo, hi = cfg.scene.roughness_range
     if lo > hi:
         raise InvrenderError("config key 'scene.roughness_range' must be [min, max] with "
                              f"min <= max, got {cfg.scene.roughness_range}")
 
 
+def _plain(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _plain(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_plain(v) for v in x]
+    return x
+
+
 def to_dict(cfg: Any) -> dict:
-    """The config as plain data (for YAML)."""
-    return dataclasses.asdict(cfg)
+    """The config as plain data (for YAML: tuples become lists)."""
+    return _plain(dataclasses.asdict(cfg))
 
 
 def to_yaml(cfg: Config) -> str:

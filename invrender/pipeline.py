@@ -85,14 +85,17 @@ def render_stage(cfg: Config, out: Path, log=print) -> dict:
     from invrender.data.mitsuba_scene import RenderJob, render_frames, render_masks
     from invrender.data.mitsuba_variant import choose_variant
     from invrender.data.procedural import procedural_param_maps
-    from invrender.shading.models import get_model
+    from invrender.mapping.height import normal_from_height
+    from invrender.mapping.metric import texel_metric
 
     t0 = time.perf_counter()
     sc, rc = cfg.scene, cfg.render
     mesh = make_quad(sc.quad_size) if sc.mesh == "quad" else load_mesh(sc.mesh)
-    spec = get_model(cfg.material.model)
-    maps = procedural_param_maps(spec.params, sc.map_resolution, sc.height_scale,
-                                 mesh.uv_scale(), sc.seed, tuple(sc.roughness_range))
+    material = cfg.material.as_material()
+    metric = texel_metric(mesh, (sc.map_resolution, sc.map_resolution))
+    maps = procedural_param_maps(material.spec.params, sc.map_resolution,
+                                 lambda h: normal_from_height(h, sc.height_scale, metric),
+                                 sc.seed, tuple(sc.roughness_range))
     cameras = orbit_cameras(rc.views, rc.radius, list(rc.elevations_deg), rc.width, rc.height,
                             rc.fov_deg, rc.azimuth_offset_deg)
     lights = scene_lights(cfg)
@@ -107,7 +110,6 @@ def render_stage(cfg: Config, out: Path, log=print) -> dict:
                                 "lights": [light.to_json()],
                                 "mask_path": f"masks/cam{c:03d}.exr"})
             (train if c < n_train_cams else test).append(idx)
-    material = cfg.material.as_material()
     from tqdm import tqdm
 
     bar = tqdm(total=len(jobs), desc="render", unit="frame", dynamic_ncols=True)
@@ -151,16 +153,22 @@ def fit_stage(cfg: Config, dataset_dir: Path, out: Path, resume: bool, log=print
     from invrender.fit.loop import Fitter
 
     ds = read_dataset(dataset_dir)
+    if cfg.fit.threads > 0:
+        torch.set_num_threads(cfg.fit.threads)
     fitter = Fitter(ds, cfg.fit, out)
+    obs = fitter.observation.summary()
     log(f"[fit] {len(ds.split['train'])} train / {len(ds.split['test'])} test frames, "
         f"{fitter.train.cameras} cameras rasterized once in {fitter.setup_seconds:.1f} s; "
-        f"maps {fitter.resolution[0]}x{fitter.resolution[1]}")
+        f"maps {fitter.resolution[0]}x{fitter.resolution[1]}, "
+        f"{obs['texels_unobserved']} of {obs['texels']} texels unobserved; shadows: "
+        f"{'traced' if fitter.occlusion is not None else 'none (the mesh cannot shadow itself)'}")
     metrics = fitter.run(resume=resume)
     mark_done(out, {"steps": metrics["steps"]})
-    keys = ["albedo_rmse", "roughness_rmse_constrained", "roughness_rmse_all",
-            "normal_mae_deg", "height_rmse", "psnr_train", "psnr_test", "fit_seconds"]
+    keys = ["albedo_rmse", "roughness_rmse_constrained", "roughness_rmse",
+            "normal_mae_deg", "height_rmse", "psnr_train", "psnr_test", "fit_seconds",
+            "steps"]
     log("[fit] " + ", ".join(f"{k} {metrics[k]:.4g}" for k in keys if k in metrics)
-        + f" -> {out}")
+        + f" ({metrics['stop_reason']}) -> {out}")
     return metrics
 
 
@@ -181,12 +189,10 @@ def export_stage(cfg: Config, dataset_dir: Path, fit_dir: Path, out: Path, log=p
     from invrender.export.package import export_package
     from invrender.io import read_exr
     from invrender.scene.maps import decode_normal
-    from invrender.shading.models import get_model
-
     ds = read_dataset(dataset_dir)
     fm = read_json(fit_dir / "metrics.json")
     maps_dir = fit_dir / "maps"
-    spec = get_model(str(ds.material.get("model", cfg.material.model)))
+    spec = ds.material.spec
     m = {k: torch.from_numpy(read_exr(maps_dir / f"{k}.exr"))
          for k in [p.name for p in spec.params] + ["height", "normal"]}
     height, height_scale = normalize_height(m["height"][..., :1],
@@ -195,7 +201,7 @@ def export_stage(cfg: Config, dataset_dir: Path, fit_dir: Path, out: Path, log=p
     maps.update(height=height, normal=decode_normal(m["normal"][..., :3]))
     refined = fit_dir / "mesh.obj"  # written by fit.refine_vertices
     mesh = load_mesh(refined) if refined.is_file() else ds.load_mesh()
-    manifest = export_package(out, mesh, maps, dict(ds.material), height_scale)
+    manifest = export_package(out, mesh, maps, ds.material, height_scale)
     mark_done(out, {"files": len(manifest.get("files", {}))})
     log(f"[export] package -> {out}")
     return manifest
@@ -230,9 +236,7 @@ def view_stage(cfg: Config, dataset_dir: Path, package_dir: Path, out: Path,
                 camera, camera_to_world=np.asarray(rows[idx], dtype=np.float64))
     vc = cfg.view
     info = view_package(package_dir, [camera], frame.lights, out,
-                        techniques=tuple(vc.techniques), supersample=vc.supersample,
-                        ambient=vc.ambient, light_samples=vc.light_samples,
-                        ambient_samples=vc.ambient_samples)
+                        techniques=tuple(vc.techniques), settings=vc.render)
     info = {"frame": idx, "refined_pose": camera is not frame.camera,
             **{k: (str(v) if isinstance(v, Path) else v) for k, v in info.items()}}
     mark_done(out, info)

@@ -8,11 +8,14 @@ import numpy as np
 
 from invrender.data.dataset import write_transforms
 from invrender.data.procedural import procedural_maps
-from invrender.fit.forward import render
 from invrender.io import write_exr
+from invrender.mapping.height import normal_from_height
+from invrender.mapping.metric import texel_metric
+from invrender.render.image import render
 from invrender.scene import PointLight, make_quad, orbit_cameras
 from invrender.scene.maps import encode_normal
 from invrender.scene.mesh import save_obj
+from invrender.shading import DEFAULT_MODEL, Material, RenderSettings
 
 LIGHTS = [PointLight([1.7, 1.6, 1.1], [7.0, 7.0, 7.0]),
           PointLight([-1.5, 1.9, 0.6], [7.0, 7.0, 7.0]),
@@ -21,15 +24,18 @@ LIGHTS = [PointLight([1.7, 1.6, 1.1], [7.0, 7.0, 7.0]),
 
 def write_torch_dataset(root: Path, map_res: int = 16, image: int = 32, views: int = 3,
                         k_s: float = 0.2, height_scale: float = 0.02) -> Path:
-    """A dataset in the documented format, rendered with ``forward.render``."""
+    """A dataset in the documented format, rendered with the PyTorch renderer
+    (:func:`invrender.render.image.render`)."""
     mesh = make_quad()
-    maps = procedural_maps(map_res, height_scale, mesh.uv_scale(), seed=1)
+    metric = texel_metric(mesh, (map_res, map_res))
+    maps = procedural_maps(map_res, lambda h: normal_from_height(h, height_scale, metric), seed=1)
     cams = orbit_cameras(views, 3.4, [40.0, 60.0, 80.0], image, image, 40.0, 10.0)
-    material = {"model": "lambert_ggx", "k_s": k_s}
+    material = Material.of(DEFAULT_MODEL, k_s=k_s)
     frames, train, test = [], [], []
     for c, cam in enumerate(cams):
         for k, light in enumerate(LIGHTS):
-            img = render(mesh, maps, cam, [light], material, supersample=2).numpy()
+            img = render(mesh, cam, [light], material, maps.as_dict(),
+                         RenderSettings(supersample=2))[..., :3].numpy()
             path = f"images/c{c}_l{k}.exr"
             write_exr(root / path, img)
             (test if c == views - 1 else train).append(len(frames))

@@ -10,15 +10,14 @@ import pytest
 import torch
 
 from invrender.ops.compress import (
-    angular_error_deg,
     decode_bc1,
     decode_bc5,
     decode_normals_bc5,
     encode_bc1,
     encode_bc5,
     encode_normals_bc5,
-    psnr,
 )
+from invrender.ops.metrics import angular_error_deg, psnr
 
 
 def bc1_block(c0: int, c1: int, idx: list[int]) -> torch.Tensor:
@@ -141,7 +140,7 @@ def test_normal_reconstruction_clamps_outside_the_disk():
 def test_metrics():
     a = torch.zeros(4, 4, 3)
     assert psnr(a, a) == float("inf")
-    assert psnr(a + 0.1, a) == pytest.approx(20.0)
+    assert psnr(a + 0.1, a, clip=False) == pytest.approx(20.0)
     z = torch.tensor([[0.0, 0.0, 1.0]])
     x = torch.tensor([[1.0, 0.0, 1.0]])
     assert angular_error_deg(x, z).item() == pytest.approx(45.0)

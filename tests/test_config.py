@@ -7,12 +7,18 @@ import yaml
 
 from invrender.config import Config, describe, load_config, parse_overrides, to_yaml
 from invrender.errors import InvrenderError
+from invrender.shading import DEFAULT_MODEL, RenderSettings
 
 
 def test_defaults_and_overrides():
-    cfg = load_config("configs/demo.yaml", ["fit.steps=300", "render.views=12"])
-    assert cfg.fit.steps == 300 and cfg.render.views == 12
-    assert cfg.material.model == "lambert_ggx"
+    cfg = load_config("configs/demo.yaml", ["fit.stop.max_steps=300", "render.views=12",
+                                            "fit.render.texture.mip=none"])
+    assert cfg.fit.stop.max_steps == 300 and cfg.render.views == 12
+    assert cfg.fit.render.texture.mip == "none"
+    assert cfg.material.model == DEFAULT_MODEL
+    assert cfg.material.as_material().constants["k_s"] == 0.2
+    # one set of render defaults: the fit and the viewer start from the same settings
+    assert Config().fit.render == Config().view.render == RenderSettings()
 
 
 def test_override_values_are_yaml():
@@ -21,13 +27,28 @@ def test_override_values_are_yaml():
 
 
 @pytest.mark.parametrize("override, words", [
-    ("fit.stepz=3", ["unknown config key 'fit.stepz'", "steps"]),
-    ("fit.steps=abc", ["'fit.steps'", "integer"]),
-    ("fit.steps=1.5", ["'fit.steps'", "integer"]),
-    ("fit.steps=-1", ["'fit.steps'", ">= 0"]),
-    ("fit.lr=big", ["'fit.lr'", "number"]),
-    ("fit.loss=foo", ["'fit.loss'", "one of"]),
-    ("material.k_s=2", ["'material.k_s'", "<= 1.0"]),
+    ("fit.stepz=3", ["unknown config key 'fit.stepz'", "stop"]),
+    ("fit.stop.max_steps=abc", ["'fit.stop.max_steps'", "integer"]),
+    ("fit.stop.max_steps=1.5", ["'fit.stop.max_steps'", "integer"]),
+    ("fit.stop.max_steps=-1", ["'fit.stop.max_steps'", ">= 0"]),
+    ("fit.optim.lr=big", ["'fit.optim.lr'", "number"]),
+    ("fit.loss.kind=foo", ["'fit.loss.kind'", "one of"]),
+    ("fit.render.texture.mip=cubic", ["'fit.render.texture.mip'", "one of"]),
+    ("fit.render.background=[1, 2]", ["'fit.render.background'", "3 entries"]),
+    ("fit.device=tpu", ["'fit.device'", "cuda"]),
+    ("material.constants.k_s=2", ["'material'", "k_s", "[0, 1]"]),
+    ("material.constants.eta=1.5", ["'material'", "eta", "constants"]),
+    ("view.techniques=[nope]", ["'view.techniques'", "parallax"]),
+    # keys of earlier releases name their new place
+    ("fit.steps=3", ["'fit.steps'", "fit.stop.max_steps"]),
+    ("fit.lr=0.1", ["'fit.lr'", "fit.optim.lr"]),
+    ("fit.roughness_delay=0.1", ["'fit.roughness_delay'", "fit.optim.lobe_delay"]),
+    ("fit.mip=none", ["'fit.mip'", "fit.render.texture.mip"]),
+    ("fit.albedo_init=0.3", ["'fit.albedo_init'", "fit.init.values.albedo"]),
+    ("fit.refine_cameras=true", ["'fit.refine_cameras'", "fit.geometry.refine_cameras"]),
+    ("fit.loss=l1", ["'fit.loss'", "fit.loss.kind"]),
+    ("material.k_s=0.5", ["'material.k_s'", "material.constants.k_s"]),
+    ("view.supersample=1", ["'view.supersample'", "view.render.supersample"]),
     ("render.lights=[{position: [1, 2], intensity: [1, 1, 1]}]",
      ["'render.lights[0].position'", "3 entries"]),
     ("render.test_views=10", ["'render.test_views'", "< render.views"]),
@@ -57,14 +78,16 @@ def test_missing_and_malformed_files(tmp_path):
 
 
 def test_resolved_config_is_plain_yaml_and_round_trips(tmp_path):
-    cfg = load_config("configs/demo.yaml", ["fit.steps=7"])
+    cfg = load_config("configs/demo.yaml", ["fit.stop.max_steps=7",
+                                            "fit.render.background=[0.1, 0.2, 0.3]"])
     text = to_yaml(cfg)
     assert "!!python" not in text
     data = yaml.safe_load(text)
     path = tmp_path / "c.yaml"
     path.write_text(text)
     again = load_config(path)
-    assert again == cfg and data["fit"]["steps"] == 7
+    assert again == cfg and data["fit"]["stop"]["max_steps"] == 7
+    assert data["fit"]["render"]["background"] == [0.1, 0.2, 0.3]
 
 
 def test_every_field_is_documented():

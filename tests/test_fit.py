@@ -1,17 +1,36 @@
-"""The deferred fit: its fast path equals the per-view renderer, it converges on data
-made by the same model, and every map parameter receives a gradient."""
+"""The deferred fit: its cached path equals the direct renderer (one shading core), it
+converges on data made by the same model, every map parameter receives a gradient, it
+stops on time or convergence, follows the device and dtype of its inputs, and its
+observation statistics, priors and bad-input errors behave."""
 
 from __future__ import annotations
+
+import json
+from dataclasses import replace
 
 import pytest
 import torch
 
-from invrender.config import FitConfig
+from invrender.config import FitConfig, OptimConfig, PriorConfig, StopConfig
 from invrender.data.dataset import read_dataset
-from invrender.fit.forward import render
-from invrender.fit.loop import Fitter, masked_psnr
-from invrender.fit.params import MaterialParams, laplacian_penalty
+from invrender.errors import InvrenderError
+from invrender.fit.forward import make_batch, prepare_fixed, render_fixed
+from invrender.fit.frames import masked_psnr
+from invrender.fit.loop import Fitter
+from invrender.fit.observation import choose_resolution, level_masks
+from invrender.fit.params import MaterialParams
+from invrender.fit.priors import laplacian_penalty
+from invrender.mapping.height import height_slopes
+from invrender.mapping.metric import affine_metric
+from invrender.render.core import texel_table
+from invrender.render.gbuffer import build_gbuffer
+from invrender.render.image import render
+from invrender.shading import DEFAULT_MODEL, Material, RenderSettings
 from invrender.shading.models import get_model
+
+
+def fit_config(steps: int = 0, **kw) -> FitConfig:
+    return FitConfig(compile=False, stop=StopConfig(max_steps=steps, time_budget_s=0.0), **kw)
 
 
 @pytest.fixture
@@ -19,8 +38,8 @@ def dataset(_synthetic_datasets):
     return read_dataset(_synthetic_datasets(32))  # the fit only reads it
 
 
-def test_flat_batch_render_equals_per_view_render(dataset, tmp_path):
-    f = Fitter(dataset, FitConfig(steps=0, compile=False), tmp_path / "fit")
+def test_flat_batch_render_equals_the_direct_renderer(dataset, tmp_path):
+    f = Fitter(dataset, fit_config(), tmp_path / "fit")
     true = dataset.load_true_maps()
     pred = f.render(f.train, true.as_dict())  # [P, F, 3]
     b = f.train.batch
@@ -29,7 +48,8 @@ def test_flat_batch_render_equals_per_view_render(dataset, tmp_path):
             if i < 0:
                 continue
             fr = dataset.frames[i]
-            ref = render(f.mesh, true, fr.camera, fr.lights, dataset.material, 2).reshape(-1, 3)
+            ref = render(f.mesh, fr.camera, fr.lights, dataset.material, true.as_dict(),
+                         f.cfg.render)[..., :3].reshape(-1, 3)
             sel = b.pixel_camera == c
             torch.testing.assert_close(pred[sel, k], ref[b.pixel_index[sel]], rtol=1e-4,
                                        atol=1e-6)
@@ -38,22 +58,31 @@ def test_flat_batch_render_equals_per_view_render(dataset, tmp_path):
 
 
 def test_fit_converges_and_improves_every_map(dataset, tmp_path):
-    cfg = FitConfig(steps=80, lr=0.05, compile=False, eval_every=80, checkpoint_every=80,
-                    roughness_delay=0.1)
+    cfg = fit_config(80, optim=OptimConfig(lr=0.05, lobe_delay=0.1), eval_every=80,
+                     checkpoint_every=80)
     f = Fitter(dataset, cfg, tmp_path / "fit")
     start = f.evaluate()
     metrics = f.run(progress=False)
     assert metrics["albedo_rmse"] < 0.5 * start["albedo_rmse"]
     assert metrics["normal_mae_deg"] < 0.5 * start["normal_mae_deg"]
-    assert metrics["roughness_rmse_all"] < start["roughness_rmse_all"]
+    assert metrics["roughness_rmse"] < start["roughness_rmse"]
     assert metrics["psnr_train"] > start["psnr_train"] + 10
+    assert metrics["stop_reason"] == "max_steps" and metrics["steps"] == 80
     for name in ("metrics.json", "curve.csv", "maps/albedo.exr", "maps/normal.png",
-                 "checkpoints/last.pt"):
+                 "maps/confidence.png", "maps/observed.png", "checkpoints/last.pt"):
         assert (tmp_path / "fit" / name).is_file()
+    # every metric over all texels and over the well-observed ones
+    assert "albedo_rmse_well" in metrics and "normal_mae_deg_well" in metrics
+    rows = (tmp_path / "fit" / "curve.csv").read_text().splitlines()
+    assert rows[0].startswith("step,seconds,loss") and len(rows) == 81
+    # seconds count from the start of the fit (set-up included), increasing
+    secs = [float(r.split(",")[1]) for r in rows[1:]]
+    assert secs[0] >= f.setup_seconds and all(b >= a for a, b in zip(secs, secs[1:]))
 
 
 def test_every_parameter_level_gets_a_gradient(dataset, tmp_path):
-    f = Fitter(dataset, FitConfig(steps=0, compile=False), tmp_path / "fit")
+    f = Fitter(dataset, fit_config(priors=PriorConfig(adaptive_resolution=False)),
+               tmp_path / "fit")
     loss = f.loss(f.params())
     loss.backward()
     for name, p in f.params.named_parameters():
@@ -61,8 +90,43 @@ def test_every_parameter_level_gets_a_gradient(dataset, tmp_path):
         assert p.grad.abs().sum() > 0, name
 
 
+def test_time_budget_and_convergence_stop_the_fit(dataset, tmp_path):
+    timed = replace(fit_config(), stop=StopConfig(max_steps=100000, time_budget_s=4.0,
+                                                  tolerance=0.0))
+    f = Fitter(dataset, timed, tmp_path / "a")
+    m = f.run(progress=False)
+    assert m["stop_reason"].startswith("time_budget") and 4 <= m["steps"] < 100000
+    assert m["fit_seconds"] < 4.0 * 1.3 + 2.0
+    assert m["planned_steps"] == m["steps"]
+    conv = replace(fit_config(), stop=StopConfig(max_steps=100000, time_budget_s=0.0,
+                                                 tolerance=0.5, patience=5))
+    m = Fitter(dataset, conv, tmp_path / "b").run(progress=False)
+    assert m["stop_reason"] == "converged" and m["steps"] >= 10
+
+
+def test_resume_repeats_the_uninterrupted_fit(dataset, tmp_path, monkeypatch):
+    cfg = fit_config(12, checkpoint_every=5)
+    whole = Fitter(dataset, cfg, tmp_path / "whole").run(progress=False)
+    part = Fitter(dataset, cfg, tmp_path / "r")
+    step = part._one_step
+
+    def interrupted():
+        if part.step == 7:  # after the checkpoint of step 5
+            raise KeyboardInterrupt
+        return step()
+
+    monkeypatch.setattr(part, "_one_step", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        part.run(progress=False)
+    again = Fitter(dataset, cfg, tmp_path / "r").run(resume=True, progress=False)
+    assert again["steps"] == 12
+    for k in ("albedo_rmse", "normal_mae_deg", "psnr_train", "psnr_test"):
+        assert again[k] == whole[k], k
+
+
 def test_parameterisation_ranges_and_integrable_normals():
-    p = MaterialParams(get_model("lambert_ggx"), (8, 12), 3, 0.05, (2.0, 2.0))
+    metric = affine_metric((2.0, 2.0), (8, 12))
+    p = MaterialParams(get_model(DEFAULT_MODEL), (8, 12), 3, 0.05, metric)
     with torch.no_grad():
         for lvl in p.parameters():
             lvl.normal_(0, 2)
@@ -71,27 +135,104 @@ def test_parameterisation_ranges_and_integrable_normals():
     assert (m["albedo"] >= 0).all() and (m["albedo"] <= 1).all() and m["albedo"].std() > 0.2
     assert (m["roughness"] >= 0.02).all() and (m["roughness"] <= 1).all()
     torch.testing.assert_close(m["normal"].norm(dim=-1), torch.ones(8, 12))
+    with pytest.raises(ValueError, match="shininess"):
+        MaterialParams(get_model(DEFAULT_MODEL), (8, 12), 3, 0.05, metric, {"shininess": 3.0})
+
+
+def test_level_masks_hold_detail_to_what_pixels_resolve():
+    pixels = torch.zeros(16, 16)
+    pixels[:, :8] = 4.0  # the left half seen by 4 pixels per texel
+    pixels[:, 8:] = 0.05  # the right half minified 20x
+    masks = level_masks(pixels, 5)
+    assert [tuple(m.shape) for m in masks] == [(16, 16), (8, 8), (4, 4), (2, 2), (1, 1)]
+    assert (masks[0][:, :8] == 1).all() and (masks[0][:, 8:] == 0.05).all()
+    assert torch.allclose(masks[2][:, 2:], torch.tensor(0.8))  # 16 texels x 0.05 pixels
+    assert (masks[3] == 1).all()
 
 
 def test_laplacian_penalty_sees_the_checkerboard_central_differences_miss():
     i, j = torch.meshgrid(torch.arange(8), torch.arange(8), indexing="ij")
     checker = ((i + j) % 2).float()[..., None]
-    from invrender.scene.maps import height_slopes
-
-    dx, dy = height_slopes(checker, 1.0, (1.0, 1.0))
+    dx, dy = height_slopes(checker, 1.0, affine_metric((1.0, 1.0), (8, 8)))
     assert dx[1:-1, 1:-1].abs().max() == 0 and dy[1:-1, 1:-1].abs().max() == 0
     assert laplacian_penalty(checker) > 1.0
 
 
+def test_observation_statistics_and_resolution(dataset, tmp_path):
+    f = Fitter(dataset, fit_config(map_resolution=64), tmp_path / "fit")
+    obs = f.observation
+    assert obs.pixels.shape == (64, 64) and bool(obs.observed.all())
+    # three lights per camera from different directions: more than one direction
+    assert float(obs.light_rank.median()) > 1.5
+    assert 0 < float(obs.foreshortening.min()) <= float(obs.foreshortening.max()) <= 1
+    assert int(obs.cameras.max()) == f.train.cameras
+    # a 32x32 image seeing the whole 2x2 quad: about 1 pixel per texel around R = 16-32
+    r = choose_resolution(f.train.batch)
+    assert 8 <= r <= 64 and r & (r - 1) == 0
+
+
+def test_unobserved_texels_are_reported_not_invented(dataset, tmp_path):
+    """Only part of the map is on the mesh: the rest is unobserved, counted, and kept
+    flat by the priors."""
+    f = Fitter(dataset, fit_config(20), tmp_path / "fit")
+    m = f.run(progress=False)
+    assert m["texels_unobserved"] == int((~f.observation.observed).sum())
+    assert (tmp_path / "fit" / "maps" / "observed.png").is_file()
+
+
+def test_bad_inputs_are_one_line_errors(dataset, tmp_path):
+    root = dataset.root
+    tj = json.loads((root / "transforms.json").read_text())
+    away = dict(tj)
+    away["frames"] = [dict(fr) for fr in tj["frames"]]
+    for fr in away["frames"]:  # every camera looks away from the quad
+        m = fr["transform_matrix"]
+        fr["transform_matrix"] = [[-m[0][0], m[0][1], -m[0][2], m[0][3]],
+                                  [-m[1][0], m[1][1], -m[1][2], m[1][3]],
+                                  [-m[2][0], m[2][1], -m[2][2], m[2][3]], m[3]]
+    (root / "transforms.json").write_text(json.dumps(away))
+    try:
+        with pytest.raises(InvrenderError, match="no train frame sees the mesh"):
+            Fitter(read_dataset(root), fit_config(), tmp_path / "a")
+        below = dict(tj)
+        below["frames"] = [{**fr, "lights": [{"type": "point", "position": [0, -3, 0],
+                                              "intensity": [5, 5, 5]}]} for fr in tj["frames"]]
+        (root / "transforms.json").write_text(json.dumps(below))
+        with pytest.raises(InvrenderError, match="behind"):
+            Fitter(read_dataset(root), fit_config(), tmp_path / "b")
+    finally:
+        (root / "transforms.json").write_text(json.dumps(tj))
+
+
+def test_float64_inputs_stay_float64_on_their_device(dataset):
+    """A float64 mesh gives a float64 G-buffer, light tables and fit step."""
+    mesh = dataset.load_mesh()
+    mesh64 = type(mesh)(mesh.positions.double(), mesh.faces, mesh.uvs.double(),
+                        mesh.normals.double(), mesh.tangents.double())
+    fr = dataset.frames[0]
+    gb = build_gbuffer(mesh64, fr.camera, 2)
+    assert gb.uv.dtype == gb.position.dtype == gb.frame.normal.dtype == torch.float64
+    assert gb.uv.device == mesh64.positions.device
+    batch = make_batch([gb], [[0]], [[fr.lights]], None)
+    fixed = prepare_fixed(batch, (32, 32), RenderSettings())
+    assert fixed.light_scale.dtype == torch.float64
+    true = {k: v.double() for k, v in dataset.load_true_maps().as_dict().items()}
+    table = texel_table(true, dataset.material.spec).requires_grad_(True)
+    out = render_fixed(table, fixed, dataset.material)
+    assert out.dtype == torch.float64
+    out.sum().backward()
+    assert table.grad.dtype == torch.float64 and torch.isfinite(table.grad).all()
+
+
 @pytest.mark.slow
 def test_compiled_shading_matches_eager(dataset, tmp_path):
-    from invrender.fit.forward import shade_fixed_samples
-    from invrender.fit.loop import _compiled_shading
+    from invrender.fit.outputs import compiled_shading
+    from invrender.render.core import shade_texels
 
-    fn = _compiled_shading()
-    if fn is shade_fixed_samples:
+    fn = compiled_shading()
+    if fn is shade_texels:
         pytest.skip("torch.compile is unavailable here")
-    f = Fitter(dataset, FitConfig(steps=0, compile=False), tmp_path / "fit")
+    f = Fitter(dataset, fit_config(), tmp_path / "fit")
     maps = f.params()
     eager = f.render(f.train, maps)
     f.shade_fn = fn
@@ -99,35 +240,38 @@ def test_compiled_shading_matches_eager(dataset, tmp_path):
     torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-6)
 
 
-@pytest.mark.parametrize("model", ["lambert_ggx", "ward", "phong_normalized", "oren_nayar"])
-def test_fit_forward_model_matches_the_shading_renderer_for_all_light_types(model):
-    """The fit's fixed-geometry path and ``invrender.shading.render`` are written
-    independently; they agree for every light type the fit accepts."""
+@pytest.mark.parametrize("model", [DEFAULT_MODEL, "ward", "phong_normalized", "oren_nayar"])
+def test_cached_path_matches_the_direct_renderer_for_all_light_types(model):
+    """The cached path (sparse lookups, precomputed light tables) and the direct
+    renderer shade through one core; they agree for every light type."""
     from invrender.data.procedural import procedural_param_maps
-    from invrender.fit.forward import render as fit_render
+    from invrender.mapping.height import normal_from_height
+    from invrender.mapping.metric import texel_metric
     from invrender.scene import make_quad, orbit_cameras
     from invrender.scene.lights import DirectionalLight, PointLight, RectangleLight
-    from invrender.shading.render import render as shading_render
 
-    spec = get_model(model)
+    material = Material(model)
     mesh = make_quad()
-    maps = procedural_param_maps(spec.params, 16, 0.02, mesh.uv_scale(), seed=3)
+    metric = texel_metric(mesh, (16, 16))
+    maps = procedural_param_maps(material.spec.params, 16,
+                                 lambda h: normal_from_height(h, 0.02, metric), seed=3)
     cam = orbit_cameras(1, 3.0, [50.0], 24, 24, 45.0)[0]
     lights = [PointLight([1.0, 2.0, 0.5], [4.0, 4.0, 4.0], kc=0.2, kl=0.1, kq=0.8),
               DirectionalLight([0.3, -1.0, 0.2], [1.0, 0.8, 0.6]),
               RectangleLight([0.0, 2.0, 1.0], [0.5, 0.0, 0.0], [0.0, -0.3, 0.3],
                              [2.0, 2.0, 2.0])]
-    material = {"model": model, **spec.constants}
-    ours = fit_render(mesh, maps, cam, lights, material, supersample=2, light_samples=16)
-    params = {k: v for k, v in maps.items() if k not in ("height", "normal")}
-    theirs = shading_render(mesh, cam, model, {**params, **spec.constants}, lights,
-                            supersample=2, samples=16, normal_map=maps["normal"])[..., :3]
+    settings = RenderSettings(supersample=2, light_samples=16)
+    gb = build_gbuffer(mesh, cam, 2)
+    batch = make_batch([gb], [[0]], [[lights]], None)
+    fixed = prepare_fixed(batch, (16, 16), settings)
+    ours = render_fixed(texel_table(maps, material.spec), fixed, material)[:, 0]
+    theirs = render(mesh, cam, lights, material, maps, settings)[..., :3].reshape(-1, 3)
     assert ours.abs().max() > 0
-    torch.testing.assert_close(ours, theirs, rtol=2e-3, atol=2e-5)
+    torch.testing.assert_close(ours, theirs[batch.pixel_index], rtol=2e-3, atol=2e-5)
 
 
 def test_fit_skips_the_pyramid_when_nothing_is_minified(dataset, tmp_path):
-    f = Fitter(dataset, FitConfig(steps=0, compile=False, map_resolution=16), tmp_path / "f")
+    f = Fitter(dataset, fit_config(map_resolution=16), tmp_path / "f")
     assert f.train.fixed.minification < 1 and not f.train.fixed.mipmapped
-    g = Fitter(dataset, FitConfig(steps=0, compile=False, map_resolution=256), tmp_path / "g")
+    g = Fitter(dataset, fit_config(map_resolution=256), tmp_path / "g")
     assert g.train.fixed.minification > 1 and g.train.fixed.mipmapped

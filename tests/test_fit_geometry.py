@@ -9,11 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from invrender.config import FitConfig
+from invrender.config import FitConfig, GeometryConfig, StopConfig
 from invrender.data.dataset import read_dataset
 from invrender.data.procedural import procedural_maps
-from invrender.fit import forward
-from invrender.fit.forward import DEFAULT_TEXTURE, TextureFilter, render, stack_maps
 from invrender.fit.geometry import (
     GeometryParams,
     ViewTarget,
@@ -26,15 +24,39 @@ from invrender.fit.geometry import (
     uniform_laplacian,
 )
 from invrender.fit.loop import Fitter
+from invrender.mapping.height import normal_from_height
+from invrender.mapping.metric import texel_metric
+from invrender.render import gbuffer as gbuffer_module
+from invrender.render.core import texel_table
+from invrender.render.gbuffer import build_gbuffer
+from invrender.render.image import render as render_image
 from invrender.scene import PointLight, orbit_cameras
 from invrender.scene.lights import AmbientLight, RectangleLight
 from invrender.scene.mesh import Mesh, load_mesh
-from invrender.shading.models import get_model
+from invrender.shading import DEFAULT_MODEL, Material, RenderSettings, TextureFilter
 
 LIGHTS = [PointLight([1.7, 1.6, 1.1], [7.0, 7.0, 7.0]),
           RectangleLight([0.0, 2.0, 0.5], [0.3, 0.0, 0.0], [0.0, 0.2, 0.2], [2.0, 2.0, 2.0]),
           AmbientLight([0.1, 0.1, 0.1])]
-MATERIAL = {"model": "lambert_ggx", "k_s": 0.2}
+MATERIAL = Material.of(DEFAULT_MODEL, k_s=0.2)
+SETTINGS = RenderSettings(supersample=2, light_samples=16)
+
+
+def fit_config(steps: int, geometry: GeometryConfig | None = None, **kw) -> FitConfig:
+    return FitConfig(compile=False, stop=StopConfig(max_steps=steps, time_budget_s=0.0),
+                     geometry=geometry or GeometryConfig(), **kw)
+
+
+def maps_for(mesh: Mesh, res: int, height_scale: float, seed: int):
+    metric = texel_metric(mesh, (res, res))
+    return procedural_maps(res, lambda h: normal_from_height(h, height_scale, metric), seed=seed)
+
+
+def render(mesh, maps, cam, lights, material, supersample, texture=None):
+    """``[H, W, 3]`` of the direct renderer (the reference of the re-rasterized path)."""
+    settings = RenderSettings(supersample=supersample, light_samples=16,
+                              texture=texture or TextureFilter())
+    return render_image(mesh, cam, lights, material, maps.as_dict(), settings)[..., :3]
 
 
 def grid_mesh(n: int = 6) -> Mesh:
@@ -55,7 +77,7 @@ def grid_mesh(n: int = 6) -> Mesh:
 @pytest.fixture(scope="module")
 def scene():
     mesh = grid_mesh()
-    maps = procedural_maps(32, 0.02, mesh.uv_scale(), seed=1)
+    maps = maps_for(mesh, 32, 0.02, seed=1)
     cams = orbit_cameras(3, 3.4, [25.0, 60.0], 40, 40, 40.0, 10.0)
     return mesh, maps, cams
 
@@ -64,16 +86,16 @@ def scene():
 def test_rerasterized_render_equals_the_fixed_path_at_the_start(scene, mip):
     """Zero offsets: the differentiable path renders what the cached one does."""
     mesh, maps, cams = scene
-    spec = get_model("lambert_ggx")
+    spec = MATERIAL.spec
     geo = GeometryParams(mesh, cams, vertices=True, poses=True)
     texture = TextureFilter(mip=mip)
-    levels = texel_levels(stack_maps(maps.as_dict(), spec), (32, 32), mip)
+    settings = RenderSettings(supersample=2, light_samples=16, texture=texture)
+    levels = texel_levels(texel_table(maps.as_dict(), spec), (32, 32), mip)
     for c, cam in enumerate(cams):
         ref = render(mesh, maps, cam, LIGHTS, MATERIAL, 2, texture=texture)
         view = ViewTarget(cam, c, [LIGHTS], torch.zeros(1), torch.zeros(1))
         with torch.no_grad():
-            img, cov = render_view(geo, view, levels, spec, spec.resolve_constants(MATERIAL),
-                                   texture, 2, 16)
+            img, cov = render_view(geo, view, levels, MATERIAL, settings)
         assert img.shape == (1, cam.height * cam.width, 3)
         assert cov.shape == (cam.height * cam.width,)
         err = float((img[0].view_as(ref) - ref).abs().max())
@@ -85,15 +107,14 @@ def test_pose_and_vertex_gradients_match_finite_differences(scene):
     translation and vertex offsets agree with central differences (interior pixels:
     coverage is held fixed, as the fit's loss mask does)."""
     mesh, maps, cams = scene
-    spec = get_model("lambert_ggx")
+    spec = MATERIAL.spec
     cam = cams[1]
-    levels = [lv.detach() for lv in texel_levels(stack_maps(maps.as_dict(), spec), (32, 32),
+    levels = [lv.detach() for lv in texel_levels(texel_table(maps.as_dict(), spec), (32, 32),
                                                  "none")]
     geo = GeometryParams(mesh, [cams[0], cam], vertices=True, poses=True)
     view = ViewTarget(cam, 1, [LIGHTS[:1]], torch.zeros(1), torch.zeros(1))
     with torch.no_grad():
-        _, cov0 = render_view(geo, view, levels, spec, spec.resolve_constants(MATERIAL),
-                              DEFAULT_TEXTURE, 2, 16)
+        _, cov0 = render_view(geo, view, levels, MATERIAL, SETTINGS)
     full = (cov0 >= 1.0).view(cam.height, cam.width)
     inner = full.clone()  # one pixel away from the silhouette: no sample crosses it
     inner[1:-1, 1:-1] &= full[:-2, 1:-1] & full[2:, 1:-1] & full[1:-1, :-2] & full[1:-1, 2:]
@@ -103,8 +124,7 @@ def test_pose_and_vertex_gradients_match_finite_differences(scene):
     weights = torch.rand(int(inner.sum()), 3, generator=torch.Generator().manual_seed(0))
 
     def loss() -> torch.Tensor:
-        img, _ = render_view(geo, view, levels, spec, spec.resolve_constants(MATERIAL),
-                             DEFAULT_TEXTURE, 2, 16)
+        img, _ = render_view(geo, view, levels, MATERIAL, SETTINGS)
         return (img[0][inner] * weights).sum()
 
     gen = torch.Generator().manual_seed(1)
@@ -150,21 +170,20 @@ def test_pose_delta_and_laplacian_basics():
 
 def _count_rasterizations(monkeypatch) -> list[int]:
     calls = [0]
-    real = forward.rasterize
+    real = gbuffer_module.rasterize
 
     def counting(*args, **kwargs):
         calls[0] += 1
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(forward, "rasterize", counting)
+    monkeypatch.setattr(gbuffer_module, "rasterize", counting)
     return calls
 
 
 def test_fixed_geometry_rasterizes_each_camera_once(synthetic_dataset, tmp_path, monkeypatch):
     calls = _count_rasterizations(monkeypatch)
     ds = read_dataset(synthetic_dataset)
-    m = Fitter(ds, FitConfig(steps=4, compile=False, eval_every=2), tmp_path / "fit").run(
-        progress=False)
+    m = Fitter(ds, fit_config(4, eval_every=2), tmp_path / "fit").run(progress=False)
     assert m["cameras_rasterized"] == 3 and m["rasterizations"] == 3
     assert calls[0] == 3  # 2 train cameras + 1 held-out, however many steps
     assert m["refined"] == []
@@ -173,8 +192,7 @@ def test_fixed_geometry_rasterizes_each_camera_once(synthetic_dataset, tmp_path,
 def test_refinement_rasterizes_every_step(synthetic_dataset, tmp_path, monkeypatch):
     calls = _count_rasterizations(monkeypatch)
     ds = read_dataset(synthetic_dataset)
-    cfg = FitConfig(steps=3, compile=False, eval_every=10, refine_cameras=True,
-                    test_pose_steps=4)
+    cfg = fit_config(3, GeometryConfig(refine_cameras=True, test_pose_steps=4), eval_every=10)
     m = Fitter(ds, cfg, tmp_path / "fit").run(progress=False)
     # setup: 3 cameras; each step: 2 train views; held-out alignment: the test view once
     # before and once per step; then train + test views, twice (fitted and true maps)
@@ -201,11 +219,9 @@ def test_camera_refinement_recovers_perturbed_poses(tmp_path):
     root = write_torch_dataset(tmp_path / "ds", map_res=32, image=48, views=4)
     true = perturb_camera_poses(root / "transforms.json", 0.01)
     ds = read_dataset(root)
-    fixed = Fitter(ds, FitConfig(steps=100, compile=False, eval_every=50),
-                   tmp_path / "fixed").run(progress=False)
-    refined = Fitter(ds, FitConfig(steps=100, compile=False, eval_every=50,
-                                   refine_cameras=True, geometry_lr=2e-3,
-                                   test_pose_steps=30),
+    fixed = Fitter(ds, fit_config(100, eval_every=50), tmp_path / "fixed").run(progress=False)
+    refined = Fitter(ds, fit_config(100, GeometryConfig(refine_cameras=True, lr=2e-3,
+                                                        test_pose_steps=30), eval_every=50),
                      tmp_path / "refined").run(progress=False)
     rows = json.loads((tmp_path / "refined" / "cameras.json").read_text())["frames"]
     cam = ds.frames[0].camera
@@ -239,7 +255,7 @@ def test_vertex_refinement_writes_the_refined_mesh(tmp_path):
 
     root = tmp_path / "ds"
     mesh = grid_mesh(5)
-    maps = procedural_maps(16, 0.0, mesh.uv_scale(), seed=2)
+    maps = maps_for(mesh, 16, 0.0, seed=2)
     cams = orbit_cameras(3, 3.4, [40.0, 70.0], 32, 32, 40.0, 10.0)
     frames = []
     bumped = Mesh.from_arrays(mesh.positions + torch.tensor([0.0, 0.05, 0.0]), mesh.faces,
@@ -254,8 +270,8 @@ def test_vertex_refinement_writes_the_refined_mesh(tmp_path):
     write_transforms(root, frames, "mesh.obj", MATERIAL, 0.0, {"train": [0, 1], "test": [2]},
                      {}, extra={"camera_angle_x": math.radians(40.0), "w": 32, "h": 32})
     ds = read_dataset(root)
-    cfg = FitConfig(steps=20, compile=False, eval_every=10, refine_vertices=True,
-                    geometry_lr=5e-3, map_resolution=16)
+    cfg = fit_config(20, GeometryConfig(refine_vertices=True, lr=5e-3), eval_every=10,
+                     map_resolution=16)
     m = Fitter(ds, cfg, tmp_path / "fit").run(progress=False)
     assert math.isfinite(m["psnr_train"]) and m["max_vertex_offset"] > 1e-3
     out = load_mesh(tmp_path / "fit" / "mesh.obj")
@@ -268,13 +284,12 @@ def _scaled_quad_dataset(root, scale: float, with_masks: bool):
     """Images and silhouettes of the quad scaled by ``scale``; the dataset's mesh is the
     unscaled quad (a geometry error the fit should correct)."""
     from invrender.data.dataset import write_transforms
-    from invrender.fit.forward import build_gbuffer
     from invrender.io import write_exr
     from invrender.scene.mesh import make_quad, save_obj
 
     quad = make_quad()
     big = Mesh.from_arrays(quad.positions * scale, quad.faces, quad.uvs)
-    maps = procedural_maps(16, 0.0, quad.uv_scale(), seed=3)
+    maps = maps_for(quad, 16, 0.0, seed=3)
     cams = orbit_cameras(4, 3.4, [35.0, 65.0], 32, 32, 40.0, 10.0)
     frames = []
     for c, cam in enumerate(cams):
@@ -304,9 +319,9 @@ def test_silhouette_term_moves_the_outline_to_the_masks(tmp_path):
         true = _scaled_quad_dataset(root, 1.06, with_masks)
         ds = read_dataset(root)
         assert (ds.load_mask(0) is not None) == with_masks
-        cfg = FitConfig(steps=60, compile=False, eval_every=60, refine_vertices=True,
-                        vertex_smoothness=0.0, geometry_lr=3e-3, map_resolution=16,
-                        silhouette_sigma=3e-4)
+        cfg = fit_config(60, GeometryConfig(refine_vertices=True, vertex_smoothness=0.0,
+                                            lr=3e-3, silhouette_sigma=3e-4),
+                         eval_every=60, map_resolution=16)
         Fitter(ds, cfg, tmp_path / f"fit{int(with_masks)}").run(progress=False)
         out = load_mesh(tmp_path / f"fit{int(with_masks)}" / "mesh.obj")
         errors[with_masks] = float((out.positions - true).norm(dim=-1).max())

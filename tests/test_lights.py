@@ -11,12 +11,28 @@ import torch
 
 from invrender.data.dataset import _light
 from invrender.errors import InvrenderError
+from invrender.mapping.frame import surface_frame
+from invrender.render.core import shade_points
+from invrender.render.image import render
 from invrender.scene import lights as L
 from invrender.scene.camera import Camera, look_at
 from invrender.scene.mesh import make_quad
-from invrender.shading import get_brdf, lambert, lambert_ggx
-from invrender.shading.lights import ambient_radiance, box_chord, incident, shade, sphere_chord
-from invrender.shading.render import render
+from invrender.shading import (
+    DEFAULT_MODEL,
+    AlphaSettings,
+    Material,
+    RenderSettings,
+    get_brdf,
+    lambert_ggx,
+)
+from invrender.shading.lights import (
+    ambient_radiance,
+    box_chord,
+    gather_incident,
+    horizon_mask,
+    incident,
+    sphere_chord,
+)
 
 F64 = torch.float64
 ALL = [
@@ -149,49 +165,61 @@ def test_sample_sets_are_deterministic_and_smooth():
     assert incident(ALL[3], X, 50).samples == 49  # rounded to a square grid
 
 
-def test_shade_interface_ambient_and_skips():
+def _frame(n: torch.Tensor):
+    t = torch.cat([torch.tensor([[1.0, 0.0, 0.0]], dtype=n.dtype).expand(len(n), 3),
+                   torch.ones(len(n), 1, dtype=n.dtype)], 1)
+    return surface_frame(n, t)
+
+
+def _texels(material: Material, params: dict, n: int, dtype) -> torch.Tensor:
+    parts = [torch.as_tensor(params[p.name], dtype=dtype).expand(n, p.channels)
+             for p in material.spec.params]
+    return torch.cat(parts + [torch.tensor([[0.0, 0.0, 1.0]], dtype=dtype).expand(n, 3)], 1)
+
+
+def test_gather_incident_horizon_and_skips():
     n = UP.expand(3, 3)
-    v = torch.tensor([[0.0, 1.0, 0.0], [0.6, 0.8, 0.0], [0.0, -1.0, 0.0]], dtype=F64)
     x = torch.zeros(3, 3, dtype=F64)
-    alb = torch.full((3, 3), 0.5, dtype=F64)
-    lights = ALL[:8]
-    per = shade(lambert, {"albedo": alb}, x, n, v, lights, per_light=True, samples=16)
-    assert per.shape == (3, 8, 3)
-    total = shade(lambert, {"albedo": alb}, x, n, v, lights, samples=16)
-    assert torch.allclose(per.sum(-2), total)
-    assert (total[2] == 0).all()  # viewer below the surface
-    # Ambient: albedo × radiance, only with a diffuse reflectance and a non-zero light.
-    amb = shade(lambert, {"albedo": alb}, x, n, v, [ALL[8]], diffuse=alb)
-    assert torch.allclose(amb[:2], alb[:2] * torch.tensor([0.1, 0.2, 0.3], dtype=F64))
+    settings = RenderSettings(light_samples=16)
+    inc = gather_incident(ALL[:8], x, n, settings)
+    assert inc.direction.shape[:2] == (3, 1 + 1 + 1 + 16 * 5)
+    assert inc.distance.shape == inc.direction.shape[:-1] + (1,)
+    assert torch.isinf(inc.distance[:, 2]).all()  # the directional light
+    # the one horizon rule: below the interpolated normal, or the face, is dark
+    below = (inc.direction @ UP[0]) <= 0
+    assert (inc.radiance[below] == 0).all()
+    tilted = torch.nn.functional.normalize(torch.tensor([[0.8, 0.6, 0.0]], dtype=F64), dim=-1)
+    d = L.DirectionalLight([-0.9, 0.1, 0.0], [1.0, 1.0, 1.0])
+    lit = gather_incident([d], x[:1], tilted, settings)
+    dark = gather_incident([d], x[:1], tilted, settings, face_normal=UP)
+    assert lit.radiance.min() > 0 and dark.radiance.abs().max() == 0
+    assert horizon_mask(tilted, lit.direction).all()
+    # ambient: 'environment' samples it, 'classic' leaves it to the caller, zero skips
+    env = gather_incident([ALL[8]], x, n, RenderSettings(ambient_samples=16))
+    assert env.direction.shape[1] == 16
+    classic = gather_incident([ALL[8]], x, n, RenderSettings(ambient="classic"))
+    assert classic.direction.shape[1] == 0
+    assert gather_incident([L.AmbientLight([0.0, 0.0, 0.0])], x, n,
+                           settings).direction.shape[1] == 0
     assert ambient_radiance([L.AmbientLight([0.0, 0.0, 0.0])], x) is None
-    with_zero = shade(lambert, {"albedo": alb}, x, n, v,
-                      [ALL[0], L.AmbientLight([0.0, 0.0, 0.0])], diffuse=alb, per_light=True)
-    assert with_zero.shape == (3, 1, 3)  # the zero ambient term is not even added
     # The physical point light (no attenuation polynomial) equals the explicit form.
     p = L.PointLight([0.3, 2.0, 0.1], [2.0, 2.0, 2.0])
     q = L.PointLight([0.3, 2.0, 0.1], [2.0, 2.0, 2.0], kc=1e-300)
     assert torch.allclose(incident(p, x).radiance, incident(q, x).radiance)
-    # Below the geometric normal is dark even if the shading normal faces the light.
-    tilted = torch.tensor([[0.8, 0.6, 0.0]], dtype=F64)
-    d = L.DirectionalLight([-0.9, 0.1, 0.0], [1.0, 1.0, 1.0])
-    lit = shade(lambert, {"albedo": alb[:1]}, x[:1], tilted, UP, [d])
-    dark = shade(lambert, {"albedo": alb[:1]}, x[:1], tilted, UP, [d], geometric_normal=UP)
-    assert lit.min() > 0 and dark.abs().max() == 0
 
 
-def test_every_model_shades_through_the_interface():
+def test_every_model_shades_through_the_core():
     from invrender.shading.models import MODELS
 
     x = torch.zeros(2, 3)
     n = torch.tensor([[0.0, 1.0, 0.0]]).expand(2, 3)
     v = torch.tensor([[0.0, 0.8, 0.6], [0.3, 0.9, 0.0]])
+    settings = RenderSettings(light_samples=9, ambient_samples=9)
     for name, spec in MODELS.items():
-        prm = {p.name: torch.full((2, p.channels), p.default) for p in spec.params}
-        prm.update(spec.constants)
-        if spec.needs_tangent:
-            prm["tangent"] = torch.tensor([[1.0, 0.0, 0.0]]).expand(2, 3)
-        out = shade(spec.brdf, prm, x, n, v, ALL, samples=9,
-                    diffuse=prm[spec.diffuse_param])
+        mat = Material(name)
+        prm = {p.name: torch.full((p.channels,), p.default) for p in spec.params}
+        out = shade_points(mat, _texels(mat, prm, 2, torch.float32), _frame(n), x,
+                           torch.nn.functional.normalize(v, dim=-1), ALL, settings)
         assert out.shape == (2, 3) and torch.isfinite(out).all() and (out > 0).all(), name
 
 
@@ -204,24 +232,26 @@ def test_shading_frequencies():
     cam = quad_camera()
     alb = torch.tensor([0.6, 0.4, 0.2])
     d = [L.DirectionalLight([0.3, -1.0, 0.2], [2.0, 2.0, 2.0])]
-    imgs = {f: render(quad, cam, "lambert", {"albedo": alb}, d, frequency=f)
+    lam = Material("lambert")
+    imgs = {f: render(quad, cam, d, lam, {"albedo": alb}, frequency=f)
             for f in ("flat", "gouraud", "phong")}
     # A flat quad under a directional light: one radiance, whatever the frequency.
     for f in ("flat", "gouraud"):
         assert torch.allclose(imgs[f], imgs["phong"], atol=1e-6), f
     # A point light close by: per-fragment differs from per-vertex and per-face.
     p = [L.PointLight([0.2, 0.6, 0.1], [1.0, 1.0, 1.0])]
-    prm = {"albedo": alb, "roughness": torch.tensor([0.3]), "k_s": 0.5}
-    ph = render(quad, cam, "lambert_ggx", prm, p, frequency="phong")
-    go = render(quad, cam, "lambert_ggx", prm, p, frequency="gouraud")
-    fl = render(quad, cam, "lambert_ggx", prm, p, frequency="flat")
+    prm = {"albedo": alb, "roughness": torch.tensor([0.3])}
+    glossy = Material.of(DEFAULT_MODEL, k_s=0.5)
+    ph = render(quad, cam, p, glossy, prm, frequency="phong")
+    go = render(quad, cam, p, glossy, prm, frequency="gouraud")
+    fl = render(quad, cam, p, glossy, prm, frequency="flat")
     assert (ph - go).abs().max() > 1e-3 and (ph - fl).abs().max() > 1e-3
     # Gouraud is exactly the barycentric blend of the four vertex radiances: at the
     # image centre (the quad's centre, on the shared diagonal) it is the mean of the
     # two diagonal vertices', and it never exceeds the largest vertex radiance.
     assert go[..., :3].max() <= ph[..., :3].max() + 1e-6
     with pytest.raises(ValueError, match="frequency"):
-        render(quad, cam, "lambert", {"albedo": alb}, d, frequency="pixel")
+        render(quad, cam, d, lam, {"albedo": alb}, frequency="pixel")
 
 
 def test_texture_driven_parameters_light_map_and_alpha():
@@ -232,30 +262,32 @@ def test_texture_driven_parameters_light_map_and_alpha():
     alb[:, 4:] = 0.8
     alb[:, :4] = 0.2
     amb = [L.AmbientLight([1.0, 1.0, 1.0])]
-    img = render(quad, cam, "lambert", {"albedo": alb}, amb, supersample=1)
+    lam = Material("lambert")
+    one = RenderSettings(supersample=1, ambient="classic")
+    img = render(quad, cam, amb, lam, {"albedo": alb}, one)
     row = img[12, :, 0]
     assert row[3] == pytest.approx(0.2, abs=1e-6) and row[-4] == pytest.approx(0.8, abs=1e-6)
     # Light map only (no lights): albedo × light map.
     lm = torch.full((8, 8, 3), 0.5)
-    img = render(quad, cam, "lambert", {"albedo": alb}, [], light_map=lm, supersample=1)
+    img = render(quad, cam, [], lam, {"albedo": alb, "lightmap": lm}, one)
     assert img[12, -4, 0] == pytest.approx(0.4, abs=1e-6)
     # Alpha map: blend composites over the background; test discards below the cutoff.
     a = torch.full((8, 8, 1), 0.25)
     a[:, 4:] = 1.0
-    bg = (0.0, 0.0, 1.0)
-    bl = render(quad, cam, "lambert", {"albedo": alb}, amb, alpha_map=a, background=bg,
-                supersample=1)
+    bg = RenderSettings(supersample=1, ambient="classic", background=(0.0, 0.0, 1.0))
+    bl = render(quad, cam, amb, lam, {"albedo": alb, "alpha": a}, bg)
     assert bl[12, 3, 0] == pytest.approx(0.25 * 0.2, abs=1e-6)
     assert bl[12, 3, 2] == pytest.approx(0.25 * 0.2 + 0.75, abs=1e-6)
     assert bl[12, 3, 3] == pytest.approx(0.25, abs=1e-6)
-    te = render(quad, cam, "lambert", {"albedo": alb}, amb, alpha_map=a, alpha_mode="test",
-                background=bg, supersample=1)
+    te = render(quad, cam, amb, lam, {"albedo": alb, "alpha": a}, bg,
+                alpha=AlphaSettings("test"))
     assert te[12, 3, 3] == 0.0 and te[12, 3, 2] == 1.0 and te[12, -4, 3] == 1.0
     # Gradients reach every map.
     alb_p = alb.clone().requires_grad_(True)
     rough = torch.full((8, 8, 1), 0.4, requires_grad=True)
-    out = render(quad, cam, "lambert_ggx", {"albedo": alb_p, "roughness": rough, "k_s": 0.3},
-                 [L.PointLight([0.0, 2.0, 0.5], [3.0, 3.0, 3.0])], supersample=1)
+    out = render(quad, cam, [L.PointLight([0.0, 2.0, 0.5], [3.0, 3.0, 3.0])],
+                 Material.of(DEFAULT_MODEL, k_s=0.3), {"albedo": alb_p, "roughness": rough},
+                 RenderSettings(supersample=1))
     out[..., :3].sum().backward()
     assert alb_p.grad.abs().sum() > 0 and rough.grad.abs().sum() > 0
 
@@ -266,38 +298,32 @@ def test_ward_gets_the_tangent_frame_from_the_mesh():
     p = [L.PointLight([0.5, 1.5, 0.3], [2.0, 2.0, 2.0])]
     prm = {"albedo": torch.tensor([0.1, 0.1, 0.1]), "specular": torch.tensor([0.5, 0.5, 0.5]),
            "alpha_x": torch.tensor([0.1]), "alpha_y": torch.tensor([0.5])}
-    a = render(quad, cam, "ward", prm, p)
-    b = render(quad, cam, "ward", {**prm, "alpha_x": prm["alpha_y"], "alpha_y": prm["alpha_x"]},
-               p)
+    ward = Material("ward")
+    a = render(quad, cam, p, ward, prm)
+    b = render(quad, cam, p, ward, {**prm, "alpha_x": prm["alpha_y"], "alpha_y": prm["alpha_x"]})
     assert (a - b).abs().max() > 1e-3  # anisotropy follows the mesh's tangent
     assert torch.isfinite(a).all()
-    assert get_brdf("lambert_ggx") is lambert_ggx
+    assert get_brdf(DEFAULT_MODEL) is lambert_ggx
 
 
-def test_environment_ambient_is_one_convention_in_both_renderers():
-    """``ambient="environment"`` of the reference renderer equals the fit's ambient (the
-    same uniform environment, same samples) on a glossy model; for Lambert it equals
-    the classic ``ρ_d L_a``; on the glossy model the classic term is smaller (it leaves
-    out the lobe)."""
-    from invrender.fit.forward import render as fit_render
-
+def test_environment_ambient_against_the_classic_term():
+    """``ambient="environment"`` (a uniform environment integrated against the BRDF) on
+    a glossy model is brighter than the classic ``ρ_d L_a`` (which leaves out the lobe);
+    for Lambert the two agree."""
     quad = make_quad(2.0)
     cam = quad_camera(16)
     amb = [L.AmbientLight([0.4, 0.5, 0.6])]
     alb = torch.tensor([0.6, 0.4, 0.2])
-    maps = {"albedo": alb.expand(4, 4, 3).clone(), "roughness": torch.full((4, 4, 1), 0.4),
-            "normal": torch.tensor([0.0, 0.0, 1.0]).expand(4, 4, 3).clone()}
-    prm = {"albedo": alb, "roughness": torch.tensor([0.4]), "k_s": 0.5}
-    env = render(quad, cam, "lambert_ggx", prm, amb, samples=64, ambient="environment")
-    fit = fit_render(quad, maps, cam, amb, {"model": "lambert_ggx", "k_s": 0.5},
-                     ambient_samples=64)
+    glossy = Material.of(DEFAULT_MODEL, k_s=0.5)
+    prm = {"albedo": alb, "roughness": torch.tensor([0.4])}
+    env = render(quad, cam, amb, glossy, prm, RenderSettings(ambient_samples=64))
     covered = env[..., 3] > 0.999
     assert int(covered.sum()) > 50
-    assert torch.allclose(env[..., :3][covered], fit[covered], rtol=1e-4, atol=1e-6)
-    classic = render(quad, cam, "lambert_ggx", prm, amb, samples=64)
+    classic = render(quad, cam, amb, glossy, prm, RenderSettings(ambient="classic"))
     assert bool((classic[..., :3][covered] < env[..., :3][covered] - 1e-3).all())
-    lam_env = render(quad, cam, "lambert", {"albedo": alb}, amb, ambient="environment")
-    lam_classic = render(quad, cam, "lambert", {"albedo": alb}, amb)
+    lam = Material("lambert")
+    lam_env = render(quad, cam, amb, lam, {"albedo": alb}, RenderSettings(ambient_samples=64))
+    lam_classic = render(quad, cam, amb, lam, {"albedo": alb}, RenderSettings(ambient="classic"))
     assert torch.allclose(lam_env[covered], lam_classic[covered], rtol=1e-5, atol=1e-6)
-    with pytest.raises(ValueError, match="ambient"):
-        render(quad, cam, "lambert", {"albedo": alb}, amb, ambient="sky")
+    with pytest.raises(Exception, match="ambient"):
+        RenderSettings(ambient="sky")

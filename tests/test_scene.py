@@ -1,16 +1,14 @@
-"""Scene data: tangent frames, height → normal (sign conventions), normal encoding, and
-mesh file round trips."""
+"""Scene data: tangent frames, normal encoding, and mesh file round trips (the height →
+normal rule is tested in test_mapping.py)."""
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 import pytest
 import torch
 
 from invrender.errors import InvrenderError
-from invrender.scene import Mesh, load_mesh, make_quad, normal_from_height
+from invrender.scene import Mesh, load_mesh, make_quad
 from invrender.scene.maps import decode_normal, encode_normal
 from invrender.scene.mesh import save_obj
 
@@ -69,98 +67,7 @@ def test_half_mirrored_mesh_has_both_signs():
     assert torch.allclose(mesh.tangents[4:, 0], -torch.ones(4))
 
 
-# --------------------------------------------------------------------------- height
-
-
-def tangent_space_surface_normals(height: np.ndarray, scale: float, uv_scale) -> np.ndarray:
-    """Geometric normals of the displaced surface, from its points alone: texel (i, j)
-    sits at X = (j + ½)Δx, Y = −(i + ½)Δy (the map's +Y is up the image, toward
-    decreasing v), Z = scale·h; normal = ∂P/∂X × ∂P/∂Y from exact differences of a
-    linear field (so valid at the border too)."""
-    H, W = height.shape
-    dx, dy = uv_scale[0] / W, uv_scale[1] / H
-    i, j = np.indices((H, W), dtype=float)
-    P = np.stack([(j + 0.5) * dx, -(i + 0.5) * dy, scale * height], -1)
-    # For a linear field one step anywhere is the whole story.
-    dP_dX = (P[0, 1] - P[0, 0]) / dx
-    dP_dY = (P[0, 0] - P[1, 0]) / dy  # one row up is +Y
-    n = np.cross(dP_dX, dP_dY)
-    return np.broadcast_to(n / np.linalg.norm(n), (H, W, 3))
-
-
-@pytest.mark.parametrize("a,b", [(0.0, 0.03), (0.02, 0.0), (-0.015, 0.025)])
-def test_linear_ramp_gives_the_analytic_normal_everywhere(a, b):
-    H, W = 6, 9
-    scale, uv_scale = 0.2, (2.0, 1.5)
-    i, j = np.indices((H, W), dtype=float)
-    height = 0.3 + a * j + b * i
-    got = normal_from_height(torch.tensor(height)[..., None], scale, uv_scale).numpy()
-    assert got.shape == (H, W, 3)
-    # The closed form from the docstring: n ∝ (−s·a·W/|∂p/∂u|, +s·b·H/|∂p/∂v|, 1).
-    closed = np.array([-scale * a * W / uv_scale[0], scale * b * H / uv_scale[1], 1.0])
-    closed /= np.linalg.norm(closed)
-    assert np.allclose(got, closed, atol=1e-12)  # including the border texels
-    assert np.allclose(got, tangent_space_surface_normals(height, scale, uv_scale),
-                       atol=1e-12)
-
-
-def test_height_increasing_with_row_tilts_toward_plus_y():
-    """Rows grow with v, +Y points toward decreasing v: a height that rises with the row
-    index rises toward −Y, so the surface faces +Y."""
-    i = torch.arange(8, dtype=torch.float64)[:, None].expand(8, 8)
-    n = normal_from_height((0.05 * i)[..., None], 0.1, (2.0, 2.0))
-    assert torch.all(n[..., 1] > 0.01) and torch.all(n[..., 0] == 0)
-    j = torch.arange(8, dtype=torch.float64)[None, :].expand(8, 8)
-    n = normal_from_height((0.05 * j)[..., None], 0.1, (2.0, 2.0))
-    assert torch.all(n[..., 0] < -0.01)  # rising toward +X (along u) faces −X
-
-
-def test_height_normal_on_the_quad_matches_the_displaced_surface():
-    """Through the quad's TBN the tangent-space normal is the world normal of the quad
-    displaced along +y by the height (points p + s·h·N at texel centres)."""
-    q = make_quad(2.0)
-    R = 8
-    i, j = np.indices((R, R), dtype=float)
-    height = 0.1 * i - 0.04 * j + 0.2
-    s = 0.3
-    nt = normal_from_height(torch.tensor(height)[..., None], s, q.uv_scale()).numpy()
-    T, N = q.tangents[0, :3].double().numpy(), q.normals[0].double().numpy()
-    B = q.tangents[0, 3].item() * np.cross(N, T)
-    world = nt[..., 0:1] * T + nt[..., 1:2] * B + nt[..., 2:3] * N
-    # Displaced points: u → x = 2u − 1, v → z = 2v − 1 at texel centres.
-    x, z = 2 * (j + 0.5) / R - 1, 2 * (i + 0.5) / R - 1
-    P = np.stack([x, s * height, z], -1)
-    d_u = P[:, 1:] - P[:, :-1]  # along +u (columns)
-    d_v = P[1:] - P[:-1]  # along +v (rows)
-    n = np.cross(d_v[0, 0], d_u[0, 0])  # (∂p/∂v) × (∂p/∂u) faces +y on this quad
-    n /= np.linalg.norm(n)
-    assert n[1] > 0
-    assert np.allclose(world, n, atol=1e-12)
-    assert n[2] < 0  # rising toward +z (with the row index) tilts toward −z
-
-
-def test_repeat_wrap_uses_the_opposite_border():
-    H = W = 16
-    j = np.arange(W, dtype=float)
-    k = 2 * math.pi / W
-    height = np.broadcast_to(0.5 + 0.25 * np.sin(k * j + 0.7), (H, W)).copy()
-    s, uv_scale = 0.05, (1.0, 1.0)
-    got = normal_from_height(torch.tensor(height)[..., None], s, uv_scale, wrap="repeat")
-    dx = uv_scale[0] / W
-    slope = s * 0.25 * np.cos(k * j + 0.7) * math.sin(k) / dx  # central difference, exact
-    want = np.stack([-slope, np.zeros(W), np.ones(W)], -1)
-    want /= np.linalg.norm(want, axis=-1, keepdims=True)
-    assert np.allclose(got.numpy(), np.broadcast_to(want, (H, W, 3)), atol=1e-12)
-    clamp = normal_from_height(torch.tensor(height)[..., None], s, uv_scale, wrap="clamp")
-    assert not torch.allclose(clamp[:, 0], got[:, 0])  # the border differs ...
-    assert torch.allclose(clamp[:, 1:-1], got[:, 1:-1])  # ... the interior does not
-
-
-def test_normal_from_height_bad_inputs():
-    with pytest.raises(ValueError, match="height"):
-        normal_from_height(torch.rand(2, 4, 4, 1), 0.1, (1.0, 1.0))
-    with pytest.raises(ValueError, match="wrap"):
-        normal_from_height(torch.rand(4, 4, 1), 0.1, (1.0, 1.0), wrap="mirror")
+# --------------------------------------------------------------------------- encoding
 
 
 def test_encode_decode_round_trip():

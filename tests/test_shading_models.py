@@ -15,7 +15,7 @@ import torch
 import invrender.shading as S
 from invrender.bench.stability import param_sets, stress_directions
 from invrender.shading import terms
-from invrender.shading.models import MODELS, get_model
+from invrender.shading.models import MODELS, Material, get_model
 
 F64 = torch.float64
 NONRECIPROCAL = {"phong", "blinn_phong"}
@@ -49,7 +49,12 @@ def default_args(spec, m: int, dtype=F64, **over) -> dict:
 def test_every_brdf_has_a_model_spec_and_the_fit_interface_works():
     """``spec.brdf(n, l, v, **maps, **constants)`` with ``n, l, v`` ``[N, K, 3]`` and
     maps ``[N, 1, C]`` returns ``[N, K, 3]`` for every registered model."""
-    assert set(S.BRDFS) == set(MODELS)
+    # one declaration per model: the spec names its torch function, GLSL function and
+    # Mitsuba writer (the writer registry is keyed by what the specs name)
+    from invrender.data.mitsuba_bsdfs import WRITERS
+
+    for spec in MODELS.values():
+        assert callable(spec.brdf) and spec.glsl is not None and spec.mitsuba in WRITERS
     for name in ("lambert", "phong", "phong_normalized", "blinn_phong",
                  "blinn_phong_normalized", "oren_nayar", "oren_nayar_qualitative",
                  "cook_torrance", "gaussian", "ward", "principled", "lambert_ggx"):
@@ -68,7 +73,7 @@ def test_every_brdf_has_a_model_spec_and_the_fit_interface_works():
         if spec.needs_tangent:
             extra = {"tangent": torch.tensor([1.0, 0.0, 0.0]).expand(N, 1, 3),
                      "bitangent": torch.tensor([0.0, 1.0, 0.0]).expand(N, 1, 3)}
-        f = spec.brdf(n, l, v, **maps, **spec.resolve_constants({"model": name}), **extra)
+        f = spec.brdf(n, l, v, **maps, **Material(name).constants, **extra)
         assert f.shape == (N, K, 3), name
         assert f.dtype == torch.float32 and torch.isfinite(f).all(), name
         assert spec.diffuse_param in {p.name for p in spec.params}, name
@@ -293,10 +298,9 @@ def test_example_configs_name_registered_models_with_their_constants():
     for f in files:
         raw = yaml.safe_load(f.read_text())
         material = load_config(str(f), []).material.as_material()
-        spec = get_model(material["model"])
+        spec = material.spec
         assert f.stem == f"model_{spec.name}"
-        assert set(material) - {"model"} == set(spec.constants), f.name
-        spec.resolve_constants(material)
+        assert set(material.constants) == set(spec.constants), f.name
         assert {k: v for k, v in raw.items() if k not in ("name", "material")} == \
             {k: v for k, v in demo.items() if k not in ("name", "material")}, f.name
         seen.add(spec.name)

@@ -23,13 +23,12 @@ sys.path.insert(0, str(ROOT))
 from invrender.data.procedural import procedural_maps  # noqa: E402
 from invrender.io import linear_to_srgb, read_exr, srgb_to_linear, write_png  # noqa: E402
 from invrender.ops.compress import (  # noqa: E402
-    angular_error_deg,
     decode_bc1,
     decode_normals_bc5,
     encode_bc1,
     encode_normals_bc5,
-    psnr,
 )
+from invrender.ops.metrics import angular_error_deg, psnr  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 

@@ -36,6 +36,7 @@ from invrender.scene.camera import Camera
 from invrender.scene.lights import Light, PointLight, light_from_json
 from invrender.scene.maps import MAP_NAMES, MaterialMaps, decode_normal
 from invrender.scene.mesh import Mesh, load_mesh
+from invrender.shading.models import Material
 
 FORMAT = "invrender-dataset/1"
 
@@ -57,7 +58,7 @@ class Dataset:
     root: Path
     frames: list[Frame]
     mesh_path: Path
-    material: dict
+    material: Material
     height_scale: float
     split: dict[str, list[int]]
     maps: dict[str, Path] = field(default_factory=dict)
@@ -237,22 +238,21 @@ def read_dataset(root: str | Path) -> Dataset:
     mesh_path = root / d["mesh"]
     if not mesh_path.is_file():
         raise InvrenderError(f"{where}: mesh not found: {mesh_path}")
-    material = dict(d.get("material", {"model": "lambert_ggx", "k_s": 0.0}))
-    material.setdefault("model", "lambert_ggx")
+    material = Material.from_json(d.get("material", {}), f"{where} material")
     maps = {k: root / p for k, p in d.get("maps", {}).items()}
     return Dataset(root, frames, mesh_path, material, float(d.get("height_scale", 0.0)),
                    {"train": list(split.get("train", [])), "test": list(split.get("test", []))},
                    maps)
 
 
-def write_transforms(root: str | Path, frames: list[dict], mesh: str, material: dict,
+def write_transforms(root: str | Path, frames: list[dict], mesh: str, material: Material,
                      height_scale: float, split: dict, maps: dict | None = None,
                      lights: list[dict] | None = None, extra: dict | None = None) -> Path:
     """Write ``root/transforms.json`` atomically; ``frames`` are already in JSON form."""
     d: dict = {"format": FORMAT}
     if extra:
         d.update(extra)
-    d.update({"mesh": mesh, "material": material, "height_scale": height_scale,
+    d.update({"mesh": mesh, "material": material.to_json(), "height_scale": height_scale,
               "split": split})
     if lights is not None:
         d["lights"] = lights

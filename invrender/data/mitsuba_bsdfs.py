@@ -21,26 +21,28 @@ plain numbers (constants).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 
 import numpy as np
 
 from invrender.errors import InvrenderError
+from invrender.shading.models import Material, get_model
 
 PRINCIPLED_MIN_ROUGHNESS = 0.0317  # sqrt(0.001): principled's alpha floor
 
+#: Writer key (a ``ModelSpec.mitsuba``) → ``writer(mi, params, constants, model) -> dict``.
 WRITERS: dict[str, Callable[..., dict]] = {}
-PLUGIN_MODELS: set[str] = set()
+#: Writer keys whose BSDF is always one of :mod:`invrender.data.mitsuba_plugins`'.
+PLUGIN_WRITERS: set[str] = set()
 
 
-def register_writer(*names: str, plugin: bool = False) -> Callable:
-    """Decorator: ``writer(mi, params, material, model) -> dict`` for ``names``."""
+def register_writer(key: str, plugin: bool = False) -> Callable:
+    """Decorator: the writer that ``ModelSpec``s with ``mitsuba=key`` name."""
 
     def deco(fn: Callable) -> Callable:
-        for name in names:
-            WRITERS[name] = fn
-            if plugin:
-                PLUGIN_MODELS.add(name)
+        WRITERS[key] = fn
+        if plugin:
+            PLUGIN_WRITERS.add(key)
         return fn
 
     return deco
@@ -105,24 +107,23 @@ def parse_cook_torrance(model: str) -> tuple[str, str, str]:
 
 
 @register_writer("lambert")
-def _lambert(mi, p: dict, material: dict, model: str) -> dict:
+def _lambert(mi, p: dict, constants: Mapping[str, float], model: str) -> dict:
     _need(p, model, "albedo")
     return {"type": "diffuse", "reflectance": texture(mi, p["albedo"], True)}
 
 
 @register_writer("lambert_ggx")
-def _lambert_ggx(mi, p: dict, material: dict, model: str) -> dict:
+def _lambert_ggx(mi, p: dict, constants: Mapping[str, float], model: str) -> dict:
     _need(p, model, "albedo", "roughness")
     diffuse = {"type": "diffuse", "reflectance": texture(mi, p["albedo"], True)}
     specular = {"type": "roughconductor", "distribution": "ggx", "material": "none",
                 "alpha": _squared(mi, p["roughness"]), "sample_visible": True}
-    k_s = float(material.get("k_s", 0.0))
+    k_s = float(constants["k_s"])
     return {"type": "blendbsdf", "weight": k_s, "bsdf_0": diffuse, "bsdf_1": specular}
 
 
-@register_writer("phong", "phong_normalized", "blinn_phong", "blinn_phong_normalized",
-                 plugin=True)
-def _phong(mi, p: dict, material: dict, model: str) -> dict:
+@register_writer("phong", plugin=True)
+def _phong(mi, p: dict, constants: Mapping[str, float], model: str) -> dict:
     _need(p, model, "albedo", "specular", "shininess")
     return {"type": "invrender_phong",
             "form": "blinn_phong" if model.startswith("blinn") else "phong",
@@ -132,8 +133,8 @@ def _phong(mi, p: dict, material: dict, model: str) -> dict:
             "shininess": texture(mi, p["shininess"], False)}
 
 
-@register_writer("oren_nayar", "oren_nayar_qualitative", plugin=True)
-def _oren_nayar(mi, p: dict, material: dict, model: str) -> dict:
+@register_writer("oren_nayar", plugin=True)
+def _oren_nayar(mi, p: dict, constants: Mapping[str, float], model: str) -> dict:
     _need(p, model, "albedo", "sigma")
     return {"type": "invrender_oren_nayar", "qualitative": model.endswith("qualitative"),
             "albedo": texture(mi, p["albedo"], True), "sigma": texture(mi, p["sigma"], False)}
@@ -143,14 +144,14 @@ def _min(value) -> float:
     return float(np.min(np.asarray(value, dtype=np.float64)))
 
 
-def _cook_torrance(mi, p: dict, material: dict, model: str) -> dict:
+@register_writer("cook_torrance")
+def _cook_torrance(mi, p: dict, constants: Mapping[str, float], model: str) -> dict:
     d, g, fr = ("gaussian", "vcavity", "none") if model == "gaussian" else \
         parse_cook_torrance(model)
     _need(p, model, "albedo", "roughness")
-    default_ks = 0.2 if model == "gaussian" else 0.5
-    k_s = float(material.get("k_s", default_ks))
+    k_s = float(constants["k_s"])
     diffuse = {"type": "diffuse", "reflectance": texture(mi, p["albedo"], True)}
-    eta = p.get("eta", material.get("eta", 1.5))
+    eta = p.get("eta", constants.get("eta", 1.5))
     if fr == "schlick":
         _need(p, model, "f0")
     if fr == "conductor":
@@ -186,7 +187,7 @@ def _cook_torrance(mi, p: dict, material: dict, model: str) -> dict:
 
 
 @register_writer("ward", plugin=True)
-def _ward(mi, p: dict, material: dict, model: str) -> dict:
+def _ward(mi, p: dict, constants: Mapping[str, float], model: str) -> dict:
     _need(p, model, "albedo", "specular", "alpha_x", "alpha_y")
     return {"type": "invrender_ward", "albedo": texture(mi, p["albedo"], True),
             "specular": texture(mi, p["specular"], True),
@@ -195,31 +196,32 @@ def _ward(mi, p: dict, material: dict, model: str) -> dict:
 
 
 @register_writer("principled")
-def _principled(mi, p: dict, material: dict, model: str) -> dict:
+def _principled(mi, p: dict, constants: Mapping[str, float], model: str) -> dict:
     _need(p, model, "base_color", "roughness")
     out = {"type": "principled", "base_color": texture(mi, p["base_color"], True),
            "roughness": texture(mi, p["roughness"], False),
-           "specular": float(material.get("specular", 0.5))}
+           "specular": float(constants["specular"])}
     if "metallic" in p:
         out["metallic"] = texture(mi, p["metallic"], False)
     return out
 
 
 def writer_for(model: str) -> Callable[..., dict]:
-    """The writer of ``model``; ``InvrenderError`` lists the known models."""
-    if model in WRITERS:
-        return WRITERS[model]
-    if model == "gaussian" or model.startswith("cook_torrance"):
-        return _cook_torrance
-    raise InvrenderError(f"material model {model!r} has no Mitsuba scene writer; known: "
-                         f"{sorted(WRITERS) + ['cook_torrance*', 'gaussian']}")
+    """The writer that ``model``'s ``ModelSpec`` names; ``InvrenderError`` when it names
+    none."""
+    key = get_model(model).mitsuba
+    if key is None or key not in WRITERS:
+        raise InvrenderError(f"material model {model!r} has no Mitsuba scene writer "
+                             f"(its ModelSpec.mitsuba is {key!r}; writers: {sorted(WRITERS)})")
+    return WRITERS[key]
 
 
 def uses_plugin(model: str, params: dict | None = None) -> bool:
     """True where the model's Mitsuba BSDF is one of :mod:`mitsuba_plugins`'."""
-    if model in PLUGIN_MODELS or model == "gaussian":
+    key = get_model(model).mitsuba
+    if key in PLUGIN_WRITERS or model == "gaussian":
         return True
-    if model.startswith("cook_torrance"):
+    if key == "cook_torrance":
         d, g, fr = parse_cook_torrance(model)
         if g == "smith" and d in ("ggx", "beckmann") and fr != "schlick":
             return False
@@ -230,15 +232,14 @@ def uses_plugin(model: str, params: dict | None = None) -> bool:
     return False
 
 
-def model_bsdf(mi, model: str, params: dict, material: dict) -> dict:
-    """The Mitsuba BSDF dict (without the normal map) of ``model``.
+def model_bsdf(mi, material: Material, params: dict) -> dict:
+    """The Mitsuba BSDF dict (without the normal map) of ``material``.
 
     Args:
         params: parameter name → ``[H, W, C]`` array or number.
-        material: the dataset's ``material`` entry (constants such as ``k_s``).
     """
-    writer = writer_for(model)
+    writer = writer_for(material.model)
     from invrender.data.mitsuba_plugins import register_plugins
 
     register_plugins(mi)  # idempotent; cheap after the first call per variant
-    return writer(mi, params, material, model)
+    return writer(mi, params, material.constants, material.model)

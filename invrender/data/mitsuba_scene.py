@@ -32,6 +32,7 @@ from invrender.scene.lights import (
 )
 from invrender.scene.maps import MaterialMaps, encode_normal
 from invrender.scene.mesh import Mesh
+from invrender.shading.models import Material
 
 GL_TO_MITSUBA_CAMERA = np.diag([-1.0, 1.0, -1.0, 1.0])
 
@@ -71,7 +72,7 @@ def _normalmap_options(mi) -> dict:
     return _normalmap_options_cache[variant]
 
 
-def material_bsdf(mi, maps: MaterialMaps | dict, material: dict) -> dict:
+def material_bsdf(mi, maps: MaterialMaps | dict, material: Material) -> dict:
     """The Mitsuba BSDF dict of a material model with its parameters from maps.
 
     ``lambert_ggx``: ``normalmap(blendbsdf(weight=k_s, diffuse(albedo),
@@ -85,11 +86,10 @@ def material_bsdf(mi, maps: MaterialMaps | dict, material: dict) -> dict:
         maps: :class:`MaterialMaps` (albedo, roughness, normal) or a dict of parameter
             maps ``name → [H, W, C]`` tensor/array (or number), plus an optional
             ``"normal"`` map (unit tangent-space normals); ``"height"`` is ignored.
-        material: the dataset's ``"material"`` entry (``model`` and constants).
+        material: the model and its constants.
     """
     from invrender.data.mitsuba_bsdfs import model_bsdf
 
-    model = material.get("model")
     if isinstance(maps, MaterialMaps):
         params = {"albedo": maps.albedo, "roughness": maps.roughness}
         normal = maps.normal
@@ -102,7 +102,7 @@ def material_bsdf(mi, maps: MaterialMaps | dict, material: dict) -> dict:
             return x.detach().cpu().numpy()
         return x
 
-    inner = model_bsdf(mi, str(model), {k: arr(v) for k, v in params.items()}, material)
+    inner = model_bsdf(mi, material, {k: arr(v) for k, v in params.items()})
     if normal is None:
         return inner
     if not hasattr(normal, "detach"):
@@ -233,7 +233,8 @@ class RenderJob:
     lights: list[PointLight]
 
 
-def render_frames(mesh: Mesh, maps: MaterialMaps, material: dict, cameras: Sequence[Camera],
+def render_frames(mesh: Mesh, maps: MaterialMaps | dict, material: Material,
+                  cameras: Sequence[Camera],
                   jobs: Sequence[RenderJob], spp: int, seed: int = 0,
                   progress=None) -> list[np.ndarray]:
     """Render frames with the ``direct`` integrator, one light at a time.

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import torch
 
-from invrender.scene.maps import MaterialMaps, normal_from_height
+from invrender.scene.maps import MaterialMaps
 
 
 def _value_noise(rng: np.random.Generator, res: int, cells: int) -> np.ndarray:
@@ -39,8 +41,11 @@ def _smoothstep(e0: float, e1: float, x: np.ndarray) -> np.ndarray:
     return t * t * (3 - 2 * t)
 
 
-def procedural_maps(resolution: int, height_scale: float, uv_scale: tuple[float, float],
-                    seed: int = 0, roughness_range: tuple[float, float] = (0.15, 0.8),
+NormalRule = Callable[[torch.Tensor], torch.Tensor]
+
+
+def procedural_maps(resolution: int, normal_from_height: NormalRule, seed: int = 0,
+                    roughness_range: tuple[float, float] = (0.15, 0.8),
                     tiles: int = 4, bricks: tuple[int, int] = (4, 8)) -> MaterialMaps:
     """Ground truth for the demo scene.
 
@@ -48,11 +53,13 @@ def procedural_maps(resolution: int, height_scale: float, uv_scale: tuple[float,
     - roughness: diagonal bands times a smooth noise field (independent of the albedo's
       pattern), in ``roughness_range``;
     - height: bevelled bricks (running bond) with shallow bumps, in [0, 1];
-    - normal: derived from the height with :func:`normal_from_height`.
+    - normal: derived from the height by ``normal_from_height``.
 
     Args:
         resolution: square map resolution ``R`` (maps are ``[R, R, C]``).
-        height_scale, uv_scale: as in :func:`normal_from_height`.
+        normal_from_height: ``[R, R, 1]`` height → ``[R, R, 3]`` tangent-space normals
+            (the mesh's rule: :func:`invrender.mapping.height.normal_from_height` with
+            its height scale and texel metric).
     """
     rng = np.random.default_rng(seed)
     R = resolution
@@ -86,7 +93,7 @@ def procedural_maps(resolution: int, height_scale: float, uv_scale: tuple[float,
     height = (height - height.min()) / max(height.max() - height.min(), 1e-9)
 
     h = torch.tensor(height, dtype=torch.float32)[..., None]
-    normal = normal_from_height(h, height_scale, uv_scale)
+    normal = normal_from_height(h)
     return MaterialMaps(albedo=torch.tensor(albedo, dtype=torch.float32),
                         roughness=torch.tensor(roughness, dtype=torch.float32)[..., None],
                         height=h, normal=normal)
@@ -100,9 +107,8 @@ def _default_range(p) -> tuple[float, float]:
     return p.lo + 0.15 * (p.hi - p.lo), p.lo + 0.8 * (p.hi - p.lo)
 
 
-def procedural_param_maps(params, resolution: int, height_scale: float,
-                          uv_scale: tuple[float, float], seed: int = 0,
-                          roughness_range: tuple[float, float] = (0.15, 0.8)
+def procedural_param_maps(params, resolution: int, normal_from_height: NormalRule,
+                          seed: int = 0, roughness_range: tuple[float, float] = (0.15, 0.8)
                           ) -> dict[str, torch.Tensor]:
     """Ground truth for any material model: one map per parameter description.
 
@@ -114,7 +120,7 @@ def procedural_param_maps(params, resolution: int, height_scale: float,
     (clipped to the parameter's range), so ``lambert_ggx`` gets the demo's maps. Also
     returns ``height`` and ``normal``.
     """
-    base = procedural_maps(resolution, height_scale, uv_scale, seed, roughness_range)
+    base = procedural_maps(resolution, normal_from_height, seed, roughness_range)
     out: dict[str, torch.Tensor] = {"height": base.height, "normal": base.normal}
     rng = np.random.default_rng(seed + 1)
     R = resolution

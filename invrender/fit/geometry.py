@@ -32,17 +32,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from invrender.fit.forward import (
-    TextureFilter,
-    build_gbuffer,
-    light_tables,
-    shade_fixed_samples,
-)
-from invrender.ops.texture import build_mips, max_minification, sample
+from invrender.ops.texture import build_mips
+from invrender.render.core import frame_incident, look_up, shade_texels
+from invrender.render.gbuffer import build_gbuffer, resolve
 from invrender.scene.camera import Camera
 from invrender.scene.lights import Light
 from invrender.scene.mesh import Mesh, vertex_normals
-from invrender.shading.models import ModelSpec
+from invrender.shading.lights import Occlusion
+from invrender.shading.models import Material
+from invrender.shading.settings import RenderSettings
 
 
 def skew(w: torch.Tensor) -> torch.Tensor:
@@ -84,8 +82,8 @@ def perturb_camera_poses(transforms: str | Path, sigma: float, seed: int = 0
             if not moved:
                 moved[key] = c2w
             else:
-                d = pose_delta(torch.tensor(rng.normal(0, sigma, 3)),
-                               torch.tensor(rng.normal(0, sigma, 3))).numpy()
+                d = pose_delta(torch.tensor(rng.normal(0, sigma, 3), device="cpu"),
+                               torch.tensor(rng.normal(0, sigma, 3), device="cpu")).numpy()
                 moved[key] = np.linalg.inv(d @ np.linalg.inv(c2w))
         fr["transform_matrix"] = moved[key].tolist()
     path.write_text(json.dumps(tj, indent=1))
@@ -120,7 +118,8 @@ def uniform_laplacian(x: torch.Tensor, edges: torch.Tensor) -> torch.Tensor:
     (a vertex without neighbours gets 0)."""
     i = torch.cat([edges[:, 0], edges[:, 1]])
     j = torch.cat([edges[:, 1], edges[:, 0]])
-    deg = torch.zeros(len(x), dtype=x.dtype).index_add_(0, i, torch.ones(len(i), dtype=x.dtype))
+    deg = torch.zeros(len(x), dtype=x.dtype, device=x.device).index_add_(
+        0, i, torch.ones(len(i), dtype=x.dtype, device=x.device))
     total = torch.zeros_like(x).index_add(0, i, x[j])
     return torch.where(deg[:, None] > 0, x - total / deg.clamp_min(1.0)[:, None],
                        torch.zeros_like(x))
@@ -141,14 +140,16 @@ class GeometryParams(torch.nn.Module):
         self.refine_vertices = vertices
         self.refine_poses = poses
         V, C = len(mesh.positions), len(cameras)
-        self.offset = torch.nn.Parameter(torch.zeros(V, 3, dtype=torch.float64),
+        dev = mesh.positions.device
+        self.offset = torch.nn.Parameter(torch.zeros(V, 3, dtype=torch.float64, device=dev),
                                          requires_grad=vertices)
-        self.rotation = torch.nn.Parameter(torch.zeros(C, 3, dtype=torch.float64),
+        self.rotation = torch.nn.Parameter(torch.zeros(C, 3, dtype=torch.float64, device=dev),
                                            requires_grad=poses)
-        self.translation = torch.nn.Parameter(torch.zeros(C, 3, dtype=torch.float64),
-                                              requires_grad=poses)
+        self.translation = torch.nn.Parameter(
+            torch.zeros(C, 3, dtype=torch.float64, device=dev), requires_grad=poses)
         self.register_buffer("base_world_to_camera", torch.stack([
-            torch.as_tensor(c.world_to_camera(), dtype=torch.float64) for c in cameras]))
+            torch.as_tensor(c.world_to_camera(), dtype=torch.float64, device=dev)
+            for c in cameras]))
         # index -> (rotation, translation) used instead of the parameters (to optimise
         # some poses with everything else frozen)
         self.pose_override: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
@@ -185,11 +186,12 @@ class GeometryParams(torch.nn.Module):
         return (lo * lo).sum()
 
     def refined_mesh(self) -> Mesh:
-        """The mesh with the current positions and normals (uvs and faces unchanged)."""
+        """The mesh with the current positions and normals (uvs and faces unchanged), on
+        the CPU."""
         with torch.no_grad():
             p = self.positions()
-            return Mesh.from_arrays(p.float(), self.mesh.faces, self.mesh.uvs,
-                                    self.normals(p).float())
+            return Mesh.from_arrays(p.float().cpu(), self.mesh.faces.cpu(),
+                                    self.mesh.uvs.cpu(), self.normals(p).float().cpu())
 
     def pose_change(self) -> dict[str, float]:
         """Largest rotation (degrees) and translation (scene units) applied so far."""
@@ -222,16 +224,18 @@ class ViewTarget:
 
 
 def render_view(geometry: GeometryParams, view: ViewTarget, levels: list[torch.Tensor],
-                spec: ModelSpec, constants: dict[str, float], texture: TextureFilter,
-                supersample: int, light_samples: int, ambient_samples: int = 256,
-                positions: torch.Tensor | None = None,
-                normals: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Rasterize one camera with the current geometry and shade all its frames.
+                material: Material, settings: RenderSettings,
+                positions: torch.Tensor | None = None, normals: torch.Tensor | None = None,
+                occlusion: Occlusion | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rasterize one camera with the current geometry and shade all its frames through
+    the shared core.
 
     Args:
-        levels: the texel table as an image ``[R, R, C + 3]`` (:func:`stack_maps`
-            reshaped) and, when mipmapping, its further pyramid levels.
+        levels: the texel table as an image ``[R, R, C + 3]``
+            (:func:`~invrender.render.core.texel_table` reshaped) and, when mipmapping,
+            its further pyramid levels.
         positions, normals: ``[V, 3]`` current geometry (computed when omitted).
+        occlusion: shadow test (with refined vertices, of the starting mesh).
     Returns:
         ``(image [F, H·W, 3], coverage [H·W])``.
     """
@@ -240,28 +244,23 @@ def render_view(geometry: GeometryParams, view: ViewTarget, levels: list[torch.T
     if normals is None:
         normals = geometry.normals(positions)
     cam = view.camera
-    gb = build_gbuffer(geometry.mesh, cam, supersample, positions=positions,
-                       normals=normals, world_to_camera=geometry.world_to_camera(view.index))
+    dtype = levels[0].dtype
+    gb = build_gbuffer(geometry.mesh, cam, settings.supersample, positions=positions.to(dtype),
+                       normals=normals.to(dtype),
+                       world_to_camera=geometry.world_to_camera(view.index))
     F = len(view.lights)
-    out = gb.uv.new_zeros(cam.height * cam.width, F * 3)
     if gb.num_samples == 0:
+        out = gb.uv.new_zeros(cam.height * cam.width, F * 3)
         return out.view(-1, F, 3).transpose(0, 1), gb.coverage
-    size = tuple(levels[0].shape[:2])
-    minified = (texture.mip != "none" and len(levels) > 1
-                and max_minification(gb.uv_grad.detach(), size) > 1.0)
-    if minified:
-        texels = sample(levels, gb.uv, gb.uv_grad, filter="linear", mip=texture.mip,
-                        wrap=texture.wrap, max_anisotropy=texture.max_anisotropy)
-    else:
-        texels = sample(levels[0], gb.uv, filter="linear", wrap=texture.wrap)
-    light_dir, light_scale = light_tables(gb.position, gb.normal, gb.view_dir, view.lights,
-                                          light_samples, ambient_samples)
+    texels = look_up(levels, gb.uv, gb.uv_grad, settings.texture)
+    light_dir, light_scale = frame_incident(view.lights, gb.position, gb.normal,
+                                            gb.face_normal, settings, occlusion)
     K = light_dir.shape[2]
-    rad = shade_fixed_samples(texels, gb.tangent, gb.bitangent, gb.normal, gb.view_dir,
-                              light_dir.reshape(len(texels), F * K, 3),
-                              light_scale.reshape(len(texels), F * K, 3), F, K, spec.name,
-                              constants)
-    out = out.index_add(0, gb.pixel, rad * gb.weight)
+    rad = shade_texels(texels, gb.frame.tangent, gb.frame.bitangent, gb.normal, gb.view_dir,
+                       light_dir.reshape(len(texels), F * K, 3),
+                       light_scale.reshape(len(texels), F * K, 3), F, K, material.model,
+                       dict(material.constants))
+    out = resolve(rad, gb.pixel, gb.weight, cam.height * cam.width)
     return out.view(-1, F, 3).transpose(0, 1), gb.coverage
 
 
@@ -274,10 +273,11 @@ def soft_silhouette(geometry: GeometryParams, view: ViewTarget, sigma: float,
     if positions is None:
         positions = geometry.positions()
     cam = view.camera
-    clip_m = (torch.as_tensor(cam.projection(), dtype=torch.float64)
+    dev = positions.device
+    clip_m = (torch.as_tensor(cam.projection(), dtype=torch.float64, device=dev)
               @ geometry.world_to_camera(view.index))
     pos_h = torch.cat([positions.double(),
-                       torch.ones(len(positions), 1, dtype=torch.float64)], 1)
+                       torch.ones(len(positions), 1, dtype=torch.float64, device=dev)], 1)
     soft = soft_rasterize((pos_h @ clip_m.T)[None], geometry.mesh.faces,
                           (cam.height, cam.width), sigma=sigma, faces_per_pixel=4)
     return soft.alpha[0]

@@ -1,20 +1,27 @@
 """Map parameterisations: unconstrained tensors → maps in their valid ranges.
 
-Each map is the sum of a multi-resolution pyramid of parameter images (level ``k``
-at ``R/2^k``, bilinearly upsampled), so that Adam moves low frequencies as fast as
-high ones — a plain per-texel height converges like a diffusion through central
-differences, i.e. very slowly at low frequencies.
+Each map is the sum of a multi-resolution pyramid of parameter images (level ``k`` at
+``R/2^k``, bilinearly upsampled), so that Adam moves low frequencies as fast as high
+ones — a plain per-texel height converges like a diffusion through central
+differences, i.e. very slowly at low frequencies. A level may carry a mask
+``[h_k, w_k]`` in ``[0, 1]``: the detail it adds is scaled by the mask, so where the
+pixels that see a texel cannot resolve level ``k`` (:mod:`invrender.fit.observation`)
+the map keeps only the coarser levels' detail there.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
 
-from invrender.scene.maps import normal_from_height
-from invrender.shading.models import ModelSpec
+from invrender.mapping.height import normal_from_height
+from invrender.mapping.metric import SurfaceMetric
+from invrender.shading.models import ModelSpec, ParamSpec
+
+__all__ = ["PyramidImage", "MaterialParams", "pyramid_shapes"]
 
 
 def _logit(p: float) -> float:
@@ -22,55 +29,98 @@ def _logit(p: float) -> float:
     return math.log(p / (1 - p))
 
 
-def _scaled(p, value: float) -> float:
+def _scaled(p: ParamSpec, value: float) -> float:
     """A parameter value in the space the fit moves it in: log for ``p.log`` parameters
     spanning decades (e.g. shininess), linear otherwise."""
-    return math.log(value) if getattr(p, "log", False) else value
+    return math.log(value) if p.log else value
+
+
+def pyramid_shapes(height: int, width: int, levels: int) -> list[tuple[int, int]]:
+    """The ``(h_k, w_k)`` of the levels, finest first (``max(1, size >> k)``, stopping
+    where a level would repeat the previous one)."""
+    shapes: list[tuple[int, int]] = []
+    for k in range(levels):
+        h, w = max(1, height >> k), max(1, width >> k)
+        if shapes and (h, w) == shapes[-1]:
+            break
+        shapes.append((h, w))
+    return shapes
 
 
 class PyramidImage(torch.nn.Module):
-    """A ``[H, W, C]`` image as a sum of ``levels`` upsampled parameter images."""
+    """A ``[H, W, C]`` image as a sum of upsampled parameter images.
 
-    def __init__(self, height: int, width: int, channels: int, levels: int, init: float):
+    Args:
+        masks: per level ``[h_k, w_k]`` detail masks (None: every level free); the
+            coarsest level is never masked.
+    """
+
+    def __init__(self, height: int, width: int, channels: int, levels: int, init: float,
+                 masks: Sequence[torch.Tensor] | None = None, device=None):
         super().__init__()
         self.size = (height, width)
-        shapes = []
-        for k in range(levels):
-            h, w = max(1, height >> k), max(1, width >> k)
-            if shapes and (h, w) == shapes[-1]:
-                break
-            shapes.append((h, w))
+        shapes = pyramid_shapes(height, width, levels)
         self.levels = torch.nn.ParameterList(
-            [torch.nn.Parameter(torch.zeros(1, channels, h, w)) for h, w in shapes])
+            [torch.nn.Parameter(torch.zeros(1, channels, h, w, device=device))
+             for h, w in shapes])
         with torch.no_grad():
             self.levels[-1].fill_(init)
+        self.masks: list[torch.Tensor | None] = [None] * len(shapes)
+        if masks is not None:
+            for k in range(len(shapes) - 1):
+                m = masks[k]
+                if tuple(m.shape) != shapes[k]:
+                    raise ValueError(f"mask of level {k} is {tuple(m.shape)}, the level is "
+                                     f"{shapes[k]}")
+                if bool((m < 1).any()):
+                    self.masks[k] = m.to(device=device, dtype=torch.float32)[None, None]
 
     def forward(self) -> torch.Tensor:
-        out = self.levels[0]
-        for lvl in self.levels[1:]:
-            out = out + F.interpolate(lvl, size=self.size, mode="bilinear", align_corners=False)
+        def level(k: int) -> torch.Tensor:
+            x = self.levels[k]
+            return x if self.masks[k] is None else x * self.masks[k]
+
+        out = level(0)
+        for k in range(1, len(self.levels)):
+            out = out + F.interpolate(level(k), size=self.size, mode="bilinear",
+                                      align_corners=False)
         return out[0].permute(1, 2, 0)
 
 
 class MaterialParams(torch.nn.Module):
     """One pyramid per parameter of a material model, mapped into its range
     ``[lo, hi]`` by a sigmoid, and a height (raw, in units of ``height_scale``); the
-    normal map is derived from the height with the same central-difference rule as the
-    data, so it is integrable by construction.
+    normal map is derived from the height with each texel's own surface metric
+    (:func:`~invrender.mapping.height.normal_from_height`), so it is integrable by
+    construction.
+
+    Args:
+        spec: the model; resolution: ``(H, W)``; levels: pyramid levels.
+        height_scale: world units of height 1; metric: the uv layout's metric at
+            ``resolution``.
+        init: initial values per parameter name (others: ``ParamSpec.default``).
+        masks: per-level detail masks shared by every map (see :class:`PyramidImage`).
 
     ``forward()`` returns ``{param name: [H, W, C], "height": [H, W, 1],
     "normal": [H, W, 3]}``.
     """
 
     def __init__(self, spec: ModelSpec, resolution: tuple[int, int], levels: int,
-                 height_scale: float, uv_scale: tuple[float, float],
-                 init: dict[str, float] | None = None):
+                 height_scale: float, metric: SurfaceMetric,
+                 init: Mapping[str, float] | None = None,
+                 masks: Sequence[torch.Tensor] | None = None, device=None):
         super().__init__()
         h, w = resolution
+        if metric.size != (h, w):
+            raise ValueError(f"metric is {metric.size}, the maps {resolution}")
         self.spec = spec
         self.height_scale = height_scale
-        self.uv_scale = uv_scale
-        init = init or {}
+        self.metric = metric.to(device)
+        init = dict(init or {})
+        unknown = sorted(set(init) - {p.name for p in spec.params})
+        if unknown:
+            raise ValueError(f"initial values for {unknown}, which model {spec.name!r} does "
+                             f"not have; its parameters: {[p.name for p in spec.params]}")
         self.maps = torch.nn.ModuleDict()
         for p in spec.params:
             v = min(max(init.get(p.name, p.default), p.lo), p.hi)
@@ -80,23 +130,16 @@ class MaterialParams(torch.nn.Module):
             # (logit ±9.2), further than Adam moves it in a whole fit: start within
             # [2 %, 98 %] of the range (logit ±3.9)
             t = min(max(t, 0.02), 0.98)
-            self.maps[p.name] = PyramidImage(h, w, p.channels, levels, _logit(t))
-        self.height = PyramidImage(h, w, 1, levels, 0.5)
+            self.maps[p.name] = PyramidImage(h, w, p.channels, levels, _logit(t), masks,
+                                             device)
+        self.height = PyramidImage(h, w, 1, levels, 0.5, masks, device)
 
     def forward(self) -> dict[str, torch.Tensor]:
         out = {}
         for p in self.spec.params:
             lo, hi = _scaled(p, p.lo), _scaled(p, p.hi)
             x = lo + (hi - lo) * torch.sigmoid(self.maps[p.name]())
-            out[p.name] = torch.exp(x) if getattr(p, "log", False) else x
+            out[p.name] = torch.exp(x) if p.log else x
         out["height"] = self.height()
-        out["normal"] = normal_from_height(out["height"], self.height_scale, self.uv_scale)
+        out["normal"] = normal_from_height(out["height"], self.height_scale, self.metric)
         return out
-
-
-def laplacian_penalty(height: torch.Tensor) -> torch.Tensor:
-    """Mean squared discrete Laplacian of ``[H, W, 1]`` (penalises the checkerboard that
-    central differences cannot see)."""
-    h = height[..., 0]
-    lap = (h[1:-1, :-2] + h[1:-1, 2:] + h[:-2, 1:-1] + h[2:, 1:-1] - 4 * h[1:-1, 1:-1])
-    return (lap * lap).mean()

@@ -388,25 +388,3 @@ def decode_normals_bc5(blocks: torch.Tensor, size: tuple[int, int] | None = None
     z = (1.0 - (xy * xy).sum(-1, keepdim=True)).clamp_min(0.0).sqrt()
     n = torch.cat([xy, z], -1)
     return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-
-
-# --------------------------------------------------------------------------- metrics
-
-
-def psnr(a: torch.Tensor, b: torch.Tensor, peak: float = 1.0) -> float:
-    """Peak signal-to-noise ratio in dB of ``a`` against ``b`` (same shape)."""
-    if a.shape != b.shape:
-        raise ValueError(f"psnr needs equal shapes, got {tuple(a.shape)} and {tuple(b.shape)}")
-    mse = float(((a.double() - b.double()) ** 2).mean())
-    return float("inf") if mse == 0 else 10.0 * torch.log10(torch.tensor(peak ** 2 / mse)).item()
-
-
-def angular_error_deg(n: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
-    """Per-texel angle in degrees between normal fields ``[..., 3]`` (normalised first)."""
-    if n.shape != m.shape or n.shape[-1] != 3:
-        raise ValueError(f"angular_error_deg needs equal [..., 3] shapes, got "
-                         f"{tuple(n.shape)} and {tuple(m.shape)}")
-    a = torch.nn.functional.normalize(n.double(), dim=-1)
-    b = torch.nn.functional.normalize(m.double(), dim=-1)
-    cos = (a * b).sum(-1).clamp(-1.0, 1.0)
-    return torch.rad2deg(torch.acos(cos))

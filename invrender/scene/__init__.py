@@ -2,7 +2,7 @@
 
 from invrender.scene.camera import Camera, look_at, orbit_cameras
 from invrender.scene.lights import PointLight
-from invrender.scene.maps import MaterialMaps, normal_from_height
+from invrender.scene.maps import MaterialMaps
 from invrender.scene.mesh import Mesh, load_mesh, make_quad
 
 __all__ = [
@@ -11,7 +11,6 @@ __all__ = [
     "orbit_cameras",
     "PointLight",
     "MaterialMaps",
-    "normal_from_height",
     "Mesh",
     "load_mesh",
     "make_quad",

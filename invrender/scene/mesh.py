@@ -71,7 +71,7 @@ class Mesh:
     def uv_scale(self) -> tuple[float, float]:
         """World length of a unit step in ``u`` and in ``v``: area-weighted mean of
         ``|∂p/∂u|`` and ``|∂p/∂v|`` over the faces (exact for an affine uv layout)."""
-        dpdu, dpdv, area = _face_uv_derivatives(self.positions.double(), self.faces,
+        dpdu, dpdv, area = face_uv_derivatives(self.positions.double(), self.faces,
                                                 self.uvs.double())
         w = area / area.sum().clamp_min(1e-30)
         return (float((dpdu.norm(dim=-1) * w).sum()), float((dpdv.norm(dim=-1) * w).sum()))
@@ -91,8 +91,11 @@ def vertex_normals(positions: torch.Tensor, faces: torch.Tensor) -> torch.Tensor
     return torch.where(ok, torch.nn.functional.normalize(n, dim=-1, eps=1e-30), fallback)
 
 
-def _face_uv_derivatives(p, f, uv):
-    """Per-face ``∂p/∂u``, ``∂p/∂v`` ``[F, 3]`` and world area ``[F]``."""
+def face_uv_derivatives(p: torch.Tensor, f: torch.Tensor, uv: torch.Tensor
+                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per-face ``∂p/∂u``, ``∂p/∂v`` ``[F, 3]`` and world area ``[F]`` from positions
+    ``[V, 3]``, faces ``[F, 3]`` and uvs ``[V, 2]`` (zero derivatives where the uv
+    triangle is degenerate)."""
     p0, p1, p2 = (p[f[:, k]] for k in range(3))
     t0, t1, t2 = (uv[f[:, k]] for k in range(3))
     e1, e2 = p1 - p0, p2 - p0
@@ -112,7 +115,7 @@ def vertex_tangents(positions: torch.Tensor, faces: torch.Tensor, uvs: torch.Ten
     Gram-Schmidt against the normal, ``w = ±1`` so that ``w·(N × T)`` is ``-∂p/∂v``
     (the direction of decreasing ``v``). Faces with degenerate uv contribute nothing;
     a vertex with no usable face gets any unit vector orthogonal to its normal."""
-    dpdu, dpdv, area = _face_uv_derivatives(positions, faces, uvs)
+    dpdu, dpdv, area = face_uv_derivatives(positions, faces, uvs)
     idx = faces.reshape(-1)
     w = area[:, None]
     t = torch.zeros_like(positions).index_add_(0, idx, (dpdu * w).repeat_interleave(3, 0))
@@ -127,6 +130,17 @@ def vertex_tangents(positions: torch.Tensor, faces: torch.Tensor, uvs: torch.Ten
     t = torch.nn.functional.normalize(t, dim=-1, eps=1e-30)
     sign = torch.where((torch.linalg.cross(n, t) * b).sum(-1) < 0, -1.0, 1.0).to(n.dtype)
     return torch.cat([t, sign[:, None]], dim=-1)
+
+
+def face_normals(positions: torch.Tensor, faces: torch.Tensor,
+                 vertex_normals: torch.Tensor) -> torch.Tensor:
+    """Unit face normals ``[F, 3]`` (the geometric normals) of ``positions [V, 3]`` and
+    ``faces [F, 3]``, oriented like the faces' ``vertex_normals [V, 3]``."""
+    p0, p1, p2 = (positions[faces[:, k]] for k in range(3))
+    fn = torch.nn.functional.normalize(torch.linalg.cross(p1 - p0, p2 - p0, dim=-1), dim=-1,
+                                       eps=1e-30)
+    vn = vertex_normals[faces].sum(1).to(fn.dtype)
+    return torch.where((fn * vn).sum(-1, keepdim=True) < 0, -fn, fn)
 
 
 def make_quad(size: float = 2.0) -> Mesh:

@@ -1,19 +1,8 @@
-"""Shading: BRDFs as pure functions in a string registry, lights, and ``shade``.
+"""Shading: BRDFs as pure functions, one :class:`ModelSpec` declaration per material
+model (:data:`MODELS`), lights (what arrives at a point, with the one horizon rule) and
+the settings every renderer shares."""
 
-Importing the package registers every model (:mod:`~invrender.shading.classic`,
-:mod:`~invrender.shading.microfacet`) in ``BRDFS`` and ``MODELS``.
-"""
-
-from invrender.shading import classic, microfacet  # noqa: F401  (registers the BRDFs)
-from invrender.shading.brdf import (
-    BRDFS,
-    get_brdf,
-    ggx_d,
-    lambert_ggx,
-    register_brdf,
-    safe_normalize,
-    smith_g1_ggx,
-)
+from invrender.shading.brdf import ggx_d, lambert_ggx, safe_normalize, smith_g1_ggx
 from invrender.shading.classic import (
     blinn_phong,
     blinn_phong_normalized,
@@ -32,12 +21,23 @@ from invrender.shading.microfacet import (
     principled,
     ward,
 )
-from invrender.shading.models import MODELS, ModelSpec, ParamSpec, get_model, register_model
-from invrender.shading.shade import shade_point_lights
+from invrender.shading.models import (
+    DEFAULT_MODEL,
+    MODELS,
+    GlslFunction,
+    Material,
+    ModelSpec,
+    ParamSpec,
+    get_brdf,
+    get_model,
+    register_model,
+)
+from invrender.shading.settings import AlphaSettings, RenderSettings, TextureFilter
 
-__all__ = ["BRDFS", "get_brdf", "register_brdf", "safe_normalize", "lambert_ggx", "ggx_d",
-           "smith_g1_ggx", "lambert", "phong", "phong_normalized", "blinn_phong",
-           "blinn_phong_normalized", "oren_nayar", "oren_nayar_qualitative",
-           "shininess_from_gloss", "cook_torrance", "cook_torrance_config", "CONFIGURATIONS",
-           "gaussian", "ward", "principled", "shade_point_lights", "MODELS", "ModelSpec",
-           "ParamSpec", "get_model", "register_model"]
+__all__ = ["get_brdf", "safe_normalize", "lambert_ggx", "ggx_d", "smith_g1_ggx", "lambert",
+           "phong", "phong_normalized", "blinn_phong", "blinn_phong_normalized", "oren_nayar",
+           "oren_nayar_qualitative", "shininess_from_gloss", "cook_torrance",
+           "cook_torrance_config", "CONFIGURATIONS", "gaussian", "ward", "principled",
+           "MODELS", "DEFAULT_MODEL", "ModelSpec", "ParamSpec", "GlslFunction", "Material",
+           "get_model", "register_model", "RenderSettings", "TextureFilter",
+           "AlphaSettings"]

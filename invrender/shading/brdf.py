@@ -10,7 +10,8 @@ floor ``ALPHA_MIN``, half vectors are normalised with an epsilon
 gradients stay finite at grazing angles, ``l = -v``, zero-length inputs and roughness 0.
 
 The other models live in :mod:`invrender.shading.classic` and
-:mod:`invrender.shading.microfacet` and register themselves here on import.
+:mod:`invrender.shading.microfacet`; :mod:`invrender.shading.models` declares each
+one (its :class:`~invrender.shading.models.ModelSpec`).
 """
 
 from __future__ import annotations
@@ -25,28 +26,6 @@ COS_EPS = 1e-6
 ALPHA_MIN = 1e-4
 TINY = 1e-12
 HALF_TYPES = (torch.float16, torch.bfloat16)
-
-BRDFS: dict[str, Callable[..., torch.Tensor]] = {}
-
-
-def register_brdf(name: str) -> Callable:
-    """Decorator: register a BRDF function under ``name``."""
-
-    def deco(fn: Callable) -> Callable:
-        if name in BRDFS:
-            raise ValueError(f"BRDF {name!r} is already registered")
-        BRDFS[name] = fn
-        return fn
-
-    return deco
-
-
-def get_brdf(name: str) -> Callable[..., torch.Tensor]:
-    """The BRDF registered as ``name``; ``KeyError`` lists the known names."""
-    try:
-        return BRDFS[name]
-    except KeyError:
-        raise KeyError(f"unknown BRDF {name!r}; known: {sorted(BRDFS)}") from None
 
 
 def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -131,7 +110,6 @@ def smith_g1_ggx(cos_w: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
     return torch.where(cos_w > 0, g, torch.zeros_like(g))
 
 
-@register_brdf("lambert_ggx")
 @half_safe
 def lambert_ggx(n: torch.Tensor, l: torch.Tensor, v: torch.Tensor, albedo: torch.Tensor,
                 roughness: torch.Tensor, k_s: float | torch.Tensor = 0.0) -> torch.Tensor:

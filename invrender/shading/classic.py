@@ -15,7 +15,7 @@ import math
 
 import torch
 
-from invrender.shading.brdf import COS_EPS, half_safe, register_brdf
+from invrender.shading.brdf import COS_EPS, half_safe
 from invrender.shading.terms import angle_between, dot, is_zero, safe_normalize, safe_pow
 
 __all__ = ["lambert", "phong", "phong_normalized", "blinn_phong", "blinn_phong_normalized",
@@ -41,7 +41,6 @@ def shininess_from_gloss(gloss: torch.Tensor, max_shininess: float = 1e4) -> tor
     return torch.exp(gloss.clamp(0.0, 1.0) * math.log(max_shininess))
 
 
-@register_brdf("lambert")
 @half_safe
 def lambert(n: torch.Tensor, l: torch.Tensor, v: torch.Tensor,
             albedo: torch.Tensor) -> torch.Tensor:
@@ -79,7 +78,6 @@ def _phong_family(n, l, v, albedo, specular, shininess, half_vector: bool,
     return _zero_outside(f, cos_l, cos_v)
 
 
-@register_brdf("phong")
 @half_safe
 def phong(n: torch.Tensor, l: torch.Tensor, v: torch.Tensor, albedo: torch.Tensor,
           specular: torch.Tensor | float, shininess: torch.Tensor | float) -> torch.Tensor:
@@ -101,7 +99,6 @@ def phong(n: torch.Tensor, l: torch.Tensor, v: torch.Tensor, albedo: torch.Tenso
     return _phong_family(n, l, v, albedo, specular, shininess, False, False)
 
 
-@register_brdf("phong_normalized")
 @half_safe
 def phong_normalized(n: torch.Tensor, l: torch.Tensor, v: torch.Tensor, albedo: torch.Tensor,
                      specular: torch.Tensor | float,
@@ -116,7 +113,6 @@ def phong_normalized(n: torch.Tensor, l: torch.Tensor, v: torch.Tensor, albedo: 
     return _phong_family(n, l, v, albedo, specular, shininess, False, True)
 
 
-@register_brdf("blinn_phong")
 @half_safe
 def blinn_phong(n: torch.Tensor, l: torch.Tensor, v: torch.Tensor, albedo: torch.Tensor,
                 specular: torch.Tensor | float, shininess: torch.Tensor | float) -> torch.Tensor:
@@ -128,7 +124,6 @@ def blinn_phong(n: torch.Tensor, l: torch.Tensor, v: torch.Tensor, albedo: torch
     return _phong_family(n, l, v, albedo, specular, shininess, True, False)
 
 
-@register_brdf("blinn_phong_normalized")
 @half_safe
 def blinn_phong_normalized(n: torch.Tensor, l: torch.Tensor, v: torch.Tensor,
                            albedo: torch.Tensor, specular: torch.Tensor | float,
@@ -162,7 +157,6 @@ def _tan(x: torch.Tensor) -> torch.Tensor:
     return torch.sin(x) / torch.cos(x).clamp_min(COS_EPS)
 
 
-@register_brdf("oren_nayar")
 @half_safe
 def oren_nayar(n: torch.Tensor, l: torch.Tensor, v: torch.Tensor, albedo: torch.Tensor,
                sigma: torch.Tensor | float) -> torch.Tensor:
@@ -200,7 +194,6 @@ def oren_nayar(n: torch.Tensor, l: torch.Tensor, v: torch.Tensor, albedo: torch.
     return _zero_outside(f.clamp_min(0.0), cos_l, cos_v)
 
 
-@register_brdf("oren_nayar_qualitative")
 @half_safe
 def oren_nayar_qualitative(n: torch.Tensor, l: torch.Tensor, v: torch.Tensor,
                            albedo: torch.Tensor, sigma: torch.Tensor | float) -> torch.Tensor:

@@ -16,16 +16,19 @@
 - box / sphere volume (optically thin, uniform emission ``ε``): stratified directions
   in the cone of the volume's bounding sphere, ``E_j = ε · chord(x, l_j) · Ω / S``
   (the radiance along a ray through such a volume is ``ε`` times the chord length);
-- ambient: :func:`shade` adds the classic ``L_a · ρ_d`` (the model's diffuse
-  reflectance; the lecture notes' ambient term), and skips it when ``L_a = 0``.
-  :func:`ambient_incident` gives instead the sample set of a uniform environment of
+- ambient: the classic ``L_a · ρ_d`` (the model's diffuse reflectance; the lecture
+  notes' ambient term, :func:`ambient_radiance`, skipped when ``L_a = 0``), or
+  :func:`ambient_incident`: the sample set of a uniform environment of
   radiance ``L_a`` (what Mitsuba's ``constant`` emitter is): stratified cosine-weighted
   directions about the normal, ``E_j = π L_a / (S cos θ_j)``, so that every model's
   glossy lobe sees it too (for a Lambertian surface both agree). The fit uses this one.
 
 The sample sets are deterministic (a fixed ``k × k`` grid, ``k = round(√samples)``)
 so the rendered image is a smooth function of every parameter (no noise in the loss).
-No shadows are traced: a sample is dark where it is below the geometric normal.
+:func:`gather_incident` concatenates the sets of all lights at a point and applies the
+one horizon rule (:func:`horizon_mask`) and, when given, a shadow test (an
+:data:`Occlusion`; :mod:`invrender.render.visibility` casts the rays); every sample
+carries its distance to the emitter for that test.
 """
 
 from __future__ import annotations
@@ -48,8 +51,10 @@ from invrender.scene.lights import (
     SphereVolumeLight,
 )
 from invrender.shading.brdf import safe_normalize
+from invrender.shading.settings import RenderSettings
 
-__all__ = ["IncidentLight", "incident", "ambient_incident", "shade", "ambient_radiance", "grid",
+__all__ = ["IncidentLight", "incident", "ambient_incident", "gather_incident", "horizon_mask",
+           "ambient_radiance", "Occlusion", "grid",
            "orthonormal_basis", "DEFAULT_SAMPLES"]
 
 DEFAULT_SAMPLES = 64
@@ -62,10 +67,13 @@ class IncidentLight:
     Attributes:
         direction: ``[..., S, 3]`` unit vectors toward the light.
         radiance: ``[..., S, C]`` weights ``E_j`` (see the module docstring).
+        distance: ``[..., S, 1]`` distance along ``direction`` to the emitter (where a
+            shadow ray ends; ``inf`` for directional and ambient light).
     """
 
     direction: torch.Tensor
     radiance: torch.Tensor
+    distance: torch.Tensor
 
     @property
     def samples(self) -> int:
@@ -74,6 +82,11 @@ class IncidentLight:
 
 def _t(x, like: torch.Tensor) -> torch.Tensor:
     return torch.as_tensor(x, dtype=like.dtype, device=like.device)
+
+
+def _infinity(x: torch.Tensor) -> torch.Tensor:
+    """``[..., 1, 1]`` of ``inf`` (the distance to a light at infinity)."""
+    return torch.full((*x.shape[:-1], 1, 1), math.inf, dtype=x.dtype, device=x.device)
 
 
 def grid(samples: int, dtype=torch.float32, device=None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -107,13 +120,13 @@ def _point(light: PointLight, x: torch.Tensor) -> IncidentLight:
     else:
         dist = torch.sqrt(d2)
         e = inten / (light.kc + light.kl * dist + light.kq * d2).clamp_min(1e-12)
-    return IncidentLight(l[..., None, :], e[..., None, :])
+    return IncidentLight(l[..., None, :], e[..., None, :], torch.sqrt(d2)[..., None, :])
 
 
 def _directional(light: DirectionalLight, x: torch.Tensor) -> IncidentLight:
     l = safe_normalize(-_t(light.direction, x)).expand(*x.shape[:-1], 3)
     e = _t(light.irradiance, x).expand(*x.shape[:-1], 3)
-    return IncidentLight(l[..., None, :], e[..., None, :])
+    return IncidentLight(l[..., None, :], e[..., None, :], _infinity(x))
 
 
 def _area_points(x: torch.Tensor, y: torch.Tensor, normal: torch.Tensor, area: float,
@@ -124,7 +137,7 @@ def _area_points(x: torch.Tensor, y: torch.Tensor, normal: torch.Tensor, area: f
     l = d * torch.rsqrt(d2)
     cos_y = (-(l * normal).sum(-1, keepdim=True)).clamp_min(0.0)
     e = radiance * (cos_y * (area / y.shape[0]) / d2)
-    return IncidentLight(l, e)
+    return IncidentLight(l, e, torch.sqrt(d2))
 
 
 def _rectangle(light: RectangleLight, x: torch.Tensor, samples: int) -> IncidentLight:
@@ -179,12 +192,23 @@ def _cone(x: torch.Tensor, center: torch.Tensor, radius: float, samples: int
     return l, omega[..., None]
 
 
+def _sphere_entry(x: torch.Tensor, l: torch.Tensor, center: torch.Tensor,
+                  radius: float) -> torch.Tensor:
+    """Distance ``[..., S, 1]`` along ``l`` from ``x`` to where the ray enters the sphere
+    (0 from inside; the closest approach where the ray misses it)."""
+    oc = (center - x)[..., None, :]
+    b = (oc * l).sum(-1, keepdim=True)
+    disc = b * b - ((oc * oc).sum(-1, keepdim=True) - radius * radius)
+    return (b - torch.sqrt(disc.clamp_min(0.0))).clamp_min(0.0)
+
+
 def _sphere(light: SphereLight, x: torch.Tensor, samples: int) -> IncidentLight:
     c = _t(light.center, x)
     l, omega = _cone(x, c, light.radius, samples)
     outside = ((c - x) ** 2).sum(-1, keepdim=True)[..., None] > light.radius ** 2
     e = _t(light.radiance, x) * (omega / l.shape[-2])
-    return IncidentLight(l, torch.where(outside, e, torch.zeros_like(e)))
+    e = torch.where(outside, e, torch.zeros_like(e)).expand(*l.shape[:-1], e.shape[-1])
+    return IncidentLight(l, e, _sphere_entry(x, l, c, light.radius))
 
 
 def sphere_chord(x: torch.Tensor, l: torch.Tensor, center: torch.Tensor,
@@ -226,7 +250,7 @@ def _volume(light: BoxVolumeLight | SphereVolumeLight, x: torch.Tensor,
         l, omega = _cone(x, c, bound, samples)
         chord = box_chord(x, l, c, half)
     e = _t(light.emission, x) * (chord * (omega / l.shape[-2]))
-    return IncidentLight(l, e)
+    return IncidentLight(l, e, _sphere_entry(x, l, c, bound))
 
 
 def incident(light: Light, position: torch.Tensor,
@@ -275,7 +299,8 @@ def ambient_incident(light: AmbientLight, normal: torch.Tensor,
          + dz[:, None] * normal[..., None, :])
     weight = (math.pi / s.shape[0]) / dz.clamp_min(1e-4)
     e = _t(light.radiance, normal) * weight[:, None]
-    return IncidentLight(l, e.expand(*l.shape[:-1], e.shape[-1]))
+    return IncidentLight(l, e.expand(*l.shape[:-1], e.shape[-1]),
+                         _infinity(normal).expand(*l.shape[:-1], 1))
 
 
 def ambient_radiance(lights: Sequence[Light], like: torch.Tensor) -> torch.Tensor | None:
@@ -289,67 +314,55 @@ def ambient_radiance(lights: Sequence[Light], like: torch.Tensor) -> torch.Tenso
     return total
 
 
-def _expand(x):
-    """Parameters ``[..., C]`` get a sample axis ``[..., 1, C]`` (numbers and 1-D
-    constants broadcast as they are)."""
-    return x[..., None, :] if isinstance(x, torch.Tensor) and x.ndim >= 2 else x
+#: ``occlusion(position [N, 3], incident) -> [N, S, 1]`` visibility in ``[0, 1]`` of each
+#: sample toward the light (a shadow test; see :mod:`invrender.render.visibility`).
+Occlusion = Callable[[torch.Tensor, IncidentLight], torch.Tensor]
 
 
-def shade(brdf: Callable[..., torch.Tensor], params: dict, position: torch.Tensor,
-          normal: torch.Tensor, view_dir: torch.Tensor, lights: Sequence[Light], *,
-          geometric_normal: torch.Tensor | None = None, samples: int = DEFAULT_SAMPLES,
-          diffuse: torch.Tensor | None = None, per_light: bool = False,
-          ambient: str = "classic") -> torch.Tensor:
-    """Reflected radiance ``[..., C]`` toward the viewer from any lights (no shadows).
+def horizon_mask(normal: torch.Tensor, direction: torch.Tensor,
+                 face_normal: torch.Tensor | None = None) -> torch.Tensor:
+    """The one horizon rule: ``[..., S, 1]`` True where the light sample may reach the
+    point, i.e. ``l`` is above the interpolated (unmapped) ``normal [..., 3]`` (Mitsuba's
+    ``normalmap`` keeps light only on the same side of the shading normal and the mapped
+    one; the BRDF then clamps against the mapped one) and, with ``face_normal``, above
+    the triangle's plane (a closed mesh blocks a shadow ray that enters it)."""
+    ok = (normal[..., None, :] * direction).sum(-1, keepdim=True) > 0
+    if face_normal is not None:
+        ok = ok & ((face_normal[..., None, :] * direction).sum(-1, keepdim=True) > 0)
+    return ok
 
-    ``L_o = Σ_lights Σ_j f_r(n, l_j, v) E_j max(n·l_j, 0) + ambient term``, the ambient
-    term being ``L_a · ρ_d`` (``ambient="classic"``, the lecture notes' and the real-time
-    viewer's) or the uniform environment ``∫ f_r L_a cos θ dω`` over ``samples``
-    cosine-weighted directions (``ambient="environment"``: Mitsuba's ``constant``
-    emitter, what the fit assumes; :func:`ambient_incident`). Both agree for Lambert.
-    A sample is dark where ``l_j`` or ``v`` is below ``geometric_normal`` (default: the
-    shading normal), as in :func:`~invrender.shading.shade.shade_point_lights`.
+
+def gather_incident(lights: Sequence[Light], position: torch.Tensor, normal: torch.Tensor,
+                    settings: RenderSettings, *, face_normal: torch.Tensor | None = None,
+                    occlusion: Occlusion | None = None) -> IncidentLight:
+    """Every light's sample set at ``position [N, 3]``, concatenated ``[N, K, ·]``, with
+    the horizon rule (:func:`horizon_mask`) and ``occlusion`` applied to the weights.
 
     Args:
-        brdf: a registered BRDF; params: its keyword arguments (tensors ``[..., C]`` or
-            numbers; ``tangent``/``bitangent`` ``[..., 3]`` for anisotropic models).
-        position, normal, view_dir: ``[..., 3]`` (unit normal and view direction).
-        lights: any of :mod:`invrender.scene.lights`.
-        samples: per area/volume light (see :func:`incident`).
-        diffuse: ``[..., C]`` diffuse reflectance for the ambient term (skipped when
-            None or when no ambient light is non-zero).
-        per_light: return ``[..., K, C]`` (one per non-ambient light, ambient last if any).
-        ambient: ``"classic"`` or ``"environment"`` (above).
+        normal: ``[N, 3]`` unit interpolated surface normal.
+        settings: the sample counts per area/volume and ambient light, and the ambient
+            convention: ``"environment"`` (ambient lights as :func:`ambient_incident`)
+            or ``"classic"`` (ambient lights are left out: the caller adds ``L_a · ρ_d``,
+            :func:`ambient_radiance`).
+        face_normal: ``[N, 3]`` unit geometric normal (see :func:`horizon_mask`).
+        occlusion: shadow test of the samples (None: nothing but the horizon occludes).
+    Returns:
+        ``K = 0`` samples when no light contributes a sample set.
     """
-    if ambient not in ("classic", "environment"):
-        raise ValueError(f"ambient must be 'classic' or 'environment', got {ambient!r}")
-    for name, t in (("position", position), ("normal", normal), ("view_dir", view_dir)):
-        if t.shape[-1:] != (3,):
-            raise ValueError(f"{name} must be [..., 3], got {tuple(t.shape)}")
-    ng = normal if geometric_normal is None else geometric_normal
-    n = normal[..., None, :]
-    v = view_dir[..., None, :]
-    p = {k: _expand(t) for k, t in params.items()}
-    view_ok = ((ng * view_dir).sum(-1, keepdim=True) > 0)[..., None, :]
-    out = []
+    parts = []
     for light in lights:
         if isinstance(light, AmbientLight):
-            if ambient == "classic" or light.is_zero:
+            if settings.ambient == "classic" or light.is_zero:
                 continue
-            inc = ambient_incident(light, ng, samples)
+            parts.append(ambient_incident(light, normal, settings.ambient_samples))
         else:
-            inc = incident(light, position, samples)
-        l = inc.direction
-        f = brdf(n, l, v, **p)
-        cos_l = (n * l).sum(-1, keepdim=True).clamp_min(0.0)
-        above = ((ng[..., None, :] * l).sum(-1, keepdim=True) > 0) & view_ok
-        rad = torch.where(above, f * inc.radiance * cos_l, torch.zeros_like(f))
-        out.append(rad.sum(-2))
-    amb = (ambient_radiance(lights, position) if diffuse is not None and ambient == "classic"
-           else None)
-    if amb is not None:
-        d = diffuse * amb
-        out.append(torch.where(view_ok[..., 0, :], d, torch.zeros_like(d)))
-    if not out:
-        return torch.zeros_like(position)
-    return torch.stack(out, -2) if per_light else sum(out[1:], out[0])
+            parts.append(incident(light, position, settings.light_samples))
+    if not parts:
+        z = position.new_zeros(*position.shape[:-1], 0, 3)
+        return IncidentLight(z, z, z[..., :1])
+    inc = IncidentLight(*(torch.cat([getattr(p, k) for p in parts], -2)
+                          for k in ("direction", "radiance", "distance")))
+    lit = horizon_mask(normal, inc.direction, face_normal).to(inc.radiance.dtype)
+    if occlusion is not None:
+        lit = lit * occlusion(position, inc)
+    return IncidentLight(inc.direction, inc.radiance * lit, inc.distance)

@@ -21,7 +21,6 @@ from invrender.shading.brdf import (
     COS_EPS,
     TINY,
     half_safe,
-    register_brdf,
     smith_g1_ggx,
 )
 from invrender.shading.terms import (
@@ -129,7 +128,7 @@ def cook_torrance_config(distribution_kind: str, geometry: str, fresnel: str) ->
     return fn
 
 
-def _register_configurations() -> None:
+def _name_configurations() -> None:
     for d in DISTRIBUTIONS:
         for g in GEOMETRIES:
             if d == "gaussian" and g != "vcavity":
@@ -137,16 +136,13 @@ def _register_configurations() -> None:
             for fr in FRESNELS:
                 name = f"cook_torrance_{d}_{g}_{fr}"
                 CONFIGURATIONS[name] = (d, g, fr)
-                register_brdf(name)(cook_torrance_config(d, g, fr))
     # The classic 1982 model of the lecture notes: Beckmann, V-cavity, Schlick F0.
     CONFIGURATIONS["cook_torrance"] = ("beckmann", "vcavity", "schlick")
-    register_brdf("cook_torrance")(cook_torrance_config("beckmann", "vcavity", "schlick"))
 
 
-_register_configurations()
+_name_configurations()
 
 
-@register_brdf("gaussian")
 @half_safe
 def gaussian(n: torch.Tensor, l: torch.Tensor, v: torch.Tensor, albedo: torch.Tensor,
              roughness: torch.Tensor | float, k_s: torch.Tensor | float = 0.0) -> torch.Tensor:
@@ -161,7 +157,6 @@ def gaussian(n: torch.Tensor, l: torch.Tensor, v: torch.Tensor, albedo: torch.Te
                          geometry="vcavity", fresnel="none")
 
 
-@register_brdf("ward")
 @half_safe
 def ward(n: torch.Tensor, l: torch.Tensor, v: torch.Tensor, albedo: torch.Tensor,
          specular: torch.Tensor | float, alpha_x: torch.Tensor | float,
@@ -215,7 +210,6 @@ def principled_eta(specular: float) -> float:
     return 2.0 / (1.0 - math.sqrt(0.08 * specular)) - 1.0
 
 
-@register_brdf("principled")
 @half_safe
 def principled(n: torch.Tensor, l: torch.Tensor, v: torch.Tensor, base_color: torch.Tensor,
                roughness: torch.Tensor | float, metallic: torch.Tensor | float = 0.0,

@@ -1,0 +1,149 @@
+"""Per-texel observation statistics of the train frames, and what the fit makes of them.
+
+From the fixed G-buffers, before the first step: how many pixels see each texel (all
+cameras, the pixel area of every sub-pixel sample spread over the texels it reads —
+its whole footprint where it is minified —, so foreshortening and minification are
+counted), in how many lit frames,
+from how many cameras, how foreshortened on average, and how many distinct light
+directions light it (the effective rank of ``Σ l lᵀ``: 1 for one direction, 3 for
+directions spanning space, which photometric stereo needs to fix a normal from diffuse
+shading alone).
+
+The fit uses them three ways:
+
+- **Confidence** ``c = 1 − exp(−pixel_frames / κ)``: the priors of
+  :mod:`invrender.fit.priors` act with weight ``1 − c``, so well-observed texels follow
+  the data and poorly observed ones stay smooth and flat.
+- **Resolvable detail**: the pixels that see a block of ``2^k × 2^k`` texels are the sum
+  of its texels' pixels; level ``k`` of the map pyramid adds detail only where that sum
+  reaches one pixel (:func:`level_masks`), so no texel is fitted from less than about
+  one pixel — minified or grazing regions keep only the detail their pixels resolve.
+- **Map resolution** (:func:`choose_resolution`) when the dataset does not fix one: the
+  largest power of two at which the median observed texel is still seen by a pixel.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from invrender.fit.forward import FixedShading, SampleBatch
+from invrender.fit.params import pyramid_shapes
+from invrender.ops.texture import bilinear_operator
+
+__all__ = ["Observation", "observe", "level_masks", "choose_resolution"]
+
+
+@dataclass(frozen=True)
+class Observation:
+    """Per-texel statistics ``[H, W]`` of a frame set.
+
+    Attributes:
+        pixels: pixel area that sees the texel, summed over the cameras.
+        pixel_frames: the same, counted once per frame in which the sample is lit.
+        cameras: number of cameras that see the texel (at least 0.05 pixel).
+        foreshortening: mean ``cos θ`` between the view and the surface.
+        light_rank: effective number of distinct light directions (1 to 3).
+        confidence: ``1 − exp(−pixel_frames / κ)``.
+    """
+
+    pixels: torch.Tensor
+    pixel_frames: torch.Tensor
+    cameras: torch.Tensor
+    foreshortening: torch.Tensor
+    light_rank: torch.Tensor
+    confidence: torch.Tensor
+
+    @property
+    def observed(self) -> torch.Tensor:
+        """``[H, W]`` bool: some lit frame sees the texel."""
+        return self.pixel_frames > 0
+
+    def summary(self, well: float = 0.5) -> dict[str, float]:
+        """Counts for ``metrics.json``: texels unobserved, well observed (confidence >
+        ``well``), and the median pixels per observed texel."""
+        obs = self.observed
+        med = float(self.pixels[obs].median()) if bool(obs.any()) else 0.0
+        return {"texels": int(obs.numel()), "texels_unobserved": int((~obs).sum()),
+                "texels_well_observed": int((self.confidence > well).sum()),
+                "median_pixels_per_texel": round(med, 4)}
+
+
+def _splat(batch: SampleBatch, size: tuple[int, int], values: torch.Tensor,
+           fixed: FixedShading | None = None) -> torch.Tensor:
+    """``[H, W, C]`` the adjoint of the map lookups: each sample's ``values [N, C]``
+    spread over the texels it reads — over its whole footprint where the lookups are
+    prefiltered (``fixed``, the fit's own operator), else bilinearly."""
+    if fixed is None:
+        op = bilinear_operator(batch.uv, size, "clamp")
+        m_t = op.matrix_t.to(dtype=values.dtype, device=values.device)
+        return (m_t @ values).reshape(size[0], size[1], -1)
+    table = values.new_zeros(size[0] * size[1], values.shape[1]).requires_grad_(True)
+    with torch.enable_grad():
+        (grad,) = torch.autograd.grad((fixed.look_up(table) * values).sum(), table)
+    return grad.reshape(size[0], size[1], -1)
+
+
+def observe(batch: SampleBatch, fixed: FixedShading, size: tuple[int, int],
+            kappa: float = 1.0) -> Observation:
+    """The statistics of ``batch`` (and its light tables ``fixed``) on an ``H × W`` grid."""
+    n, f, k = batch.num_samples, fixed.frames, fixed.lights
+    w = torch.full((n, 1), batch.weight, dtype=batch.uv.dtype, device=batch.uv.device)
+    scale = fixed.light_scale.view(n, f, k, 3)
+    lit = (scale.abs().sum(-1) > 0)  # [N, F, K]
+    lit_frames = lit.any(-1).to(w.dtype)  # [N, F]
+    cos_v = (batch.face_normal * batch.view_dir).sum(-1, keepdim=True).clamp(0.0, 1.0)
+    # the light direction of each lit frame: the mean of its lit samples
+    dirs = (fixed.light_dir.view(n, f, k, 3) * lit[..., None]).sum(2)
+    dirs = dirs / dirs.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    outer = dirs[..., :, None] * dirs[..., None, :]  # [N, F, 3, 3]
+    outer = (outer * lit_frames[..., None, None]).sum(1).reshape(n, 9)
+    per_cam = torch.stack([(batch.sample_camera == c).to(w.dtype)
+                           for c in range(int(batch.sample_camera.max()) + 1)], -1) \
+        if n else w.new_zeros(0, 1)
+    stats = _splat(batch, size, torch.cat([w, w * lit_frames.sum(1, keepdim=True), w * cos_v,
+                                           w * outer, w * per_cam], 1), fixed)
+    pixels, pf = stats[..., 0], stats[..., 1]
+    fore = stats[..., 2] / pixels.clamp_min(1e-12)
+    cov = stats[..., 3:12].reshape(*size, 3, 3)
+    ev = torch.linalg.eigvalsh(cov.double()).clamp_min(0.0)
+    p = ev / ev.sum(-1, keepdim=True).clamp_min(1e-30)
+    rank = torch.exp(-(p * torch.log(p.clamp_min(1e-30))).sum(-1)).to(w.dtype)
+    rank = torch.where(pf > 0, rank, torch.zeros_like(rank))
+    cameras = (stats[..., 12:] > 0.05).sum(-1).to(w.dtype)
+    conf = 1.0 - torch.exp(-pf / kappa)
+    return Observation(pixels, pf, cameras, fore, rank, conf)
+
+
+def level_masks(pixels: torch.Tensor, levels: int, resolve_pixels: float = 1.0
+                ) -> list[torch.Tensor]:
+    """Per pyramid level ``k`` (:func:`~invrender.fit.params.pyramid_shapes`) a detail
+    mask ``[h_k, w_k]`` in ``[0, 1]``: the pixels that see each level-``k`` texel (the
+    sum over the level-0 texels it covers) divided by ``resolve_pixels``, clamped."""
+    h, w = pixels.shape
+    masks = []
+    for hk, wk in pyramid_shapes(h, w, levels):
+        area = (h / hk) * (w / wk)
+        block = F.adaptive_avg_pool2d(pixels[None, None].float(), (hk, wk))[0, 0] * area
+        masks.append((block / resolve_pixels).clamp(0.0, 1.0))
+    return masks
+
+
+def choose_resolution(batch: SampleBatch, reference: int = 256, lo: int = 32,
+                      hi: int = 2048) -> int:
+    """The largest power of two ``R`` in ``[lo, hi]`` at which the median observed
+    texel of an ``R × R`` map is seen by at least one pixel (pixels per texel scale as
+    ``1/R²``, measured once at ``reference``)."""
+    w = torch.full((batch.num_samples, 1), batch.weight, dtype=batch.uv.dtype,
+                   device=batch.uv.device)
+    pixels = _splat(batch, (reference, reference), w)[..., 0]
+    seen = pixels > 0
+    if not bool(seen.any()):
+        return reference
+    med = float(pixels[seen].median())
+    best = reference * math.sqrt(max(med, 1e-12))
+    r = 2 ** int(math.floor(math.log2(max(best, 1.0))))
+    return int(min(max(r, lo), hi))

@@ -1,0 +1,128 @@
+"""The G-buffer: every covered sub-pixel sample of one camera, flattened.
+
+Built from :func:`~invrender.ops.raster.rasterize` and
+:func:`~invrender.ops.raster.interpolate` at ``s × s`` stratified samples per pixel
+(``s = supersample``, the pixel centres of the camera scaled by ``s``); only samples
+that land on the mesh are stored, so every later stage costs in proportion to the
+covered area. Tensors live on the mesh's device, in the dtype of its positions (or of
+``positions`` when given).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from invrender.mapping.frame import SurfaceFrame, surface_frame
+from invrender.ops.raster import interpolate, rasterize
+from invrender.scene.camera import Camera
+from invrender.scene.mesh import Mesh, face_normals
+from invrender.shading.brdf import safe_normalize
+
+__all__ = ["GBuffer", "build_gbuffer", "resolve"]
+
+
+@dataclass(frozen=True)
+class GBuffer:
+    """The covered sub-pixel samples of one camera (``N`` of them).
+
+    Attributes:
+        pixel: ``[N]`` int64 output pixel ``row · W + col`` of each sample.
+        face: ``[N]`` int64 triangle of each sample; bary: ``[N, 3]`` its perspective-
+            correct barycentric weights (of the triangle's vertices 0, 1, 2).
+        uv: ``[N, 2]``; uv_grad: ``[N, 4]`` ``(∂u/∂x, ∂v/∂x, ∂u/∂y, ∂v/∂y)`` per
+            sub-pixel (the footprint a lookup is prefiltered over).
+        position, view_dir: ``[N, 3]`` world position and unit direction to the eye.
+        frame: the unit shading frame (interpolated normal, tangent, bitangent).
+        face_normal: ``[N, 3]`` unit geometric normal of the sample's triangle.
+        coverage: ``[H·W]`` fraction of each pixel's samples on the mesh.
+        height, width: the image size; supersample: ``s``.
+    """
+
+    pixel: torch.Tensor
+    face: torch.Tensor
+    bary: torch.Tensor
+    uv: torch.Tensor
+    uv_grad: torch.Tensor
+    position: torch.Tensor
+    view_dir: torch.Tensor
+    frame: SurfaceFrame
+    face_normal: torch.Tensor
+    coverage: torch.Tensor
+    height: int
+    width: int
+    supersample: int
+
+    @property
+    def num_samples(self) -> int:
+        return int(self.pixel.shape[0])
+
+    @property
+    def weight(self) -> float:
+        """Box-filter weight of one sample, ``1/s²``."""
+        return 1.0 / (self.supersample * self.supersample)
+
+    @property
+    def normal(self) -> torch.Tensor:
+        return self.frame.normal
+
+    def interpolate(self, vertex_values: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+        """Per-vertex values ``[V, C]`` at the samples ``[N, C]`` (barycentric)."""
+        corners = vertex_values[faces.to(self.face.device)[self.face]]  # [N, 3, C]
+        return (corners * self.bary.to(corners.dtype)[..., None]).sum(1)
+
+
+def build_gbuffer(mesh: Mesh, camera: Camera, supersample: int = 2, *,
+                  positions: torch.Tensor | None = None, normals: torch.Tensor | None = None,
+                  world_to_camera: torch.Tensor | None = None) -> GBuffer:
+    """Rasterize ``mesh`` for ``camera`` at ``supersample²`` samples per pixel.
+
+    Args:
+        positions, normals: ``[V, 3]`` vertex positions and normals to use instead of the
+            mesh's (refined geometry); their dtype is the G-buffer's.
+        world_to_camera: ``[4, 4]`` pose to use instead of the camera's (intrinsics kept).
+    Returns:
+        The covered samples; differentiable with respect to ``positions``, ``normals``
+        and ``world_to_camera`` through the barycentrics (coverage is not).
+    """
+    if supersample < 1:
+        raise ValueError(f"supersample must be >= 1, got {supersample}")
+    s = supersample
+    big = camera.scaled(s)
+    pos = mesh.positions if positions is None else positions
+    dtype, device = pos.dtype, pos.device
+    nrm = (mesh.normals if normals is None else normals).to(dtype)
+    w2c = (torch.as_tensor(camera.world_to_camera(), dtype=torch.float64, device=device)
+           if world_to_camera is None else world_to_camera.to(torch.float64))
+    clip_m = torch.as_tensor(big.projection(), dtype=torch.float64, device=device) @ w2c
+    pos_h = torch.cat([pos.double(), torch.ones(len(pos), 1, dtype=torch.float64,
+                                                device=device)], 1)
+    rast = rasterize((pos_h @ clip_m.T)[None], mesh.faces, (big.height, big.width))
+    idx = torch.nonzero(rast.mask[0].view(-1)).squeeze(1)
+    face = rast.tri_id[0].view(-1)[idx]
+    b01 = rast.bary[0].reshape(-1, 2)[idx].to(dtype)
+    bary = torch.cat([b01, 1.0 - b01.sum(-1, keepdim=True)], -1)
+    attrs = torch.cat([mesh.uvs.to(dtype), pos, nrm, mesh.tangents.to(dtype)], dim=1)
+    a = interpolate(attrs, rast, mesh.faces)[0].view(-1, attrs.shape[1])[idx]
+    _, uv_grad = interpolate(mesh.uvs.to(device, torch.float64), rast, mesh.faces,
+                             with_grad=True)
+    uv_grad = uv_grad[0].reshape(-1, 4)[idx].to(dtype)
+    p = a[:, 2:5]
+    frame = surface_frame(a[:, 5:8], a[:, 8:12])
+    eye = torch.linalg.inv(w2c)[:3, 3].to(dtype)
+    geo = face_normals(pos, mesh.faces.to(device), nrm)[face]
+    row, col = idx // big.width, idx % big.width
+    pixel = (row // s) * camera.width + (col // s)
+    coverage = torch.zeros(camera.height * camera.width, dtype=dtype, device=device).index_add_(
+        0, pixel, torch.full((len(pixel),), 1.0 / (s * s), dtype=dtype, device=device))
+    return GBuffer(pixel, face, bary, a[:, 0:2], uv_grad, p, safe_normalize(eye - p), frame,
+                   geo.to(dtype), coverage, camera.height, camera.width, s)
+
+
+def resolve(values: torch.Tensor, pixel: torch.Tensor, weight: float | torch.Tensor,
+            num_pixels: int) -> torch.Tensor:
+    """The box filter: per pixel the weighted sum ``[P, C]`` of sample values ``[N, C]``
+    (``pixel [N]`` in ``[0, P)``; ``weight`` a number or ``[N, 1]``)."""
+    out = values.new_zeros(num_pixels, values.shape[-1])
+    return out.index_add(0, pixel, values * weight)
