@@ -2,7 +2,7 @@
 
 Every command takes a YAML config and dotted overrides::
 
-    invrender fit configs/demo.yaml fit.steps=300 render.views=12
+    invrender fit configs/demo.yaml fit.stop.time_budget_s=60 render.views=12
 
 User errors print one line (``error: ...``) and exit with status 2.
 """
@@ -20,7 +20,12 @@ from invrender.io import write_text
 
 
 def _config(args: argparse.Namespace) -> Config:
-    return load_config(args.config, args.overrides)
+    cfg = load_config(args.config, args.overrides)
+    if cfg.fit.threads > 0:  # the process's thread pool: set here, once
+        import torch
+
+        torch.set_num_threads(cfg.fit.threads)
+    return cfg
 
 
 def _folder(given: str | None, cfg: Config, stage: str) -> Path:
@@ -181,7 +186,8 @@ def build_parser() -> argparse.ArgumentParser:
         sp = sub.add_parser(name, help=help, description=help)
         sp.add_argument("config", nargs=None if config_required else "?",
                         help="experiment config (YAML)")
-        sp.add_argument("overrides", nargs="*", help="dotted overrides, e.g. fit.steps=300")
+        sp.add_argument("overrides", nargs="*",
+                        help="dotted overrides, e.g. fit.stop.time_budget_s=60")
         if name != "config":
             g = sp.add_mutually_exclusive_group()
             g.add_argument("--overwrite", action="store_true",
@@ -220,7 +226,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
-    if extra:  # overrides given after the options: `fit CONFIG --out DIR fit.steps=3`
+    if extra:  # overrides given after the options: `fit CONFIG --out DIR fit.stop.max_steps=3`
         if hasattr(args, "overrides") and all("=" in e and not e.startswith("-")
                                               for e in extra):
             args.overrides = list(args.overrides or []) + extra

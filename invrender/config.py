@@ -21,7 +21,6 @@ from invrender.errors import InvrenderError
 from invrender.shading.models import DEFAULT_MODEL, Material
 from invrender.shading.settings import RenderSettings, setting
 
-
 _f = setting
 
 

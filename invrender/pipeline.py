@@ -153,8 +153,6 @@ def fit_stage(cfg: Config, dataset_dir: Path, out: Path, resume: bool, log=print
     from invrender.fit.loop import Fitter
 
     ds = read_dataset(dataset_dir)
-    if cfg.fit.threads > 0:
-        torch.set_num_threads(cfg.fit.threads)
     fitter = Fitter(ds, cfg.fit, out)
     obs = fitter.observation.summary()
     log(f"[fit] {len(ds.split['train'])} train / {len(ds.split['test'])} test frames, "

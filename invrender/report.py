@@ -46,13 +46,14 @@ def maps_figure(run_dir: Path, out: Path) -> Path | None:
     """True maps (top row) over recovered maps (bottom row): every parameter map of the
     dataset's model, normal, height, plus the mask of texels whose lobe parameters some
     frame constrains."""
-    from invrender.shading.models import get_model
+    from invrender.errors import InvrenderError
+    from invrender.shading.models import Material
 
     gt, fit = run_dir / "dataset" / "gt", run_dir / "fit" / "maps"
-    material = _load(run_dir / "dataset" / "transforms.json").get("material", {})
     try:
-        spec = get_model(str(material.get("model", "lambert_ggx")))
-    except KeyError:
+        spec = Material.from_json(_load(run_dir / "dataset" / "transforms.json").get(
+            "material", {})).spec
+    except InvrenderError:
         return None
     params = [p for p in spec.params if (gt / f"{p.name}.exr").is_file()
               and (fit / f"{p.name}.exr").is_file()]
@@ -143,10 +144,13 @@ def metrics_table(metrics: dict, render_info: dict, view: dict) -> str:
     lines = ["| metric | measured | target |", "|---|---|---|"]
     names = [
         ("albedo_rmse", "albedo RMSE"),
+        ("albedo_rmse_well", "albedo RMSE, well-observed texels"),
         ("roughness_rmse_constrained", "roughness RMSE, constrained texels"),
-        ("roughness_rmse_all", "roughness RMSE, all texels"),
+        ("roughness_rmse", "roughness RMSE, all texels"),
         ("constrained_fraction", "fraction of texels constrained"),
         ("normal_mae_deg", "normal mean angular error (deg)"),
+        ("normal_mae_deg_well", "normal mean angular error, well-observed texels (deg)"),
+        ("well_observed_fraction", "fraction of texels well observed"),
         ("height_rmse", "height RMSE (map units, mean removed)"),
         ("psnr_train", "PSNR re-rendered train views (dB)"),
         ("psnr_test", "PSNR held-out views (dB)"),
@@ -154,6 +158,7 @@ def metrics_table(metrics: dict, render_info: dict, view: dict) -> str:
         ("fit_seconds", "fit time (s)"),
         ("seconds_per_step", "seconds per step"),
         ("steps", "steps"),
+        ("stop_reason", "stopped by"),
     ]
     for key, label in names:
         if key in metrics:

@@ -9,7 +9,7 @@ by the cosine.
    written by hand and as ``material_bsdf`` writes it (bitmaps), at ≥ 10⁴ direction
    pairs per parameter set, plus directions below the horizon (zero in both).
 2. The same through ``normalmap`` with a constant tilted normal, against
-   ``shade_point_lights`` with that normal and the geometric normal (the sides of the
+   the torch BRDF with that normal under the one horizon rule (the sides of the
    geometric and the mapped normal decide together what is dark).
 """
 
@@ -24,7 +24,8 @@ import torch
 from invrender.data.mitsuba_scene import material_bsdf
 from invrender.scene.maps import MaterialMaps, encode_normal
 from invrender.shading.brdf import lambert_ggx
-from invrender.shading.shade import shade_point_lights
+from invrender.shading.lights import horizon_mask
+from invrender.shading.models import DEFAULT_MODEL, Material
 from tests import mitsuba_utils
 
 pytestmark = pytest.mark.mitsuba
@@ -153,7 +154,7 @@ def test_lambert_ggx_matches_mitsuba_blendbsdf(mi, source, roughness, k_s, albed
                            "material": "none", "alpha": roughness ** 2}}
     else:  # the inner BSDF exactly as the dataset writer builds it
         bsdf = material_bsdf(mi, constant_maps(albedo, roughness),
-                             {"model": "lambert_ggx", "k_s": k_s})["bsdf"]
+                             Material.of(DEFAULT_MODEL, k_s=k_s))["bsdf"]
     wi, wo, upper = direction_pairs(seed=int(roughness * 100) + int(k_s * 10))
     got, idx = mitsuba_eval(mi, bsdf, wi, wo)
     wi64, wo64 = torch.tensor(wi[idx], dtype=torch.float64), torch.tensor(wo[idx],
@@ -192,7 +193,7 @@ TILTED = [(0.4, -0.3, 0.8), (-0.55, 0.35, 0.6)]
 @pytest.mark.parametrize("roughness,k_s", [(0.15, 0.3), (0.5, 0.2), (0.8, 0.6)])
 def test_normalmap_matches_shade_with_tilted_normal(mi, tilted, roughness, k_s):
     """``normalmap(...)`` as ``material_bsdf`` writes it, with a constant tilted normal,
-    against ``shade_point_lights`` with that normal (a unit light at distance 1 in the
+    against the torch BRDF with that normal (a unit light at distance 1 in the
     direction ``wo``, so ``L = f_r · max(n·l, 0)`` where the geometric checks pass).
 
     The local shading frame is ``s = ∂p/∂u = +x``, ``t = n × s = +y``, ``n = +z``: the
@@ -202,7 +203,7 @@ def test_normalmap_matches_shade_with_tilted_normal(mi, tilted, roughness, k_s):
     """
     albedo = (0.6, 0.3, 0.2)
     maps = constant_maps(albedo, roughness, tilted)
-    bsdf = material_bsdf(mi, maps, {"model": "lambert_ggx", "k_s": k_s})
+    bsdf = material_bsdf(mi, maps, Material.of(DEFAULT_MODEL, k_s=k_s))
     rng = np.random.default_rng(7)
     n_pairs = 40000
     wi = unit_sphere(rng, n_pairs)
@@ -223,10 +224,12 @@ def test_normalmap_matches_shade_with_tilted_normal(mi, tilted, roughness, k_s):
     v = torch.tensor(wi[idx], dtype=torch.float64)
     l = torch.tensor(wo[idx], dtype=torch.float64)
     alb, rough = torch_params(albedo, roughness, m)
-    want = shade_point_lights(lambert_ggx, torch.zeros(m, 3, dtype=torch.float64),
-                              n_world, N.expand(m, 3), v, l[:, None, :],
-                              torch.ones(m, 1, 3, dtype=torch.float64),
-                              {"albedo": alb, "roughness": rough, "k_s": k_s}).numpy()
+    # the torch side's rule: the horizon of the interpolated (here: geometric) normal,
+    # then f_r · max(n·l, 0) with the mapped normal (the BRDF clamps n·v itself)
+    f = lambert_ggx(n_world, l, v, alb, rough, k_s)
+    lit_t = horizon_mask(N.expand(m, 3), l[:, None, :])[:, 0]
+    want = torch.where(lit_t, f * (n_world * l).sum(-1, keepdim=True).clamp_min(0.0),
+                       torch.zeros_like(f)).numpy()
 
     cos_t = (n_world * l).sum(-1, keepdim=True).numpy()
     geo_l, geo_v = wo[idx][:, 2:3] > 0, wi[idx][:, 2:3] > 0

@@ -97,8 +97,10 @@ def test_roundtrip_shapes_and_orientation(size):
 @pytest.fixture(scope="module")
 def demo_maps():
     from invrender.data.procedural import procedural_maps
+    from invrender.mapping.height import normal_rule
+    from invrender.mapping.metric import affine_metric
 
-    return procedural_maps(64, 0.02, (2.0, 2.0), seed=0)
+    return procedural_maps(64, normal_rule(0.02, affine_metric((2.0, 2.0), (64, 64))), seed=0)
 
 
 def test_bc1_encoder_quality(demo_maps):

@@ -36,8 +36,10 @@ from invrender.data.mitsuba_scene import (
 from invrender.scene import lights as L
 from invrender.scene.camera import Camera, look_at
 from invrender.scene.mesh import Mesh, make_quad
-from invrender.shading.models import MODELS
-from invrender.shading.render import render
+from invrender.render.gbuffer import build_gbuffer
+from invrender.render.image import render
+from invrender.shading.models import DEFAULT_MODEL, Material
+from invrender.shading.settings import RenderSettings
 from tests import mitsuba_utils
 
 pytestmark = [pytest.mark.mitsuba, pytest.mark.slow]
@@ -128,20 +130,18 @@ def test_light_image_matches_mitsuba_direct(mi, scenes, light_name, scene_name):
     light = LIGHTS[light_name]
     ss, samples, spp, target = SETTINGS[light_name]
     if light_name == "ambient":
-        model, params, material = "lambert", {"albedo": ALBEDO}, {"model": "lambert"}
+        params, material = {"albedo": ALBEDO}, Material("lambert")
         integrator = {"type": "direct", "emitter_samples": 0, "bsdf_samples": 1}
         background = tuple(light.radiance)
     else:
-        model = "lambert_ggx"
         params = {"albedo": ALBEDO, "roughness": 0.4}
-        material = {"model": model, "k_s": 0.2}
+        material = Material.of(DEFAULT_MODEL, k_s=0.2)
         integrator = {"type": "direct", "emitter_samples": 1, "bsdf_samples": 0}
         background = (0.0, 0.0, 0.0)
     prm = {k: torch.tensor(v if isinstance(v, tuple) else [v]) for k, v in params.items()}
-    if model == "lambert_ggx":
-        prm["k_s"] = 0.2
-    img = render(mesh, cam, model, prm, [light], supersample=ss, samples=samples,
-                 background=background)[..., :3].numpy()
+    settings = RenderSettings(supersample=ss, light_samples=samples, ambient="classic",
+                              background=background)
+    img = render(mesh, cam, [light], material, prm, settings)[..., :3].numpy()
     ref = mitsuba_image(mi, mesh, cam, material_bsdf(mi, const_maps(params), material), light,
                         spp, integrator)
     p = psnr(img, ref)
@@ -178,13 +178,13 @@ def test_dataset_writer_renders_each_plugin_model_as_torch_does(mi, scenes, mode
     params, consts, scene_name = MODEL_IMAGES[model]
     mesh, cam = scenes[scene_name]
     light = L.PointLight([1.5, 2.5, 2.0], [8.0, 8.0, 8.0], kc=0.5, kl=0.2, kq=0.6)
-    material = {"model": model, **consts}
+    material = Material(model, consts)
     ref = render_frames(mesh, const_maps(params), material, [cam], [RenderJob(0, [light])],
                         spp=256)[0]
     prm = {k: torch.tensor(v if isinstance(v, tuple) else [v], dtype=torch.float32)
            for k, v in params.items()}
-    prm.update(MODELS[model].resolve_constants(material))
-    img = render(mesh, cam, model, prm, [light], supersample=8)[..., :3].numpy()
+    img = render(mesh, cam, [light], material, prm,
+                 RenderSettings(supersample=8))[..., :3].numpy()
     p = psnr(img, ref)
     print(f"\n[{model} on {scene_name}] PSNR {p:.2f} dB, peak {ref.max():.3f}")
     assert p >= 40.0
@@ -193,22 +193,20 @@ def test_dataset_writer_renders_each_plugin_model_as_torch_does(mi, scenes, mode
 def test_fit_ambient_term_matches_mitsuba_constant_emitter_on_a_glossy_sphere(mi, scenes):
     """The fit models an ambient light as Mitsuba's ``constant`` emitter (a uniform
     environment, :func:`~invrender.shading.lights.ambient_incident`): on a glossy
-    ``lambert_ggx`` sphere its render (``fit.forward.render``, 4×4 sub-pixel samples ×
+    sphere its render (the shared core, 4×4 sub-pixel samples ×
     4096 hemisphere samples) matches Mitsuba's 512-spp ``direct`` render on the fully
     covered pixels (≥ 40 dB; the fit's default 256 samples, ~27 dB here, err at grazing
     views, printed), where the classic ``ρ L_a`` term misses the glossy lobe's share."""
-    from invrender.fit.forward import build_gbuffer
-    from invrender.fit.forward import render as fit_render
-
     mesh, cam = scenes["sphere"]
     light = L.AmbientLight([0.5, 0.6, 0.7])
     params = {"albedo": ALBEDO, "roughness": 0.3}
-    material = {"model": "lambert_ggx", "k_s": 0.5}
+    material = Material.of(DEFAULT_MODEL, k_s=0.5)
     maps = const_maps(params)
     maps["normal"] = torch.tensor([0.0, 0.0, 1.0]).expand(4, 4, 3).clone()
-    img = fit_render(mesh, maps, cam, [light], material, supersample=4,
-                     ambient_samples=4096).numpy()
-    img_default = fit_render(mesh, maps, cam, [light], material, supersample=4).numpy()
+    img = render(mesh, cam, [light], material, maps,
+                 RenderSettings(supersample=4, ambient_samples=4096))[..., :3].numpy()
+    img_default = render(mesh, cam, [light], material, maps,
+                         RenderSettings(supersample=4))[..., :3].numpy()
     ref = mitsuba_image(mi, mesh, cam, material_bsdf(mi, const_maps(params), material), light,
                         512, {"type": "direct", "emitter_samples": 1, "bsdf_samples": 1})
     inside = (build_gbuffer(mesh, cam, 4).coverage >= 1.0).view(RES, RES).numpy()

@@ -183,7 +183,7 @@ def test_mitsuba_masks_are_the_rasterizers_coverage(mi):
     box filter) equals the pixel coverage of the rasterizer at 8×8 samples per pixel
     up to the sample counts' quantisation (non-square image, off-centre view)."""
     from invrender.data.mitsuba_scene import render_masks
-    from invrender.fit.forward import build_gbuffer
+    from invrender.render.gbuffer import build_gbuffer
 
     mesh = uv_sphere()
     cam = Camera.from_fov(look_at([0.7, 1.1, 2.9], [0.2, 0.0, 0.0]), 40, 30, 45.0)

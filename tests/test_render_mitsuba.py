@@ -1,6 +1,6 @@
 """The PyTorch forward model and rasterizer against Mitsuba 3 renders of the same scene.
 
-1. ``forward.render`` (supersample 2) vs ``render_frames`` of the procedural quad: PSNR.
+1. ``render.image.render`` (supersample 2) vs ``render_frames`` of the procedural quad: PSNR.
 2. uv / camera conventions: an asymmetric albedo pattern lands on the same pixels in both
    renderers and where the analytic projection puts it.
 3. Geometry: Mitsuba's intersections at the pixel centres (rays from
@@ -29,15 +29,28 @@ from invrender.data.mitsuba_scene import (
     sensor_dict,
 )
 from invrender.data.procedural import procedural_maps
-from invrender.fit.forward import render
+from invrender.mapping.height import normal_from_height
+from invrender.mapping.metric import texel_metric
+from invrender.render.image import render as render_image
 from invrender.ops.raster import interpolate, rasterize
 from invrender.scene import Camera, MaterialMaps, Mesh, PointLight, look_at, make_quad
+from invrender.shading import DEFAULT_MODEL, Material, RenderSettings
 from tests import mitsuba_utils
 
 pytestmark = pytest.mark.mitsuba
 
 K_S = 0.2
-MATERIAL = {"model": "lambert_ggx", "k_s": K_S}
+MATERIAL = Material.of(DEFAULT_MODEL, k_s=K_S)
+
+
+def render(mesh, maps, cam, lights, material, supersample: int = 2) -> torch.Tensor:
+    settings = RenderSettings(supersample=supersample)
+    return render_image(mesh, cam, lights, material, maps.as_dict(), settings)[..., :3]
+
+
+def quad_maps(mesh, res: int, height_scale: float, seed: int):
+    metric = texel_metric(mesh, (res, res))
+    return procedural_maps(res, lambda h: normal_from_height(h, height_scale, metric), seed=seed)
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +69,7 @@ def psnr(a: np.ndarray, b: np.ndarray) -> float:
 def test_torch_render_matches_mitsuba_psnr(mi, record_property):
     torch.manual_seed(0)
     mesh = make_quad()
-    maps = procedural_maps(64, 0.02, mesh.uv_scale(), seed=3)
+    maps = quad_maps(mesh, 64, 0.02, seed=3)
     cam = Camera.from_fov(look_at([0.6, 2.2, 2.0]), 128, 128, 45.0)
     light = PointLight([1.0, 1.8, 0.8], [6.0, 6.0, 6.0])
     ours = render(mesh, maps, cam, [light], MATERIAL, supersample=2).numpy()
@@ -134,7 +147,7 @@ def test_uv_and_camera_conventions_agree(mi, record_property):
     maps, blocks = block_maps(64)
     cam = Camera.from_fov(look_at([1.4, 2.3, 2.2]), 128, 128, 45.0)
     light = PointLight([0.5, 3.0, 1.0], [12.0, 12.0, 12.0])
-    material = {"model": "lambert_ggx", "k_s": 0.0}
+    material = Material.of(DEFAULT_MODEL, k_s=0.0)
     ours = render(mesh, maps, cam, [light], material, supersample=2).numpy()
     theirs = render_frames(mesh, maps, material, [cam], [RenderJob(0, [light])], spp=64,
                            seed=2)[0]

@@ -25,7 +25,7 @@ import torch
 import invrender.shading  # noqa: F401
 from invrender.data.mitsuba_bsdfs import uses_plugin
 from invrender.data.mitsuba_scene import material_bsdf
-from invrender.shading.models import MODELS
+from invrender.shading.models import DEFAULT_MODEL, MODELS, Material
 from tests import mitsuba_utils
 
 pytestmark = pytest.mark.mitsuba
@@ -112,15 +112,14 @@ def model_inputs(name: str, values: dict):
         maps[p.name] = torch.from_numpy(np.ascontiguousarray(np.broadcast_to(x, (4, 4,
                                                                               p.channels))))
         kw[p.name] = torch.tensor(x, dtype=torch.float64)[None]
-    material = {"model": name}
+    constants = {}
     for k in spec.constants:
         v = values["eta_const"] if k == "eta" else values["specular_const"] \
             if k == "specular" else values[k]
-        material[k] = float(np.float32(v))
-        kw[k] = float(np.float32(v))
-    if name in ("gaussian", "lambert_ggx"):  # these default to a smaller k_s
-        material["k_s"] = kw["k_s"] = 0.5
-    return maps, kw, material
+        constants[k] = kw[k] = float(np.float32(v))
+    if name in ("gaussian", DEFAULT_MODEL):  # these default to a smaller k_s
+        constants["k_s"] = kw["k_s"] = 0.5
+    return maps, kw, Material(name, constants)
 
 
 def torch_values(name: str, kw: dict, wi: np.ndarray, wo: np.ndarray) -> np.ndarray:
@@ -167,14 +166,14 @@ def test_model_matches_mitsuba_eval(mi, name):
 
             d, g, fr = parse_cook_torrance(name)
             plug = {"type": "invrender_cook_torrance", "distribution": d, "geometry": g,
-                    "fresnel": fr, "k_s": material["k_s"],
+                    "fresnel": fr, "k_s": material.constants["k_s"],
                     "albedo": texture(mi, maps["albedo"].numpy(), True),
                     "roughness": texture(mi, maps["roughness"].numpy(), False)}
             for k in ("f0", "eta", "k"):
                 if k in maps:
                     plug[k] = texture(mi, maps[k].numpy(), True)
             if fr == "dielectric":
-                plug["eta"] = material["eta"]
+                plug["eta"] = material.constants["eta"]
             check(mitsuba_eval(mi, plug, wi, wo), want, upper, f"{name} set {i} plugin")
 
 
@@ -187,17 +186,18 @@ def test_writers_pick_native_plugins_where_mitsuba_has_them(mi):
               "cook_torrance_ggx_smith_schlick": "blendbsdf"}
     for name, kind in native.items():
         maps = {p.name: (c if p.channels == 3 else r) for p in MODELS[name].params}
-        assert material_bsdf(mi, maps, {"model": name, "k_s": 0.5})["type"] == kind
+        consts = {"k_s": 0.5} if "k_s" in MODELS[name].constants else {}
+        assert material_bsdf(mi, maps, Material(name, consts))["type"] == kind
     for name in ("phong", "oren_nayar", "ward", "gaussian", "cook_torrance"):
         maps = {p.name: (c if p.channels == 3 else r) for p in MODELS[name].params}
-        assert material_bsdf(mi, maps, {"model": name})["type"].startswith(
+        assert material_bsdf(mi, maps, Material(name))["type"].startswith(
             "invrender_"), name
     # principled floors alpha at 0.001: a low roughness goes to the plugin instead.
     low = {"albedo": c, "roughness": torch.full((4, 4, 1), 0.02), "f0": c}
-    assert material_bsdf(mi, low, {"model": "cook_torrance_ggx_smith_schlick",
-                                   "k_s": 1.0})["type"] == "invrender_cook_torrance"
+    assert material_bsdf(mi, low, Material.of("cook_torrance_ggx_smith_schlick",
+                                              k_s=1.0))["type"] == "invrender_cook_torrance"
     # No normal map: the bare BSDF.
-    assert material_bsdf(mi, {"albedo": c}, {"model": "lambert"})["type"] == "diffuse"
+    assert material_bsdf(mi, {"albedo": c}, Material("lambert"))["type"] == "diffuse"
 
 
 @pytest.mark.parametrize("name", ["ward", "blinn_phong_normalized", "oren_nayar"])

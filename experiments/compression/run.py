@@ -22,6 +22,8 @@ sys.path.insert(0, str(ROOT))
 
 from invrender.data.procedural import procedural_maps  # noqa: E402
 from invrender.io import linear_to_srgb, read_exr, srgb_to_linear, write_png  # noqa: E402
+from invrender.mapping.height import normal_rule  # noqa: E402
+from invrender.mapping.metric import affine_metric  # noqa: E402
 from invrender.ops.compress import (  # noqa: E402
     decode_bc1,
     decode_normals_bc5,
@@ -42,7 +44,7 @@ def true_maps() -> tuple[torch.Tensor, torch.Tensor, str]:
             normal = 2 * normal - 1
         return (albedo.float(), torch.nn.functional.normalize(normal.float(), dim=-1),
                 str(gt.relative_to(ROOT)))
-    maps = procedural_maps(128, 0.02, (2.0, 2.0), seed=0)
+    maps = procedural_maps(128, normal_rule(0.02, affine_metric((2.0, 2.0), (128, 128))), seed=0)
     return maps.albedo.float(), maps.normal.float(), "procedural_maps(128, 0.02, (2, 2), 0)"
 
 

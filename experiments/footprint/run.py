@@ -19,10 +19,13 @@ import torch
 from invrender.config import load_config
 from invrender.data.mitsuba_scene import RenderJob, render_frames
 from invrender.data.procedural import procedural_maps
-from invrender.fit.forward import render
-from invrender.fit.metrics import psnr
+from invrender.mapping.height import normal_rule
+from invrender.mapping.metric import texel_metric
+from invrender.ops.metrics import psnr
 from invrender.pipeline import scene_lights
+from invrender.render.image import render
 from invrender.scene import make_quad, orbit_cameras
+from invrender.shading import RenderSettings
 
 
 def main() -> None:
@@ -34,12 +37,13 @@ def main() -> None:
     cfg = load_config("configs/demo.yaml")
     sc, rc = cfg.scene, cfg.render
     mesh = make_quad(sc.quad_size)
-    maps = procedural_maps(sc.map_resolution, sc.height_scale, mesh.uv_scale(), sc.seed,
+    metric = texel_metric(mesh, (sc.map_resolution, sc.map_resolution))
+    maps = procedural_maps(sc.map_resolution, normal_rule(sc.height_scale, metric), sc.seed,
                            tuple(sc.roughness_range))
     cams = orbit_cameras(rc.views, rc.radius, list(rc.elevations_deg), rc.width, rc.height,
                          rc.fov_deg, rc.azimuth_offset_deg)[: args.views]
     light = scene_lights(cfg)[0]
-    material = {"model": cfg.material.model, "k_s": cfg.material.k_s}
+    material = cfg.material.as_material()
     refs = render_frames(mesh, maps, material, cams, [RenderJob(i, [light]) for i in
                                                       range(len(cams))], args.spp, seed=7)
     print(f"Mitsuba reference: {args.spp} spp, {len(cams)} views of {rc.width}x{rc.height}")
@@ -50,7 +54,8 @@ def main() -> None:
         vals, times = [], []
         for cam, ref in zip(cams, refs, strict=True):
             t0 = time.perf_counter()
-            img = render(mesh, maps, cam, [light], material, supersample=s).numpy()
+            img = render(mesh, cam, [light], material, maps.as_dict(),
+                         RenderSettings(supersample=s))[..., :3].numpy()
             times.append(time.perf_counter() - t0)
             mask = (img.sum(-1) > 0) | (ref.sum(-1) > 0)
             vals.append(psnr(torch.from_numpy(img), torch.from_numpy(ref),

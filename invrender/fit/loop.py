@@ -26,8 +26,9 @@ import torch
 from invrender.config import FitConfig
 from invrender.data.dataset import Dataset
 from invrender.errors import InvrenderError
-from invrender.fit.frames import FrameSet, build_views, masked_psnr, rasterize_frames
-from invrender.fit.geometry import GeometryParams, soft_silhouette
+from invrender.fit.forward import render_fixed
+from invrender.fit.frames import FrameSet, masked_psnr, rasterize_frames
+from invrender.fit.geometry import GeometryParams
 from invrender.fit.losses import image_loss
 from invrender.fit.metrics import constrained_texels, map_errors, resample_maps
 from invrender.fit.observation import Observation, choose_resolution, level_masks, observe
@@ -35,7 +36,6 @@ from invrender.fit.outputs import camera_rows, compiled_shading, save_maps, writ
 from invrender.fit.params import MaterialParams
 from invrender.fit.priors import laplacian_penalty, weak_data_prior
 from invrender.fit.refine import RefinePath
-from invrender.fit.forward import render_fixed
 from invrender.io import atomic_path, write_json, write_png
 from invrender.mapping.metric import texel_metric
 from invrender.render.core import shade_texels, texel_table
@@ -420,4 +420,8 @@ class Fitter:
             "resolution": list(self.resolution), "height_scale": self.height_scale,
             "uv_scale": list(self.uv_scale), "device": str(self.device),
             "threads": torch.get_num_threads(), **self.observation.summary(),
+            "well_observed_fraction": round(float((self.observation.confidence > 0.5)
+                                                  .float().mean()), 4),
+            **({} if self.constrained is None else {
+                "constrained_fraction": round(float(self.constrained.float().mean()), 4)}),
         }

@@ -10,8 +10,13 @@ import torch
 
 from invrender.data.dataset import Dataset
 from invrender.fit.frames import build_views
-from invrender.fit.geometry import GeometryParams, ViewTarget, render_view, soft_silhouette, \
-    texel_levels
+from invrender.fit.geometry import (
+    GeometryParams,
+    ViewTarget,
+    render_view,
+    soft_silhouette,
+    texel_levels,
+)
 from invrender.fit.losses import image_loss
 from invrender.ops.metrics import psnr
 from invrender.render.core import texel_table

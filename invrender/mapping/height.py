@@ -14,11 +14,13 @@ classic rule ``dX = s (h[i, j+1] − h[i, j−1]) / (2Δx)`` with ``Δx = |∂p/
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 
 from invrender.mapping.metric import SurfaceMetric
 
-__all__ = ["uv_derivatives", "height_slopes", "normal_from_height"]
+__all__ = ["uv_derivatives", "height_slopes", "normal_from_height", "normal_rule"]
 
 WRAPS = ("clamp", "repeat")
 
@@ -107,3 +109,10 @@ def normal_from_height(height: torch.Tensor, height_scale: float, metric: Surfac
     d_x, d_y = height_slopes(height, height_scale, metric, wrap)
     n = torch.stack([-d_x, -d_y, torch.ones_like(d_x)], dim=-1)
     return n / n.norm(dim=-1, keepdim=True)
+
+
+def normal_rule(height_scale: float, metric: SurfaceMetric, wrap: str = "clamp"
+                ) -> Callable[[torch.Tensor], torch.Tensor]:
+    """``height [H, W, 1] -> normals [H, W, 3]`` of a mesh's layout (what scene
+    generators such as :func:`invrender.data.procedural.procedural_maps` take)."""
+    return lambda height: normal_from_height(height, height_scale, metric, wrap)

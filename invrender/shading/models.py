@@ -287,13 +287,15 @@ def _register_microfacet(albedo: ParamSpec, roughness: ParamSpec, specular: Para
             constants["eta"] = 1.5
         register_model(ModelSpec(
             name, microfacet.cook_torrance_config(d, g, fr), params, constants,
-            {**UNIT_KS, "eta": (1e-3, 100.0)}, _cook_torrance_glsl(name, params, constants, d, g, fr), "cook_torrance",
+            {**UNIT_KS, "eta": (1e-3, 100.0)},
+            _cook_torrance_glsl(name, params, constants, d, g, fr), "cook_torrance",
             doc=f"(1 - k_s) Lambert + k_s Cook-Torrance D={d} G={g} F={fr}",
             diffuse_param="albedo"))
     register_model(ModelSpec("gaussian", microfacet.gaussian, (albedo, roughness),
-                             {"k_s": 0.2}, UNIT_KS, GlslFunction("brdf_gaussian", "microfacet.glsl"),
-                             "cook_torrance", doc="(1 - k_s) Lambert + k_s Gaussian "
-                             "microfacet (V-cavity, Fresnel 1)", diffuse_param="albedo"))
+                             {"k_s": 0.2}, UNIT_KS,
+                             GlslFunction("brdf_gaussian", "microfacet.glsl"), "cook_torrance",
+                             doc="(1 - k_s) Lambert + k_s Gaussian microfacet (V-cavity, "
+                                 "Fresnel 1)", diffuse_param="albedo"))
     alpha_x = ParamSpec("alpha_x", 1, 0.02, 1.0, 0.3, lobe=True)
     alpha_y = ParamSpec("alpha_y", 1, 0.02, 1.0, 0.3, lobe=True)
     register_model(ModelSpec("ward", microfacet.ward, (albedo, specular, alpha_x, alpha_y),
