@@ -98,11 +98,12 @@ def cmd_view(args: argparse.Namespace) -> int:
         raise InvrenderError(f"no package in {package}; run `invrender export` first")
     if args.window:
         from invrender.data.dataset import read_dataset
-        from invrender.viewer.runtime import run_window
+        from invrender.viewer import run_window
 
         ds = read_dataset(dataset)
         frame = ds.frames[view_camera_index(cfg, ds)]
-        run_window(package, frame.camera, frame.lights, technique=cfg.view.techniques[-1])
+        run_window(package, frame.camera, frame.lights, technique=cfg.view.techniques[-1],
+                   settings=cfg.view.render)
         return 0
     with stage_directory(out, args.overwrite, args.resume):
         view_stage(cfg, dataset, package, out, fit_dir=cfg.run_dir / "fit")
@@ -138,7 +139,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         "viewer": lambda: view_stage(cfg, stages["dataset"], stages["export"],
                                      stages["viewer"], fit_dir=stages["fit"]),
     }
-    from invrender.viewer.runtime import VIEWER_MODELS
+    from invrender.viewer import VIEWER_MODELS
 
     for name, action in actions.items():
         if name in ("export", "viewer") and cfg.material.model not in VIEWER_MODELS:

@@ -1,14 +1,19 @@
 """File I/O shared by every stage: atomic writes, EXR, PNG, JSON.
 
 Every writer goes through :func:`atomic_path`, so an interrupted run never
-leaves a half-written file in place of a good earlier one.
+leaves a half-written file in place of a good earlier one; a directory written as a
+whole (an export package, a stage's output) goes through :func:`atomic_directory`.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
+import errno
 import json
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -42,6 +47,77 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two existing paths in one atomic step (Linux ``renameat2`` with
+    ``RENAME_EXCHANGE``); False where the system cannot."""
+    libc_name = ctypes.util.find_library("c")
+    try:
+        renameat2 = ctypes.CDLL(libc_name, use_errno=True).renameat2 if libc_name else None
+    except (OSError, AttributeError):
+        renameat2 = None
+    if renameat2 is None:
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    renameat2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p,
+                          ctypes.c_uint]
+    if renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EINVAL, errno.ENOSYS, errno.EOPNOTSUPP, errno.EPERM):
+        return False  # no RENAME_EXCHANGE on this kernel or file system
+    raise OSError(err, os.strerror(err), str(b))
+
+
+def _swap_directory(stage: Path, path: Path) -> None:
+    """Put ``stage`` in place of ``path``; the old directory ends up at ``stage``'s name
+    (removed by the caller). ``path`` is never a partial directory: in one atomic swap
+    where the system has one, else two renames (restored if the second fails; between
+    them ``path`` is briefly absent, never incomplete)."""
+    if not path.exists():
+        os.replace(stage, path)
+        return
+    if _exchange(stage, path):
+        return
+    old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
+    old.rmdir()
+    os.replace(path, old)
+    try:
+        os.replace(stage, path)
+    except BaseException:
+        os.replace(old, path)
+        raise
+    os.replace(old, stage)
+
+
+@contextlib.contextmanager
+def atomic_directory(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield an empty staging directory beside ``path``; on success it replaces ``path``.
+
+    Write everything into the yielded directory. When the block ends without an
+    exception the staging directory is swapped into place (:func:`_swap_directory`) and
+    the old ``path``, if any, is removed afterwards; it is kept until the new one is in
+    place. On an exception the staging directory is removed and ``path`` is untouched.
+    The new directory gets the old one's mode (else the usual ``0o777 & ~umask``).
+
+    Raises:
+        InvrenderError: ``path`` exists and is not a directory.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InvrenderError(f"{path} is a file, not a directory; pass a directory path")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".staging", dir=path.parent))
+    try:
+        yield stage
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(stage, (path.stat().st_mode & 0o7777) if path.is_dir() else 0o777 & ~umask)
+        _swap_directory(stage, path)
+    finally:
+        if stage.exists():
+            shutil.rmtree(stage, ignore_errors=True)
 
 
 def write_text(path: str | os.PathLike, text: str) -> None:

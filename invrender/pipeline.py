@@ -220,7 +220,7 @@ def view_stage(cfg: Config, dataset_dir: Path, package_dir: Path, out: Path,
     ``fit_dir`` holds refined poses (``cameras.json``, ``fit.refine_cameras``) the
     frame's refined pose is used."""
     from invrender.data.dataset import read_dataset
-    from invrender.viewer.runtime import view_package
+    from invrender.viewer import view_package
 
     ds = read_dataset(dataset_dir)
     idx = view_camera_index(cfg, ds)

@@ -55,6 +55,22 @@ if ! probe; then
     echo "[setup]          install libLLVM >= 16 for speed; Mitsuba falls back to scalar_rgb"
   fi
 fi
+
+# The viewer's window needs GLFW (a dependency in pyproject.toml; checked here), and the
+# window test a display: where none exists it starts Xvfb (Debian's xvfb).
+"$PY" -c "import glfw" >/dev/null 2>&1 || "$PY" -m pip install -q glfw || \
+  echo "[setup] warning: could not install glfw; the interactive viewer is unavailable"
+if ! command -v Xvfb >/dev/null 2>&1; then
+  if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then
+    echo "[setup] installing xvfb with apt (a virtual display for the window test)"
+    (apt-get install -y -q xvfb >/dev/null 2>&1) || \
+      (apt-get update -q >/dev/null 2>&1 && apt-get install -y -q xvfb >/dev/null 2>&1) || \
+      echo "[setup] warning: could not install xvfb; the window test is skipped without a display"
+  else
+    echo "[setup] note: no Xvfb (Debian: apt-get install xvfb); the window test is skipped"
+    echo "[setup]       where no display exists"
+  fi
+fi
 "$PY" -m invrender.data.mitsuba_variant --report
 build_kernel
 echo "$want" > "$STAMP"

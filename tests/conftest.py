@@ -16,8 +16,9 @@ os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", os.path.join(
 def tiny_overrides() -> list[str]:
     """Overrides that shrink configs/demo.yaml to a seconds-long run."""
     return ["render.views=3", "render.test_views=1", "render.width=32", "render.height=32",
-            "render.spp=4", "scene.map_resolution=16", "fit.steps=2", "fit.compile=false",
-            "fit.eval_every=1", "fit.checkpoint_every=1", "view.supersample=1"]
+            "render.spp=4", "scene.map_resolution=16", "fit.stop.max_steps=2",
+            "fit.stop.time_budget_s=0", "fit.compile=false", "fit.eval_every=1",
+            "fit.checkpoint_every=1", "view.render.supersample=1"]
 
 
 @pytest.fixture
@@ -34,6 +35,15 @@ def gl_ctx():
     from tests import gl_utils
 
     return gl_utils.require_gl_context()
+
+
+@pytest.fixture
+def x_display(monkeypatch):
+    """An X display for a window test: the existing ``DISPLAY``, else an ``Xvfb :N``
+    started for the test and stopped after it (skipped, saying why, without Xvfb)."""
+    from tests import gl_utils
+
+    yield from gl_utils.x_display_or_skip(monkeypatch)
 
 
 @pytest.fixture

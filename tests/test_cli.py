@@ -46,7 +46,7 @@ def test_run_with_camera_refinement_views_from_the_refined_pose(tmp_path, capsys
                                                                 tiny_overrides,
                                                                 mitsuba_or_skip, gl_or_skip):
     args = ["run", "configs/demo.yaml", f"output_dir={tmp_path}", "name=r", *tiny_overrides,
-            "fit.refine_cameras=true", "fit.test_pose_steps=2"]
+            "fit.geometry.refine_cameras=true", "fit.geometry.test_pose_steps=2"]
     code, _, err = _run(args, capsys)
     assert code == 0, err
     run = tmp_path / "r"
@@ -87,9 +87,10 @@ def test_two_step_run_end_to_end(tmp_path, capsys, tiny_overrides, mitsuba_or_sk
 
 
 def test_config_error_is_one_line(capsys):
-    code, _, err = _run(["fit", "configs/demo.yaml", "fit.steps=many"], capsys)
+    code, _, err = _run(["fit", "configs/demo.yaml", "fit.stop.max_steps=many"], capsys)
     assert code == 2
-    assert _error_line(err) == "error: config key 'fit.steps' must be an integer, got 'many'"
+    assert _error_line(err) == ("error: config key 'fit.stop.max_steps' must be an integer, "
+                                "got 'many'")
     assert "Traceback" not in err
 
 
@@ -104,8 +105,9 @@ def dataset(synthetic_dataset):
 
 
 def _fit_args(tmp_path, dataset, *extra):
-    return ["fit", "configs/demo.yaml", f"output_dir={tmp_path}", "name=f", "fit.steps=2",
-            "fit.compile=false", "fit.eval_every=1", "fit.checkpoint_every=1",
+    return ["fit", "configs/demo.yaml", f"output_dir={tmp_path}", "name=f",
+            "fit.stop.max_steps=2", "fit.stop.time_budget_s=0", "fit.compile=false",
+            "fit.eval_every=1", "fit.checkpoint_every=1",
             "--dataset", dataset, *extra]
 
 
@@ -152,7 +154,7 @@ def test_resume_continues_from_checkpoint(tmp_path, dataset, capsys):
     code, _, err = _run(_fit_args(tmp_path, dataset), capsys)
     assert code == 0, err
     args = _fit_args(tmp_path, dataset, "--resume")
-    args[args.index("fit.steps=2")] = "fit.steps=4"
+    args[args.index("fit.stop.max_steps=2")] = "fit.stop.max_steps=4"
     code, out, err = _run(args, capsys)
     assert code == 0, err
     assert "resumed at step 2/4" in out
@@ -165,7 +167,7 @@ def test_overrides_may_follow_the_options(tmp_path, dataset, capsys):
     apply; an unknown option is still a usage error."""
     out = tmp_path / "fit_here"
     code, _, err = _run(["fit", "configs/demo.yaml", "--dataset", dataset, "--out", out,
-                         "fit.steps=2", "fit.compile=false"], capsys)
+                         "fit.stop.max_steps=2", "fit.compile=false"], capsys)
     assert code == 0, err
     assert json.loads((out / "metrics.json").read_text())["steps"] == 2
     with pytest.raises(SystemExit) as exc:

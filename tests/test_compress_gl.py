@@ -12,14 +12,13 @@ import pytest
 import torch
 
 from invrender.ops.compress import (
-    angular_error_deg,
     decode_bc1,
     decode_bc5,
     decode_normals_bc5,
     encode_bc1,
     encode_normals_bc5,
-    psnr,
 )
+from invrender.ops.metrics import angular_error_deg, psnr
 from tests import gl_utils
 from tests.test_texture_gl import RGBA, TEXTURE_2D, GLFunctions
 
@@ -169,8 +168,11 @@ def test_our_encoders_beat_the_drivers(texels):
     37.5 dB), BC5 normals 0.39° mean angular error (its: 0.53°); here on 64² crops. (A
     hardware driver's compressor may be better than Mesa's: the margin applies there.)"""
     from invrender.data.procedural import procedural_maps
+    from invrender.mapping.height import normal_from_height
+    from invrender.mapping.metric import affine_metric
 
-    maps = procedural_maps(128, 0.02, (2.0, 2.0), seed=0)
+    metric = affine_metric((2.0, 2.0), (128, 128))  # the demo's 2 × 2 quad
+    maps = procedural_maps(128, lambda h: normal_from_height(h, 0.02, metric), seed=0)
     albedo = maps.albedo.float()[:64, :64]
     normal = maps.normal.float()[:64, :64]
     a8 = torch.round(albedo * 255).to(torch.uint8).numpy()

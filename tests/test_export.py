@@ -1,5 +1,5 @@
 """Export package: round trip, manifest, glb contents and uv orientation, 16-bit height,
-user errors, and atomicity of the whole directory."""
+user errors, and atomicity of the whole directory (:func:`invrender.io.atomic_directory`)."""
 
 from __future__ import annotations
 
@@ -15,11 +15,15 @@ import torch
 import invrender.export.package as package_mod
 from invrender.errors import InvrenderError
 from invrender.export import FILES, FORMAT_VERSION, export_package, load_package
-from invrender.io import linear_to_srgb, read_json, read_png, write_json
-from invrender.scene.maps import MaterialMaps, normal_from_height
+from invrender.io import atomic_directory, linear_to_srgb, read_json, read_png, write_json
+from invrender.mapping.height import normal_from_height
+from invrender.mapping.metric import affine_metric
+from invrender.scene.maps import MaterialMaps
 from invrender.scene.mesh import Mesh
+from invrender.shading.models import Material
+from invrender.shading.settings import AlphaSettings
 
-MATERIAL = {"model": "lambert_ggx", "k_s": 0.25}
+MATERIAL = Material("lambert_ggx", {"k_s": 0.25})
 HEIGHT_SCALE = 0.03
 
 
@@ -49,7 +53,7 @@ def random_maps(h: int = 12, w: int = 16, seed: int = 0, mesh: Mesh | None = Non
         albedo=torch.rand(h, w, 3, generator=g),
         roughness=torch.rand(h, w, 1, generator=g) * 0.9 + 0.05,
         height=height,
-        normal=normal_from_height(height, HEIGHT_SCALE, uv_scale),
+        normal=normal_from_height(height, HEIGHT_SCALE, affine_metric(uv_scale, (h, w))),
     )
 
 
@@ -82,7 +86,8 @@ def test_round_trip_maps_mesh_material(exported):
     # the file's normals survive (not re-derived from the faces)
     torch.testing.assert_close(pkg.mesh.normals, mesh.normals, atol=1e-6, rtol=0)
     torch.testing.assert_close(pkg.mesh.tangents, mesh.tangents, atol=1e-5, rtol=0)
-    assert pkg.material == MATERIAL
+    assert pkg.material == MATERIAL and pkg.model == "lambert_ggx"
+    assert pkg.constants == {"k_s": 0.25}
     assert pkg.height_scale == HEIGHT_SCALE
     assert pkg.manifest == manifest
     assert pkg.uv_scale == pytest.approx(mesh.uv_scale())
@@ -95,6 +100,7 @@ def test_manifest_fields(exported):
     assert manifest["format_version"] == FORMAT_VERSION
     assert manifest["model"] == "lambert_ggx"
     assert manifest["constants"] == {"k_s": 0.25}
+    assert manifest["material"] == {"model": "lambert_ggx", "k_s": 0.25}
     assert manifest["height_scale"] == HEIGHT_SCALE
     assert manifest["uv_scale"] == pytest.approx(list(mesh.uv_scale()))
     assert manifest["resolution"] == [12, 16]
@@ -113,7 +119,7 @@ def test_manifest_fields(exported):
 def test_k_s_defaults_to_zero(tmp_path):
     mesh = wavy_mesh()
     manifest = export_package(tmp_path / "p", mesh, random_maps(mesh=mesh),
-                              {"model": "lambert_ggx"}, 0.0)
+                              Material("lambert_ggx"), 0.0)
     assert manifest["constants"] == {"k_s": 0.0}
 
 
@@ -269,7 +275,10 @@ def test_bad_inputs():
     with pytest.raises(InvrenderError, match="roughness"):
         export_package("unused", mesh, nan, MATERIAL, HEIGHT_SCALE)
     with pytest.raises(InvrenderError, match="unknown"):
-        export_package("unused", mesh, maps, {"model": "phong_magic"}, HEIGHT_SCALE)
+        Material("phong_magic")
+    with pytest.raises(InvrenderError, match="must be a Material") as e:
+        export_package("unused", mesh, maps, {"model": "lambert_ggx"}, HEIGHT_SCALE)
+    assert "\n" not in str(e.value)
     with pytest.raises(InvrenderError, match="height_scale"):
         export_package("unused", mesh, maps, MATERIAL, -1.0)
     assert not Path("unused").exists()
@@ -291,7 +300,7 @@ def test_failed_export_keeps_the_old_package(exported, monkeypatch, step):
     monkeypatch.setattr(package_mod, step, boom)
     other = random_maps(seed=7, mesh=mesh)
     with pytest.raises(OSError, match="simulated"):
-        export_package(out, mesh, other, {"model": "lambert_ggx", "k_s": 0.5}, 0.1)
+        export_package(out, mesh, other, Material("lambert_ggx", {"k_s": 0.5}), 0.1)
     assert calls == [step]  # it did fail midway, after writing the EXRs
     assert snapshot(out) == before
     pkg = load_package(out)
@@ -314,10 +323,10 @@ def test_re_export_replaces_package_and_keeps_foreign_files(exported):
     (out / "extra").mkdir()
     (out / "extra" / "a.txt").write_text("a")
     new = random_maps(seed=3, mesh=mesh)
-    export_package(out, mesh, new, {"model": "lambert_ggx", "k_s": 0.5}, 0.1)
+    export_package(out, mesh, new, Material("lambert_ggx", {"k_s": 0.5}), 0.1)
     pkg = load_package(out)
     torch.testing.assert_close(pkg.maps["albedo"], new.albedo, atol=1e-6, rtol=0)
-    assert pkg.material["k_s"] == 0.5 and pkg.height_scale == 0.1
+    assert pkg.constants["k_s"] == 0.5 and pkg.height_scale == 0.1
     assert (out / "notes.txt").read_text() == "mine"
     assert (out / "extra" / "a.txt").read_text() == "a"
     assert sorted(p.name for p in out.parent.iterdir()) == ["pkg"]
@@ -356,7 +365,7 @@ def test_any_model_round_trips_its_parameter_maps(tmp_path):
 
     mesh = wavy_mesh()
     maps = phong_maps(mesh)
-    manifest = export_package(tmp_path / "p", mesh, maps, {"model": "phong"}, HEIGHT_SCALE)
+    manifest = export_package(tmp_path / "p", mesh, maps, Material("phong"), HEIGHT_SCALE)
     assert manifest["model"] == "phong" and manifest["constants"] == {}
     assert manifest["parameters"] == ["albedo", "specular", "shininess"]
     assert manifest["diffuse_param"] == "albedo"
@@ -372,7 +381,7 @@ def test_any_model_round_trips_its_parameter_maps(tmp_path):
     # a model's constants get their defaults
     ct = {k: maps[k] for k in ("albedo", "height", "normal")}
     ct["roughness"] = maps["shininess"] / 400
-    m = export_package(tmp_path / "ct", mesh, ct, {"model": "cook_torrance_ggx_smith_dielectric"},
+    m = export_package(tmp_path / "ct", mesh, ct, Material("cook_torrance_ggx_smith_dielectric"),
                        HEIGHT_SCALE)
     assert m["constants"] == {"k_s": 0.5, "eta": 1.5}
     assert load_package(tmp_path / "ct").constants == {"k_s": 0.5, "eta": 1.5}
@@ -383,17 +392,23 @@ def test_missing_or_foreign_maps_are_errors(tmp_path):
     maps = phong_maps(mesh)
     del maps["specular"]
     with pytest.raises(InvrenderError, match="specular") as e:
-        export_package(tmp_path / "p", mesh, maps, {"model": "phong"}, HEIGHT_SCALE)
+        export_package(tmp_path / "p", mesh, maps, Material("phong"), HEIGHT_SCALE)
     assert "\n" not in str(e.value)
     with pytest.raises(InvrenderError, match="sigma"):
         export_package(tmp_path / "p", mesh, {**phong_maps(mesh), "sigma": maps["height"]},
-                       {"model": "phong"}, HEIGHT_SCALE)
+                       Material("phong"), HEIGHT_SCALE)
+    base = random_maps(mesh=mesh).as_dict()
     with pytest.raises(ValueError, match=r"\[H, W, 1\]"):
-        export_package(tmp_path / "p", mesh, random_maps(mesh=mesh), MATERIAL, HEIGHT_SCALE,
-                       alpha=torch.ones(12, 16, 3))
-    with pytest.raises(InvrenderError, match="alpha_mode"):
-        export_package(tmp_path / "p", mesh, random_maps(mesh=mesh), MATERIAL, HEIGHT_SCALE,
-                       alpha=torch.ones(12, 16, 1), alpha_mode="premultiplied")
+        export_package(tmp_path / "p", mesh, {**base, "alpha": torch.ones(12, 16, 3)}, MATERIAL,
+                       HEIGHT_SCALE)
+    with pytest.raises(InvrenderError, match="AlphaSettings.mode"):
+        AlphaSettings("premultiplied")
+    with pytest.raises(InvrenderError, match="needs an alpha map"):
+        export_package(tmp_path / "p", mesh, base, MATERIAL, HEIGHT_SCALE,
+                       alpha=AlphaSettings("test"))
+    with pytest.raises(InvrenderError, match="'opaque' would ignore"):
+        export_package(tmp_path / "p", mesh, {**base, "alpha": torch.ones(12, 16, 1)}, MATERIAL,
+                       HEIGHT_SCALE, alpha=AlphaSettings("opaque"))
     assert not (tmp_path / "p").exists()
 
 
@@ -403,8 +418,9 @@ def test_alpha_and_light_map_round_trip(tmp_path):
     g = torch.Generator().manual_seed(11)
     alpha = torch.rand(12, 16, 1, generator=g)
     light = 2.0 * torch.rand(24, 32, 3, generator=g)  # its own resolution
-    manifest = export_package(tmp_path / "p", mesh, maps, MATERIAL, HEIGHT_SCALE, alpha=alpha,
-                              lightmap=light, alpha_mode="test", alpha_cutoff=0.3)
+    manifest = export_package(tmp_path / "p", mesh, {**maps.as_dict(), "alpha": alpha,
+                                                     "lightmap": light}, MATERIAL, HEIGHT_SCALE,
+                              alpha=AlphaSettings("test", 0.3))
     assert manifest["alpha"]["mode"] == "test" and manifest["alpha"]["cutoff"] == 0.3
     assert "straight" in manifest["alpha"]["convention"]
     assert manifest["lightmap"]["multiplies"] == "albedo"
@@ -415,6 +431,7 @@ def test_alpha_and_light_map_round_trip(tmp_path):
     torch.testing.assert_close(pkg.alpha, alpha, atol=0, rtol=0)
     torch.testing.assert_close(pkg.lightmap, light, atol=0, rtol=0)
     assert pkg.alpha_mode == "test" and pkg.alpha_cutoff == 0.3
+    assert pkg.alpha_settings == AlphaSettings("test", 0.3)
     # the glb carries the alpha map in baseColor's A, as MASK with the cutoff
     tree, _ = read_glb(tmp_path / "p" / "material.glb")
     mat = tree["materials"][0]
@@ -425,7 +442,8 @@ def test_alpha_and_light_map_round_trip(tmp_path):
     rgba = np.asarray(tm.visual.material.baseColorTexture.convert("RGBA"), dtype=np.float64)
     assert np.abs(rgba[..., 3] - np.round(alpha[..., 0].numpy() * 255)).max() <= 1
     # blend is glTF's BLEND
-    export_package(tmp_path / "b", mesh, maps, MATERIAL, HEIGHT_SCALE, alpha=alpha)
+    export_package(tmp_path / "b", mesh, {**maps.as_dict(), "alpha": alpha}, MATERIAL,
+                   HEIGHT_SCALE)
     tree, _ = read_glb(tmp_path / "b" / "material.glb")
     assert tree["materials"][0]["alphaMode"] == "BLEND"
     assert load_package(tmp_path / "b").alpha_mode == "blend"
@@ -434,11 +452,11 @@ def test_alpha_and_light_map_round_trip(tmp_path):
 def test_glb_roughness_and_metallic_of_other_models(tmp_path):
     import trimesh
 
-    from invrender.export.package import gltf_roughness
+    from invrender.export.gltf import gltf_roughness
 
     mesh = wavy_mesh()
     maps = phong_maps(mesh)
-    export_package(tmp_path / "p", mesh, maps, {"model": "blinn_phong"}, HEIGHT_SCALE)
+    export_package(tmp_path / "p", mesh, maps, Material("blinn_phong"), HEIGHT_SCALE)
     tm = trimesh.load(tmp_path / "p" / "material.glb", force="mesh", process=False)
     mr = np.asarray(tm.visual.material.metallicRoughnessTexture.convert("RGB"), np.float64)
     want = np.round(255 * (2.0 / (maps["shininess"].numpy() + 2.0)) ** 0.25)[..., 0]
@@ -449,7 +467,7 @@ def test_glb_roughness_and_metallic_of_other_models(tmp_path):
     export_package(tmp_path / "m", mesh, {"base_color": base.albedo, "roughness": base.roughness,
                                           "metallic": metal, "height": base.height,
                                           "normal": base.normal},
-                   {"model": "principled"}, HEIGHT_SCALE)
+                   Material("principled"), HEIGHT_SCALE)
     tm = trimesh.load(tmp_path / "m" / "material.glb", force="mesh", process=False)
     mr = np.asarray(tm.visual.material.metallicRoughnessTexture.convert("RGB"), np.float64)
     assert np.abs(mr[..., 2] - np.round(metal[..., 0].numpy() * 255)).max() <= 1
@@ -458,7 +476,7 @@ def test_glb_roughness_and_metallic_of_other_models(tmp_path):
 def test_re_export_of_another_model_drops_the_old_maps(exported):
     out, mesh, _, _ = exported
     (out / "notes.txt").write_text("mine")
-    export_package(out, mesh, phong_maps(mesh), {"model": "phong"}, HEIGHT_SCALE)
+    export_package(out, mesh, phong_maps(mesh), Material("phong"), HEIGHT_SCALE)
     names = {p.name for p in out.iterdir()}
     assert "roughness.exr" not in names and {"specular.exr", "notes.txt"} <= names
     assert load_package(out).model == "phong"
@@ -474,3 +492,69 @@ def test_format_version_1_packages_still_load(exported):
     pkg = load_package(out)
     torch.testing.assert_close(pkg.maps["roughness"], maps.roughness, atol=1e-6, rtol=0)
     assert pkg.model == "lambert_ggx" and pkg.constants == {"k_s": 0.25}
+
+
+def test_unknown_model_or_constant_in_a_manifest_is_one_line_error(exported):
+    out = exported[0]
+    m = read_json(out / "manifest.json")
+    write_json(out / "manifest.json", {**m, "model": "future_model"})
+    with pytest.raises(InvrenderError, match="future_model") as e:
+        load_package(out)
+    assert "\n" not in str(e.value) and "export" in str(e.value)
+    write_json(out / "manifest.json", {**m, "constants": {"k_s": 0.25, "warp": 1.0}})
+    with pytest.raises(InvrenderError, match="warp"):
+        load_package(out)
+
+
+# --------------------------------------------------------------------------- atomic_directory
+
+
+def test_atomic_directory_creates_and_replaces(tmp_path):
+    target = tmp_path / "out"
+    with atomic_directory(target) as stage:
+        assert stage.parent == tmp_path and stage != target and not target.exists()
+        (stage / "a.txt").write_text("one")
+    assert (target / "a.txt").read_text() == "one"
+    target.chmod(0o750)
+    with atomic_directory(target) as stage:
+        (stage / "b.txt").write_text("two")
+        assert (target / "a.txt").read_text() == "one"  # the old one stays until the end
+    assert sorted(p.name for p in target.iterdir()) == ["b.txt"]
+    assert target.stat().st_mode & 0o777 == 0o750  # the old directory's mode
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # nothing left over
+
+
+def test_atomic_directory_failure_leaves_the_old_one(tmp_path):
+    target = tmp_path / "out"
+    target.mkdir()
+    (target / "keep.txt").write_text("old")
+    with pytest.raises(RuntimeError, match="midway"):
+        with atomic_directory(target) as stage:
+            (stage / "partial.txt").write_text("half")
+            raise RuntimeError("midway")
+    assert [p.name for p in target.iterdir()] == ["keep.txt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    with pytest.raises(RuntimeError):
+        with atomic_directory(tmp_path / "new"):
+            raise RuntimeError("first write fails")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no partial "new"
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(InvrenderError, match="is a file") as e:
+        with atomic_directory(tmp_path / "file"):
+            pass
+    assert "\n" not in str(e.value)
+
+
+def test_atomic_directory_without_an_atomic_exchange(tmp_path, monkeypatch):
+    """Where the system has no RENAME_EXCHANGE the swap is two renames, with the same
+    outcome."""
+    import invrender.io as io_mod
+
+    monkeypatch.setattr(io_mod, "_exchange", lambda a, b: False)
+    target = tmp_path / "out"
+    target.mkdir()
+    (target / "old.txt").write_text("old")
+    with atomic_directory(target) as stage:
+        (stage / "new.txt").write_text("new")
+    assert [p.name for p in target.iterdir()] == ["new.txt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]

@@ -77,7 +77,8 @@ def test_fit_converges_and_improves_every_map(dataset, tmp_path):
     assert rows[0].startswith("step,seconds,loss") and len(rows) == 81
     # seconds count from the start of the fit (set-up included), increasing
     secs = [float(r.split(",")[1]) for r in rows[1:]]
-    assert secs[0] >= f.setup_seconds and all(b >= a for a, b in zip(secs, secs[1:]))
+    assert secs[0] >= f.setup_seconds
+    assert all(b >= a for a, b in zip(secs[:-1], secs[1:], strict=True))
 
 
 def test_every_parameter_level_gets_a_gradient(dataset, tmp_path):
@@ -91,12 +92,13 @@ def test_every_parameter_level_gets_a_gradient(dataset, tmp_path):
 
 
 def test_time_budget_and_convergence_stop_the_fit(dataset, tmp_path):
-    timed = replace(fit_config(), stop=StopConfig(max_steps=100000, time_budget_s=4.0,
-                                                  tolerance=0.0))
-    f = Fitter(dataset, timed, tmp_path / "a")
+    f = Fitter(dataset, fit_config(), tmp_path / "a")
+    budget = f.setup_seconds + 3.0  # the budget counts the set-up too
+    f.cfg = replace(f.cfg, stop=StopConfig(max_steps=100000, time_budget_s=budget,
+                                           tolerance=0.0))
     m = f.run(progress=False)
     assert m["stop_reason"].startswith("time_budget") and 4 <= m["steps"] < 100000
-    assert m["fit_seconds"] < 4.0 * 1.3 + 2.0
+    assert m["fit_seconds"] < 1.3 * budget + 1.0
     assert m["planned_steps"] == m["steps"]
     conv = replace(fit_config(), stop=StopConfig(max_steps=100000, time_budget_s=0.0,
                                                  tolerance=0.5, patience=5))
@@ -215,7 +217,7 @@ def test_float64_inputs_stay_float64_on_their_device(dataset):
     assert gb.uv.device == mesh64.positions.device
     batch = make_batch([gb], [[0]], [[fr.lights]], None)
     fixed = prepare_fixed(batch, (32, 32), RenderSettings())
-    assert fixed.light_scale.dtype == torch.float64
+    assert fixed.light.weight.dtype == torch.float64
     true = {k: v.double() for k, v in dataset.load_true_maps().as_dict().items()}
     table = texel_table(true, dataset.material.spec).requires_grad_(True)
     out = render_fixed(table, fixed, dataset.material)
@@ -226,16 +228,15 @@ def test_float64_inputs_stay_float64_on_their_device(dataset):
 
 @pytest.mark.slow
 def test_compiled_shading_matches_eager(dataset, tmp_path):
-    from invrender.fit.outputs import compiled_shading
-    from invrender.render.core import shade_texels
+    from invrender.render.core import compiled_kernel
 
-    fn = compiled_shading()
-    if fn is shade_texels:
+    kernel = compiled_kernel()
+    if kernel is None:
         pytest.skip("torch.compile is unavailable here")
     f = Fitter(dataset, fit_config(), tmp_path / "fit")
     maps = f.params()
     eager = f.render(f.train, maps)
-    f.shade_fn = fn
+    f.kernel = kernel
     compiled = f.render(f.train, maps)
     torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-6)
 

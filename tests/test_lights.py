@@ -12,7 +12,7 @@ import torch
 from invrender.data.dataset import _light
 from invrender.errors import InvrenderError
 from invrender.mapping.frame import surface_frame
-from invrender.render.core import shade_points
+from invrender.render.core import SurfacePoints, shade_points
 from invrender.render.image import render
 from invrender.scene import lights as L
 from invrender.scene.camera import Camera, look_at
@@ -218,8 +218,8 @@ def test_every_model_shades_through_the_core():
     for name, spec in MODELS.items():
         mat = Material(name)
         prm = {p.name: torch.full((p.channels,), p.default) for p in spec.params}
-        out = shade_points(mat, _texels(mat, prm, 2, torch.float32), _frame(n), x,
-                           torch.nn.functional.normalize(v, dim=-1), ALL, settings)
+        points = SurfacePoints(x, torch.nn.functional.normalize(v, dim=-1), _frame(n))
+        out = shade_points(mat, _texels(mat, prm, 2, torch.float32), points, ALL, settings)
         assert out.shape == (2, 3) and torch.isfinite(out).all() and (out > 0).all(), name
 
 

@@ -1,4 +1,4 @@
-"""Images: the PyTorch renderer (:func:`invrender.shading.render.render`) against
+"""Images: the PyTorch renderer (:func:`invrender.render.image.render`) against
 Mitsuba 3's ``direct`` integrator, for every light type on a sphere and on the quad,
 and for the plugin-backed models through the dataset writer (``render_frames``).
 
@@ -33,11 +33,11 @@ from invrender.data.mitsuba_scene import (
     render_frames,
     sensor_dict,
 )
+from invrender.render.gbuffer import build_gbuffer
+from invrender.render.image import render
 from invrender.scene import lights as L
 from invrender.scene.camera import Camera, look_at
 from invrender.scene.mesh import Mesh, make_quad
-from invrender.render.gbuffer import build_gbuffer
-from invrender.render.image import render
 from invrender.shading.models import DEFAULT_MODEL, Material
 from invrender.shading.settings import RenderSettings
 from tests import mitsuba_utils

@@ -31,8 +31,8 @@ from invrender.data.mitsuba_scene import (
 from invrender.data.procedural import procedural_maps
 from invrender.mapping.height import normal_from_height
 from invrender.mapping.metric import texel_metric
-from invrender.render.image import render as render_image
 from invrender.ops.raster import interpolate, rasterize
+from invrender.render.image import render as render_image
 from invrender.scene import Camera, MaterialMaps, Mesh, PointLight, look_at, make_quad
 from invrender.shading import DEFAULT_MODEL, Material, RenderSettings
 from tests import mitsuba_utils

@@ -1,6 +1,7 @@
 """Alpha maps (alpha test, premultiplied "over" blending) and light maps in the viewer,
 against numpy/torch evaluations at the pixel centres and against the PyTorch renderer
-(:func:`invrender.shading.render.render`) of the same package, camera and lights."""
+(:func:`invrender.render.image.render`) of the same package, camera, lights and
+settings."""
 
 from __future__ import annotations
 
@@ -14,19 +15,35 @@ import torch
 from invrender.errors import InvrenderError
 from invrender.export.package import Package, export_package, load_package
 from invrender.ops.texture import sample
+from invrender.render.image import render as torch_render
 from invrender.scene.camera import Camera
 from invrender.scene.lights import PointLight
 from invrender.scene.mesh import Mesh, make_quad
-from invrender.shading.render import render as torch_render
-from invrender.viewer.runtime import Viewer
+from invrender.shading.models import Material
+from invrender.shading.settings import AlphaSettings, RenderSettings, TextureFilter
+from invrender.viewer import Viewer
 from tests.gl_utils import psnr_peak
-from tests.test_viewer import bumpy_maps, interior, oblique_camera, plane_hits, texel_grid
+from tests.test_viewer import (
+    bumpy_maps,
+    interior,
+    oblique_camera,
+    plane_hits,
+    texel_grid,
+    torch_maps,
+)
 
 SIZE = 48
 BACKGROUND = (0.2, 0.3, 0.45)
 LIGHTS = [PointLight([0.7, 1.4, 0.9], [3.0, 3.0, 3.0]),
           PointLight([-0.9, 1.0, -0.4], [1.0, 1.5, 2.0], kc=0.5, kl=0.3, kq=0.8)]
 CUTOFF = 0.5
+#: Bilinear lookups on both sides (the oblique view is minified in places, where GL's
+#: and our mipmapping differ).
+BILINEAR = TextureFilter(mip="none")
+
+
+def settings(supersample: int, background=(0.0, 0.0, 0.0)) -> RenderSettings:
+    return RenderSettings(supersample=supersample, background=background, texture=BILINEAR)
 
 # Measured on Mesa llvmpipe (LLVM 15, float32 textures and framebuffer): viewer vs
 # torch render, PSNR with the reference's peak as the signal (unclipped), 48² at 2×2
@@ -60,20 +77,26 @@ def smooth_lightmap(res: int = 32) -> torch.Tensor:
 
 
 def package(tmp_path: Path, name: str = "pkg", model: str = "lambert_ggx",
-            maps: dict | None = None, **kwargs) -> Package:
-    maps = maps if maps is not None else bumpy_maps(32).as_dict()
-    material = {"model": model, "k_s": 0.3} if model == "lambert_ggx" else {"model": model}
-    export_package(tmp_path / name, make_quad(2.0), maps, material, 0.1, **kwargs)
+            maps: dict | None = None, alpha_map: torch.Tensor | None = None,
+            lightmap: torch.Tensor | None = None, alpha: AlphaSettings | None = None
+            ) -> Package:
+    maps = dict(maps if maps is not None else bumpy_maps(32).as_dict())
+    if alpha_map is not None:
+        maps["alpha"] = alpha_map
+    if lightmap is not None:
+        maps["lightmap"] = lightmap
+    material = Material(model, {"k_s": 0.3} if model == "lambert_ggx" else {})
+    export_package(tmp_path / name, make_quad(2.0), maps, material, 0.1, alpha=alpha)
     return load_package(tmp_path / name)
 
 
-def torch_reference(pkg: Package, cam: Camera, lights, supersample: int, **kwargs
-                    ) -> np.ndarray:
-    """The PyTorch renderer of the package: per-fragment shading with the normal map."""
-    params = {**pkg.params, **pkg.constants}
+def torch_reference(pkg: Package, cam: Camera, lights, render_settings: RenderSettings,
+                    alpha: AlphaSettings | None = None) -> np.ndarray:
+    """The PyTorch renderer of the package (its alpha and light maps included): per
+    sample shading with the normal map."""
     with torch.no_grad():
-        out = torch_render(pkg.mesh, cam, pkg.model, params, lights,
-                           normal_map=pkg.maps["normal"], supersample=supersample, **kwargs)
+        out = torch_render(pkg.mesh, cam, lights, pkg.material, torch_maps(pkg),
+                           render_settings, alpha=alpha)
     return out.numpy()
 
 
@@ -89,14 +112,15 @@ def alpha_at_pixels(pkg: Package, cam: Camera) -> np.ndarray:
 
 @pytest.mark.gl
 def test_alpha_test_discards_texels_below_the_cutoff(gl_ctx, tmp_path):
-    pkg = package(tmp_path, alpha=block_alpha(), alpha_mode="test", alpha_cutoff=CUTOFF)
+    pkg = package(tmp_path, alpha_map=block_alpha(), alpha=AlphaSettings("test", CUTOFF))
     assert pkg.alpha_mode == "test" and pkg.alpha_cutoff == CUTOFF
+    assert pkg.alpha_settings == AlphaSettings("test", CUTOFF)
     cam = oblique_camera(SIZE, eye=(0.5, 1.9, 1.7))
-    with Viewer(pkg, SIZE, SIZE, ctx=gl_ctx, supersample=1, background=BACKGROUND) as viewer:
-        assert viewer.alpha_mode == "test"  # on by default: the package has an alpha map
+    with Viewer(pkg, SIZE, SIZE, settings(1, BACKGROUND), ctx=gl_ctx) as viewer:
+        assert viewer.alpha.mode == "test"  # on by default: the package has an alpha map
         tested = viewer.render_rgba(cam, LIGHTS, "normal")
-    with Viewer(pkg, SIZE, SIZE, ctx=gl_ctx, supersample=1, background=BACKGROUND,
-                alpha_mode="opaque") as viewer:
+    with Viewer(pkg, SIZE, SIZE, settings(1, BACKGROUND), AlphaSettings("opaque"),
+                ctx=gl_ctx) as viewer:
         opaque = viewer.render_rgba(cam, LIGHTS, "normal")
     alpha = alpha_at_pixels(pkg, cam)
     inside = interior(opaque[..., 3])
@@ -114,12 +138,11 @@ def test_alpha_test_discards_texels_below_the_cutoff(gl_ctx, tmp_path):
 
 @pytest.mark.gl
 def test_alpha_test_matches_pytorch_render(gl_ctx, tmp_path):
-    pkg = package(tmp_path, alpha=block_alpha(), alpha_mode="test", alpha_cutoff=CUTOFF)
+    pkg = package(tmp_path, alpha_map=block_alpha(), alpha=AlphaSettings("test", CUTOFF))
     cam = oblique_camera(SIZE)
-    with Viewer(pkg, SIZE, SIZE, ctx=gl_ctx, supersample=2, background=BACKGROUND) as viewer:
+    with Viewer(pkg, SIZE, SIZE, settings(2, BACKGROUND), ctx=gl_ctx) as viewer:
         got = viewer.render_rgba(cam, LIGHTS, "normal")
-    want = torch_reference(pkg, cam, LIGHTS, 2, alpha_map=pkg.alpha, alpha_mode="test",
-                           alpha_cutoff=CUTOFF, background=BACKGROUND)
+    want = torch_reference(pkg, cam, LIGHTS, settings(2, BACKGROUND), pkg.alpha_settings)
     psnr = psnr_peak(got, want)
     print(f"alpha test: viewer vs torch render PSNR {psnr:.2f} dB")
     assert psnr >= PSNR_ALPHA_TEST_DB
@@ -130,12 +153,12 @@ def test_alpha_test_matches_pytorch_render(gl_ctx, tmp_path):
 
 @pytest.mark.gl
 def test_alpha_blend_composites_over_the_background(gl_ctx, tmp_path):
-    pkg = package(tmp_path, alpha=smooth_alpha(), alpha_mode="blend")
+    pkg = package(tmp_path, alpha_map=smooth_alpha(), alpha=AlphaSettings("blend"))
     cam = oblique_camera(SIZE, eye=(0.5, 1.9, 1.7))
-    with Viewer(pkg, SIZE, SIZE, ctx=gl_ctx, supersample=1, background=BACKGROUND) as viewer:
-        assert viewer.alpha_mode == "blend"
+    with Viewer(pkg, SIZE, SIZE, settings(1, BACKGROUND), ctx=gl_ctx) as viewer:
+        assert viewer.alpha.mode == "blend"
         blended = viewer.render_rgba(cam, LIGHTS, "normal")
-    with Viewer(pkg, SIZE, SIZE, ctx=gl_ctx, supersample=1, alpha_mode="opaque") as viewer:
+    with Viewer(pkg, SIZE, SIZE, settings(1), AlphaSettings("opaque"), ctx=gl_ctx) as viewer:
         opaque = viewer.render_rgba(cam, LIGHTS, "normal")  # over black: L itself
     alpha = alpha_at_pixels(pkg, cam)
     inside = interior(opaque[..., 3])
@@ -153,12 +176,12 @@ def test_alpha_blend_composites_over_the_background(gl_ctx, tmp_path):
 
 @pytest.mark.gl
 def test_alpha_blend_matches_pytorch_render(gl_ctx, tmp_path):
-    pkg = package(tmp_path, alpha=smooth_alpha())
+    pkg = package(tmp_path, alpha_map=smooth_alpha())
+    assert pkg.alpha_settings == AlphaSettings("blend")  # the default with an alpha map
     cam = oblique_camera(SIZE)
-    with Viewer(pkg, SIZE, SIZE, ctx=gl_ctx, supersample=2, background=BACKGROUND) as viewer:
+    with Viewer(pkg, SIZE, SIZE, settings(2, BACKGROUND), ctx=gl_ctx) as viewer:
         got = viewer.render_rgba(cam, LIGHTS, "normal")
-    want = torch_reference(pkg, cam, LIGHTS, 2, alpha_map=pkg.alpha, alpha_mode="blend",
-                           background=BACKGROUND)
+    want = torch_reference(pkg, cam, LIGHTS, settings(2, BACKGROUND), AlphaSettings("blend"))
     psnr = psnr_peak(got, want)
     print(f"alpha blend: viewer vs torch render PSNR {psnr:.2f} dB")
     assert psnr >= PSNR_BLEND_DB
@@ -187,23 +210,25 @@ def two_layer_mesh(near_first: bool) -> Mesh:
 def test_alpha_blend_shows_the_nearest_layer_in_any_draw_order(gl_ctx, tmp_path):
     """The documented caveat: no sorting; the depth pre-pass keeps the nearest surface,
     which blends over the background whatever the triangle order (as the torch
-    renderer does), so a layer behind a transparent one does not show through."""
+    renderer does), so a layer behind a transparent one does not show through. (The
+    torch side traces no shadows here: the viewer draws none.)"""
     maps = bumpy_maps(32).as_dict()
     images = []
     for near_first in (True, False):
         name = f"layers_{near_first}"
-        export_package(tmp_path / name, two_layer_mesh(near_first), maps,
-                       {"model": "lambert_ggx", "k_s": 0.3}, 0.1, alpha=smooth_alpha())
+        export_package(tmp_path / name, two_layer_mesh(near_first),
+                       {**maps, "alpha": smooth_alpha()}, Material("lambert_ggx", {"k_s": 0.3}),
+                       0.1)
         pkg = load_package(tmp_path / name)
         cam = oblique_camera(SIZE, eye=(0.3, 2.0, 1.2))
-        with Viewer(pkg, SIZE, SIZE, ctx=gl_ctx, supersample=2,
-                    background=BACKGROUND) as viewer:
+        with Viewer(pkg, SIZE, SIZE, settings(2, BACKGROUND), ctx=gl_ctx) as viewer:
             images.append(viewer.render_rgba(cam, LIGHTS, "none"))
     np.testing.assert_allclose(images[0], images[1], rtol=0, atol=1e-6)
+    no_shadows = RenderSettings(supersample=2, background=BACKGROUND, shadows="off",
+                                texture=BILINEAR)
+    maps = {**pkg.params, "alpha": pkg.alpha}  # technique "none": no normal map
     with torch.no_grad():
-        want = torch_render(pkg.mesh, cam, "lambert_ggx", {**pkg.params, **pkg.constants},
-                            LIGHTS, alpha_map=pkg.alpha, background=BACKGROUND,
-                            supersample=2).numpy()
+        want = torch_render(pkg.mesh, cam, LIGHTS, pkg.material, maps, no_shadows).numpy()
     psnr = psnr_peak(images[1], want)
     print(f"two layers, blend: viewer vs torch render PSNR {psnr:.2f} dB")
     assert psnr >= PSNR_LAYERS_DB
@@ -225,11 +250,11 @@ def test_light_map_adds_diffuse_times_light_map(gl_ctx, tmp_path, model):
     diffuse = "base_color" if model == "principled" else "albedo"
     assert pkg.manifest["lightmap"]["multiplies"] == diffuse
     cam = oblique_camera(SIZE, eye=(0.5, 1.9, 1.7))
-    with Viewer(pkg, SIZE, SIZE, ctx=gl_ctx, supersample=1) as viewer:
+    with Viewer(pkg, SIZE, SIZE, settings(1), ctx=gl_ctx) as viewer:
         assert viewer.use_lightmap  # on by default: the package has a light map
         lit = viewer.render_rgba(cam, LIGHTS, "normal")
         baked_only = viewer.render_rgba(cam, [], "normal")
-    with Viewer(pkg, SIZE, SIZE, ctx=gl_ctx, supersample=1, lightmap=False) as viewer:
+    with Viewer(pkg, SIZE, SIZE, settings(1), lightmap=False, ctx=gl_ctx) as viewer:
         direct = viewer.render_rgba(cam, LIGHTS, "normal")
     _, uv = plane_hits(cam)
     uv = torch.from_numpy(uv)
@@ -251,12 +276,11 @@ def test_light_map_matches_pytorch_render(gl_ctx, tmp_path, model):
         maps["base_color"] = maps.pop("albedo")
         maps["metallic"] = torch.full_like(maps["roughness"], 0.3)
     pkg = package(tmp_path, model=model, maps=maps, lightmap=smooth_lightmap(),
-                  alpha=smooth_alpha())
+                  alpha_map=smooth_alpha())
     cam = oblique_camera(SIZE)
-    with Viewer(pkg, SIZE, SIZE, ctx=gl_ctx, supersample=2, background=BACKGROUND) as viewer:
+    with Viewer(pkg, SIZE, SIZE, settings(2, BACKGROUND), ctx=gl_ctx) as viewer:
         got = viewer.render_rgba(cam, LIGHTS, "normal")
-    want = torch_reference(pkg, cam, LIGHTS, 2, light_map=pkg.lightmap, alpha_map=pkg.alpha,
-                           background=BACKGROUND)
+    want = torch_reference(pkg, cam, LIGHTS, settings(2, BACKGROUND))
     psnr = psnr_peak(got, want)
     print(f"light map + blend ({model}): viewer vs torch render PSNR {psnr:.2f} dB")
     assert psnr >= PSNR_LIGHTMAP_DB
@@ -270,16 +294,18 @@ def test_alpha_and_light_map_settings_errors(gl_ctx, tmp_path):
     plain = package(tmp_path, "plain")
     assert plain.alpha_mode == "opaque" and plain.lightmap is None
     with pytest.raises(InvrenderError, match="alpha map") as e:
-        Viewer(plain, 8, 8, ctx=gl_ctx, alpha_mode="blend")
+        Viewer(plain, 8, 8, alpha=AlphaSettings("blend"), ctx=gl_ctx)
     assert "\n" not in str(e.value)
     with pytest.raises(InvrenderError, match="light map"):
-        Viewer(plain, 8, 8, ctx=gl_ctx, lightmap=True)
-    with pytest.raises(InvrenderError, match="alpha_mode"):
-        Viewer(plain, 8, 8, ctx=gl_ctx, alpha_mode="premultiplied")
+        Viewer(plain, 8, 8, lightmap=True, ctx=gl_ctx)
+    with pytest.raises(InvrenderError, match="AlphaSettings.mode must be one of"):
+        AlphaSettings("premultiplied")
+    with pytest.raises(TypeError, match="AlphaSettings"):
+        Viewer(plain, 8, 8, alpha="blend", ctx=gl_ctx)
     # the cutoff is a viewer setting too: cutoff 0 keeps everything
-    pkg = package(tmp_path, "cut", alpha=block_alpha(), alpha_mode="test")
+    pkg = package(tmp_path, "cut", alpha_map=block_alpha(), alpha=AlphaSettings("test"))
     cam = oblique_camera(32)
-    with Viewer(pkg, 32, 32, ctx=gl_ctx, alpha_cutoff=0.0) as keep_all, \
-            Viewer(pkg, 32, 32, ctx=gl_ctx, alpha_mode="opaque") as opaque:
+    with Viewer(pkg, 32, 32, alpha=AlphaSettings("test", 0.0), ctx=gl_ctx) as keep_all, \
+            Viewer(pkg, 32, 32, alpha=AlphaSettings("opaque"), ctx=gl_ctx) as opaque:
         np.testing.assert_array_equal(keep_all.render_rgba(cam, LIGHTS, "normal"),
                                       opaque.render_rgba(cam, LIGHTS, "normal"))

@@ -1,12 +1,20 @@
-"""Export recovered material maps: glTF 2.0 (.glb) + EXR/PNG maps + manifest."""
+"""Export recovered material maps: glTF 2.0 (.glb) + EXR/PNG maps + manifest.
 
+- :mod:`invrender.export.package`: :class:`Package`, :func:`export_package` ``(out_dir,
+  mesh, maps, material, height_scale, *, alpha=None)``, :func:`load_package`;
+- :mod:`invrender.export.gltf`: :func:`glb_bytes`, the glb writer and its helpers.
+"""
+
+from invrender.export.gltf import glb_bytes, gltf_roughness
 from invrender.export.package import (
     FILES,
     FORMAT_VERSION,
     Package,
+    expected_channels,
     export_package,
-    glb_bytes,
     load_package,
+    map_file,
 )
 
-__all__ = ["FILES", "FORMAT_VERSION", "Package", "export_package", "glb_bytes", "load_package"]
+__all__ = ["FILES", "FORMAT_VERSION", "Package", "expected_channels", "export_package",
+           "glb_bytes", "gltf_roughness", "load_package", "map_file"]

@@ -13,7 +13,7 @@ the shading core (:func:`~invrender.render.core.shade_texels`) and the box filte
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -27,7 +27,13 @@ from invrender.ops.texture import (
     mip_operator,
     mip_table,
 )
-from invrender.render.core import frame_incident, shade_texels
+from invrender.render.core import (
+    Kernel,
+    LightSamples,
+    SurfacePoints,
+    frame_incident,
+    shade_texels,
+)
 from invrender.render.gbuffer import GBuffer, resolve
 from invrender.scene.lights import Light
 from invrender.shading.lights import Occlusion
@@ -139,10 +145,9 @@ class FixedShading:
     Attributes:
         lookup: ``[N, M]`` operator from the texel table (``M = R·R``, or every level of
             the pyramid when mipmapped) to the samples.
-        light_dir, light_scale: ``[N, F·K, 3]`` (``K`` light samples per frame, padded):
-            the direction toward each light sample and its weight ``E`` (a point light's
-            ``I / (kc + kl·d + kq·d²)``, an area light's stratified sample weights, …),
-            zero where the horizon rule or a shadow ray rejects it.
+        light: per sample, frame and light sample the direction and the weight ``E`` (a
+            point light's ``I / (kc + kl·d + kq·d²)``, an area light's stratified sample
+            weights, …), zero where the horizon rule or a shadow ray rejects it.
         minification: the largest texels-per-pixel of any sample.
         map_size: the maps' size when ``lookup`` reads the pyramid, else None.
     """
@@ -153,16 +158,17 @@ class FixedShading:
     weight: float
     frame: SurfaceFrame
     view_dir: torch.Tensor
-    light_dir: torch.Tensor
-    light_scale: torch.Tensor
-    frames: int
-    lights: int
+    light: LightSamples
     minification: float = 0.0
     map_size: tuple[int, int] | None = None
 
     @property
     def mipmapped(self) -> bool:
         return self.map_size is not None
+
+    @property
+    def frames(self) -> int:
+        return self.light.frames
 
     def look_up(self, texels_table: torch.Tensor) -> torch.Tensor:
         """``[N, C]`` map values at the samples from the ``[R·R, C]`` texel table
@@ -179,9 +185,11 @@ def _light_tables(batch: SampleBatch, settings: RenderSettings,
     per_camera = []
     for c, cam_lights in enumerate(batch.lights):
         sel = torch.nonzero(batch.sample_camera == c).squeeze(1)
-        per_camera.append((sel, *frame_incident(
-            cam_lights, batch.position[sel], batch.frame.normal[sel], batch.face_normal[sel],
-            settings, occlusion)))
+        fr = batch.frame
+        points = SurfacePoints(batch.position[sel], batch.view_dir[sel],
+                               SurfaceFrame(fr.normal[sel], fr.tangent[sel], fr.bitangent[sel]),
+                               batch.face_normal[sel])
+        per_camera.append((sel, *frame_incident(cam_lights, points, settings, occlusion)))
     k = max([d.shape[2] for _, d, _ in per_camera], default=1)
     n, f = batch.num_samples, batch.frames
     light_dir = batch.uv.new_zeros(n, f, k, 3)
@@ -213,27 +221,23 @@ def prepare_fixed(batch: SampleBatch, map_size: tuple[int, int],
                               wrap=tex.wrap, max_anisotropy=tex.max_anisotropy)
     else:  # nothing minified: every mip mode reads level 0 only
         lookup = bilinear_operator(batch.uv, map_size, tex.wrap)
+    light = LightSamples(light_dir.view(n, f * k, 3).contiguous(),
+                         light_scale.view(n, f * k, 3).contiguous(), f)
     return FixedShading(lookup, batch.sample_pixel, batch.num_pixels, batch.weight,
-                        batch.frame, batch.view_dir,
-                        light_dir.view(n, f * k, 3).contiguous(),
-                        light_scale.view(n, f * k, 3).contiguous(), f, k, rho,
+                        batch.frame, batch.view_dir, light, rho,
                         tuple(map_size) if mipmapped else None)
 
 
-ShadeFn = Callable[..., torch.Tensor]
-
-
 def render_fixed(texels_table: torch.Tensor, fixed: FixedShading, material: Material,
-                 shade_fn: ShadeFn = shade_texels) -> torch.Tensor:
+                 kernel: Kernel | None = None) -> torch.Tensor:
     """Radiance ``[P, F, 3]`` of every covered pixel in every frame.
 
     Args:
         texels_table: ``[R·R, C + 3]`` from :func:`~invrender.render.core.texel_table`.
-        shade_fn: :func:`~invrender.render.core.shade_texels` or a compiled version.
+        kernel: the shading kernel (default eager;
+            :func:`~invrender.render.core.compiled_kernel`).
     """
     fx = fixed
-    tex = fx.look_up(texels_table)
-    rad = shade_fn(tex, fx.frame.tangent, fx.frame.bitangent, fx.frame.normal, fx.view_dir,
-                   fx.light_dir, fx.light_scale, fx.frames, fx.lights, material.model,
-                   dict(material.constants))
+    rad = shade_texels(fx.look_up(texels_table), fx.frame, fx.view_dir, fx.light, material,
+                       kernel)
     return resolve(rad, fx.sample_pixel, fx.weight, fx.num_pixels).view(-1, fx.frames, 3)

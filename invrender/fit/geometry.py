@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from invrender.ops.texture import build_mips
-from invrender.render.core import frame_incident, look_up, shade_texels
+from invrender.render.core import LightSamples, frame_incident, look_up, shade_texels
 from invrender.render.gbuffer import build_gbuffer, resolve
 from invrender.scene.camera import Camera
 from invrender.scene.lights import Light
@@ -253,13 +253,10 @@ def render_view(geometry: GeometryParams, view: ViewTarget, levels: list[torch.T
         out = gb.uv.new_zeros(cam.height * cam.width, F * 3)
         return out.view(-1, F, 3).transpose(0, 1), gb.coverage
     texels = look_up(levels, gb.uv, gb.uv_grad, settings.texture)
-    light_dir, light_scale = frame_incident(view.lights, gb.position, gb.normal,
-                                            gb.face_normal, settings, occlusion)
-    K = light_dir.shape[2]
-    rad = shade_texels(texels, gb.frame.tangent, gb.frame.bitangent, gb.normal, gb.view_dir,
-                       light_dir.reshape(len(texels), F * K, 3),
-                       light_scale.reshape(len(texels), F * K, 3), F, K, material.model,
-                       dict(material.constants))
+    light_dir, light_scale = frame_incident(view.lights, gb.points, settings, occlusion)
+    n = len(texels)
+    light = LightSamples(light_dir.reshape(n, -1, 3), light_scale.reshape(n, -1, 3), F)
+    rad = shade_texels(texels, gb.frame, gb.view_dir, light, material)
     out = resolve(rad, gb.pixel, gb.weight, cam.height * cam.width)
     return out.view(-1, F, 3).transpose(0, 1), gb.coverage
 

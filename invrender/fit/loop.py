@@ -32,13 +32,13 @@ from invrender.fit.geometry import GeometryParams
 from invrender.fit.losses import image_loss
 from invrender.fit.metrics import constrained_texels, map_errors, resample_maps
 from invrender.fit.observation import Observation, choose_resolution, level_masks, observe
-from invrender.fit.outputs import camera_rows, compiled_shading, save_maps, write_curve
+from invrender.fit.outputs import camera_rows, save_maps, write_curve
 from invrender.fit.params import MaterialParams
 from invrender.fit.priors import laplacian_penalty, weak_data_prior
 from invrender.fit.refine import RefinePath
 from invrender.io import atomic_path, write_json, write_png
 from invrender.mapping.metric import texel_metric
-from invrender.render.core import shade_texels, texel_table
+from invrender.render.core import compiled_kernel, texel_table
 from invrender.render.visibility import occluder_for
 from invrender.scene.mesh import save_obj
 
@@ -107,7 +107,7 @@ class Fitter:
         self.refine = RefinePath(self, dataset) if self.refining else None
         self._init_optimizer()
         self.constrained = self._constrained()
-        self.shade_fn = compiled_shading() if cfg.compile else shade_texels
+        self.kernel = compiled_kernel() if cfg.compile else None
         self.step, self.planned_steps = 0, 0
         self.elapsed = 0.0
         self.setup_seconds = time.perf_counter() - self.t_start
@@ -216,7 +216,7 @@ class Fitter:
     def render(self, fs: FrameSet, maps: dict[str, torch.Tensor]) -> torch.Tensor:
         """``[P, F, 3]`` radiance of a frame set's covered pixels."""
         return render_fixed(texel_table(maps, self.spec), fs.fixed, self.material,
-                            self.shade_fn)
+                            self.kernel)
 
     def loss(self, maps: dict[str, torch.Tensor]) -> torch.Tensor:
         cfg = self.cfg
@@ -270,7 +270,9 @@ class Fitter:
 
     # -- optimisation ---------------------------------------------------------------
     def _progress(self) -> float:
-        return self.step / max(self.planned_steps or self.cfg.stop.max_steps, 1)
+        """Fraction of the planned schedule done: 0 at the first step, 1 at the last."""
+        total = self.planned_steps or self.cfg.stop.max_steps
+        return self.step / max(total - 1, 1)
 
     def _set_lr(self) -> None:
         o = self.cfg.optim
@@ -326,7 +328,7 @@ class Fitter:
     def run(self, resume: bool = False, progress: bool = True) -> dict:
         cfg = self.cfg
         if resume and self.load_checkpoint():
-            print(f"[fit] resumed at step {self.step}")
+            print(f"[fit] resumed at step {self.step}/{self.planned_steps or cfg.stop.max_steps}")
         t_run = time.perf_counter() - self.elapsed  # elapsed counts the set-up once
         if not resume or self.step == 0:
             t_run = self.t_start
@@ -414,7 +416,7 @@ class Fitter:
             "refined": [k for k, on in (("cameras", self.cfg.geometry.refine_cameras),
                                         ("vertices", self.cfg.geometry.refine_vertices)) if on],
             "shaded_samples_per_step": self.train.batch.num_samples * fixed.frames,
-            "compiled": self.shade_fn is not shade_texels,
+            "compiled": self.kernel is not None,
             "shadows": None if self.occlusion is None else self.occlusion.backend,
             "max_minification": round(fixed.minification, 3), "mipmapped": fixed.mipmapped,
             "resolution": list(self.resolution), "height_scale": self.height_scale,

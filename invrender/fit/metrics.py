@@ -101,8 +101,7 @@ def constrained_texels(fixed: FixedShading, uv: torch.Tensor, true: Mapping[str,
     if not spec.lobe_params:
         return torch.zeros(R_h, R_w, dtype=torch.bool, device=dev)
     fx = fixed
-    args = (fx.frame.tangent, fx.frame.bitangent, fx.frame.normal, fx.view_dir, fx.light_dir,
-            fx.light_scale, fx.frames, fx.lights, material.model, dict(material.constants))
+    args = (fx.frame, fx.view_dir, fx.light, material)
     with torch.no_grad():
         base = shade_texels(fx.look_up(texel_table(true, spec)), *args)
         base = base.view(-1, fx.frames, 3).sum(-1)

@@ -90,14 +90,14 @@ def _splat(batch: SampleBatch, size: tuple[int, int], values: torch.Tensor,
 def observe(batch: SampleBatch, fixed: FixedShading, size: tuple[int, int],
             kappa: float = 1.0) -> Observation:
     """The statistics of ``batch`` (and its light tables ``fixed``) on an ``H × W`` grid."""
-    n, f, k = batch.num_samples, fixed.frames, fixed.lights
+    n, f, k = batch.num_samples, fixed.frames, fixed.light.per_frame
     w = torch.full((n, 1), batch.weight, dtype=batch.uv.dtype, device=batch.uv.device)
-    scale = fixed.light_scale.view(n, f, k, 3)
+    scale = fixed.light.weight.view(n, f, k, 3)
     lit = (scale.abs().sum(-1) > 0)  # [N, F, K]
     lit_frames = lit.any(-1).to(w.dtype)  # [N, F]
     cos_v = (batch.face_normal * batch.view_dir).sum(-1, keepdim=True).clamp(0.0, 1.0)
     # the light direction of each lit frame: the mean of its lit samples
-    dirs = (fixed.light_dir.view(n, f, k, 3) * lit[..., None]).sum(2)
+    dirs = (fixed.light.direction.view(n, f, k, 3) * lit[..., None]).sum(2)
     dirs = dirs / dirs.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     outer = dirs[..., :, None] * dirs[..., None, :]  # [N, F, 3, 3]
     outer = (outer * lit_frames[..., None, None]).sum(1).reshape(n, 9)

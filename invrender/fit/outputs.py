@@ -1,5 +1,4 @@
-"""What a fit writes: maps, the convergence curve, refined cameras; and the compiled
-shading core."""
+"""What a fit writes: maps, the convergence curve, refined cameras."""
 
 from __future__ import annotations
 
@@ -13,11 +12,10 @@ import torch
 from invrender.data.dataset import Dataset
 from invrender.fit.geometry import GeometryParams
 from invrender.io import write_exr, write_png, write_text
-from invrender.render.core import shade_texels
 from invrender.scene.maps import encode_normal
 from invrender.shading.models import ModelSpec
 
-__all__ = ["save_maps", "write_curve", "camera_rows", "compiled_shading"]
+__all__ = ["save_maps", "write_curve", "camera_rows"]
 
 
 def save_maps(out_dir: Path, maps: dict[str, torch.Tensor], spec: ModelSpec) -> None:
@@ -65,27 +63,3 @@ def camera_rows(dataset: Dataset, groups: list[list[int]], geometry: GeometryPar
         rows += [{"frame": i, "file_path": _relative(dataset.frames[i].image_path, dataset.root),
                   "transform_matrix": np.asarray(c2w).tolist()} for i in fids]
     return rows
-
-
-def compiled_shading():
-    """:func:`~invrender.render.core.shade_texels` compiled with Inductor, or the eager
-    function when compilation is unavailable (the first call compiles; a failure falls
-    back to eager with a note)."""
-    try:
-        compiled = torch.compile(shade_texels, dynamic=False)
-    except Exception:  # no compiler back end on this platform
-        return shade_texels
-    state = {"fn": compiled}
-
-    def call(*args):
-        try:
-            return state["fn"](*args)
-        except Exception as e:  # a failing C++ toolchain surfaces at the first call
-            if state["fn"] is shade_texels:
-                raise
-            print(f"[fit] torch.compile failed ({type(e).__name__}); running eager")
-            state["fn"] = shade_texels
-            return shade_texels(*args)
-
-    call.compiled = True  # type: ignore[attr-defined]
-    return call

@@ -11,7 +11,8 @@ re-rasterizing path and the direct renderer (:mod:`invrender.render.image`) all 
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 
 import torch
 
@@ -23,8 +24,8 @@ from invrender.shading.lights import Occlusion, ambient_radiance, gather_inciden
 from invrender.shading.models import Material, ModelSpec, get_model
 from invrender.shading.settings import RenderSettings, TextureFilter
 
-__all__ = ["texel_table", "shade_texels", "shade_points", "frame_incident",
-           "classic_ambient", "split_texels", "look_up"]
+__all__ = ["texel_table", "split_texels", "LightSamples", "SurfacePoints", "shade_texels",
+           "compiled_kernel", "shade_points", "frame_incident", "classic_ambient", "look_up"]
 
 
 def texel_table(values: Mapping[str, torch.Tensor], spec: ModelSpec) -> torch.Tensor:
@@ -52,22 +53,44 @@ def split_texels(texels: torch.Tensor, spec: ModelSpec) -> tuple[dict[str, torch
     return params, texels[:, start:start + 3]
 
 
-def shade_texels(texels: torch.Tensor, tangent: torch.Tensor, bitangent: torch.Tensor,
-                 normal: torch.Tensor, view_dir: torch.Tensor, light_dir: torch.Tensor,
-                 light_scale: torch.Tensor, frames: int, lights: int, model: str,
-                 constants: dict[str, float]) -> torch.Tensor:
-    """Per-sample radiance ``[N, F·3]`` of ``F`` frames (pure elementwise work: the part
-    worth compiling).
+@dataclass(frozen=True)
+class LightSamples:
+    """The light of ``F`` frames at ``N`` points, ``K`` samples per frame (padded with
+    zero weights).
 
-    Args:
-        texels: ``[N, C + 3]`` looked-up parameters and tangent-space normal
-            (:func:`texel_table` order).
-        tangent, bitangent, normal: ``[N, 3]`` the unit surface frame.
-        view_dir: ``[N, 3]`` unit direction to the eye.
-        light_dir, light_scale: ``[N, F·K, 3]`` per frame ``K`` light samples (padded
-            with zero weights) and their weights ``E`` (horizon and visibility applied).
-        model, constants: the registered model and its constants.
+    Attributes:
+        direction, weight: ``[N, F·K, 3]`` unit directions toward the light samples and
+            their weights ``E`` (the horizon rule and visibility already applied).
+        frames: ``F``.
     """
+
+    direction: torch.Tensor
+    weight: torch.Tensor
+    frames: int
+
+    @property
+    def per_frame(self) -> int:
+        """``K``, the light samples of each frame."""
+        return int(self.direction.shape[1]) // max(self.frames, 1)
+
+
+@dataclass(frozen=True)
+class SurfacePoints:
+    """Where and how ``N`` points are seen: ``position``, ``view_dir`` ``[N, 3]``, the
+    unit surface ``frame`` and, for the horizon rule, the ``face_normal`` ``[N, 3]``."""
+
+    position: torch.Tensor
+    view_dir: torch.Tensor
+    frame: SurfaceFrame
+    face_normal: torch.Tensor | None = None
+
+
+def _shade_kernel(texels: torch.Tensor, tangent: torch.Tensor, bitangent: torch.Tensor,
+                  normal: torch.Tensor, view_dir: torch.Tensor, light_dir: torch.Tensor,
+                  light_scale: torch.Tensor, frames: int, lights: int, model: str,
+                  constants: dict[str, float]) -> torch.Tensor:
+    """The elementwise part of :func:`shade_texels` on plain tensors (what
+    :func:`compiled_kernel` fuses)."""
     spec = get_model(model)
     params, nt = split_texels(texels, spec)
     frame = SurfaceFrame(normal, tangent, bitangent)
@@ -84,23 +107,68 @@ def shade_texels(texels: torch.Tensor, tangent: torch.Tensor, bitangent: torch.T
     return rad.view(-1, frames, lights, rad.shape[-1]).sum(2).reshape(-1, frames * 3)
 
 
-def frame_incident(frame_lights: Sequence[Sequence[Light]], position: torch.Tensor,
-                   normal: torch.Tensor, face_normal: torch.Tensor | None,
+Kernel = Callable[..., torch.Tensor]
+
+
+def shade_texels(texels: torch.Tensor, frame: SurfaceFrame, view_dir: torch.Tensor,
+                 light: LightSamples, material: Material, kernel: Kernel | None = None
+                 ) -> torch.Tensor:
+    """Per-point radiance ``[N, F·3]`` of ``F`` frames:
+    ``L_o = Σ_j f_r(n, l_j, v) · E_j · max(n·l_j, 0)`` with the mapped normal ``n``.
+
+    Args:
+        texels: ``[N, C + 3]`` looked-up parameters and tangent-space normal
+            (:func:`texel_table` order).
+        frame: the unit surface frame; view_dir: ``[N, 3]`` unit direction to the eye.
+        light: the frames' light samples at the points.
+        kernel: the elementwise kernel (default eager; :func:`compiled_kernel`).
+    """
+    fn = _shade_kernel if kernel is None else kernel
+    return fn(texels, frame.tangent, frame.bitangent, frame.normal, view_dir, light.direction,
+              light.weight, light.frames, light.per_frame, material.model,
+              dict(material.constants))
+
+
+def compiled_kernel() -> Kernel | None:
+    """The shading kernel compiled with Inductor (the first call compiles; a failing
+    toolchain falls back to eager with a note), or None where torch.compile is
+    unavailable."""
+    try:
+        compiled = torch.compile(_shade_kernel, dynamic=False)
+    except Exception:  # no compiler back end on this platform
+        return None
+    state = {"fn": compiled}
+
+    def call(*args):
+        try:
+            return state["fn"](*args)
+        except Exception as e:  # a failing C++ toolchain surfaces at the first call
+            if state["fn"] is _shade_kernel:
+                raise
+            print(f"[render] torch.compile failed ({type(e).__name__}); shading eagerly")
+            state["fn"] = _shade_kernel
+            return _shade_kernel(*args)
+
+    return call
+
+
+def frame_incident(frame_lights: Sequence[Sequence[Light]], points: SurfacePoints,
                    settings: RenderSettings, occlusion: Occlusion | None = None
                    ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per sample and frame, the light sample directions and weights.
+    """Per point and frame, the light sample directions and weights (the horizon rule
+    of the points' interpolated and face normals,
+    :func:`~invrender.shading.lights.gather_incident`).
 
     Args:
         frame_lights: per frame, the lights that were on.
-        position, normal, face_normal: ``[N, 3]`` (see
-            :func:`~invrender.shading.lights.gather_incident`).
     Returns:
         ``(light_dir, light_scale)``, both ``[N, F, K, 3]`` (``K`` = the most light
         samples of any frame; padding has zero weight). Differentiable with respect to
         the inputs.
     """
-    sets = [gather_incident(lights, position, normal, settings, face_normal=face_normal,
-                            occlusion=occlusion) for lights in frame_lights]
+    sets = [gather_incident(lights, points.position, points.frame.normal, settings,
+                            face_normal=points.face_normal, occlusion=occlusion)
+            for lights in frame_lights]
     k = max([s.direction.shape[-2] for s in sets] + [1])
     pad = torch.nn.functional.pad
     light_dir = torch.stack([pad(s.direction, (0, 0, 0, k - s.direction.shape[-2]))
@@ -110,25 +178,20 @@ def frame_incident(frame_lights: Sequence[Sequence[Light]], position: torch.Tens
     return light_dir, light_scale
 
 
-def shade_points(material: Material, texels: torch.Tensor, frame: SurfaceFrame,
-                 position: torch.Tensor, view_dir: torch.Tensor, lights: Sequence[Light],
-                 settings: RenderSettings, face_normal: torch.Tensor | None = None,
+def shade_points(material: Material, texels: torch.Tensor, points: SurfacePoints,
+                 lights: Sequence[Light], settings: RenderSettings,
                  occlusion: Occlusion | None = None) -> torch.Tensor:
-    """Radiance ``[N, 3]`` toward ``view_dir`` of points under ``lights`` (one frame):
+    """Radiance ``[N, 3]`` toward the viewer of points under ``lights`` (one frame):
     :func:`frame_incident` then :func:`shade_texels`.
 
     Args:
         texels: ``[N, C + 3]`` parameters and tangent-space normal
             (:func:`texel_table` order).
-        frame: the unit surface frame; position, view_dir: ``[N, 3]``.
     """
-    light_dir, light_scale = frame_incident([lights], position, frame.normal, face_normal,
-                                            settings, occlusion)
-    k = light_dir.shape[2]
-    return shade_texels(texels, frame.tangent, frame.bitangent, frame.normal, view_dir,
-                        light_dir.reshape(len(texels), k, 3),
-                        light_scale.reshape(len(texels), k, 3), 1, k, material.model,
-                        dict(material.constants))
+    light_dir, light_scale = frame_incident([lights], points, settings, occlusion)
+    n = len(texels)
+    light = LightSamples(light_dir.reshape(n, -1, 3), light_scale.reshape(n, -1, 3), 1)
+    return shade_texels(texels, points.frame, points.view_dir, light, material)
 
 
 def classic_ambient(lights: Sequence[Light], diffuse: torch.Tensor) -> torch.Tensor | None:

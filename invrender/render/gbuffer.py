@@ -16,6 +16,7 @@ import torch
 
 from invrender.mapping.frame import SurfaceFrame, surface_frame
 from invrender.ops.raster import interpolate, rasterize
+from invrender.render.core import SurfacePoints
 from invrender.scene.camera import Camera
 from invrender.scene.mesh import Mesh, face_normals
 from invrender.shading.brdf import safe_normalize
@@ -66,6 +67,11 @@ class GBuffer:
     @property
     def normal(self) -> torch.Tensor:
         return self.frame.normal
+
+    @property
+    def points(self) -> SurfacePoints:
+        """The samples as :class:`~invrender.render.core.SurfacePoints`."""
+        return SurfacePoints(self.position, self.view_dir, self.frame, self.face_normal)
 
     def interpolate(self, vertex_values: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
         """Per-vertex values ``[V, C]`` at the samples ``[N, C]`` (barycentric)."""

@@ -28,7 +28,7 @@ from collections.abc import Mapping, Sequence
 import torch
 
 from invrender.mapping.frame import surface_frame
-from invrender.render.core import classic_ambient, look_up, shade_points
+from invrender.render.core import SurfacePoints, classic_ambient, look_up, shade_points
 from invrender.render.gbuffer import build_gbuffer, resolve
 from invrender.render.visibility import occluder_for
 from invrender.scene.camera import Camera
@@ -84,8 +84,7 @@ def _radiance(mesh: Mesh, gb, eye: torch.Tensor, material: Material, maps: Mappi
     dtype, dev = gb.uv.dtype, gb.uv.device
     if frequency == "phong":
         tex = _texels(material, maps, gb.uv, gb.uv_grad, settings)
-        return shade_points(material, tex, gb.frame, gb.position, gb.view_dir, lights,
-                            settings, gb.face_normal, occlusion)
+        return shade_points(material, tex, gb.points, lights, settings, occlusion)
     m = mesh.to(dev)
     fnorm = face_normals(m.positions.to(dtype), m.faces, m.normals.to(dtype))
     if frequency == "gouraud":
@@ -97,8 +96,8 @@ def _radiance(mesh: Mesh, gb, eye: torch.Tensor, material: Material, maps: Mappi
         frame = surface_frame(fnorm, m.tangents[m.faces].mean(1).to(dtype))
         geo = fnorm
     tex = _texels(material, maps, uv, None, settings)
-    rad = shade_points(material, tex, frame, p, safe_normalize(eye - p), lights, settings,
-                       geo, occlusion)
+    points = SurfacePoints(p, safe_normalize(eye - p), frame, geo)
+    rad = shade_points(material, tex, points, lights, settings, occlusion)
     return gb.interpolate(rad, m.faces) if frequency == "gouraud" else rad[gb.face]
 
 

@@ -1,44 +1,53 @@
-"""The moderngl real-time runtime: offscreen (EGL) screenshots or a window.
+"""The moderngl real-time viewer: offscreen (EGL) screenshots or a window.
 
-Public API (see :mod:`invrender.viewer.runtime`):
+- :mod:`invrender.viewer.glsl`: shader assembly and the GLSL generated from each
+  model's ``ModelSpec`` (imports without moderngl): :func:`model_glsl`,
+  :func:`assemble_shader`, :func:`viewer_models` / :data:`VIEWER_MODELS` (the models
+  whose ``ModelSpec`` has a GLSL function), :func:`pack_lights`.
+- :mod:`invrender.viewer.renderer`: :class:`Viewer` ``(package, width, height,
+  settings=None, alpha=None, lightmap=None, *, ctx=None, max_lights=8)`` with
+  ``render(camera, lights, technique) -> [H, W, 3]`` float32 linear radiance under any
+  mix of the lights of :mod:`invrender.scene.lights`; :func:`create_gl_context`,
+  :func:`fit_camera`.
+- :mod:`invrender.viewer.app`: :func:`view_package` ``(package_dir, cameras, lights,
+  out_dir, techniques, settings, alpha, *, timing_frames)`` (screenshots),
+  :func:`run_window` (needs a display and ``glfw``), :func:`screenshot`,
+  :func:`has_relief`, :func:`has_display`.
 
-- :class:`Viewer` ``(package, width, height, backend="egl", supersample=2, ...,
-  alpha_mode=None, alpha_cutoff=None, lightmap=None, background=(0, 0, 0),
-  ambient="environment", light_samples=64, ambient_samples=64)`` with
-  ``render(camera, lights, technique) -> [H, W, 3]`` float32 linear radiance, under any
-  mix of the lights of :mod:`invrender.scene.lights` (``shaders/lights.glsl``, the
-  sample sets of :func:`invrender.shading.lights.incident`)
-- :data:`AMBIENT_MODES`: ``"environment"`` (default; a uniform environment, as the
-  datasets' renderer and the fit) or ``"classic"`` (``L_a · ρ_d``)
-- :data:`TECHNIQUES` / :func:`register_technique`: ``"none"``, ``"normal"``, ``"parallax"``
-- :data:`VIEWER_MODELS`: every registered shading model; :data:`SHADER_MODELS` /
-  :func:`register_shader_model` hold their GLSL functions, :func:`model_glsl` the glue
-  generated from each ``ModelSpec``
-- :func:`view_package` ``(package_dir, cameras, lights, out_dir, ...)``: screenshots
-- :func:`run_window`: interactive window (needs a display and ``glfw``)
-- :func:`screenshot` ``(path, image)``: ``.png`` (sRGB) or ``.exr`` (linear)
+Settings are the PyTorch side's objects
+(:class:`~invrender.shading.settings.RenderSettings`,
+:class:`~invrender.shading.settings.AlphaSettings`) with its defaults; models come
+from :data:`invrender.shading.models.MODELS`, techniques from
+:data:`invrender.mapping.techniques.TECHNIQUES`.
 """
 
-from invrender.viewer.runtime import (
-    AMBIENT_MODES,
-    SHADER_MODELS,
-    TECHNIQUES,
-    VIEWER_MODELS,
-    ShaderModel,
-    Technique,
-    Viewer,
-    create_gl_context,
-    get_technique,
+from typing import Any
+
+from invrender.viewer.app import (
+    DEFAULT_TECHNIQUES,
     has_display,
-    model_glsl,
-    register_shader_model,
-    register_technique,
+    has_relief,
     run_window,
     screenshot,
     view_package,
 )
+from invrender.viewer.glsl import (
+    assemble_shader,
+    model_glsl,
+    pack_lights,
+    viewer_models,
+    viewer_spec,
+)
+from invrender.viewer.renderer import DEFAULT_MAX_LIGHTS, Viewer, create_gl_context, fit_camera
 
-__all__ = ["AMBIENT_MODES", "SHADER_MODELS", "TECHNIQUES", "VIEWER_MODELS", "ShaderModel",
-           "Technique", "Viewer", "create_gl_context", "get_technique", "has_display",
-           "model_glsl", "register_shader_model", "register_technique", "run_window",
-           "screenshot", "view_package"]
+__all__ = ["DEFAULT_MAX_LIGHTS", "DEFAULT_TECHNIQUES", "VIEWER_MODELS", "Viewer",
+           "assemble_shader", "create_gl_context", "fit_camera", "has_display", "has_relief",
+           "model_glsl", "pack_lights", "run_window", "screenshot", "view_package",
+           "viewer_models", "viewer_spec"]
+
+
+def __getattr__(name: str) -> Any:
+    # VIEWER_MODELS follows the model registry (computed on access)
+    if name == "VIEWER_MODELS":
+        return viewer_models()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

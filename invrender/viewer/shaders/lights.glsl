@@ -1,14 +1,18 @@
-// Every light of invrender.scene.lights, as invrender.shading.lights.incident / shade:
-//   L_o = sum_lights sum_j f(n, l_j, v) * E_j * max(n.l_j, 0),
-// dark where l_j or v is below the geometric normal ng. The sample sets are the
-// PyTorch side's, point for point: the midpoints of a k x k grid (k = u_light_grid for
-// area and volume lights, u_ambient_grid for ambient light), the concentric disk map,
-// uniform cone sampling with chord lengths, and cosine-weighted hemisphere samples.
+// Every light of invrender.scene.lights, as invrender.shading.lights.gather_incident
+// and invrender.render.core.shade_texels:
+//   L_o = sum_lights sum_j f(n, l_j, v) * E_j * max(n.l_j, 0),   n the mapped normal,
+// with the one horizon rule (invrender.shading.lights.horizon_mask): sample l_j counts
+// iff dot(N, l_j) > 0 and dot(ng, l_j) > 0, N the interpolated (un-mapped) normal and
+// ng the triangle's face normal. There is no separate view test: the BRDF clamps
+// against the mapped normal itself. The sample sets are the PyTorch side's, point for
+// point: the midpoints of a k x k grid (k = u_light_grid for area and volume lights,
+// u_ambient_grid for ambient light), the concentric disk map, uniform cone sampling
+// with chord lengths, and cosine-weighted hemisphere samples about N.
 //
-// MAX_LIGHTS is #defined by the runtime; `Params` and `brdf` come from <model>,
+// MAX_LIGHTS is #defined by the viewer; `Params` and `brdf` come from <model>,
 // `diffuse_reflectance` too (the classic ambient term).
 //
-// One packed array of lights (runtime.py, Viewer._set_lights, fills it):
+// One packed array of lights (invrender.viewer.glsl.pack_lights fills it):
 //   type           position        color        axis0               axis1    radius
 //   0 point        position        intensity    (kc, kl, kq)        -        -
 //   1 directional  -               irradiance   unit to-light dir   -        -
@@ -43,14 +47,21 @@ uniform int u_ambient_mode;   // 0 "classic" (L_a rho_d), 1 "environment"
 // The surface point being shaded.
 struct ShadePoint {
     vec3 p;    // world position
-    vec3 n;    // shading normal (unit)
-    vec3 ng;   // geometric normal (unit): what is below it is dark
+    vec3 n;    // shading normal (unit; the technique's, e.g. normal-mapped)
+    vec3 ni;   // interpolated vertex normal (unit, un-mapped): the horizon, and the
+               // axis of the ambient hemisphere
+    vec3 ng;   // geometric (face) normal (unit): the horizon too
     vec3 v;    // unit direction toward the eye
 };
 
-// One sample: f(n, l, v) E max(n.l, 0), zero below the geometric normal.
+// The one horizon rule (invrender.shading.lights.horizon_mask).
+bool above_horizon(ShadePoint sp, vec3 l) {
+    return dot(sp.ni, l) > 0.0 && dot(sp.ng, l) > 0.0;
+}
+
+// One sample: f(n, l, v) E max(n.l, 0), zero below the horizon.
 vec3 light_sample(ShadePoint sp, Params prm, vec3 l, vec3 e) {
-    if (!(dot(sp.ng, l) > 0.0)) {
+    if (!above_horizon(sp, l)) {
         return vec3(0.0);
     }
     return brdf(sp.n, l, sp.v, prm) * e * max(dot(sp.n, l), 0.0);
@@ -244,16 +255,16 @@ vec3 shade_volume(int k, ShadePoint sp, Params prm, bool box) {
     return sum;
 }
 
-// Ambient: "classic" L_a rho_d; "environment" a uniform environment of radiance L_a as
-// cosine-weighted samples about ng, E_j = pi L_a / (S max(n_g.l_j, 1e-4))
-// (lights.ambient_incident).
+// Ambient: "classic" L_a rho_d where the eye is above N (invrender.render.image);
+// "environment" a uniform environment of radiance L_a as cosine-weighted samples about
+// N, E_j = pi L_a / (S max(N.l_j, 1e-4)) (lights.ambient_incident).
 vec3 shade_ambient(int k, ShadePoint sp, Params prm) {
     vec3 radiance = u_light_color[k];
     if (u_ambient_mode == 0) {
-        return diffuse_reflectance(prm) * radiance;
+        return dot(sp.ni, sp.v) > 0.0 ? diffuse_reflectance(prm) * radiance : vec3(0.0);
     }
     vec3 a, b;
-    orthonormal_basis(sp.ng, a, b);
+    orthonormal_basis(sp.ni, a, b);
     int g = u_ambient_grid;
     float per = PI / float(g * g);
     vec3 sum = vec3(0.0);
@@ -261,19 +272,16 @@ vec3 shade_ambient(int k, ShadePoint sp, Params prm) {
         for (int j = 0; j < g; ++j) {
             vec2 dxy = concentric_disk(grid_point(i, j, g));
             float dz = sqrt(max(1.0 - dxy.x * dxy.x - dxy.y * dxy.y, 1e-8));
-            vec3 l = dxy.x * a + dxy.y * b + dz * sp.ng;
+            vec3 l = dxy.x * a + dxy.y * b + dz * sp.ni;
             sum += light_sample(sp, prm, l, radiance * (per / max(dz, 1e-4)));
         }
     }
     return sum;
 }
 
-// Every light of the packed array; zero where v is below the geometric normal.
+// Every light of the packed array.
 vec3 shade_lights(ShadePoint sp, Params prm) {
     vec3 radiance = vec3(0.0);
-    if (!(dot(sp.ng, sp.v) > 0.0)) {
-        return radiance;
-    }
     for (int k = 0; k < u_num_lights; ++k) {
         int type = u_light_type[k];
         if (type == LIGHT_POINT) {

@@ -1,13 +1,15 @@
 // Mesh fragment shader: the technique picks the uv and the shading normal, the model
 // block reads the parameter maps there, then the model's BRDF under every light
 // (lights.glsl: point, directional, area, volume and ambient lights), plus the light
-// map, and the alpha map. The geometric normal that decides what is dark is the
-// triangle's face normal (as in invrender.shading.render.render).
+// map, and the alpha map. A light sample counts where it is above both the
+// interpolated normal and the triangle's face normal (the one horizon rule, as in
+// invrender.render.image.render; lights.glsl).
 //
-// `#include <name>` blocks are supplied by the runtime (runtime.py): <technique> the
-// chosen technique's file, <brdf> the model's GLSL file, <model> the block generated
-// from the model's ModelSpec (struct Params, read_params, brdf, diffuse_reflectance).
-// ALPHA_MODE (0 opaque, 1 test, 2 blend) and HAS_LIGHTMAP are #defined by the runtime.
+// `#include <name>` blocks are supplied by invrender.viewer.glsl.assemble_shader:
+// <technique> the chosen technique's file, <brdf> the model's GLSL file and source,
+// <model> the block generated from the model's ModelSpec (struct Params, read_params,
+// brdf, diffuse_reflectance). ALPHA_MODE (0 opaque, 1 test, 2 blend) and HAS_LIGHTMAP
+// are #defined by the viewer.
 //
 // Output: premultiplied colour (alpha * L, alpha): the framebuffer composites it with
 // glBlendFunc(ONE, ONE_MINUS_SRC_ALPHA), i.e. straight alpha "over" the background.
@@ -41,7 +43,7 @@ void main() {
 #endif
 #endif
     Params prm = read_params(s.uv, f);
-    ShadePoint sp = ShadePoint(v_position, s.normal, v_face_normal, v);
+    ShadePoint sp = ShadePoint(v_position, s.normal, f.N, v_face_normal, v);
     vec3 radiance = shade_lights(sp, prm);
 #if HAS_LIGHTMAP
     // baked light: diffuse reflectance times the light map, added to the direct light
