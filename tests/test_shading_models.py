@@ -42,7 +42,6 @@ def default_args(spec, m: int, dtype=F64, **over) -> dict:
     args.update({k: over.get(k, v) for k, v in spec.constants.items()})
     if spec.needs_tangent:
         args["tangent"] = torch.tensor([1.0, 0.0, 0.0], dtype=dtype).expand(m, 3)
-        args["bitangent"] = torch.tensor([0.0, 1.0, 0.0], dtype=dtype).expand(m, 3)
     return args
 
 
@@ -71,8 +70,7 @@ def test_every_brdf_has_a_model_spec_and_the_fit_interface_works():
             assert p.name not in ("height", "normal"), name
         extra = {}
         if spec.needs_tangent:
-            extra = {"tangent": torch.tensor([1.0, 0.0, 0.0]).expand(N, 1, 3),
-                     "bitangent": torch.tensor([0.0, 1.0, 0.0]).expand(N, 1, 3)}
+            extra = {"tangent": torch.tensor([1.0, 0.0, 0.0]).expand(N, 1, 3)}
         f = spec.brdf(n, l, v, **maps, **Material(name).constants, **extra)
         assert f.shape == (N, K, 3), name
         assert f.dtype == torch.float32 and torch.isfinite(f).all(), name

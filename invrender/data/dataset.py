@@ -5,7 +5,8 @@
   "camera_angle_x": 0.69,                  # or "fl_x", "fl_y", "cx", "cy", "w", "h"
   "w": 256, "h": 256,
   "mesh": "mesh.obj",                      # relative to the dataset folder
-  "material": {"model": "lambert_ggx", "k_s": 0.2},
+  "material": {"model": "cook_torrance", "k_s": 0.5},  # a registered model and its
+                                           # constants (default: lambert_ggx, k_s = 0)
   "height_scale": 0.02,
   "lights": [{"type": "point", "position": [x, y, z], "intensity": [r, g, b]}],
   "split": {"train": [0, 1, ...], "test": [...]},
@@ -247,15 +248,18 @@ def read_dataset(root: str | Path) -> Dataset:
 
 def write_transforms(root: str | Path, frames: list[dict], mesh: str, material: Material,
                      height_scale: float, split: dict, maps: dict | None = None,
-                     lights: list[dict] | None = None, extra: dict | None = None) -> Path:
-    """Write ``root/transforms.json`` atomically; ``frames`` are already in JSON form."""
+                     extra: dict | None = None) -> Path:
+    """Write ``root/transforms.json`` atomically; ``frames`` are already in JSON form.
+
+    Args:
+        extra: more top-level keys (intrinsics such as ``camera_angle_x``, ``w``, ``h``;
+            top-level ``lights`` in JSON form).
+    """
     d: dict = {"format": FORMAT}
     if extra:
         d.update(extra)
     d.update({"mesh": mesh, "material": material.to_json(), "height_scale": height_scale,
               "split": split})
-    if lights is not None:
-        d["lights"] = lights
     if maps:
         d["maps"] = maps
     d["frames"] = frames

@@ -26,7 +26,7 @@ from collections.abc import Callable, Mapping
 import numpy as np
 
 from invrender.errors import InvrenderError
-from invrender.shading.models import Material, get_model
+from invrender.shading.models import DEFAULT_MODEL, Material, get_model
 
 PRINCIPLED_MIN_ROUGHNESS = 0.0317  # sqrt(0.001): principled's alpha floor
 
@@ -112,7 +112,7 @@ def _lambert(mi, p: dict, constants: Mapping[str, float], model: str) -> dict:
     return {"type": "diffuse", "reflectance": texture(mi, p["albedo"], True)}
 
 
-@register_writer("lambert_ggx")
+@register_writer(DEFAULT_MODEL)
 def _lambert_ggx(mi, p: dict, constants: Mapping[str, float], model: str) -> dict:
     _need(p, model, "albedo", "roughness")
     diffuse = {"type": "diffuse", "reflectance": texture(mi, p["albedo"], True)}

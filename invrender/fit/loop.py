@@ -327,7 +327,10 @@ class Fitter:
 
     def run(self, resume: bool = False, progress: bool = True) -> dict:
         cfg = self.cfg
-        if resume and self.load_checkpoint():
+        resumed = resume and self.load_checkpoint()
+        if cfg.stop.time_budget_s <= 0:  # a step-count schedule: the config's, always
+            self.planned_steps = cfg.stop.max_steps
+        if resumed:
             print(f"[fit] resumed at step {self.step}/{self.planned_steps or cfg.stop.max_steps}")
         t_run = time.perf_counter() - self.elapsed  # elapsed counts the set-up once
         if not resume or self.step == 0:

@@ -310,6 +310,14 @@ def _raster_rows(ids, hb, height_of, y_lo, x_lo, x_hi, sdx, oy, sdy, ox, inv, ow
     keep = torch.nonzero(n.view(-1) > 0).squeeze(1)
     if keep.numel() == 0:
         return
+    _emit_spans(keep, n, first, py, ids, hb, z_at0, gx, gy, base, face, width, pending)
+
+
+def _emit_spans(keep, n, first, py, ids, hb, z_at0, gx, gy, base, face, width,
+                pending: _Pending) -> None:
+    """The pixels of the kept row spans (``first`` column, ``n`` pixels) with their
+    depth, depth-clipped and handed to ``pending``."""
+    dev = ids.device
     # Per kept row: first column, count, depth z = zr + gx·x, pixel id of column 0, face.
     n = n.view(-1).index_select(0, keep).long()
     first = first.view(-1).index_select(0, keep)

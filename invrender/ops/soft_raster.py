@@ -187,6 +187,31 @@ def _select(clip: torch.Tensor, tris: torch.Tensor, height: int, width: int, rad
     return top.face
 
 
+def _nearest_edge_points(px, py, g, sg, edge, start, inv_l2):
+    """Per pixel of a block (``px [P, 1, nw]``, ``py [P, nh, 1]``): inside the triangle
+    (edge functions of the orientation ``sg``), and the squared distance to and position
+    of the closest point on its edges (``g`` gathers per-primitive values)."""
+    edx, edy = edge
+    ax, ay = start
+    inside = best = bx = by = None
+    for e in range(3):
+        exk, eyk, axk, ayk = g(edx[:, e]), g(edy[:, e]), g(ax[:, e]), g(ay[:, e])
+        rx, ry = px - axk, py - ayk  # [P, 1, nw], [P, nh, 1]
+        ins = (exk * ry - eyk * rx) * sg >= 0
+        inside = ins if inside is None else inside & ins
+        t = ((rx * exk + ry * eyk) * g(inv_l2[:, e])).clamp_(0.0, 1.0)
+        qx, qy = axk + t * exk, ayk + t * eyk  # closest point on the edge
+        d2 = (px - qx) ** 2 + (py - qy) ** 2
+        if best is None:
+            best, bx, by = d2, qx, qy
+        else:
+            closer = d2 < best
+            best = torch.where(closer, d2, best)
+            bx = torch.where(closer, qx, bx)
+            by = torch.where(closer, qy, by)
+    return inside, best, bx, by
+
+
 def _select_chunk(clip: torch.Tensor, ft: torch.Tensor, f0: int, height: int, width: int,
                   radius_px: float, cull_backfaces: bool, top: _TopK) -> None:
     """Candidates of the faces ``ft`` (ids from ``f0``) in every view, into ``top``."""
@@ -243,24 +268,8 @@ def _select_chunk(clip: torch.Tensor, ft: torch.Tensor, f0: int, height: int, wi
             col = g(x0) + cx  # [P, 1, nw]
             row = g(y0) + cy  # [P, nh, 1]
             px, py = col + 0.5, row + 0.5
-            sg = g(sgn)
-            inside = None
-            best = bx = by = None
-            for e in range(3):
-                exk, eyk, axk, ayk = g(edx[:, e]), g(edy[:, e]), g(ax[:, e]), g(ay[:, e])
-                rx, ry = px - axk, py - ayk  # [P, 1, nw], [P, nh, 1]
-                ins = (exk * ry - eyk * rx) * sg >= 0
-                inside = ins if inside is None else inside & ins
-                t = ((rx * exk + ry * eyk) * g(inv_l2[:, e])).clamp_(0.0, 1.0)
-                qx, qy = axk + t * exk, ayk + t * eyk  # closest point on the edge
-                d2 = (px - qx) ** 2 + (py - qy) ** 2
-                if best is None:
-                    best, bx, by = d2, qx, qy
-                else:
-                    closer = d2 < best
-                    best = torch.where(closer, d2, best)
-                    bx = torch.where(closer, qx, bx)
-                    by = torch.where(closer, qy, by)
+            inside, best, bx, by = _nearest_edge_points(px, py, g, g(sgn), (edx, edy), (ax, ay),
+                                                        inv_l2)
             valid = inside | (best <= r2)
             valid &= (col <= g(x1)) & (row <= g(y1))
             m = torch.nonzero(valid.reshape(-1)).squeeze(1)

@@ -81,7 +81,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from invrender.ops import texture_kernel
-from invrender.ops.texture_torch import _downsample, _probes, sample_torch
+from invrender.ops.texture_torch import _downsample, _probes, _sample_torch
 
 if TYPE_CHECKING:  # re-exported lazily (module __getattr__ below)
     from invrender.ops.texture_operators import (
@@ -275,7 +275,7 @@ def sample(tex_or_mips: torch.Tensor | Sequence[torch.Tensor], uv: torch.Tensor,
         out = _sample_with_kernel(levels, uvf, g, batch, filter, mip, wrap, border_t,
                                   max_anisotropy, bias, lod)
     else:
-        out = sample_torch(levels, uvf, g, batch, filter, mip, wrap, border_t,
+        out = _sample_torch(levels, uvf, g, batch, filter, mip, wrap, border_t,
                            max_anisotropy, bias, lod)
     return out.reshape(*lead, C)
 
@@ -309,17 +309,17 @@ def _sample_with_kernel(levels: list[torch.Tensor], uv: torch.Tensor, g: torch.T
     per_item = S // B if B > 1 else 0
     single = mip == "none" or len(levels) == 1
     if g is None or (max_anisotropy == 1 and single):
-        return texture_kernel.sample_kernel(levels[:1], uv, None, 0.0, None, per_item, border,
+        return texture_kernel._sample_kernel(levels[:1], uv, None, 0.0, None, per_item, border,
                                             filter=filter, mip="none", wrap=wrap, lod="gl")
     if max_anisotropy == 1:
-        return texture_kernel.sample_kernel(levels, uv, g, bias, None, per_item, border,
+        return texture_kernel._sample_kernel(levels, uv, g, bias, None, per_item, border,
                                             filter=filter, mip=mip, wrap=wrap, lod=lod)
     uv_p, batch_p, probe_sample, probe_weight, lam = _probes(
         uv, g, batch, (H, W), max_anisotropy, bias, lod)
     per_batch = 0  # probe p reads batch_p[p] (None: the one texture)
     if probe_sample is None:  # every footprint isotropic: probe p is sample p
         batch_p, per_batch = None, per_item
-    out = texture_kernel.sample_kernel(
+    out = texture_kernel._sample_kernel(
         levels if not single else levels[:1], uv_p, None if single else lam, 0.0, batch_p,
         per_batch, border, filter=filter, mip="none" if single else mip, wrap=wrap,
         lod="given")

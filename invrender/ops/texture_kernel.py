@@ -277,7 +277,7 @@ class KernelSample(torch.autograd.Function):
                 g_border if need[5] else None, *g_levels)
 
 
-def sample_kernel(levels: list[torch.Tensor], uv: torch.Tensor, lod_in: torch.Tensor | None,
+def _sample_kernel(levels: list[torch.Tensor], uv: torch.Tensor, lod_in: torch.Tensor | None,
                   bias: torch.Tensor | float, batch: torch.Tensor | None, per_batch: int,
                   border: torch.Tensor | None, *, filter: str, mip: str, wrap: str, lod: str
                   ) -> torch.Tensor:

@@ -161,12 +161,13 @@ def mip_table(levels: Sequence[torch.Tensor]) -> torch.Tensor:
 
 def mip_operator(uv: torch.Tensor, uv_grad: torch.Tensor | None, size: tuple[int, int], *,
                  filter: str = "linear", mip: str = "linear", wrap: str = "clamp",
-                 max_anisotropy: int = 1, lod_bias: float | torch.Tensor = 0.0,
-                 lod: str = "gl", max_levels: int | None = None) -> LinearOperator:
+                 max_anisotropy: int = 1, lod_bias: float | torch.Tensor = 0.0
+                 ) -> LinearOperator:
     """Lookups at fixed ``uv`` ``[..., 2]`` / ``uv_grad`` ``[..., 4]`` (``S`` samples) as a
-    sparse map of the *pyramid*: ``op(mip_table(build_mips(tex, max_levels)))`` equals
-    ``sample(build_mips(tex, max_levels), uv, uv_grad, ...)`` (flattened to ``[S, C]``)
-    forward and backward, with respect to ``tex`` through the pyramid.
+    sparse map of the *pyramid*: ``op(mip_table(build_mips(tex)))`` equals
+    ``sample(build_mips(tex), uv, uv_grad, ...)`` (flattened to ``[S, C]``, the GL level
+    of detail ``lod="gl"``, every level) forward and backward, with respect to ``tex``
+    through the pyramid.
 
     Each row keeps only the taps of its ``N`` probes (at most ``k² · 2 · N`` entries:
     ``k = 1, 2, 4`` for nearest, linear, cubic), and the pyramid is rebuilt from the base
@@ -180,13 +181,12 @@ def mip_operator(uv: torch.Tensor, uv_grad: torch.Tensor | None, size: tuple[int
         uv, uv_grad: as :func:`~invrender.ops.texture.sample`; ``uv_grad`` may be None
             for ``mip="none"`` with ``max_anisotropy=1``.
         size: ``(H, W)`` of the base texture.
-        filter, mip, wrap, max_anisotropy, lod_bias, lod: as ``sample``.
-        max_levels: as :func:`~invrender.ops.texture.build_mips`.
+        filter, mip, wrap, max_anisotropy, lod_bias: as ``sample``.
     Returns:
-        :class:`LinearOperator` ``[S, M]``, ``M`` the texels of all
-        ``len(mip_sizes(size, max_levels))`` levels (also for ``mip="none"``, which reads
-        level 0 only).
+        :class:`LinearOperator` ``[S, M]``, ``M`` the texels of all ``len(mip_sizes(size))``
+        levels (also for ``mip="none"``, which reads level 0 only).
     """
+    lod, max_levels = "gl", None
     H, W, S, n_levels, need_grad = _check_operator_inputs(
         uv, uv_grad, size, filter, mip, wrap, max_anisotropy, lod, max_levels)
     out_dtype = uv.dtype if uv.dtype.is_floating_point else torch.float32

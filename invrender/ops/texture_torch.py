@@ -538,7 +538,7 @@ def _grid_lookup(pyr: _Pyramid, uv: torch.Tensor, levels: list[torch.Tensor | No
 # --------------------------------------------------------------------------- sample
 
 
-def sample_torch(levels: list[torch.Tensor], uv: torch.Tensor, g: torch.Tensor | None,
+def _sample_torch(levels: list[torch.Tensor], uv: torch.Tensor, g: torch.Tensor | None,
                  batch: torch.Tensor | None, filter: str, mip: str, wrap: str,
                  border: torch.Tensor | None, max_anisotropy: int, bias: torch.Tensor | float,
                  lod: str) -> torch.Tensor:

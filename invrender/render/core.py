@@ -99,7 +99,6 @@ def _shade_kernel(texels: torch.Tensor, tangent: torch.Tensor, bitangent: torch.
     if spec.needs_tangent:
         t = safe_normalize(tangent - n * (n * tangent).sum(-1, keepdim=True))
         args["tangent"] = t[:, None]
-        args["bitangent"] = torch.linalg.cross(n, t, dim=-1)[:, None]
     n_ = n[:, None]
     f = spec.brdf(n_, light_dir, view_dir[:, None], **args, **constants)
     cos_l = (n_ * light_dir).sum(-1, keepdim=True).clamp_min(0.0)

@@ -91,7 +91,8 @@ class ModelSpec:
         glsl: the viewer's GLSL function, or None (the viewer cannot show the model).
         mitsuba: the key of the Mitsuba writer, or None (no dataset rendering).
         doc: one line for listings.
-        needs_tangent: the BRDF also takes ``tangent`` and ``bitangent`` ``[..., 3]``.
+        needs_tangent: the BRDF also takes ``tangent`` ``[..., 3]`` (``∂p/∂u`` made
+            orthogonal to the mapped normal).
         diffuse_param: the parameter that is the diffuse reflectance (what ambient
             light and light maps multiply), or None.
     """
