@@ -48,8 +48,8 @@ def cmd_render(args: argparse.Namespace) -> int:
 
     cfg = _config(args)
     out = _folder(args.out, cfg, "dataset")
-    with stage_directory(out, args.overwrite, args.resume):
-        render_stage(cfg, out)
+    with stage_directory(out, args.overwrite, args.resume) as work:
+        render_stage(cfg, work)
     _save_config(cfg, cfg.run_dir)
     print(f"dataset written to {out}")
     return 0
@@ -64,8 +64,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
     if not (dataset / "transforms.json").is_file():
         raise InvrenderError(f"no dataset at {dataset}; run `invrender render` first or pass "
                              "--dataset DIR")
-    with stage_directory(out, args.overwrite, args.resume):
-        fit_stage(cfg, dataset, out, resume=args.resume)
+    with stage_directory(out, args.overwrite, args.resume) as work:
+        fit_stage(cfg, dataset, work, resume=args.resume)
     # A fit into a folder of its own keeps its config there, not over the run's.
     _save_config(cfg, out if args.out else cfg.run_dir)
     print(f"maps written to {out / 'maps'}")
@@ -81,8 +81,8 @@ def cmd_export(args: argparse.Namespace) -> int:
     out = _folder(args.out, cfg, "export")
     if not (fit_dir / "metrics.json").is_file():
         raise InvrenderError(f"no finished fit in {fit_dir}; run `invrender fit` first")
-    with stage_directory(out, args.overwrite, args.resume):
-        export_stage(cfg, dataset, fit_dir, out)
+    with stage_directory(out, args.overwrite, args.resume) as work:
+        export_stage(cfg, dataset, fit_dir, work)
     print(f"package written to {out}")
     return 0
 
@@ -105,8 +105,8 @@ def cmd_view(args: argparse.Namespace) -> int:
         run_window(package, frame.camera, frame.lights, technique=cfg.view.techniques[-1],
                    settings=cfg.view.render)
         return 0
-    with stage_directory(out, args.overwrite, args.resume):
-        view_stage(cfg, dataset, package, out, fit_dir=cfg.run_dir / "fit")
+    with stage_directory(out, args.overwrite, args.resume) as work:
+        view_stage(cfg, dataset, package, work, fit_dir=cfg.run_dir / "fit")
     print(f"screenshots written to {out}")
     return 0
 
@@ -131,13 +131,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     stages = {"dataset": run_dir / "dataset", "fit": run_dir / "fit",
               "export": run_dir / "export", "viewer": run_dir / "viewer"}
     resume = args.resume
-    actions = {
-        "dataset": lambda: render_stage(cfg, stages["dataset"]),
-        "fit": lambda: fit_stage(cfg, stages["dataset"], stages["fit"], resume=resume),
-        "export": lambda: export_stage(cfg, stages["dataset"], stages["fit"],
-                                       stages["export"]),
-        "viewer": lambda: view_stage(cfg, stages["dataset"], stages["export"],
-                                     stages["viewer"], fit_dir=stages["fit"]),
+    actions = {  # each writes into the stage's work folder ``w``
+        "dataset": lambda w: render_stage(cfg, w),
+        "fit": lambda w: fit_stage(cfg, stages["dataset"], w, resume=resume),
+        "export": lambda w: export_stage(cfg, stages["dataset"], stages["fit"], w),
+        "viewer": lambda w: view_stage(cfg, stages["dataset"], stages["export"], w,
+                                       fit_dir=stages["fit"]),
     }
     from invrender.viewer import VIEWER_MODELS
 
@@ -149,8 +148,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         if resume and stage_done(stages[name]):
             print(f"[run] {name}: done earlier, kept")
             continue
-        with stage_directory(stages[name], overwrite=not resume, resume=resume):
-            action()
+        with stage_directory(stages[name], overwrite=not resume, resume=resume) as work:
+            action(work)
         resume = False  # the stages after one that ran again take its new outputs
     report = write_report(run_dir, total_seconds=time.perf_counter() - t0)
     print(f"[run] finished in {time.perf_counter() - t0:.0f} s")

@@ -92,15 +92,21 @@ def _swap_directory(stage: Path, path: Path) -> None:
 
 
 @contextlib.contextmanager
-def atomic_directory(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield an empty staging directory beside ``path``; on success it replaces ``path``.
+def atomic_directory(path: str | os.PathLike, partial: str | os.PathLike | None = None
+                     ) -> Iterator[Path]:
+    """Yield a staging directory beside ``path``; on success it replaces ``path``.
 
     Write everything into the yielded directory. When the block ends without an
     exception the staging directory is swapped into place (:func:`_swap_directory`) and
     the old ``path``, if any, is removed afterwards; it is kept until the new one is in
-    place. On an exception the staging directory is removed and ``path`` is untouched.
-    The new directory gets the old one's mode (else the usual ``0o777 & ~umask``).
+    place. The new directory gets the old one's mode (else the usual ``0o777 & ~umask``).
 
+    Args:
+        partial: a fixed staging directory for work that can be resumed (a pipeline
+            stage): an existing one is reused as it is (the stage continues its own
+            outputs, e.g. checkpoints), and on an exception it is kept for a later
+            resume. Without it, a fresh directory is staged and removed on an exception.
+            Either way ``path`` is untouched until the block succeeds.
     Raises:
         InvrenderError: ``path`` exists and is not a directory.
     """
@@ -108,15 +114,22 @@ def atomic_directory(path: str | os.PathLike) -> Iterator[Path]:
     if path.exists() and not path.is_dir():
         raise InvrenderError(f"{path} is a file, not a directory; pass a directory path")
     path.parent.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".staging", dir=path.parent))
+    if partial is None:
+        stage = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".staging",
+                                      dir=path.parent))
+    else:
+        stage = Path(partial)
+        stage.mkdir(parents=True, exist_ok=True)
+    done = False
     try:
         yield stage
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(stage, (path.stat().st_mode & 0o7777) if path.is_dir() else 0o777 & ~umask)
         _swap_directory(stage, path)
+        done = True
     finally:
-        if stage.exists():
+        if stage.exists() and (partial is None or done):
             shutil.rmtree(stage, ignore_errors=True)
 
 

@@ -19,7 +19,7 @@ import torch
 
 from invrender.config import Config
 from invrender.errors import InvrenderError
-from invrender.io import read_json, write_exr, write_json
+from invrender.io import atomic_directory, read_json, write_exr, write_json
 from invrender.scene.camera import orbit_cameras
 from invrender.scene.lights import PointLight
 from invrender.scene.maps import encode_normal
@@ -38,35 +38,37 @@ def stage_done(stage_dir: Path) -> bool:
     return (stage_dir / DONE).is_file()
 
 
+def partial_directory(stage_dir: Path) -> Path:
+    """Where a stage works until it succeeds (``<stage>.partial``, beside it)."""
+    return stage_dir.with_name(stage_dir.name + ".partial")
+
+
 @contextlib.contextmanager
 def stage_directory(stage_dir: Path, overwrite: bool, resume: bool) -> Iterator[Path]:
-    """Enter a stage's output folder without ever losing earlier outputs.
+    """The folder a stage writes into, without ever losing earlier outputs
+    (:func:`invrender.io.atomic_directory`).
 
-    An existing, non-empty folder is an error unless ``overwrite`` (it is moved aside
-    and deleted only once the stage succeeds; on any failure it is put back) or
-    ``resume`` (the stage continues in place).
+    The stage works in ``<stage>.partial`` and the result replaces ``stage_dir`` only
+    when it succeeds; a failed or interrupted stage leaves ``stage_dir`` as it was and
+    its partial outputs (checkpoints) for ``resume``. An existing, non-empty
+    ``stage_dir`` is an error unless ``overwrite`` (a fresh start) or ``resume`` (the
+    stage continues its partial outputs, or the finished ones).
+
+    Yields:
+        The directory to write into.
     """
     stage_dir = Path(stage_dir)
-    backup = None
-    if stage_dir.exists() and any(stage_dir.iterdir()):
-        if overwrite:
-            backup = stage_dir.with_name(stage_dir.name + ".previous")
-            if backup.exists():
-                shutil.rmtree(backup)
-            stage_dir.rename(backup)
-        elif not resume:
-            raise InvrenderError(f"{stage_dir} already exists; pass --overwrite to replace it "
-                                 "or --resume to continue it")
-    stage_dir.mkdir(parents=True, exist_ok=True)
-    try:
-        yield stage_dir
-    except BaseException:
-        if backup is not None:
-            shutil.rmtree(stage_dir, ignore_errors=True)
-            backup.rename(stage_dir)
-        raise
-    if backup is not None:
-        shutil.rmtree(backup, ignore_errors=True)
+    partial = partial_directory(stage_dir)
+    exists = stage_dir.exists() and any(stage_dir.iterdir())
+    if exists and not (overwrite or resume):
+        raise InvrenderError(f"{stage_dir} already exists; pass --overwrite to replace it "
+                             "or --resume to continue it")
+    if not resume and partial.exists():
+        shutil.rmtree(partial)
+    if resume and exists and not partial.exists():
+        shutil.copytree(stage_dir, partial)
+    with atomic_directory(stage_dir, partial) as work:
+        yield work
 
 
 def mark_done(stage_dir: Path, info: dict) -> None:
