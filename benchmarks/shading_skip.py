@@ -3,6 +3,12 @@ with the term's weight as the Python number 0 (or the default attenuation), whic
 shading code skips, and once with an equal-valued tensor / near-default constant that
 forces the term to be evaluated. The images are identical; the time is not.
 
+Shading is the library's sum ``L_o = Σ_j f_r(n, l_j, v) · E_j · max(n·l_j, 0)`` over the
+light samples of :func:`invrender.shading.lights.gather_incident` (the one horizon rule
+applied), plus the classic ambient term ``L_a · ρ_d``
+(:func:`invrender.render.core.classic_ambient`), with the BRDF called directly so that
+its parameters may be numbers or tensors.
+
     python benchmarks/shading_skip.py [--samples 65536] [--lights 3] [--threads 1]
 
 Prints milliseconds per forward and per forward+backward (median of ``--repeat``
@@ -17,9 +23,28 @@ import time
 
 import torch
 
+from invrender.render.core import classic_ambient
 from invrender.scene.lights import AmbientLight, PointLight
-from invrender.shading import get_brdf
-from invrender.shading.lights import shade
+from invrender.shading import RenderSettings, get_brdf
+from invrender.shading.lights import gather_incident
+
+#: Light samples as the renderers gather them; ambient lights as ``L_a · ρ_d``.
+SETTINGS = RenderSettings(ambient="classic")
+
+
+def shade(brdf, params: dict, position: torch.Tensor, normal: torch.Tensor,
+          view_dir: torch.Tensor, lights, diffuse: torch.Tensor | None = None
+          ) -> torch.Tensor:
+    """``[N, 3]`` radiance toward the viewer of points ``[N, 3]`` under ``lights``;
+    ``params`` are the BRDF's keyword arguments (``[N, C]`` tensors or numbers)."""
+    inc = gather_incident(lights, position, normal, SETTINGS)
+    n = normal[:, None]
+    p = {k: v[:, None] if isinstance(v, torch.Tensor) else v for k, v in params.items()}
+    f = brdf(n, inc.direction, view_dir[:, None], **p)
+    cos_l = (n * inc.direction).sum(-1, keepdim=True).clamp_min(0.0)
+    out = (f * inc.radiance * cos_l).sum(-2)
+    amb = None if diffuse is None else classic_ambient(lights, diffuse)
+    return out if amb is None else out + amb
 
 
 def _time(fn, repeat: int) -> tuple[float, float]:

@@ -44,8 +44,10 @@ def true_maps() -> tuple[torch.Tensor, torch.Tensor, str]:
             normal = 2 * normal - 1
         return (albedo.float(), torch.nn.functional.normalize(normal.float(), dim=-1),
                 str(gt.relative_to(ROOT)))
-    maps = procedural_maps(128, normal_rule(0.02, affine_metric((2.0, 2.0), (128, 128))), seed=0)
-    return maps.albedo.float(), maps.normal.float(), "procedural_maps(128, 0.02, (2, 2), 0)"
+    rule = normal_rule(0.02, affine_metric((2.0, 2.0), (128, 128)))
+    maps = procedural_maps(128, rule, seed=0)
+    return (maps.albedo.float(), maps.normal.float(),
+            "procedural_maps(128, normal_rule(0.02, affine_metric((2, 2), (128, 128))), 0)")
 
 
 def srgb(x: torch.Tensor) -> torch.Tensor:

@@ -1,7 +1,7 @@
 """Pixel footprint study: PyTorch forward model vs Mitsuba's box-filtered pixels.
 
 Mitsuba integrates each pixel over its area. The forward model approximates that with
-s x s stratified sub-pixel samples (s = fit.supersample). This script renders the demo
+s x s stratified sub-pixel samples (s = fit.render.supersample). This script renders the demo
 scene's views with Mitsuba at high spp and with the forward model for s = 1..4, and
 prints PSNR (clip to [0, 1], covered pixels) and the forward model's cost per image.
 

@@ -1,7 +1,7 @@
 """Mipmapped vs bilinear lookups in the fit of a strongly minified scene.
 
     .venv/bin/invrender run configs/demo_minified.yaml
-    .venv/bin/invrender fit configs/demo_minified.yaml fit.mip=none \\
+    .venv/bin/invrender fit configs/demo_minified.yaml fit.render.texture.mip=none \\
         --out runs/demo_minified/fit_bilinear
     .venv/bin/python experiments/minification/compare.py [runs/demo_minified]
 

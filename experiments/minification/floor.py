@@ -33,10 +33,14 @@ import numpy as np
 import torch
 
 from invrender.data.dataset import read_dataset
-from invrender.fit.forward import TextureFilter, render_fixed, shade_fixed_samples, stack_maps
-from invrender.fit.loop import build_frame_set
+from invrender.fit.forward import render_fixed
+from invrender.fit.frames import build_frame_set
 from invrender.io import linear_to_srgb, write_png
-from invrender.shading.models import get_model
+from invrender.mapping.frame import perturb_normal
+from invrender.render.core import Kernel, texel_table
+from invrender.render.visibility import occluder_for
+from invrender.shading.models import Material
+from invrender.shading.settings import RenderSettings, TextureFilter
 
 
 def _psnr(se_sum: float, n: float) -> float:
@@ -51,13 +55,22 @@ def camera_groups(ds) -> list[list[int]]:
 
 
 def floor(ds, frame_ids: list[int], ss: int, mip: str, want_image: bool = False,
-          shade_fn=shade_fixed_samples, aniso: int = 16) -> dict:
-    """Squared-error sums by pixel group for ``frame_ids`` (one camera at a time)."""
-    spec = get_model(ds.material.get("model", "lambert_ggx"))
+          kernel: Kernel | None = None, aniso: int = 16) -> dict:
+    """Squared-error sums by pixel group for ``frame_ids`` (one camera at a time).
+
+    ``kernel``: the shading kernel of :func:`~invrender.fit.forward.render_fixed`
+    (None: the library's)."""
+    material = ds.material
+    spec = material.spec
     true = ds.load_maps([p.name for p in spec.params] + ["height", "normal"])
     size = tuple(true["normal"].shape[:2])
     mesh = ds.load_mesh()
-    diffuse_mat = dict(ds.material, k_s=0.0) if "k_s" in ds.material else None
+    k_s = material.constants.get("k_s")
+    diffuse_mat = (Material(material.model, {**material.constants, "k_s": 0.0})
+                   if k_s is not None else None)
+    settings = RenderSettings(supersample=ss,
+                              texture=TextureFilter(mip=mip, max_anisotropy=aniso))
+    occlusion = occluder_for(mesh, settings.shadows)  # as the fit's forward model
     tot: dict[str, list[float]] = {}
     image = None
     wanted = set(frame_ids)
@@ -65,15 +78,15 @@ def floor(ds, frame_ids: list[int], ss: int, mip: str, want_image: bool = False,
         fids = [i for i in cam_frames if i in wanted]
         if not fids:
             continue
-        fs = build_frame_set(ds, mesh, fids, ss, size, texture=TextureFilter(mip, aniso))
+        fs = build_frame_set(ds, mesh, fids, size, settings, occlusion)
         b = fs.batch
         with torch.no_grad():
-            table = stack_maps(true, spec)
-            pred = render_fixed(table, fs.fixed, ds.material, shade_fn)
+            table = texel_table(true, spec)
+            pred = render_fixed(table, fs.fixed, material, kernel)
             diff = None
-            if diffuse_mat is not None and ds.material["k_s"] > 0:
-                diff = render_fixed(table, fs.fixed, diffuse_mat, shade_fn)
-                diff = diff * (1 - ds.material["k_s"])
+            if diffuse_mat is not None and k_s > 0:
+                diff = render_fixed(table, fs.fixed, diffuse_mat, kernel)
+                diff = diff * (1 - k_s)
         P = b.targets.shape[0]
         n_s = torch.bincount(b.sample_pixel, minlength=P).float()
         coverage = n_s / (ss * ss)
@@ -96,10 +109,7 @@ def floor(ds, frame_ids: list[int], ss: int, mip: str, want_image: bool = False,
             acc[0] += float(se[mm].sum())
             acc[1] += float(mm.sum())
         with torch.no_grad():  # samples whose mapped normal (nearly) faces away from the eye
-            nt = fs.fixed.look_up(table)[:, -3:]
-            nt = nt / nt.norm(dim=-1, keepdim=True).clamp_min(1e-8)
-            nw = nt[:, 0:1] * b.tangent + nt[:, 1:2] * b.bitangent + nt[:, 2:3] * b.normal
-            nw = nw / nw.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+            nw = perturb_normal(b.frame, fs.fixed.look_up(table)[:, -3:])
             away = ((nw * b.view_dir).sum(-1) < 0.1).float()
         grazing = torch.zeros(P).index_add_(0, b.sample_pixel, away) > 0
         mm = grazing[:, None] & interior[:, None] & valid
@@ -137,7 +147,8 @@ def main() -> int:
     ap.add_argument("--images", default="")
     ap.add_argument("--lod-bias", type=float, default=0.0,
                     help="added to every mip level (patches the fit's mip_operator)")
-    ap.add_argument("--aniso", type=int, default=16, help="fit.max_anisotropy")
+    ap.add_argument("--aniso", type=int, default=16,
+                    help="fit.render.texture.max_anisotropy")
     ap.add_argument("--shading", default="plain", choices=["plain", "prefiltered"],
                     help="prefiltered: keep the mean normal's length (prefilter.py)")
     a = ap.parse_args()
@@ -156,10 +167,10 @@ def main() -> int:
         ids = (list(range(len(ds.frames))) if a.frames == "all" else ds.split[a.frames])
         for ss in map(int, a.ss.split(",")):
             for mip in a.mip.split(","):
-                fn = shade_fixed_samples
+                fn = None
                 if a.shading == "prefiltered" and mip != "none":
                     from prefilter import shade_prefiltered as fn
-                r = floor(ds, ids, ss, mip, want_image=bool(a.images) and k == 0, shade_fn=fn,
+                r = floor(ds, ids, ss, mip, want_image=bool(a.images) and k == 0, kernel=fn,
                           aniso=a.aniso)
                 cells = []
                 for gname in ("edge", "near", "mid", "far", "spec", "away"):

@@ -4,7 +4,7 @@ initial values of its ParamSpecs and other fit settings, and print the map error
 
     .venv/bin/python experiments/models/principled_init.py \
         --variant base:metallic=0.0 --variant mid:metallic=0.5 [--steps 100] \
-        [--fit fit.lr=0.03 ...]
+        [--fit fit.optim.lr=0.03 ...]
 
 Each ``--variant NAME:param=value,...`` sets the ParamSpec defaults (the fit's initial
 values) of the principled model for one fit (``param.lobe=1`` sets its lobe flag);
@@ -21,7 +21,7 @@ from pathlib import Path
 from invrender.cli import main as cli
 from invrender.shading import models
 
-KEYS = ["base_color_rmse", "metallic_rmse", "roughness_rmse_all", "height_rmse",
+KEYS = ["base_color_rmse", "metallic_rmse", "roughness_rmse", "height_rmse",
         "normal_mae_deg", "psnr_train", "psnr_test", "psnr_test_true_maps", "steps",
         "seconds_per_step"]
 
@@ -55,8 +55,9 @@ def main() -> int:
         models.MODELS["principled"] = original
         with_defaults(values)
         out = Path(args.out) / name
-        code = cli(["fit", "configs/demo.yaml", "material.model=principled",
-                    f"fit.steps={args.steps}", "fit.eval_every=25", *args.fit,
+        code = cli(["fit", "configs/model_principled.yaml",
+                    f"fit.stop.max_steps={args.steps}", "fit.stop.time_budget_s=0",
+                    "fit.stop.tolerance=0", "fit.eval_every=25", *args.fit,
                     "--dataset", args.dataset, "--out", str(out), "--overwrite"])
         if code != 0:
             print(f"{name}: fit failed with {code}")

@@ -6,7 +6,7 @@ metallic at fixed diffuse reflectance, texel by texel, against the error of a fi
 Moves metallic by +0.1 and the base colour so that ``(1 - metallic) base_color`` (the
 diffuse reflectance) stays, shades the train samples with the true maps and the moved
 ones, and takes per texel the largest change of ``log(1 + L/c)`` (the loss's
-compression, c = fit.loss_scale) over the frames. Prints the fit's metallic and base
+compression, c = fit.loss.scale) over the frames. Prints the fit's metallic and base
 colour errors grouped by that sensitivity and by the true roughness.
 """
 
@@ -20,26 +20,25 @@ import torch
 
 from invrender.config import load_config
 from invrender.data.dataset import read_dataset
-from invrender.fit.forward import shade_fixed_samples, stack_maps
 from invrender.fit.loop import Fitter
 from invrender.io import read_exr
+from invrender.render.core import shade_texels, texel_table
 
 
 def main() -> int:
     fit_dir = Path(sys.argv[1])
     ds_dir = Path(sys.argv[2] if len(sys.argv) > 2 else "runs/models/principled/dataset")
-    cfg = load_config("configs/demo.yaml", ["material.model=principled", "fit.compile=false"])
+    cfg = load_config("configs/model_principled.yaml", ["fit.compile=false"])
     fitter = Fitter(read_dataset(ds_dir), cfg.fit, Path("runs/models_principled/_probe"))
-    true, spec, fx, c = fitter.true, fitter.spec, fitter.train.fixed, cfg.fit.loss_scale
+    true, spec, fx, c = fitter.true, fitter.spec, fitter.train.fixed, cfg.fit.loss.scale
     m = true["metallic"]
     moved = dict(true)
     moved["metallic"] = (m + 0.1).clamp(0, 1)
     moved["base_color"] = (true["base_color"] * (1 - m) / (1 - moved["metallic"])).clamp(0, 1)
-    args = (fx.tangent, fx.bitangent, fx.normal, fx.view_dir, fx.light_dir, fx.light_scale,
-            fx.frames, fx.lights, spec.name, spec.resolve_constants(fitter.material))
+    args = (fx.frame, fx.view_dir, fx.light, fitter.material)
     with torch.no_grad():
-        a = shade_fixed_samples(fx.look_up(stack_maps(true, spec)), *args)
-        b = shade_fixed_samples(fx.look_up(stack_maps(moved, spec)), *args)
+        a = shade_texels(fx.look_up(texel_table(true, spec)), *args)
+        b = shade_texels(fx.look_up(texel_table(moved, spec)), *args)
         d = (torch.log1p(b / c) - torch.log1p(a / c)).abs().view(-1, fx.frames, 3)
         d = d.mean(-1).amax(1)
         R = m.shape[0]

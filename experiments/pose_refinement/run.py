@@ -5,7 +5,7 @@ overrides below), then moves every camera but the first by a random rigid motion
 (rotation and translation of standard deviation ``--sigma`` radians / scene units per
 axis) in a copy of ``transforms.json`` — as a calibration error would — and fits it
 twice: cameras fixed (the default: each camera rasterized once) and
-``fit.refine_cameras=true`` (re-rasterized every step). Scores: the largest reprojection
+``fit.geometry.refine_cameras=true`` (re-rasterized every step). Scores: the largest reprojection
 error (pixels) of a 9×9 grid of points on the quad between each train camera's pose and
 its true pose, before and after; the map errors; the PSNRs; seconds per step.
 
@@ -32,6 +32,12 @@ OVERRIDES = ["render.views=6", "render.test_views=1", "render.width=64", "render
              "render.spp=64", "scene.map_resolution=64", "fit.compile=false"]
 
 
+def fixed_steps(steps: int) -> list[str]:
+    """Overrides for a fit of exactly ``steps`` Adam steps (no time budget, no
+    convergence stop)."""
+    return [f"fit.stop.max_steps={steps}", "fit.stop.time_budget_s=0", "fit.stop.tolerance=0"]
+
+
 def quad_points() -> np.ndarray:
     """``[81, 3]`` a 9×9 grid of points on the demo's quad (``y = 0``)."""
     g = np.linspace(-0.9, 0.9, 9)
@@ -46,7 +52,7 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=Path("runs/pose_refinement"))
     args = ap.parse_args()
-    cfg = load_config("configs/demo.yaml", OVERRIDES + [f"fit.steps={args.steps}"])
+    cfg = load_config("configs/demo.yaml", OVERRIDES + fixed_steps(args.steps))
     clean = args.out / "dataset"
     if not (clean / "transforms.json").is_file():
         render_stage(cfg, clean)
@@ -57,8 +63,8 @@ def main() -> int:
     ds = read_dataset(moved)
     rows = {}
     for name, refine in (("cameras fixed", False), ("refine_cameras", True)):
-        fit_cfg = load_config("configs/demo.yaml", OVERRIDES + [
-            f"fit.steps={args.steps}", f"fit.refine_cameras={str(refine).lower()}"]).fit
+        fit_cfg = load_config("configs/demo.yaml", OVERRIDES + fixed_steps(args.steps) + [
+            f"fit.geometry.refine_cameras={str(refine).lower()}"]).fit
         out = args.out / f"fit_{'refined' if refine else 'fixed'}_sigma{args.sigma:g}"
         shutil.rmtree(out, ignore_errors=True)
         metrics = Fitter(ds, fit_cfg, out).run(progress=False)

@@ -1,0 +1,240 @@
+"""The generalization suite: invrender's fit (default settings) against the Mitsuba 3
+AD baseline (``invrender.bench.mitsuba_fit``) at equal wall time, on every scene.
+
+    .venv/bin/python experiments/generalization/run.py [--scenes a,b] [--budgets 30,60,300]
+        [--resume] [--table-only]
+
+For every scene (``scenes.py``; datasets made by ``make_datasets.py`` when missing) and
+every budget ``T``, one run at a time (never two fits in parallel):
+
+(a) ``invrender fit configs/demo.yaml --dataset DIR --out OUT fit.stop.time_budget_s=T
+    fit.stop.max_steps=1000000`` (demo.yaml caps the fit at 300 steps; the cap is lifted
+    so the budget, or the fit's own convergence test, stops it); in-process
+    ``Fitter(...).run()`` when the command fails;
+(b) ``python -m invrender.bench.mitsuba_fit DIR --out OUT --seconds T --well-mask
+    <(a)>/maps/confidence.png`` (the baseline's ``_well`` scores use invrender's
+    well-observed texels, so both are scored on the same texels);
+(c) the same judge for both: invrender's fitted maps re-rendered by Mitsuba on the
+    held-out frames exactly as the baseline's are (``psnr_test_mitsuba``; the
+    baseline's ``psnr_test`` is already that).
+
+Then writes ``results.json`` and the table between ``<!-- table:begin -->`` and
+``<!-- table:end -->`` in ``README.md`` here. Outputs under
+``runs/generalization/<scene>/<method>_<T>s/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent.parent
+sys.path.insert(0, str(HERE))
+
+from make_datasets import DATA, make_dataset, parse_scenes  # noqa: E402
+from scenes import SCENES  # noqa: E402
+
+BUDGETS = (30, 60, 300)
+INVRENDER_OVERRIDES = ["fit.stop.max_steps=1000000"]
+EVAL_SPP = 64
+EVAL_SEED = 7
+BEGIN, END = "<!-- table:begin -->", "<!-- table:end -->"
+KEPT = ("albedo_rmse", "albedo_rmse_well", "roughness_rmse", "roughness_rmse_well",
+        "normal_mae_deg", "normal_mae_deg_well", "normal_median_deg", "psnr_train",
+        "psnr_test", "psnr_test_mitsuba", "fit_seconds", "steps", "iterations",
+        "stop_reason", "setup_seconds", "wall_seconds", "fallback")
+
+
+def _cli() -> list[str]:
+    """The ``invrender`` command of this interpreter's environment."""
+    script = Path(sys.executable).parent / "invrender"
+    if script.is_file():
+        return [str(script)]
+    return [sys.executable, "-c", "import sys; from invrender.cli import main; "
+            "sys.exit(main(sys.argv[1:]))"]
+
+
+def _run(cmd: list[str], log: Path, timeout: float) -> int:
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "w") as f:
+        try:
+            return subprocess.run(cmd, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT,
+                                  timeout=timeout).returncode
+        except subprocess.TimeoutExpired:
+            f.write(f"\n[run.py] timed out after {timeout:.0f} s\n")
+            return 124
+
+
+def _relative(p: Path) -> str:
+    try:
+        return str(Path(p).resolve().relative_to(ROOT))
+    except ValueError:
+        return str(p)
+
+
+def run_invrender(dataset: Path, out: Path, budget: float) -> dict:
+    """Fit ``dataset`` with ``configs/demo.yaml`` and ``budget`` seconds; metrics.json."""
+    overrides = [f"fit.stop.time_budget_s={budget:g}", *INVRENDER_OVERRIDES]
+    cmd = [*_cli(), "fit", "configs/demo.yaml", "--dataset", _relative(dataset), "--out",
+           _relative(out), *overrides, "--overwrite"]
+    t0 = time.perf_counter()
+    code = _run(cmd, out.parent / f"{out.name}.log", 3 * budget + 600)
+    fallback = False
+    if code != 0 or not (out / "metrics.json").is_file():
+        print(f"  invrender fit exited with {code} (log {out.parent / (out.name + '.log')});"
+              " fitting in-process", flush=True)
+        from invrender.config import load_config
+        from invrender.data.dataset import read_dataset
+        from invrender.fit.loop import Fitter
+
+        t0 = time.perf_counter()
+        cfg = load_config(ROOT / "configs" / "demo.yaml", overrides)
+        Fitter(read_dataset(dataset), cfg.fit, out).run(progress=False)
+        fallback = True
+    m = json.loads((out / "metrics.json").read_text())
+    m["wall_seconds"] = round(time.perf_counter() - t0, 1)
+    m["fallback"] = fallback
+    return m
+
+
+def run_baseline(dataset: Path, out: Path, budget: float, well: Path | None) -> dict:
+    """The Mitsuba AD baseline on ``dataset`` for ``budget`` seconds; its metrics.json."""
+    cmd = [sys.executable, "-m", "invrender.bench.mitsuba_fit", _relative(dataset), "--out",
+           _relative(out), "--seconds", f"{budget:g}", "--test-spp", str(EVAL_SPP)]
+    if well is not None and well.is_file():
+        cmd += ["--well-mask", _relative(well)]
+    t0 = time.perf_counter()
+    code = _run(cmd, out.parent / f"{out.name}.log", 3 * budget + 600)
+    if code != 0 or not (out / "metrics.json").is_file():
+        raise RuntimeError(f"the baseline failed with {code}; see "
+                           f"{out.parent / (out.name + '.log')}")
+    m = json.loads((out / "metrics.json").read_text())
+    m["wall_seconds"] = round(time.perf_counter() - t0, 1)
+    return m
+
+
+def mitsuba_judge(dataset: Path, maps_dir: Path) -> float:
+    """Held-out PSNR of a fit's maps re-rendered by Mitsuba (the baseline's judge)."""
+    from invrender.bench.mitsuba_fit import image_psnr, read_maps
+    from invrender.data.dataset import read_dataset
+
+    ds = read_dataset(dataset)
+    return image_psnr(ds, read_maps(maps_dir), ds.split["test"], EVAL_SPP, EVAL_SEED)
+
+
+def _fmt(x, digits: int = 3) -> str:
+    if x is None or (isinstance(x, float) and x != x):
+        return "–"
+    return f"{x:.{digits}f}"
+
+
+def _pair(m: dict, key: str, digits: int = 3) -> str:
+    a, b = m.get(key), m.get(f"{key}_well")
+    if b is None or b == a:
+        return _fmt(a, digits) if b is None else f"{_fmt(a, digits)} ({_fmt(b, digits)})"
+    return f"{_fmt(a, digits)} ({_fmt(b, digits)})"
+
+
+def table(results: dict) -> str:
+    """The markdown table of ``results`` (scene → budget → method → metrics)."""
+    lines = ["| scene | budget | method | albedo RMSE (well) | roughness RMSE (well) | "
+             "normal ° (well) | held-out PSNR, own renderer | held-out PSNR, Mitsuba | "
+             "fit s | wall s | steps |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for scene, budgets in results["scenes"].items():
+        for budget in sorted(budgets, key=float):
+            for method, m in budgets[budget].items():
+                steps = m.get("steps", m.get("iterations"))
+                lines.append(
+                    f"| {scene} | {float(budget):g} s | {method} | {_pair(m, 'albedo_rmse')} | "
+                    f"{_pair(m, 'roughness_rmse')} | {_pair(m, 'normal_mae_deg', 2)} | "
+                    f"{_fmt(m.get('psnr_test'), 2)} | "
+                    f"{_fmt(m.get('psnr_test_mitsuba', m.get('psnr_test')), 2)} | "
+                    f"{_fmt(m.get('fit_seconds'), 1)} | {_fmt(m.get('wall_seconds'), 0)} | "
+                    f"{steps if steps is not None else '–'} |")
+    return "\n".join(lines)
+
+
+def write_readme_table(results: dict) -> None:
+    readme = HERE / "README.md"
+    text = readme.read_text() if readme.is_file() else f"{BEGIN}\n{END}\n"
+    if BEGIN not in text or END not in text:
+        text += f"\n{BEGIN}\n{END}\n"
+    head, rest = text.split(BEGIN, 1)
+    _, tail = rest.split(END, 1)
+    info = results.get("machine", {})
+    note = (f"\n_Generated by `run.py` on {info.get('date', '?')}: {info.get('cpus', '?')} "
+            f"CPU cores, load average at the start {info.get('load_start', '?')}._\n\n")
+    readme.write_text(f"{head}{BEGIN}{note}{table(results)}\n{END}{tail}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenes", help=f"comma-separated subset of {', '.join(SCENES)}")
+    ap.add_argument("--budgets", default=",".join(str(b) for b in BUDGETS),
+                    help="wall-time budgets in seconds (comma-separated)")
+    ap.add_argument("--out", type=Path, default=ROOT / "runs" / "generalization")
+    ap.add_argument("--resume", action="store_true",
+                    help="keep runs that already have a metrics.json")
+    ap.add_argument("--table-only", action="store_true",
+                    help="rewrite the README table from results.json, run nothing")
+    args = ap.parse_args(argv)
+    results_path = HERE / "results.json"
+    results = json.loads(results_path.read_text()) if results_path.is_file() else {}
+    results.setdefault("scenes", {})
+    if args.table_only:
+        write_readme_table(results)
+        print(table(results))
+        return 0
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),)
+    results["machine"] = {"date": time.strftime("%Y-%m-%d %H:%M"), "cpus": os.cpu_count(),
+                          "platform": platform.platform(), "python": platform.python_version(),
+                          "load_start": round(load[0], 2)}
+    budgets = [float(b) for b in args.budgets.split(",") if b.strip()]
+    for name in parse_scenes(args.scenes):
+        dataset = DATA / name
+        if not (dataset / "transforms.json").is_file():
+            make_dataset(SCENES[name], dataset)
+        scene_results = results["scenes"].setdefault(name, {})
+        for budget in budgets:
+            key = f"{budget:g}"
+            row = scene_results.setdefault(key, {})
+            ir_out = args.out / name / f"invrender_{key}s"
+            mf_out = args.out / name / f"mitsuba_ad_{key}s"
+            print(f"[{name}] {key} s: invrender fit", flush=True)
+            if args.resume and (ir_out / "metrics.json").is_file() and "invrender" in row:
+                ir = row["invrender"]
+            else:
+                ir = run_invrender(dataset, ir_out, budget)
+                ir["psnr_test_mitsuba"] = mitsuba_judge(dataset, ir_out / "maps")
+            row["invrender"] = {k: ir[k] for k in KEPT if k in ir}
+            results_path.write_text(json.dumps(results, indent=1) + "\n")
+            print(f"[{name}] {key} s: mitsuba_ad baseline", flush=True)
+            if args.resume and (mf_out / "metrics.json").is_file() and "mitsuba_ad" in row:
+                mf = row["mitsuba_ad"]
+            else:
+                mf = run_baseline(dataset, mf_out, budget, ir_out / "maps" / "confidence.png")
+                mf["psnr_test_mitsuba"] = mf.get("psnr_test")
+            row["mitsuba_ad"] = {k: mf[k] for k in KEPT if k in mf}
+            results_path.write_text(json.dumps(results, indent=1) + "\n")
+            for method, m in row.items():
+                print(f"  {method:10s} albedo {_fmt(m.get('albedo_rmse'))} roughness "
+                      f"{_fmt(m.get('roughness_rmse'))} normal "
+                      f"{_fmt(m.get('normal_mae_deg'), 2)} deg, PSNR test "
+                      f"{_fmt(m.get('psnr_test'), 2)} (Mitsuba "
+                      f"{_fmt(m.get('psnr_test_mitsuba'), 2)}) in "
+                      f"{_fmt(m.get('fit_seconds'), 1)} s", flush=True)
+    write_readme_table(results)
+    print(table(results))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
