@@ -66,9 +66,22 @@ def psnr(a: np.ndarray, b: np.ndarray) -> float:
 # --------------------------------------------------------------------------- images
 
 
-def test_torch_render_matches_mitsuba_psnr(mi, record_property):
+def mirrored_quad() -> Mesh:
+    """The quad with its uv mirrored in u (u along -x): tangent handedness w = -1."""
+    q = make_quad()
+    uv = q.uvs.clone()
+    uv[:, 0] = 1.0 - uv[:, 0]
+    return Mesh.from_arrays(q.positions.numpy(), q.faces.numpy(), uv.numpy(),
+                            q.normals.numpy())
+
+
+@pytest.mark.parametrize("layout", ["plain", "mirrored"])
+def test_torch_render_matches_mitsuba_psnr(mi, record_property, layout):
+    """Also on a mirrored uv layout (w = -1): Mitsuba's normalmap frame ignores the
+    handedness, so the dataset writer hands it the map with Y flipped there."""
     torch.manual_seed(0)
-    mesh = make_quad()
+    mesh = make_quad() if layout == "plain" else mirrored_quad()
+    assert bool((mesh.tangents[:, 3] == (1.0 if layout == "plain" else -1.0)).all())
     maps = quad_maps(mesh, 64, 0.02, seed=3)
     cam = Camera.from_fov(look_at([0.6, 2.2, 2.0]), 128, 128, 45.0)
     light = PointLight([1.0, 1.8, 0.8], [6.0, 6.0, 6.0])
@@ -81,7 +94,7 @@ def test_torch_render_matches_mitsuba_psnr(mi, record_property):
     interior = binary_erosion(covered, iterations=2)
     # Not vacuous: the image has texture detail and a specular highlight.
     assert np.std(np.clip(theirs[covered], 0, 1)) > 0.05
-    assert (theirs[covered] > 1.0).any()
+    assert (theirs[covered] > (1.0 if layout == "plain" else 0.25)).any()
 
     value = psnr(ours[covered], theirs[covered])
     inner = psnr(ours[interior], theirs[interior])

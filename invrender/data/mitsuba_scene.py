@@ -15,6 +15,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from invrender.data.mitsuba_variant import load_mitsuba
 from invrender.errors import InvrenderError
@@ -112,6 +113,24 @@ def material_bsdf(mi, maps: MaterialMaps | dict, material: Material) -> dict:
     enc = encode_normal(normal.detach().cpu()).numpy()
     return {"type": "normalmap", "normalmap": _bitmap(mi, enc), "bsdf": inner,
             **_normalmap_options(mi)}
+
+
+def mitsuba_normal_map(mesh: Mesh, normal) -> torch.Tensor:
+    """A tangent-space normal map ``[H, W, 3]`` in the glTF convention (``+Y`` along
+    ``w·(N × T)``, ``w`` the vertex handedness) re-expressed in Mitsuba's ``normalmap``
+    frame, ``t = n × s`` whatever the handedness: ``Y`` is negated on the texels of
+    mirrored charts (``w = −1`` at the texel, :class:`~invrender.mapping.metric.SurfaceMetric`),
+    so Mitsuba renders the surface the fit models on any uv layout."""
+    from invrender.mapping.metric import texel_metric
+
+    n = torch.as_tensor(np.asarray(normal, dtype=np.float32)) if not isinstance(
+        normal, torch.Tensor) else normal.detach().float().cpu()
+    metric = texel_metric(mesh, tuple(n.shape[:2]))
+    mirrored = metric.handedness < 0
+    if not bool(mirrored.any()):
+        return n
+    sign = torch.where(mirrored, -1.0, 1.0).to(n.dtype)
+    return torch.stack([n[..., 0], n[..., 1] * sign, n[..., 2]], -1)
 
 
 def mitsuba_mesh(mi, mesh: Mesh, bsdf: dict | None, name: str = "mesh"):
@@ -242,10 +261,16 @@ def render_frames(mesh: Mesh, maps: MaterialMaps | dict, material: Material,
     Mitsuba's ``direct`` integrator picks one emitter at random per sample, so each
     light is rendered alone and the images of a frame's lights are summed.
 
+    The normal map is handed to Mitsuba in its frame (:func:`mitsuba_normal_map`).
+
     Returns:
         One ``[H, W, 3]`` float32 linear image per job.
     """
     mi = load_mitsuba()
+    if isinstance(maps, MaterialMaps):
+        maps = maps.as_dict()
+    if maps.get("normal") is not None:
+        maps = {**maps, "normal": mitsuba_normal_map(mesh, maps["normal"])}
     bsdf = material_bsdf(mi, maps, material)
     shape = mitsuba_mesh(mi, mesh, bsdf)
     sensors = [mi.load_dict(sensor_dict(mi, c, spp, seed)) for c in cameras]

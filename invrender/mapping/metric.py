@@ -45,11 +45,14 @@ class SurfaceMetric:
             neighbours on the surface).
         covered: ``[H, W]`` bool, the texel centre lies on the mesh (others copy the
             nearest covered texel).
+        handedness: ``[H, W]`` ``±1``, the tangent frame's handedness ``w`` (``-1`` on
+            mirrored charts, where ``B = −N × T``).
     """
 
     uv_per_world: torch.Tensor
     chart: torch.Tensor
     covered: torch.Tensor
+    handedness: torch.Tensor | None = None
 
     @property
     def size(self) -> tuple[int, int]:
@@ -57,8 +60,9 @@ class SurfaceMetric:
 
     def to(self, device: torch.device | str | None = None,
            dtype: torch.dtype | None = None) -> SurfaceMetric:
+        hand = None if self.handedness is None else self.handedness.to(device)
         return SurfaceMetric(self.uv_per_world.to(device=device, dtype=dtype),
-                             self.chart.to(device), self.covered.to(device))
+                             self.chart.to(device), self.covered.to(device), hand)
 
     def resized(self, size: tuple[int, int]) -> SurfaceMetric:
         """The metric sampled at another texel grid (nearest texel)."""
@@ -66,8 +70,9 @@ class SurfaceMetric:
         rows = ((torch.arange(size[0]) + 0.5) * h / size[0]).long().clamp_max(h - 1)
         cols = ((torch.arange(size[1]) + 0.5) * w / size[1]).long().clamp_max(w - 1)
         rows, cols = rows.to(self.chart.device), cols.to(self.chart.device)
+        hand = None if self.handedness is None else self.handedness[rows][:, cols]
         return SurfaceMetric(self.uv_per_world[rows][:, cols], self.chart[rows][:, cols],
-                             self.covered[rows][:, cols])
+                             self.covered[rows][:, cols], hand)
 
     def world_per_texel(self) -> torch.Tensor:
         """``[H, W, 2]`` world length of one texel step along ``u`` and along ``v``."""
@@ -88,7 +93,8 @@ def affine_metric(uv_scale: tuple[float, float], size: tuple[int, int],
     h, w = size
     return SurfaceMetric(p.expand(h, w, 2, 2).clone(),
                          torch.zeros(h, w, dtype=torch.long, device=device),
-                         torch.ones(h, w, dtype=torch.bool, device=device))
+                         torch.ones(h, w, dtype=torch.bool, device=device),
+                         torch.ones(h, w, device=device))
 
 
 def face_charts(faces: torch.Tensor, num_vertices: int) -> torch.Tensor:
@@ -153,7 +159,9 @@ def texel_metric(mesh: Mesh, size: tuple[int, int]) -> SurfaceMetric:
 
     _, (ri, ci) = distance_transform_edt(~covered.numpy(), return_indices=True)
     ri, ci = torch.from_numpy(ri), torch.from_numpy(ci)
-    return SurfaceMetric(p[ri, ci].float().contiguous(), chart[ri, ci].contiguous(), covered)
+    hand = torch.where(attrs[..., 6] < 0, -1.0, 1.0)
+    return SurfaceMetric(p[ri, ci].float().contiguous(), chart[ri, ci].contiguous(), covered,
+                         hand[ri, ci].float().contiguous())
 
 
 def vertex_uv_metric(mesh: Mesh) -> torch.Tensor:
