@@ -98,8 +98,7 @@ def test_time_budget_and_convergence_stop_the_fit(dataset, tmp_path):
                                            tolerance=0.0))
     m = f.run(progress=False)
     assert m["stop_reason"].startswith("time_budget") and 4 <= m["steps"] < 100000
-    assert m["fit_seconds"] < 1.3 * budget + 1.0
-    assert m["planned_steps"] == m["steps"]
+    assert m["fit_seconds"] < 1.05 * budget + 1.0
     conv = replace(fit_config(), stop=StopConfig(max_steps=100000, time_budget_s=0.0,
                                                  tolerance=0.5, patience=5))
     m = Fitter(dataset, conv, tmp_path / "b").run(progress=False)
@@ -228,7 +227,7 @@ def test_float64_inputs_stay_float64_on_their_device(dataset):
 
 @pytest.mark.slow
 def test_compiled_shading_matches_eager(dataset, tmp_path):
-    from invrender.render.core import compiled_kernel
+    from invrender.render.compile import BackgroundKernel, compiled_kernel
 
     kernel = compiled_kernel()
     if kernel is None:
@@ -236,9 +235,16 @@ def test_compiled_shading_matches_eager(dataset, tmp_path):
     f = Fitter(dataset, fit_config(), tmp_path / "fit")
     maps = f.params()
     eager = f.render(f.train, maps)
-    f.kernel = kernel
-    compiled = f.render(f.train, maps)
+    compiled = f.render(f.train, maps, kernel)
     torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-6)
+    # the background kernel shades eagerly until its compilation is done, then switches
+    bg = BackgroundKernel()
+    first = f.render(f.train, maps, bg)
+    torch.testing.assert_close(first, eager, rtol=1e-4, atol=1e-6)
+    bg._thread.join()
+    again = f.render(f.train, maps, bg)
+    assert bg.compiled_from == 2
+    torch.testing.assert_close(again, eager, rtol=1e-4, atol=1e-6)
 
 
 @pytest.mark.parametrize("model", [DEFAULT_MODEL, "ward", "phong_normalized", "oren_nayar"])

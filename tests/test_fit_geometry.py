@@ -185,7 +185,8 @@ def test_fixed_geometry_rasterizes_each_camera_once(synthetic_dataset, tmp_path,
     ds = read_dataset(synthetic_dataset)
     m = Fitter(ds, fit_config(4, eval_every=2), tmp_path / "fit").run(progress=False)
     assert m["cameras_rasterized"] == 3 and m["rasterizations"] == 3
-    assert calls[0] == 3  # 2 train cameras + 1 held-out, however many steps
+    # one pass for the 2 train cameras, one for the held-out one, however many steps
+    assert calls[0] == 2
     assert m["refined"] == []
 
 
@@ -194,10 +195,11 @@ def test_refinement_rasterizes_every_step(synthetic_dataset, tmp_path, monkeypat
     ds = read_dataset(synthetic_dataset)
     cfg = fit_config(3, GeometryConfig(refine_cameras=True, test_pose_steps=4), eval_every=10)
     m = Fitter(ds, cfg, tmp_path / "fit").run(progress=False)
-    # setup: 3 cameras; each step: 2 train views; held-out alignment: the test view once
-    # before and once per step; then train + test views, twice (fitted and true maps)
-    assert calls[0] == 3 + 3 * 2 + (1 + 4) + 2 * 3
-    assert m["rasterizations"] == calls[0]
+    # setup: 3 cameras (in 2 passes: train, held-out); each step: 2 train views;
+    # held-out alignment: the test view once before and once per step; then train + test
+    # views, twice (fitted and true maps)
+    assert calls[0] == 2 + 3 * 2 + (1 + 4) + 2 * 3
+    assert m["rasterizations"] == calls[0] + 1  # the count is of camera views
     assert m["refined"] == ["cameras"]
     rows = json.loads((tmp_path / "fit" / "cameras.json").read_text())["frames"]
     assert len(rows) == len(ds.frames)

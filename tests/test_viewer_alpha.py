@@ -214,6 +214,8 @@ def test_alpha_blend_shows_the_nearest_layer_in_any_draw_order(gl_ctx, tmp_path)
     torch side traces no shadows here: the viewer draws none.)"""
     maps = bumpy_maps(32).as_dict()
     images = []
+    no_shadows = RenderSettings(supersample=2, background=BACKGROUND, shadows="off",
+                                texture=BILINEAR)  # one layer shadows the other otherwise
     for near_first in (True, False):
         name = f"layers_{near_first}"
         export_package(tmp_path / name, two_layer_mesh(near_first),
@@ -221,11 +223,9 @@ def test_alpha_blend_shows_the_nearest_layer_in_any_draw_order(gl_ctx, tmp_path)
                        0.1)
         pkg = load_package(tmp_path / name)
         cam = oblique_camera(SIZE, eye=(0.3, 2.0, 1.2))
-        with Viewer(pkg, SIZE, SIZE, settings(2, BACKGROUND), ctx=gl_ctx) as viewer:
+        with Viewer(pkg, SIZE, SIZE, no_shadows, ctx=gl_ctx) as viewer:
             images.append(viewer.render_rgba(cam, LIGHTS, "none"))
     np.testing.assert_allclose(images[0], images[1], rtol=0, atol=1e-6)
-    no_shadows = RenderSettings(supersample=2, background=BACKGROUND, shadows="off",
-                                texture=BILINEAR)
     maps = {**pkg.params, "alpha": pkg.alpha}  # technique "none": no normal map
     with torch.no_grad():
         want = torch_render(pkg.mesh, cam, LIGHTS, pkg.material, maps, no_shadows).numpy()

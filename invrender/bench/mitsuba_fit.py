@@ -1,5 +1,6 @@
-"""A Mitsuba 3 AD baseline for the map fit: Mitsuba differentiates its own bitmap
-textures through its own integrator.
+"""A Mitsuba 3 AD baseline for the map fit (Mitsuba differentiates its own bitmaps).
+
+Mitsuba differentiates its own bitmap textures through its own integrator.
 
 Given a dataset (``transforms.json``, :func:`invrender.data.dataset.read_dataset`), it
 builds the dataset's mesh with the dataset's material as Mitsuba's BSDF
@@ -15,9 +16,11 @@ the bitmaps with ``mi.ad.Adam`` against the train images under a wall-time budge
   ``n = normalize(−s_x, −s_y, 1)`` (clamped to ``|s| ≤ 4``, 76°: the normal can
   never leave the upper hemisphere), written encoded ``0.5·n + 0.5``;
 - each step renders ``frames_per_step`` train frames (an epoch-wise shuffle, so every
-  frame is used equally) with the ``prb`` integrator (``max_depth = 2``: direct light,
-  emitter and BSDF sampling with MIS; shadow rays are traced) at ``spp`` samples, a
-  new seed every render, and back-propagates the loss of each frame;
+  frame is used equally) with Mitsuba's ``direct`` integrator (one emitter and one BSDF
+  sample per pixel sample, MIS; shadow rays traced), differentiated by Dr.Jit's AD
+  through the whole render (``integrator="prb"``, ``max_depth = 2``, is the
+  alternative), at ``spp`` samples with a new seed every render, and back-propagates the
+  loss of each frame before the next is rendered;
 - loss: the mean over all pixels of ``|log(1 + I/c) − log(1 + T/c)|``, ``c = 0.1``
   (the same robust loss that invrender's fit uses by default: L2 on linear radiance is
   dominated by a few highlight pixels of ~100-800);
@@ -26,8 +29,8 @@ the bitmaps with ``mi.ad.Adam`` against the train images under a wall-time budge
   budget until they reach the dataset's true-map resolution (or ``resolution``);
 - learning rate: ``lr`` (albedo and slopes), ``lr · roughness_lr_factor`` for the
   roughness, cosine decay over the wall-time budget to ``lr_final_factor · lr``; the
-  roughness is held for the first ``lobe_delay`` of the budget (normals and albedo
-  first, as in invrender's fit).
+  roughness can be held for the first ``lobe_delay`` of the budget (as invrender's fit
+  does by default; tuning found no gain here, so it is 0).
 
 The budget counts from the start (scene set-up, image loading and kernel compilation
 included), as ``fit.stop.time_budget_s`` does. After it, the maps are written to
@@ -41,15 +44,55 @@ mask marks), ``psnr_train``, ``psnr_test`` (the frames re-rendered by Mitsuba's
 :func:`invrender.ops.metrics.psnr` over the pixels the mesh covers, linear radiance
 clipped to ``[0, 1]``), ``fit_seconds``, ``iterations``.
 
-Tuning (on ONE scene, ``experiments/generalization`` ``quad_flash``, at a 30 s budget
-on the 2-core CPU, llvm_ad_rgb; the other scenes were never used for tuning). Each row
-changed one setting from the then-best; the chosen value is marked *:
+Tuning (``experiments/generalization/tune_baseline.py``; results in its ``tuning.json``)
+was done on ONE scene, ``quad_flash`` (the other five scenes were never used), at a 30 s
+budget on the 2-core CPU with llvm_ad_rgb, while other jobs shared the machine (load
+average 2-4: the iteration counts of equal settings varied up to 2x, so differences
+below that noise were not acted on). Each row changes one setting from its round's
+base; a constant map scores albedo 0.232, roughness 0.286 RMSE here.
 
-====================================  ========  ==========  ==========  =========
-setting                               albedo    roughness   normal deg  PSNR test
-====================================  ========  ==========  ==========  =========
-see TUNING below (filled from runs)
-====================================  ========  ==========  ==========  =========
+| 30 s on quad_flash | albedo | roughness | normal ° | PSNR | steps |
+|---|---|---|---|---|---|
+| round 1 base (B1, below) | 0.079 | 0.271 | 7.60 | 19.9 | 52 |
+| spp 2 / 8 / 16 | .086/.097/.109 | .292/.260/.248 | 7.2/9.6/9.0 | 20.4/19.9/21.6 | 80/30/21 |
+| 1 / 4 frames per step | .085/.080 | .310/.239 | 7.16/7.98 | 20.0/19.9 | 154/30 |
+| lr 0.1 / 0.01 | .107/.091 | .452/.258 | 8.05/9.44 | 23.1/20.4 | 73/78 |
+| L2 / L1 loss on linear radiance | .146/.111 | .285/.321 | 7.56/8.10 | 21.6/21.9 | 77/79 |
+| no coarse to fine (128² from the start) | 0.072 | 0.283 | 6.84 | 21.1 | 149 |
+| no lobe delay (*) | 0.068 | 0.248 | 6.10 | 21.4 | 83 |
+| roughness lr x1 | 0.083 | 0.303 | 6.49 | 20.4 | 98 |
+| direct integrator | 0.075 | 0.302 | 7.18 | 20.6 | 129 |
+| round 2 base: round 1 with lobe delay 0 | 0.068 | 0.233 | 7.25 | 18.9 | 67 |
+| direct integrator (*) | 0.070 | 0.280 | 4.13 | 23.8 | 147 |
+| no coarse to fine / from 32² | .075/.070 | .262/.255 | 7.30/6.57 | 20.4/21.0 | 77/79 |
+| Adam mask_updates | 0.076 | 0.259 | 6.35 | 20.9 | 79 |
+| lr 0.1 | 0.091 | 0.358 | 6.46 | 25.8 | 82 |
+| roughness lr x1 | 0.075 | 0.272 | 4.54 | 22.4 | 65 |
+| round 3 base: round 2 with direct (the defaults) | 0.058 | 0.217 | 5.97 | 20.9 | 80 |
+| spp 2 | 0.070 | 0.260 | 5.37 | 21.2 | 98 |
+| 4 frames per step | 0.075 | 0.251 | 6.30 | 21.3 | 54 |
+| lr 0.1 | 0.086 | 0.344 | 5.31 | 27.0 | 131 |
+| roughness lr x1 | 0.071 | 0.301 | 2.84 | 25.8 | 165 |
+| 60 s: the defaults | 0.062 | 0.273 | 2.02 | 28.8 | 445 |
+| 60 s: roughness lr x1 | 0.065 | 0.294 | 2.06 | 28.5 | 240 |
+
+(B1: prb, spp 4, 2 frames per step, lr 0.03, log-L1, coarse to fine from 16²,
+roughness lr x0.5, lobe delay 0.2. normal: mean angular error; PSNR: held-out, dB;
+* kept.) Chosen: the round-3 base
+(``direct``, spp 4, 2 frames per step, lr 0.03 with roughness x0.5, cosine decay to
+x0.1, log-L1, coarse to fine from 16², no lobe delay). Higher learning rates buy
+held-out PSNR (wider, brighter highlights) at the cost of every map error, and the maps
+are what is scored. The ``direct`` integrator wins because on these scenes (point
+lights, one bounce) PRB's second (replay) pass costs more than Dr.Jit's AD of a 4-spp
+frame. The roughness is the weak spot at these budgets: it stays near the constant's
+error (its gradient reaches a texel only when a highlight falls on it).
+
+The tuning runs above changed the bitmaps' resolution at each coarse-to-fine level,
+which made Dr.Jit compile every scene's kernels again per level (1.5-9 s each, per
+light set); the bitmaps now stay at the final resolution and the coarse parameters are
+upsampled into them differentiably, so each scene compiles once (``blob_area``, 40 s:
+39 steps instead of 19). The defaults rerun so, 30 s on ``quad_flash`` at load average
+5: albedo 0.068, roughness 0.261, normal 7.38°, PSNR 21.1 dB, 70 steps.
 
 Run: ``python -m invrender.bench.mitsuba_fit DATASET --out DIR --seconds 60``
 (``main(argv)`` is what ``invrender bench`` calls).
@@ -64,7 +107,7 @@ import json
 import math
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -73,11 +116,12 @@ import torch.nn.functional as F
 
 from invrender.data.dataset import Dataset, read_dataset
 from invrender.errors import InvrenderError
+from invrender.shading.models import DEFAULT_MODEL
 
 __all__ = ["BaselineConfig", "MitsubaFit", "render_dataset_frames", "image_psnr",
            "score_maps", "load_well_mask", "read_maps", "main"]
 
-SUPPORTED_MODELS = ("lambert_ggx", "lambert")
+SUPPORTED_MODELS = (DEFAULT_MODEL, "lambert")
 MAX_SLOPE = 4.0
 
 
@@ -88,11 +132,11 @@ class BaselineConfig:
     seconds: float = 60.0
     spp: int = 4
     frames_per_step: int = 2
-    integrator: str = "prb"
+    integrator: str = "direct"
     lr: float = 0.03
     roughness_lr_factor: float = 0.5
     lr_final_factor: float = 0.1
-    lobe_delay: float = 0.2
+    lobe_delay: float = 0.0
     start_resolution: int = 16
     level_at: tuple[float, ...] = (0.1, 0.25, 0.45, 0.65)
     resolution: int = 0
@@ -106,6 +150,7 @@ class BaselineConfig:
 
 
 def _numpy(t) -> np.ndarray:
+    """A Dr.Jit tensor (or anything array-like) as a float32 numpy array."""
     return np.asarray(t, dtype=np.float32)
 
 
@@ -118,12 +163,31 @@ def _resize(arr: np.ndarray, size: int) -> np.ndarray:
     return y[0].permute(1, 2, 0).contiguous().numpy()
 
 
+def _bilinear_operator(r: int, R: int, C: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(indices [4, R·R·C] uint32, weights [4, R·R·C] float32)``: bilinear upsampling
+    of a flattened ``[r, r, C]`` map to ``[R, R, C]`` at texel centres, edges clamped
+    (the same as ``F.interpolate(..., align_corners=False)``)."""
+    src = np.clip((np.arange(R) + 0.5) * r / R - 0.5, 0.0, r - 1)
+    i0 = np.floor(src).astype(np.int64)
+    i1 = np.minimum(i0 + 1, r - 1)
+    f = src - i0
+    idx, wts = [], []
+    for rows, wr in ((i0, 1 - f), (i1, f)):
+        for cols, wc in ((i0, 1 - f), (i1, f)):
+            texel = rows[:, None] * r + cols[None, :]
+            idx.append((texel[..., None] * C + np.arange(C)).reshape(-1).astype(np.uint32))
+            wts.append(np.repeat((wr[:, None] * wc[None, :]).reshape(-1), C).astype(np.float32))
+    return np.stack(idx), np.stack(wts)
+
+
 def _slopes_to_normals(s: np.ndarray) -> np.ndarray:
+    """Slopes ``[..., 2]`` → unit tangent-space normals ``normalize(−s_x, −s_y, 1)``."""
     n = np.concatenate([-s, np.ones_like(s[..., :1])], -1)
     return n / np.linalg.norm(n, axis=-1, keepdims=True)
 
 
-def _light_key(lights) -> str:
+def _light_key(lights: Sequence) -> str:
+    """A frame's light set as a hashable key (one Mitsuba scene per key)."""
     return json.dumps([lt.to_json() for lt in lights], sort_keys=True)
 
 
@@ -136,7 +200,6 @@ class MitsubaFit:
     """
 
     def __init__(self, dataset: Dataset, cfg: BaselineConfig):
-        from invrender.data.mitsuba_scene import emitter_dict, material_bsdf, mitsuba_mesh
         from invrender.data.mitsuba_variant import load_mitsuba
 
         self.t_start = time.perf_counter()
@@ -147,6 +210,8 @@ class MitsubaFit:
                                  f"{self.material.model!r}")
         if cfg.integrator not in ("prb", "direct"):
             raise InvrenderError(f"integrator must be 'prb' or 'direct', got {cfg.integrator!r}")
+        if cfg.loss not in ("log_l1", "l1", "l2"):
+            raise InvrenderError(f"loss must be 'log_l1', 'l1' or 'l2', got {cfg.loss!r}")
         self.mi = mi = load_mitsuba()
         import drjit as dr
 
@@ -160,16 +225,40 @@ class MitsubaFit:
                 len(self.levels) <= len(cfg.level_at):
             self.levels.insert(0, self.levels[0] // 2)
         self.level = 0
-        r = self.levels[0]
         ks = float(self.material.constants.get("k_s", 0.0))
         self.fits_roughness = "roughness" in names and 0.0 < ks
         self.fits_albedo = ks < 1.0
-        init = {"albedo": np.full((r, r, 3), cfg.init["albedo"], np.float32),
-                "roughness": np.full((r, r, 1), cfg.init["roughness"], np.float32),
-                "normal": torch.tensor([0.0, 0.0, 1.0]).expand(r, r, 3).contiguous()}
+        self.train_ids = list(dataset.split["train"])
+        self.test_ids = list(dataset.split["test"])
+        self._build_scenes(names)
+        integ = ({"type": "prb", "max_depth": 2} if cfg.integrator == "prb" else
+                 {"type": "direct", "emitter_samples": 1, "bsdf_samples": 1})
+        self.integrator = mi.load_dict(integ)
+        self.sensors: dict[int, object] = {}
+        self.targets: dict[int, object] = {}
+        for i in self.train_ids:
+            t = mi.TensorXf(dataset.load_image(i))
+            self.targets[i] = (dr.log(1.0 + t / cfg.loss_scale) if cfg.loss == "log_l1" else t)
+        self._init_optimizer(self.levels[0])
+        self.rng = np.random.default_rng(cfg.seed)
+        self.queue: list[int] = []
+        self.iterations = 0
+        self.renders = 0
+        self.curve: list[dict] = []
+        self.setup_seconds = time.perf_counter() - self.t_start
+
+    def _build_scenes(self, names: list[str]) -> None:
+        """The shape with the material's BSDF (constant bitmaps at the final resolution),
+        the keys of its bitmaps, and one scene per distinct light set of the train frames."""
+        from invrender.data.mitsuba_scene import emitter_dict, material_bsdf, mitsuba_mesh
+
+        mi, cfg, R = self.mi, self.cfg, self.final_resolution
+        init = {"albedo": np.full((R, R, 3), cfg.init["albedo"], np.float32),
+                "roughness": np.full((R, R, 1), cfg.init["roughness"], np.float32),
+                "normal": torch.tensor([0.0, 0.0, 1.0]).expand(R, R, 3).contiguous()}
         bsdf = material_bsdf(mi, {k: v for k, v in init.items() if k in names + ["normal"]},
                              self.material)
-        self.shape = mitsuba_mesh(mi, dataset.load_mesh(), bsdf)
+        self.shape = mitsuba_mesh(mi, self.ds.load_mesh(), bsdf)
         self.params = mi.traverse(self.shape)
         keys = list(self.params.keys())
 
@@ -182,46 +271,55 @@ class MitsubaFit:
                     "normal": find("normalmap.data")}
         if self.key["normal"] is None:
             raise InvrenderError(f"no normal map in the baseline's BSDF; keys: {keys}")
-        self.train_ids = list(dataset.split["train"])
-        self.test_ids = list(dataset.split["test"])
         self.scenes: dict[str, object] = {}
         for i in self.train_ids:
-            key = _light_key(dataset.frames[i].lights)
+            key = _light_key(self.ds.frames[i].lights)
             if key not in self.scenes:
                 d = {"type": "scene", "shape": self.shape}
-                for k, lt in enumerate(dataset.frames[i].lights):
+                for k, lt in enumerate(self.ds.frames[i].lights):
                     d[f"light{k}"] = emitter_dict(lt, mi)
                 self.scenes[key] = mi.load_dict(d)
-        integ = ({"type": "prb", "max_depth": 2} if cfg.integrator == "prb" else
-                 {"type": "direct", "emitter_samples": 1, "bsdf_samples": 1})
-        self.integrator = mi.load_dict(integ)
-        self.sensors: dict[int, object] = {}
-        self.targets: dict[int, object] = {}
-        for i in self.train_ids:
-            img = dataset.load_image(i)
-            t = mi.TensorXf(img)
-            self.targets[i] = (dr.log(1.0 + t / cfg.loss_scale) if cfg.loss == "log_l1" else t)
+
+    def _init_optimizer(self, r: int) -> None:
+        """Adam on the constant initial parameters at ``r x r``."""
+        mi, cfg = self.mi, self.cfg
         self.opt = mi.ad.Adam(lr=cfg.lr, mask_updates=cfg.mask_updates)
-        self.opt["albedo"] = mi.TensorXf(init["albedo"])
-        self.opt["roughness"] = mi.TensorXf(init["roughness"])
+        self._operators: dict[tuple[int, int], tuple[list, list]] = {}
+        self.opt["albedo"] = mi.TensorXf(np.full((r, r, 3), cfg.init["albedo"], np.float32))
+        self.opt["roughness"] = mi.TensorXf(np.full((r, r, 1), cfg.init["roughness"],
+                                                    np.float32))
         self.opt["slope"] = mi.TensorXf(np.zeros((r, r, 2), np.float32))
-        self.rng = np.random.default_rng(cfg.seed)
-        self.queue: list[int] = []
-        self.iterations = 0
-        self.renders = 0
-        self.curve: list[dict] = []
-        self.setup_seconds = time.perf_counter() - self.t_start
 
     # -- parameters -----------------------------------------------------------------
+    def _upsampled(self, name: str):
+        """Parameter ``name`` bilinearly resampled to the bitmaps' (final) resolution,
+        differentiably (gathers with fixed weights; the identity at the final level)."""
+        mi, dr = self.mi, self.dr
+        t = self.opt[name]
+        r, R, C = int(t.shape[0]), self.final_resolution, int(t.shape[2])
+        if r == R:
+            return t
+        key = (r, C)
+        if key not in self._operators:
+            idx, w = _bilinear_operator(r, R, C)
+            self._operators[key] = ([mi.UInt32(x) for x in idx], [mi.Float(x) for x in w])
+        idx, w = self._operators[key]
+        out = w[0] * dr.gather(mi.Float, t.array, idx[0])
+        for k in range(1, 4):
+            out += w[k] * dr.gather(mi.Float, t.array, idx[k])
+        return mi.TensorXf(out, shape=(R, R, C))
+
     def _apply(self) -> None:
         """Write the parameters into the BSDF's bitmaps (an AD graph from the
-        parameters to the bitmaps, rebuilt before every render)."""
+        parameters to the bitmaps, rebuilt before every render). The bitmaps stay at
+        the final resolution through the coarse-to-fine schedule (the coarse parameters
+        are upsampled into them), so Dr.Jit compiles each scene's kernels once."""
         mi, dr, p = self.mi, self.dr, self.params
         if self.key["albedo"]:
-            p[self.key["albedo"]] = self.opt["albedo"]
+            p[self.key["albedo"]] = self._upsampled("albedo")
         if self.key["roughness"]:
-            p[self.key["roughness"]] = dr.square(self.opt["roughness"])
-        s = self.opt["slope"]
+            p[self.key["roughness"]] = dr.square(self._upsampled("roughness"))
+        s = self._upsampled("slope")
         h, w = s.shape[0], s.shape[1]
         idx = dr.arange(mi.UInt32, h * w)
         sx = dr.gather(mi.Float, s.array, 2 * idx)
@@ -458,46 +556,32 @@ def fit_dataset(dataset_dir: str | Path, out: str | Path, cfg: BaselineConfig,
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m invrender.bench.mitsuba_fit DATASET --out DIR --seconds 60``."""
-    d = BaselineConfig()
+    """``python -m invrender.bench.mitsuba_fit DATASET --out DIR --seconds 60``: one
+    option per :class:`BaselineConfig` field (``--frames-per-step``, ``--level-at
+    0.1,0.25``, ``--mask-updates``, ...), plus ``--well-mask``."""
     ap = argparse.ArgumentParser(prog="invrender bench mitsuba_fit",
                                  description=__doc__.splitlines()[0])
     ap.add_argument("dataset", help="dataset folder (transforms.json)")
     ap.add_argument("--out", required=True, help="output folder (maps/, metrics.json)")
-    ap.add_argument("--seconds", type=float, default=d.seconds, help="wall-time budget")
-    ap.add_argument("--spp", type=int, default=d.spp, help="samples per pixel per render")
-    ap.add_argument("--frames", type=int, default=d.frames_per_step,
-                    help="train frames per Adam step")
-    ap.add_argument("--integrator", choices=["prb", "direct"], default=d.integrator)
-    ap.add_argument("--lr", type=float, default=d.lr)
-    ap.add_argument("--roughness-lr-factor", type=float, default=d.roughness_lr_factor)
-    ap.add_argument("--lr-final-factor", type=float, default=d.lr_final_factor)
-    ap.add_argument("--lobe-delay", type=float, default=d.lobe_delay)
-    ap.add_argument("--start-resolution", type=int, default=d.start_resolution)
-    ap.add_argument("--level-at", default=",".join(f"{x:g}" for x in d.level_at),
-                    help="budget fractions at which the maps double (comma-separated)")
-    ap.add_argument("--resolution", type=int, default=d.resolution,
-                    help="final map resolution (0: the true maps')")
-    ap.add_argument("--loss", choices=["log_l1", "l1", "l2"], default=d.loss)
-    ap.add_argument("--loss-scale", type=float, default=d.loss_scale)
-    ap.add_argument("--mask-updates", action="store_true", default=d.mask_updates)
-    ap.add_argument("--test-spp", type=int, default=d.test_spp)
-    ap.add_argument("--seed", type=int, default=d.seed)
-    ap.add_argument("--max-iterations", type=int, default=d.max_iterations)
     ap.add_argument("--well-mask", help="confidence image whose texels > 0.5 are scored "
                     "as well observed (e.g. an invrender fit's maps/confidence.png)")
-    args = ap.parse_args(argv)
-    level_at = tuple(float(x) for x in args.level_at.split(",") if x.strip())
-    cfg = BaselineConfig(
-        seconds=args.seconds, spp=args.spp, frames_per_step=args.frames,
-        integrator=args.integrator, lr=args.lr, roughness_lr_factor=args.roughness_lr_factor,
-        lr_final_factor=args.lr_final_factor, lobe_delay=args.lobe_delay,
-        start_resolution=args.start_resolution, level_at=level_at,
-        resolution=args.resolution, loss=args.loss, loss_scale=args.loss_scale,
-        mask_updates=args.mask_updates, test_spp=args.test_spp, seed=args.seed,
-        max_iterations=args.max_iterations)
+    defaults = BaselineConfig()
+    for f in fields(BaselineConfig):
+        if f.name == "init":
+            continue
+        flag, value = "--" + f.name.replace("_", "-"), getattr(defaults, f.name)
+        if isinstance(value, bool):
+            ap.add_argument(flag, action="store_true", default=value)
+        elif isinstance(value, tuple):
+            ap.add_argument(flag, default=",".join(f"{x:g}" for x in value),
+                            help="comma-separated numbers")
+        else:
+            ap.add_argument(flag, type=type(value), default=value, help=f"default {value}")
+    args = vars(ap.parse_args(argv))
+    dataset, out, well = args.pop("dataset"), args.pop("out"), args.pop("well_mask")
+    args["level_at"] = tuple(float(x) for x in args["level_at"].split(",") if x.strip())
     try:
-        fit_dataset(args.dataset, args.out, cfg, args.well_mask)
+        fit_dataset(dataset, out, BaselineConfig(**args), well)
     except InvrenderError as e:
         print(f"error: {e}")
         return 2

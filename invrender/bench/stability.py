@@ -157,8 +157,7 @@ def evaluate(spec, params: dict[str, float], constants: dict[str, float],
     if spec.needs_tangent:
         t = torch.tensor([1.0, 0.0, 0.0], dtype=dtype).expand(m, 3).clone()
         t[-1] = 0.0  # a zero-length tangent too
-        extra = {"tangent": t.requires_grad_(True),
-                 "bitangent": torch.tensor([0.0, 1.0, 0.0], dtype=dtype).expand(m, 3)}
+        extra = {"tangent": t.requires_grad_(True)}
     with ctx:
         f = spec.brdf(n, l, v, **maps, **constants, **extra)
     bad = int((~torch.isfinite(f)).sum())

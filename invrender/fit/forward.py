@@ -235,7 +235,7 @@ def render_fixed(texels_table: torch.Tensor, fixed: FixedShading, material: Mate
     Args:
         texels_table: ``[R·R, C + 3]`` from :func:`~invrender.render.core.texel_table`.
         kernel: the shading kernel (default eager;
-            :func:`~invrender.render.core.compiled_kernel`).
+            :mod:`invrender.render.compile`).
     """
     fx = fixed
     rad = shade_texels(fx.look_up(texels_table), fx.frame, fx.view_dir, fx.light, material,

@@ -13,7 +13,7 @@ from invrender.data.dataset import Dataset
 from invrender.fit.forward import FixedShading, SampleBatch, make_batch, prepare_fixed
 from invrender.fit.geometry import ViewTarget
 from invrender.ops.metrics import psnr
-from invrender.render.gbuffer import build_gbuffer
+from invrender.render.gbuffer import build_gbuffers
 from invrender.scene.mesh import Mesh
 from invrender.shading.lights import Occlusion
 from invrender.shading.settings import RenderSettings
@@ -84,10 +84,10 @@ def rasterize_frames(dataset: Dataset, mesh: Mesh, frame_ids: list[int],
     if not frame_ids:
         return None
     dev = mesh.positions.device
-    gbs, lights, targets = [], [], []
+    lights, targets = [], []
     groups = group_by_camera(dataset, frame_ids)
+    gbs = build_gbuffers(mesh, [dataset.frames[g[0]].camera for g in groups], supersample)
     for fids in groups:
-        gbs.append(build_gbuffer(mesh, dataset.frames[fids[0]].camera, supersample))
         lights.append([dataset.frames[i].lights for i in fids])
         targets.append(torch.stack([torch.from_numpy(dataset.load_image(i)).reshape(-1, 3)
                                     for i in fids]).to(dev))

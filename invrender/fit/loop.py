@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -29,16 +30,24 @@ from invrender.errors import InvrenderError
 from invrender.fit.forward import render_fixed
 from invrender.fit.frames import FrameSet, masked_psnr, rasterize_frames
 from invrender.fit.geometry import GeometryParams
+from invrender.fit.lobe_search import lobe_search
 from invrender.fit.losses import image_loss
 from invrender.fit.metrics import constrained_texels, map_errors, resample_maps
-from invrender.fit.observation import Observation, choose_resolution, level_masks, observe
+from invrender.fit.observation import (
+    Observation,
+    choose_resolution,
+    level_masks,
+    lobe_sensitivity,
+    observe,
+)
 from invrender.fit.outputs import camera_rows, save_maps, write_curve
 from invrender.fit.params import MaterialParams
 from invrender.fit.priors import laplacian_penalty, weak_data_prior
 from invrender.fit.refine import RefinePath
 from invrender.io import atomic_path, write_json, write_png
 from invrender.mapping.metric import texel_metric
-from invrender.render.core import compiled_kernel, texel_table
+from invrender.render.compile import BackgroundKernel
+from invrender.render.core import Kernel, texel_table
 from invrender.render.visibility import occluder_for
 from invrender.scene.mesh import save_obj
 
@@ -107,7 +116,9 @@ class Fitter:
         self.refine = RefinePath(self, dataset) if self.refining else None
         self._init_optimizer()
         self.constrained = self._constrained()
-        self.kernel = compiled_kernel() if cfg.compile else None
+        self.kernel: BackgroundKernel | None = None  # set by run() when fit.compile
+        self.searched, self.search_step = False, None
+        self.compiled_from_step: int | None = None
         self.step, self.planned_steps = 0, 0
         self.elapsed = 0.0
         self.setup_seconds = time.perf_counter() - self.t_start
@@ -140,8 +151,19 @@ class Fitter:
         torch.manual_seed(cfg.seed)
         self.params = MaterialParams(self.spec, self.resolution, cfg.pyramid_levels, hs,
                                      metric, dict(cfg.init.values), masks, self.device)
-        self.weakness = cfg.priors.confidence_pixels * (1.0 - obs.confidence)
+        kappa = cfg.priors.confidence_pixels
+        self.weakness = kappa * (1.0 - obs.confidence)
         self.observations = float(self.train.batch.frame_valid.sum())
+        if self.spec.lobe_params:
+            with torch.no_grad():
+                start = self.train.fixed.look_up(texel_table(self.params(), self.spec))
+            s = lobe_sensitivity(self.train.batch, self.train.fixed, start, self.material,
+                                 self.resolution, cfg.loss.scale)
+            self.observation = replace(obs, lobe_confidence=(1.0 - torch.exp(-s / kappa))
+                                       * obs.confidence)
+            self.lobe_weakness = kappa * (1.0 - self.observation.lobe_confidence)
+        else:
+            self.lobe_weakness = self.weakness
 
     def _init_optimizer(self) -> None:
         cfg = self.cfg
@@ -187,7 +209,9 @@ class Fitter:
         state = {"step": self.step, "planned_steps": self.planned_steps,
                  "elapsed": self.elapsed, "params": self.params.state_dict(),
                  "opt": self.opt.state_dict(), "curve": self.curve_rows,
-                 "losses": self.losses, "rasterizations": self.rasterizations}
+                 "losses": self.losses, "rasterizations": self.rasterizations,
+                 "compiled_from_step": self.compiled_from_step, "searched": self.searched,
+                 "search_step": self.search_step}
         if self.geometry is not None:
             state["geometry"] = self.geometry.state_dict()
         with atomic_path(self.checkpoint_path) as tmp:
@@ -207,16 +231,20 @@ class Fitter:
             self.elapsed = float(state["elapsed"])
             self.curve_rows, self.losses = list(state["curve"]), list(state["losses"])
             self.rasterizations = int(state["rasterizations"])
+            self.compiled_from_step = state.get("compiled_from_step")
+            self.searched = bool(state.get("searched", False))
+            self.search_step = state.get("search_step")
         except Exception as e:
             raise InvrenderError(f"cannot resume from {self.checkpoint_path} ({e}); start "
                                  "again with --overwrite") from None
         return True
 
     # -- the objective --------------------------------------------------------------
-    def render(self, fs: FrameSet, maps: dict[str, torch.Tensor]) -> torch.Tensor:
-        """``[P, F, 3]`` radiance of a frame set's covered pixels."""
-        return render_fixed(texel_table(maps, self.spec), fs.fixed, self.material,
-                            self.kernel)
+    def render(self, fs: FrameSet, maps: dict[str, torch.Tensor],
+               kernel: Kernel | None = None) -> torch.Tensor:
+        """``[P, F, 3]`` radiance of a frame set's covered pixels (eager shading unless a
+        ``kernel`` is given: the train loss uses the compiled one)."""
+        return render_fixed(texel_table(maps, self.spec), fs.fixed, self.material, kernel)
 
     def loss(self, maps: dict[str, torch.Tensor]) -> torch.Tensor:
         cfg = self.cfg
@@ -224,7 +252,7 @@ class Fitter:
             loss = self.refine.loss(maps)
         else:
             fs = self.train
-            pred = self.render(fs, maps)
+            pred = self.render(fs, maps, self.kernel)
             valid = fs.batch.frame_valid[..., None]
             per = image_loss(pred, fs.batch.targets, cfg.loss.kind, cfg.loss.scale,
                              reduce=False)
@@ -233,19 +261,26 @@ class Fitter:
             loss = loss + cfg.priors.height_smoothness * laplacian_penalty(maps["height"])
         if cfg.priors.weak_weight > 0:
             loss = loss + cfg.priors.weak_weight * weak_data_prior(
-                maps, self.spec, self.weakness, self.observations)
+                maps, self.spec, self.weakness, self.lobe_weakness, self.observations)
         return loss
 
     # -- scores ---------------------------------------------------------------------
-    def score_masks(self) -> dict[str, torch.Tensor]:
-        """``_well`` (confidence > 0.5) and ``_constrained`` masks at the true maps'
-        resolution."""
+    def score_masks(self) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """At the true maps' resolution: ``_well`` (confidence > 0.5) for every map, and
+        for the lobe parameters ``_well`` from their own confidence and ``_constrained``
+        (the true maps' highlights are seen, :func:`constrained_texels`)."""
         size = tuple(self.true["normal"].shape[:2])
-        conf = resample_maps({"c": self.observation.confidence[..., None]}, size)["c"][..., 0]
-        masks = {"_well": conf > 0.5}
-        if self.constrained is not None and self.spec.lobe_params:
-            masks["_constrained"] = self.constrained
-        return masks
+        obs = self.observation
+
+        def well(c: torch.Tensor) -> torch.Tensor:
+            return resample_maps({"c": c[..., None]}, size)["c"][..., 0] > 0.5
+
+        lobe = {}
+        if self.spec.lobe_params:
+            lobe["_well"] = well(obs.lobe_confidence)
+            if self.constrained is not None:
+                lobe["_constrained"] = self.constrained
+        return {"_well": well(obs.confidence)}, lobe
 
     def evaluate(self, with_images: bool = True) -> dict:
         with torch.no_grad():
@@ -253,7 +288,7 @@ class Fitter:
             out: dict = {}
             if self.true is not None:
                 out.update(map_errors(maps, self.true, self.spec, self.height_scale,
-                                      self.score_masks()))
+                                      *self.score_masks()))
             if with_images:
                 out.update(self.image_scores(maps, ""))
         return out
@@ -277,21 +312,25 @@ class Fitter:
     def _set_lr(self) -> None:
         o = self.cfg.optim
         p = self._progress()
+        self.params.unlock(p, o.coarse_to_fine)
         for group in self.opt.param_groups:
             held = p < group.get("delay", 0.0)
             group["lr"] = 0.0 if held else group["factor"] * _cosine(p, o.lr, o.lr_final_factor)
 
     def _plan(self, wall: float) -> None:
-        """Fix the step count the schedule runs over, once, from the seconds per step of
-        the steps so far (the first includes compilation: steps 2-4 are timed)."""
+        """The step count the schedule runs over: ``max_steps`` without a time budget;
+        with one, the steps that fit in the budget at the recent seconds per step,
+        planned at step 4 and revised every 10 steps (so a compiled kernel taking over,
+        or a machine that slows down, moves the schedule's end with it)."""
         stop = self.cfg.stop
         if stop.time_budget_s <= 0:
             self.planned_steps = stop.max_steps
             return
-        if self.planned_steps or self.step < 4:
+        if self.step < 4 or (self.planned_steps and self.step % 10):
             return
         rows = self.curve_rows
-        per_step = max((rows[-1]["seconds"] - rows[-4]["seconds"]) / 3, 1e-6)
+        window = min(10, len(rows) - 1)
+        per_step = max((rows[-1]["seconds"] - rows[-1 - window]["seconds"]) / window, 1e-6)
         left = stop.time_budget_s - wall
         self.planned_steps = int(min(stop.max_steps, self.step + max(left, 0.0) / per_step))
         self.planned_steps = max(self.planned_steps, self.step)
@@ -302,17 +341,37 @@ class Fitter:
             return "max_steps"
         if self.planned_steps and self.step >= self.planned_steps:
             return "time_budget"
-        if stop.time_budget_s > 0 and wall > 1.25 * stop.time_budget_s:
+        if stop.time_budget_s > 0 and wall > 1.05 * stop.time_budget_s and self.step >= 4:
             return "time_budget (hard limit)"
         n = stop.patience
-        if stop.tolerance > 0 and len(self.losses) >= 2 * n:
+        settling = max(self.cfg.optim.coarse_to_fine, self.cfg.optim.lobe_delay)
+        if stop.tolerance > 0 and len(self.losses) >= 2 * n and self._progress() > settling:
             recent = sum(self.losses[-n:]) / n
             before = sum(self.losses[-2 * n:-n]) / n
             if before - recent < stop.tolerance * abs(before):
                 return "converged"
         return ""
 
+    def _maybe_search(self) -> None:
+        """The lobe search (:func:`~invrender.fit.lobe_search.lobe_search`), once, at the
+        first step past ``fit.optim.lobe_delay`` (the normals have settled by then)."""
+        o = self.cfg.optim
+        if (self.searched or not o.lobe_search or o.lobe_delay <= 0 or self.refine is not None
+                or self._progress() < o.lobe_delay):
+            return
+        self.searched = True
+        with torch.no_grad():
+            found = lobe_search(self.train.batch, self.train.fixed, self.params(),
+                                self.material, self.resolution,
+                                (self.cfg.loss.kind, self.cfg.loss.scale))
+        if found is None:
+            return
+        self.params.restart_from(found)
+        self.opt.state.clear()  # the moments of the old levels mean nothing now
+        self.search_step = self.step
+
     def _one_step(self) -> float:
+        self._maybe_search()
         self._set_lr()
         self.opt.zero_grad(set_to_none=True)
         maps = self.params()
@@ -323,6 +382,9 @@ class Fitter:
         loss.backward()
         self.opt.step()
         self.step += 1
+        k = self.kernel
+        if self.compiled_from_step is None and k is not None and k.compiled_from is not None:
+            self.compiled_from_step = self.step
         return float(loss.detach())
 
     def run(self, resume: bool = False, progress: bool = True) -> dict:
@@ -332,6 +394,11 @@ class Fitter:
             self.planned_steps = cfg.stop.max_steps
         if resumed:
             print(f"[fit] resumed at step {self.step}/{self.planned_steps or cfg.stop.max_steps}")
+        if cfg.compile and self.refine is None:
+            # compiles in the background while the first steps shade eagerly; a fit
+            # resumed after the switch compiles first, to repeat the run's numerics
+            switched = self.compiled_from_step is not None
+            self.kernel = BackgroundKernel(blocking=switched)
         t_run = time.perf_counter() - self.elapsed  # elapsed counts the set-up once
         if not resume or self.step == 0:
             t_run = self.t_start
@@ -379,6 +446,9 @@ class Fitter:
         maps_dir = self.out_dir / "maps"
         write_png(maps_dir / "confidence.png", obs.confidence.cpu().numpy(), srgb=False)
         write_png(maps_dir / "observed.png", obs.observed.float().cpu().numpy(), srgb=False)
+        if obs.lobe_confidence is not None:
+            write_png(maps_dir / "lobe_confidence.png", obs.lobe_confidence.cpu().numpy(),
+                      srgb=False)
         if self.constrained is not None:
             write_png(maps_dir / "constrained.png", self.constrained.float().cpu().numpy(),
                       srgb=False)
@@ -419,7 +489,8 @@ class Fitter:
             "refined": [k for k, on in (("cameras", self.cfg.geometry.refine_cameras),
                                         ("vertices", self.cfg.geometry.refine_vertices)) if on],
             "shaded_samples_per_step": self.train.batch.num_samples * fixed.frames,
-            "compiled": self.kernel is not None,
+            "compiled": self.compiled_from_step is not None,
+            "compiled_from_step": self.compiled_from_step, "lobe_search_step": self.search_step,
             "shadows": None if self.occlusion is None else self.occlusion.backend,
             "max_minification": round(fixed.minification, 3), "mipmapped": fixed.mipmapped,
             "resolution": list(self.resolution), "height_scale": self.height_scale,
@@ -427,6 +498,9 @@ class Fitter:
             "threads": torch.get_num_threads(), **self.observation.summary(),
             "well_observed_fraction": round(float((self.observation.confidence > 0.5)
                                                   .float().mean()), 4),
+            **({} if self.observation.lobe_confidence is None else {
+                "lobe_well_observed_fraction": round(float(
+                    (self.observation.lobe_confidence > 0.5).float().mean()), 4)}),
             **({} if self.constrained is None else {
                 "constrained_fraction": round(float(self.constrained.float().mean()), 4)}),
         }

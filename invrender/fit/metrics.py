@@ -46,23 +46,27 @@ def _scores(name: str, a: torch.Tensor, b: torch.Tensor, masks: Mapping[str, tor
 
 def map_errors(maps: Mapping[str, torch.Tensor], true: Mapping[str, torch.Tensor],
                spec: ModelSpec, height_scale: float,
-               masks: Mapping[str, torch.Tensor] | None = None) -> dict[str, float]:
+               masks: Mapping[str, torch.Tensor] | None = None,
+               lobe_masks: Mapping[str, torch.Tensor] | None = None) -> dict[str, float]:
     """Per-parameter RMSE (``<name>_rmse``; log-spanning parameters in log10 as
     ``<name>_rmse_log10``), the height RMSE after removing the mean (map units and world
     units) and the normals' mean/median angular error in degrees, each over all texels
     and, for every ``masks`` entry ``suffix → [H, W]`` bool, with that suffix (e.g.
-    ``_well`` for well-observed texels, ``_constrained`` for lobe-constrained ones)."""
+    ``_well`` for well-observed texels); the lobe parameters use ``lobe_masks`` where it
+    has the suffix (their own notion of observed: the highlight was seen)."""
     masks = {"": None, **(masks or {})}
+    lobe = {**masks, **(lobe_masks or {})}
     maps = resample_maps({k: v.detach() for k, v in maps.items()}, true["normal"].shape[:2])
     out: dict[str, float] = {}
     for p in spec.params:
         if p.name not in true:
             continue
         a, b = maps[p.name], true[p.name][..., :p.channels]
+        m = lobe if p.lobe else masks
         if p.log:
-            out.update(_scores(f"{p.name}_rmse_log10", torch.log10(a), torch.log10(b), masks))
+            out.update(_scores(f"{p.name}_rmse_log10", torch.log10(a), torch.log10(b), m))
         else:
-            out.update(_scores(f"{p.name}_rmse", a, b, masks))
+            out.update(_scores(f"{p.name}_rmse", a, b, m))
     if "height" in true:
         h, th = maps["height"][..., 0], true["height"][..., 0]
         for suffix, m in masks.items():

@@ -33,8 +33,10 @@ import torch.nn.functional as F
 from invrender.fit.forward import FixedShading, SampleBatch
 from invrender.fit.params import pyramid_shapes
 from invrender.ops.texture import bilinear_operator
+from invrender.render.core import shade_texels
+from invrender.shading.models import Material
 
-__all__ = ["Observation", "observe", "level_masks", "choose_resolution"]
+__all__ = ["Observation", "observe", "lobe_sensitivity", "level_masks", "choose_resolution"]
 
 
 @dataclass(frozen=True)
@@ -47,7 +49,12 @@ class Observation:
         cameras: number of cameras that see the texel (at least 0.05 pixel).
         foreshortening: mean ``cos θ`` between the view and the surface.
         light_rank: effective number of distinct light directions (1 to 3).
-        confidence: ``1 − exp(−pixel_frames / κ)``.
+        confidence: ``(1 − exp(−pixel_frames / κ)) · min(1, pixels)``: observed in lit
+            frames, and by at least a pixel (a texel seen only minified is not resolved,
+            however many frames see it).
+        lobe_confidence: the same for the lobe parameters (roughness, shininess, …),
+            from how much the frames' radiance at the texel moves with them
+            (:func:`lobe_sensitivity`); None until set.
     """
 
     pixels: torch.Tensor
@@ -56,6 +63,7 @@ class Observation:
     foreshortening: torch.Tensor
     light_rank: torch.Tensor
     confidence: torch.Tensor
+    lobe_confidence: torch.Tensor | None = None
 
     @property
     def observed(self) -> torch.Tensor:
@@ -114,8 +122,37 @@ def observe(batch: SampleBatch, fixed: FixedShading, size: tuple[int, int],
     rank = torch.exp(-(p * torch.log(p.clamp_min(1e-30))).sum(-1)).to(w.dtype)
     rank = torch.where(pf > 0, rank, torch.zeros_like(rank))
     cameras = (stats[..., 12:] > 0.05).sum(-1).to(w.dtype)
-    conf = 1.0 - torch.exp(-pf / kappa)
+    conf = (1.0 - torch.exp(-pf / kappa)) * pixels.clamp(0.0, 1.0)
     return Observation(pixels, pf, cameras, fore, rank, conf)
+
+
+def lobe_sensitivity(batch: SampleBatch, fixed: FixedShading, texels: torch.Tensor,
+                     material: Material, size: tuple[int, int], loss_scale: float,
+                     step: float = 0.05) -> torch.Tensor:
+    """``[H, W]``: per texel, how much the train frames' radiance (in the log loss's units,
+    ``log(1 + L/c)``) moves per unit of the lobe parameters, summed over the pixel-frames
+    that see it (pixel area weighted): ``Σ |Δy| / step`` for a change of ``step`` of every
+    lobe parameter's range, at the maps ``texels [N, C + 3]`` (the fit's start). Where no
+    frame shows a texel's highlight this is near zero: the images say little about its
+    lobe, however many pixels see it."""
+    spec = material.spec
+    if not spec.lobe_params:
+        return torch.zeros(size, dtype=batch.uv.dtype, device=batch.uv.device)
+    args = (fixed.frame, fixed.view_dir, fixed.light, material)
+    with torch.no_grad():
+        base = shade_texels(texels, *args)
+        moved = texels.clone()
+        start = 0
+        for p in spec.params:
+            if p.lobe:
+                sl = slice(start, start + p.channels)
+                moved[:, sl] = (moved[:, sl] + step * (p.hi - p.lo)).clamp(p.lo, p.hi)
+            start += p.channels
+        other = shade_texels(moved, *args)
+        dy = (torch.log1p(other / loss_scale) - torch.log1p(base / loss_scale)).abs()
+        per_sample = dy.view(len(texels), fixed.frames, 3).mean(-1).sum(-1, keepdim=True)
+        w = batch.weight * per_sample / step
+    return _splat(batch, size, w, fixed)[..., 0]
 
 
 def level_masks(pixels: torch.Tensor, levels: int, resolve_pixels: float = 1.0

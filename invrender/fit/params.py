@@ -66,6 +66,10 @@ class PyramidImage(torch.nn.Module):
         with torch.no_grad():
             self.levels[-1].fill_(init)
         self.masks: list[torch.Tensor | None] = [None] * len(shapes)
+        self.factors: list[float] = [1.0] * len(shapes)  # the coarse-to-fine schedule
+        # a fixed full-resolution image added to the levels (a starting point found by a
+        # search, :meth:`restart_from`); zero until then
+        self.register_buffer("base", torch.zeros(1, channels, height, width, device=device))
         if masks is not None:
             for k in range(len(shapes) - 1):
                 m = masks[k]
@@ -75,16 +79,39 @@ class PyramidImage(torch.nn.Module):
                 if bool((m < 1).any()):
                     self.masks[k] = m.to(device=device, dtype=torch.float32)[None, None]
 
+    def unlock(self, progress: float, span: float) -> None:
+        """The coarse-to-fine schedule: at ``progress`` in ``[0, 1]`` of the fit, level
+        ``k`` (0 finest) adds its detail with a factor ramping from 0 to 1, coarsest
+        first, the finest level fully free from ``progress = span`` on (``span = 0``:
+        every level free from the start)."""
+        n = len(self.levels)
+        if span <= 0 or n == 1:
+            self.factors = [1.0] * n
+            return
+        ramp = span / (n - 1)
+        self.factors = [min(max((progress - span + (k + 1) * ramp) / ramp, 0.0), 1.0)
+                        for k in range(n - 1)] + [1.0]
+
     def forward(self) -> torch.Tensor:
         def level(k: int) -> torch.Tensor:
             x = self.levels[k]
+            if self.factors[k] != 1.0:
+                x = x * self.factors[k]
             return x if self.masks[k] is None else x * self.masks[k]
 
-        out = level(0)
+        out = level(0) + self.base
         for k in range(1, len(self.levels)):
             out = out + F.interpolate(level(k), size=self.size, mode="bilinear",
                                       align_corners=False)
         return out[0].permute(1, 2, 0)
+
+    @torch.no_grad()
+    def restart_from(self, image: torch.Tensor) -> None:
+        """Make the image ``image [H, W, C]`` (in parameter space) the starting point:
+        the base holds it and every level restarts from zero."""
+        self.base.copy_(image.permute(2, 0, 1)[None].to(self.base.dtype))
+        for lvl in self.levels:
+            lvl.zero_()
 
 
 class MaterialParams(torch.nn.Module):
@@ -133,6 +160,24 @@ class MaterialParams(torch.nn.Module):
             self.maps[p.name] = PyramidImage(h, w, p.channels, levels, _logit(t), masks,
                                              device)
         self.height = PyramidImage(h, w, 1, levels, 0.5, masks, device)
+
+    @torch.no_grad()
+    def restart_from(self, values: Mapping[str, torch.Tensor]) -> None:
+        """Restart the named parameter maps from ``values`` (``{name: [H, W, C]}`` in the
+        parameters' own units, clamped into their ranges)."""
+        for p in self.spec.params:
+            if p.name not in values:
+                continue
+            lo, hi = _scaled(p, p.lo), _scaled(p, p.hi)
+            v = values[p.name].clamp(p.lo, p.hi)
+            v = torch.log(v) if p.log else v
+            t = ((v - lo) / (hi - lo) if hi > lo else torch.full_like(v, 0.5)).clamp(0.02, 0.98)
+            self.maps[p.name].restart_from(torch.log(t / (1 - t)))
+
+    def unlock(self, progress: float, span: float) -> None:
+        """Apply the coarse-to-fine schedule (:meth:`PyramidImage.unlock`) to every map."""
+        for img in [*self.maps.values(), self.height]:
+            img.unlock(progress, span)
 
     def forward(self) -> dict[str, torch.Tensor]:
         out = {}

@@ -5,7 +5,9 @@
 - :func:`weak_data_prior` where the images say little: each texel's term is weighted by
   ``1 − confidence`` (:mod:`invrender.fit.observation`) — every parameter map is held to
   its neighbourhood (L1 of the difference to the mean of the 4 neighbours, in units of
-  the parameter's range, so edges survive where the data has them) and the height to
+  the parameter's range, so edges survive where the data has them; the lobe parameters
+  with their own confidence, as a texel seen by many pixels may still never show its
+  highlight) and the height to
   flatness (L1 of the tangent-space normal's tangential part) — normalised like the data
   term (per pixel-frame of observation), so a texel seen by about ``κ`` pixel-frames
   feels data and prior alike, and one that no frame sees follows the prior alone.
@@ -40,12 +42,15 @@ def neighbour_mean(x: torch.Tensor) -> torch.Tensor:
 
 
 def weak_data_prior(maps: Mapping[str, torch.Tensor], spec: ModelSpec,
-                    weakness: torch.Tensor, observations: float) -> torch.Tensor:
+                    weakness: torch.Tensor, lobe_weakness: torch.Tensor,
+                    observations: float) -> torch.Tensor:
     """The prior on poorly observed texels (module docstring).
 
     Args:
         maps: the fit's maps (``{param: [H, W, C], "normal": [H, W, 3], ...}``).
-        weakness: ``[H, W]`` per-texel weight ``κ (1 − confidence)``.
+        weakness: ``[H, W]`` per-texel weight ``κ (1 − confidence)`` of every map but
+            the lobe parameters, which take ``lobe_weakness`` (from their own
+            confidence: how much the frames' radiance moves with them).
         observations: the data term's normaliser (its pixel-frames).
     """
     total = weakness.new_zeros(())
@@ -56,7 +61,7 @@ def weak_data_prior(maps: Mapping[str, torch.Tensor], spec: ModelSpec,
         else:
             span = p.hi - p.lo
         dev = (x - neighbour_mean(x)).abs().mean(-1) / max(span, 1e-12)
-        total = total + (weakness * dev).sum()
+        total = total + ((lobe_weakness if p.lobe else weakness) * dev).sum()
     tangential = maps["normal"][..., :2].abs().sum(-1)
     total = total + (weakness * tangential).sum()
     return total / max(observations, 1.0)

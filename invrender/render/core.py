@@ -25,7 +25,7 @@ from invrender.shading.models import Material, ModelSpec, get_model
 from invrender.shading.settings import RenderSettings, TextureFilter
 
 __all__ = ["texel_table", "split_texels", "LightSamples", "SurfacePoints", "shade_texels",
-           "compiled_kernel", "shade_points", "frame_incident", "classic_ambient", "look_up"]
+           "shade_points", "frame_incident", "classic_ambient", "look_up"]
 
 
 def texel_table(values: Mapping[str, torch.Tensor], spec: ModelSpec) -> torch.Tensor:
@@ -90,7 +90,7 @@ def _shade_kernel(texels: torch.Tensor, tangent: torch.Tensor, bitangent: torch.
                   light_scale: torch.Tensor, frames: int, lights: int, model: str,
                   constants: dict[str, float]) -> torch.Tensor:
     """The elementwise part of :func:`shade_texels` on plain tensors (what
-    :func:`compiled_kernel` fuses)."""
+    :mod:`invrender.render.compile` fuses)."""
     spec = get_model(model)
     params, nt = split_texels(texels, spec)
     frame = SurfaceFrame(normal, tangent, bitangent)
@@ -120,35 +120,13 @@ def shade_texels(texels: torch.Tensor, frame: SurfaceFrame, view_dir: torch.Tens
             (:func:`texel_table` order).
         frame: the unit surface frame; view_dir: ``[N, 3]`` unit direction to the eye.
         light: the frames' light samples at the points.
-        kernel: the elementwise kernel (default eager; :func:`compiled_kernel`).
+        kernel: the elementwise kernel (default eager;
+            :mod:`invrender.render.compile` has compiled ones).
     """
     fn = _shade_kernel if kernel is None else kernel
     return fn(texels, frame.tangent, frame.bitangent, frame.normal, view_dir, light.direction,
               light.weight, light.frames, light.per_frame, material.model,
               dict(material.constants))
-
-
-def compiled_kernel() -> Kernel | None:
-    """The shading kernel compiled with Inductor (the first call compiles; a failing
-    toolchain falls back to eager with a note), or None where torch.compile is
-    unavailable."""
-    try:
-        compiled = torch.compile(_shade_kernel, dynamic=False)
-    except Exception:  # no compiler back end on this platform
-        return None
-    state = {"fn": compiled}
-
-    def call(*args):
-        try:
-            return state["fn"](*args)
-        except Exception as e:  # a failing C++ toolchain surfaces at the first call
-            if state["fn"] is _shade_kernel:
-                raise
-            print(f"[render] torch.compile failed ({type(e).__name__}); shading eagerly")
-            state["fn"] = _shade_kernel
-            return _shade_kernel(*args)
-
-    return call
 
 
 def frame_incident(frame_lights: Sequence[Sequence[Light]], points: SurfacePoints,

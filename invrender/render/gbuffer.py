@@ -10,18 +10,21 @@ covered area. Tensors live on the mesh's device, in the dtype of its positions (
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 
 from invrender.mapping.frame import SurfaceFrame, surface_frame
-from invrender.ops.raster import interpolate, rasterize
+from invrender.ops.raster import Rasterization, interpolate, rasterize
 from invrender.render.core import SurfacePoints
 from invrender.scene.camera import Camera
 from invrender.scene.mesh import Mesh, face_normals
 from invrender.shading.brdf import safe_normalize
 
-__all__ = ["GBuffer", "build_gbuffer", "resolve"]
+__all__ = ["GBuffer", "build_gbuffer", "build_gbuffers", "resolve"]
+
+_VIEWS_PER_PASS = 8  # views rasterized together (bounds the full-image buffers' memory)
 
 
 @dataclass(frozen=True)
@@ -79,6 +82,38 @@ class GBuffer:
         return (corners * self.bary.to(corners.dtype)[..., None]).sum(1)
 
 
+def _clip(camera: Camera, s: int, pos_h: torch.Tensor, w2c: torch.Tensor) -> torch.Tensor:
+    big = camera.scaled(s)
+    clip_m = torch.as_tensor(big.projection(), dtype=torch.float64, device=pos_h.device) @ w2c
+    return pos_h @ clip_m.T
+
+
+def _gbuffer(mesh: Mesh, rast: Rasterization, camera: Camera, s: int, pos: torch.Tensor,
+             nrm: torch.Tensor, w2c: torch.Tensor) -> GBuffer:
+    """The covered samples of one view's rasterization ``[1, H·s, W·s]``."""
+    dtype, device = pos.dtype, pos.device
+    width = camera.width * s
+    idx = torch.nonzero(rast.mask[0].view(-1)).squeeze(1)
+    face = rast.tri_id[0].view(-1)[idx]
+    b01 = rast.bary[0].reshape(-1, 2)[idx].to(dtype)
+    bary = torch.cat([b01, 1.0 - b01.sum(-1, keepdim=True)], -1)
+    attrs = torch.cat([mesh.uvs.to(dtype), pos, nrm, mesh.tangents.to(dtype)], dim=1)
+    a = interpolate(attrs, rast, mesh.faces)[0].view(-1, attrs.shape[1])[idx]
+    _, uv_grad = interpolate(mesh.uvs.to(device, torch.float64), rast, mesh.faces,
+                             with_grad=True)
+    uv_grad = uv_grad[0].reshape(-1, 4)[idx].to(dtype)
+    p = a[:, 2:5]
+    frame = surface_frame(a[:, 5:8], a[:, 8:12])
+    eye = torch.linalg.inv(w2c)[:3, 3].to(dtype)
+    geo = face_normals(pos, mesh.faces.to(device), nrm)[face]
+    row, col = idx // width, idx % width
+    pixel = (row // s) * camera.width + (col // s)
+    coverage = torch.zeros(camera.height * camera.width, dtype=dtype, device=device).index_add_(
+        0, pixel, torch.full((len(pixel),), 1.0 / (s * s), dtype=dtype, device=device))
+    return GBuffer(pixel, face, bary, a[:, 0:2], uv_grad, p, safe_normalize(eye - p), frame,
+                   geo.to(dtype), coverage, camera.height, camera.width, s)
+
+
 def build_gbuffer(mesh: Mesh, camera: Camera, supersample: int = 2, *,
                   positions: torch.Tensor | None = None, normals: torch.Tensor | None = None,
                   world_to_camera: torch.Tensor | None = None) -> GBuffer:
@@ -94,36 +129,44 @@ def build_gbuffer(mesh: Mesh, camera: Camera, supersample: int = 2, *,
     """
     if supersample < 1:
         raise ValueError(f"supersample must be >= 1, got {supersample}")
-    s = supersample
-    big = camera.scaled(s)
     pos = mesh.positions if positions is None else positions
-    dtype, device = pos.dtype, pos.device
-    nrm = (mesh.normals if normals is None else normals).to(dtype)
-    w2c = (torch.as_tensor(camera.world_to_camera(), dtype=torch.float64, device=device)
+    nrm = (mesh.normals if normals is None else normals).to(pos.dtype)
+    w2c = (torch.as_tensor(camera.world_to_camera(), dtype=torch.float64, device=pos.device)
            if world_to_camera is None else world_to_camera.to(torch.float64))
-    clip_m = torch.as_tensor(big.projection(), dtype=torch.float64, device=device) @ w2c
     pos_h = torch.cat([pos.double(), torch.ones(len(pos), 1, dtype=torch.float64,
-                                                device=device)], 1)
-    rast = rasterize((pos_h @ clip_m.T)[None], mesh.faces, (big.height, big.width))
-    idx = torch.nonzero(rast.mask[0].view(-1)).squeeze(1)
-    face = rast.tri_id[0].view(-1)[idx]
-    b01 = rast.bary[0].reshape(-1, 2)[idx].to(dtype)
-    bary = torch.cat([b01, 1.0 - b01.sum(-1, keepdim=True)], -1)
-    attrs = torch.cat([mesh.uvs.to(dtype), pos, nrm, mesh.tangents.to(dtype)], dim=1)
-    a = interpolate(attrs, rast, mesh.faces)[0].view(-1, attrs.shape[1])[idx]
-    _, uv_grad = interpolate(mesh.uvs.to(device, torch.float64), rast, mesh.faces,
-                             with_grad=True)
-    uv_grad = uv_grad[0].reshape(-1, 4)[idx].to(dtype)
-    p = a[:, 2:5]
-    frame = surface_frame(a[:, 5:8], a[:, 8:12])
-    eye = torch.linalg.inv(w2c)[:3, 3].to(dtype)
-    geo = face_normals(pos, mesh.faces.to(device), nrm)[face]
-    row, col = idx // big.width, idx % big.width
-    pixel = (row // s) * camera.width + (col // s)
-    coverage = torch.zeros(camera.height * camera.width, dtype=dtype, device=device).index_add_(
-        0, pixel, torch.full((len(pixel),), 1.0 / (s * s), dtype=dtype, device=device))
-    return GBuffer(pixel, face, bary, a[:, 0:2], uv_grad, p, safe_normalize(eye - p), frame,
-                   geo.to(dtype), coverage, camera.height, camera.width, s)
+                                                device=pos.device)], 1)
+    big = camera.scaled(supersample)
+    rast = rasterize(_clip(camera, supersample, pos_h, w2c)[None], mesh.faces,
+                     (big.height, big.width))
+    return _gbuffer(mesh, rast, camera, supersample, pos, nrm, w2c)
+
+
+def build_gbuffers(mesh: Mesh, cameras: Sequence[Camera], supersample: int = 2
+                   ) -> list[GBuffer]:
+    """:func:`build_gbuffer` of several cameras, those of one image size rasterized in
+    one pass (the rasterizer bins every view's triangles together)."""
+    if supersample < 1:
+        raise ValueError(f"supersample must be >= 1, got {supersample}")
+    pos, nrm = mesh.positions, mesh.normals.to(mesh.positions.dtype)
+    dev = pos.device
+    pos_h = torch.cat([pos.double(), torch.ones(len(pos), 1, dtype=torch.float64,
+                                                device=dev)], 1)
+    w2cs = [torch.as_tensor(c.world_to_camera(), dtype=torch.float64, device=dev)
+            for c in cameras]
+    out: list[GBuffer | None] = [None] * len(cameras)
+    by_size: dict[tuple[int, int], list[int]] = {}
+    for k, c in enumerate(cameras):
+        by_size.setdefault((c.height, c.width), []).append(k)
+    for (h, w), ks in by_size.items():
+        for start in range(0, len(ks), _VIEWS_PER_PASS):
+            chunk = ks[start:start + _VIEWS_PER_PASS]
+            clip = torch.stack([_clip(cameras[k], supersample, pos_h, w2cs[k]) for k in chunk])
+            rast = rasterize(clip, mesh.faces, (h * supersample, w * supersample))
+            for b, k in enumerate(chunk):
+                one = Rasterization(rast.tri_id[b:b + 1], rast.bary[b:b + 1],
+                                    rast.depth[b:b + 1], rast.bary_grad[b:b + 1])
+                out[k] = _gbuffer(mesh, one, cameras[k], supersample, pos, nrm, w2cs[k])
+    return out
 
 
 def resolve(values: torch.Tensor, pixel: torch.Tensor, weight: float | torch.Tensor,

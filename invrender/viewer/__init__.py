@@ -5,10 +5,13 @@
   :func:`assemble_shader`, :func:`viewer_models` / :data:`VIEWER_MODELS` (the models
   whose ``ModelSpec`` has a GLSL function), :func:`pack_lights`.
 - :mod:`invrender.viewer.renderer`: :class:`Viewer` ``(package, width, height,
-  settings=None, alpha=None, lightmap=None, *, ctx=None, max_lights=8)`` with
-  ``render(camera, lights, technique) -> [H, W, 3]`` float32 linear radiance under any
-  mix of the lights of :mod:`invrender.scene.lights`; :func:`create_gl_context`,
-  :func:`fit_camera`.
+  settings=None, alpha=None, lightmap=None, *, ctx=None, max_lights=8,
+  shadow_map_size=1024)`` with ``render(camera, lights, technique) -> [H, W, 3]``
+  float32 linear radiance under any mix of the lights of :mod:`invrender.scene.lights`;
+  :func:`create_gl_context`, :func:`fit_camera`.
+- :mod:`invrender.viewer.shadows`: the shadow maps (``RenderSettings.shadows``: cube
+  maps for point, area and volume lights, an orthographic map for directional ones).
+- :mod:`invrender.viewer.textures`: the maps' GL sampler state.
 - :mod:`invrender.viewer.app`: :func:`view_package` ``(package_dir, cameras, lights,
   out_dir, techniques, settings, alpha, *, timing_frames)`` (screenshots),
   :func:`run_window` (needs a display and ``glfw``), :func:`screenshot`,

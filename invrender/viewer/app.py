@@ -66,7 +66,8 @@ def _view_info(package_dir: str | os.PathLike, viewer: Viewer, lights: Sequence[
             "light_types": [getattr(lt, "type", "?") for lt in lights],
             "ambient": s.ambient, "light_samples": s.light_samples,
             "ambient_samples": s.ambient_samples, "background": list(s.background),
-            "texture": asdict(s.texture), "shadows": "not drawn", "cameras": cameras,
+            "texture": asdict(s.texture), "shadows": viewer.shadow_description,
+            "shadow_mode": s.shadows, "cameras": cameras,
             "device": viewer.device, "model": viewer.spec.name,
             "alpha_mode": viewer.alpha.mode, "alpha_cutoff": viewer.alpha.cutoff,
             "lightmap": viewer.use_lightmap, "techniques": {}, "files": {}}
@@ -82,9 +83,11 @@ def view_package(package_dir: str | os.PathLike, cameras: Camera | Sequence[Came
     Writes ``out_dir/<technique>.png`` (sRGB) and ``.exr`` (linear) — with several
     cameras ``<technique>_<k:03d>.*`` — and ``out_dir/view.json`` with the device, the
     size, the model, the alpha mode and light-map use, the light types, the render
-    settings and the median ms per frame of each technique. A technique that displaces
-    by the height map is drawn as normal mapping on a package without relief (the same
-    image; ``view.json`` says so under ``"skipped"``).
+    settings, ``"shadows"`` (``"shadow maps (N px)"`` or ``"off"``, by
+    ``settings.shadows`` and the mesh) and the median ms per frame of each technique
+    (the shadow pass included; its own GL time under ``"shadow_ms"``). A technique that
+    displaces by the height map is drawn as normal mapping on a package without relief
+    (the same image; ``view.json`` says so under ``"skipped"``).
 
     Args:
         package_dir: a directory written by :func:`invrender.export.export_package`.

@@ -32,7 +32,12 @@ Every setting comes from the objects the PyTorch side reads
   :func:`invrender.ops.texture.sample`). GL's anisotropic filter is its own
   (llvmpipe: an EWA filter), so pixel-exact comparisons of minified views use
   ``mip="none"``.
-- ``shadows``: not drawn (the viewer traces no shadow rays).
+- ``shadows``: shadow maps (:mod:`invrender.viewer.shadows`, ``shaders/shadows.glsl``)
+  by the PyTorch side's rule: ``"off"`` none, ``"on"`` always, ``"auto"`` where
+  :func:`~invrender.render.visibility.can_self_shadow` holds. One map per light of
+  ``shadow_map_size²`` texels per face is drawn before each frame (its time is part of
+  ``draw_ms``), and multiplies the light on top of the horizon rule; ambient light is
+  not occluded (the PyTorch side and Mitsuba occlude it).
 
 Alpha and light maps (conventions in :mod:`invrender.export.package`):
 
@@ -51,15 +56,14 @@ Alpha and light maps (conventions in :mod:`invrender.export.package`):
 
 The lights are uploaded as one packed uniform array of ``max_lights`` entries
 (:func:`~invrender.viewer.glsl.pack_lights`) and shaded in one loop, so any mix of types
-costs no recompile. Parallax reads the surface metric per fragment: each vertex carries
+costs no recompile; the shadow maps of any mix share one texture array (a technique has
+two programs: with and without the shadow lookups, ``#define SHADOWS``). Parallax reads
+the surface metric per fragment: each vertex carries
 :func:`invrender.mapping.metric.vertex_uv_metric`.
 """
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
-import functools
 import statistics
 import time
 from collections.abc import Sequence
@@ -75,7 +79,7 @@ from invrender.mapping.techniques import get_technique
 from invrender.scene.camera import Camera
 from invrender.scene.lights import Light
 from invrender.scene.mesh import face_normals
-from invrender.shading.settings import AlphaSettings, RenderSettings, TextureFilter, grid_size
+from invrender.shading.settings import AlphaSettings, RenderSettings, grid_size
 from invrender.viewer.glsl import (
     ALPHA_CODES,
     AMBIENT_CODES,
@@ -84,14 +88,18 @@ from invrender.viewer.glsl import (
     pack_lights,
     viewer_spec,
 )
+from invrender.viewer.shadows import (
+    DEFAULT_SHADOW_MAP_SIZE,
+    ShadowMaps,
+    ShadowUniforms,
+    wants_shadows,
+)
+from invrender.viewer.textures import apply_filter
 
 __all__ = ["Viewer", "create_gl_context", "fit_camera", "DEFAULT_MAX_LIGHTS"]
 
 DEFAULT_MAX_LIGHTS = 8
 
-# GL enums the moderngl API does not name
-_TEXTURE_2D, _WRAP_S, _WRAP_T = 0x0DE1, 0x2802, 0x2803
-_WRAP_CODES = {"repeat": 0x2901, "mirror": 0x8370, "clamp": 0x812F, "border": 0x812D}
 _VERTEX_LAYOUT = (("in_position", 3), ("in_normal", 3), ("in_tangent", 4), ("in_uv", 2),
                   ("in_face_normal", 3), ("in_uv_metric", 4))
 _GEOMETRY_SAMPLERS = ("height", "normal", "alpha", "lightmap")
@@ -137,56 +145,6 @@ def fit_camera(camera: Camera, width: int, height: int) -> Camera:
                   camera.fl_x * sx, camera.fl_y * sy, camera.cx * sx, camera.cy * sy)
 
 
-@functools.cache
-def _gl_library() -> Any:
-    """The system's OpenGL library (for the sampler state moderngl does not wrap:
-    mirrored-repeat and clamp-to-border wrapping), or None."""
-    names = ("libOpenGL.so.0", "libGL.so.1", ctypes.util.find_library("OpenGL"),
-             ctypes.util.find_library("GL"), "opengl32")
-    for name in names:
-        if not name:
-            continue
-        try:
-            lib = ctypes.CDLL(name)
-            lib.glTexParameteri.argtypes = [ctypes.c_uint, ctypes.c_uint, ctypes.c_int]
-        except (OSError, AttributeError):
-            continue
-        return lib
-    return None
-
-
-def _set_wrap(tex: Any, wrap: str) -> None:
-    """Set ``tex``'s wrap mode (both axes) to ``TextureFilter.wrap``."""
-    if wrap in ("repeat", "clamp"):
-        tex.repeat_x = tex.repeat_y = wrap == "repeat"
-        return
-    lib = _gl_library()
-    if lib is None:
-        raise InvrenderError(f"texture wrap {wrap!r} needs the system's OpenGL library "
-                             "(libOpenGL.so.0 or libGL.so.1), which was not found; use "
-                             "wrap 'repeat' or 'clamp'")
-    tex.use(location=0)  # glActiveTexture(GL_TEXTURE0) + glBindTexture
-    for axis in (_WRAP_S, _WRAP_T):
-        lib.glTexParameteri(_TEXTURE_2D, axis, _WRAP_CODES[wrap])
-
-
-def _apply_filter(tex: Any, texture: TextureFilter, mipmapped: bool) -> bool:
-    """Give ``tex`` the sampler state of ``texture``; returns whether it has mipmaps now
-    (they are built once, on the first mipmapped filter)."""
-    import moderngl
-
-    if texture.mip != "none" and not mipmapped:
-        tex.build_mipmaps()
-        mipmapped = True
-    min_filter = {"linear": moderngl.LINEAR_MIPMAP_LINEAR,
-                  "nearest": moderngl.LINEAR_MIPMAP_NEAREST,
-                  "none": moderngl.LINEAR}[texture.mip]
-    tex.filter = (min_filter, moderngl.LINEAR)
-    tex.anisotropy = float(texture.max_anisotropy if texture.mip != "none" else 1)
-    _set_wrap(tex, texture.wrap)
-    return mipmapped
-
-
 class Viewer:
     """Render a :class:`~invrender.export.package.Package` with moderngl (see the module
     docstring for what each setting does).
@@ -208,11 +166,15 @@ class Viewer:
         ctx: an existing moderngl context to use (not released by :meth:`release`);
             None: a new offscreen EGL context (:func:`create_gl_context`).
         max_lights: size of the shader's packed light array (lights of any type).
+        shadow_map_size: texels on a side of each shadow map (a cube face or a
+            directional light's map), used where ``settings.shadows`` asks for shadows.
 
     ``parallax_bias`` (the lecture notes' ``b`` in ``h_n = s·h − b``, default 0: the
     mesh is the ``height = 0`` surface) is a uniform and may be set between frames.
-    ``last_info`` holds the timings of the latest frame (``draw_ms``: draw and
-    ``glFinish``; ``frame_ms``: also readback and downsampling).
+    ``last_info`` holds the timings of the latest frame (``draw_ms``: the shadow pass,
+    the draw and ``glFinish``; ``frame_ms``: also readback and downsampling;
+    ``shadow_ms``: the shadow pass alone, a GL time query), its ``shadows``
+    (:attr:`shadow_description`) and ``shadow_maps`` (lights with a map).
     """
 
     def __init__(self, package: Package, width: int, height: int,
@@ -223,6 +185,11 @@ class Viewer:
             raise ValueError(f"width and height must be >= 1, got {width}x{height}")
         if int(max_lights) < 1:
             raise ValueError(f"max_lights must be >= 1, got {max_lights}")
+        self._shadow_map_size = DEFAULT_SHADOW_MAP_SIZE
+        self._shadow_maps: ShadowMaps | None = None
+        self._shadow_timer: Any = None  # GL time query of the shadow pass
+        self._shadow_count = 0
+        self._can_shadow: bool | None = None  # can_self_shadow(mesh), computed once
         self.spec = viewer_spec(package.model)
         self.alpha = self._resolve_alpha(package, alpha)
         self.use_lightmap = self._resolve_lightmap(package, lightmap)
@@ -236,10 +203,12 @@ class Viewer:
         self._units = {name: k for k, name in enumerate(_GEOMETRY_SAMPLERS)}
         self._units.update({p.name: len(_GEOMETRY_SAMPLERS) + k
                             for k, p in enumerate(self.spec.params)})
+        self._shadow_unit = len(self._units)
         self._own_ctx = ctx is None
         self.ctx = create_gl_context("egl") if ctx is None else ctx
-        self._programs: dict[str, Any] = {}
-        self._vaos: dict[str, Any] = {}
+        # keyed by (technique, shadows drawn): one program each, whatever the lights
+        self._programs: dict[tuple[str, bool], Any] = {}
+        self._vaos: dict[tuple[str, bool], Any] = {}
         self._textures: dict[str, Any] = {}
         self._mipmapped: set[str] = set()
         self.last_info: dict[str, Any] = {}
@@ -299,6 +268,20 @@ class Viewer:
     def supersample(self) -> int:
         return self._settings.supersample
 
+    @property
+    def shadows_enabled(self) -> bool:
+        """Whether the next frame draws shadow maps (``settings.shadows``: ``"on"``, or
+        ``"auto"`` on a mesh that can shadow itself)."""
+        mode = self._settings.shadows
+        if mode == "auto" and self._can_shadow is None:
+            self._can_shadow = wants_shadows(self.package.mesh, "auto")
+        return wants_shadows(self.package.mesh, mode, self._can_shadow)
+
+    @property
+    def shadow_description(self) -> str:
+        """``"shadow maps (N px)"`` or ``"off"`` (what ``view.json`` records)."""
+        return f"shadow maps ({self.shadow_map_size} px)" if self.shadows_enabled else "off"
+
     # -- resources
 
     def _upload_mesh(self) -> None:
@@ -337,7 +320,7 @@ class Viewer:
 
     def _apply_texture_filter(self) -> None:
         for name, tex in self._textures.items():
-            if _apply_filter(tex, self._settings.texture, name in self._mipmapped):
+            if apply_filter(tex, self._settings.texture, name in self._mipmapped):
                 self._mipmapped.add(name)
 
     def _make_framebuffer(self) -> None:
@@ -359,12 +342,14 @@ class Viewer:
                 setattr(self, name, None)
 
     def program(self, technique: str) -> Any:
-        """The compiled program of ``technique`` (compiled on first use)."""
+        """The compiled program of ``technique`` under the current settings (compiled on
+        first use; with the shadow lookups where :attr:`shadows_enabled`)."""
         tech = get_technique(technique)
-        if tech.name in self._programs:
-            return self._programs[tech.name]
+        key = (tech.name, self.shadows_enabled)
+        if key in self._programs:
+            return self._programs[key]
         defines = {"MAX_LIGHTS": self.max_lights, "ALPHA_MODE": ALPHA_CODES[self.alpha.mode],
-                   "HAS_LIGHTMAP": int(self.use_lightmap)}
+                   "HAS_LIGHTMAP": int(self.use_lightmap), "SHADOWS": int(key[1])}
         vs, vfiles = assemble_shader("mesh.vert.glsl")
         fs, ffiles = assemble_shader("mesh.frag.glsl", tech, defines, self.spec.name)
         try:
@@ -376,6 +361,7 @@ class Viewer:
         for name, unit in self._units.items():
             sampler = f"u_{name}" if name in _GEOMETRY_SAMPLERS else f"u_map_{name}"
             self._set_if(prog, sampler, unit)
+        self._set_if(prog, "u_shadow_maps", self._shadow_unit)
         for name, value in self.constants.items():
             self._set_if(prog, f"u_c_{name}", float(value))
         self._set_if(prog, "u_alpha_cutoff", float(self.alpha.cutoff))
@@ -383,8 +369,8 @@ class Viewer:
         # attributes the compiler dropped are skipped in the interleaved buffer
         fmt = " ".join(f"{n}f" if name in prog else f"{4 * n}x" for name, n in _VERTEX_LAYOUT)
         names = [name for name, _ in _VERTEX_LAYOUT if name in prog]
-        self._vaos[tech.name] = self.ctx.vertex_array(prog, [(self._vbo, fmt, *names)])
-        self._programs[tech.name] = prog
+        self._vaos[key] = self.ctx.vertex_array(prog, [(self._vbo, fmt, *names)])
+        self._programs[key] = prog
         return prog
 
     @staticmethod
@@ -419,6 +405,7 @@ class Viewer:
         import moderngl
 
         prog = self.program(technique)
+        self._shadow_pass(lights).upload(prog)
         cam = fit_camera(camera, self.width, self.height)
         near, far = _near_far(cam, self._center, self._radius)
         prog["u_world_to_clip"].write(cam.world_to_clip(near, far).T.astype("f4").tobytes())
@@ -431,12 +418,45 @@ class Viewer:
         s = self.supersample
         self.ctx.viewport = (0, 0, self.width * s, self.height * s)
         self.fbo.clear(*self._settings.background, 0.0, depth=1.0)
-        vao = self._vaos[get_technique(technique).name]
+        vao = self._vaos[(get_technique(technique).name, self.shadows_enabled)]
         self.ctx.enable_only(moderngl.DEPTH_TEST)  # no culling: back faces shade dark
         if self.alpha.mode != "blend":
             vao.render(moderngl.TRIANGLES, vertices=self._num_vertices)
             return
         self._draw_blended(vao)
+
+    @property
+    def shadow_map_size(self) -> int:
+        """Texels on a side of each shadow map (a cube face or a directional light's
+        map); set it between frames (the maps are rebuilt at the next one)."""
+        return self._shadow_map_size
+
+    @shadow_map_size.setter
+    def shadow_map_size(self, size: int) -> None:
+        if isinstance(size, bool) or int(size) < 1:
+            raise ValueError(f"shadow_map_size must be >= 1, got {size}")
+        if int(size) != self._shadow_map_size and self._shadow_maps is not None:
+            self._shadow_maps.release()
+            self._shadow_maps = None
+        self._shadow_map_size = int(size)
+
+    def _shadow_pass(self, lights: Sequence[Light]) -> ShadowUniforms:
+        """Draw the shadow maps of ``lights`` when shadows are on (and bind them)."""
+        self._shadow_count = 0
+        if not self.shadows_enabled:
+            return ShadowUniforms.none(self.max_lights)
+        if self._shadow_maps is None:
+            self._shadow_maps = ShadowMaps(
+                self.ctx, self._vbo, (sum(n for _, n in _VERTEX_LAYOUT), self._num_vertices),
+                self.shadow_map_size, (self._center, self._radius), self.max_lights)
+            self._shadow_timer = self.ctx.query(time=True)
+        pack_lights(lights, self.max_lights)  # the same checks as the frame's lights
+        with self._shadow_timer:
+            uniforms = self._shadow_maps.render(lights)
+        if self._shadow_maps.texture is not None:
+            self._shadow_maps.texture.use(location=self._shadow_unit)
+        self._shadow_count = uniforms.maps
+        return uniforms
 
     def _draw_blended(self, vao: Any) -> None:
         """A depth pre-pass keeps the nearest surface of each sample; it alone is then
@@ -479,6 +499,9 @@ class Viewer:
         self.draw(camera, lights, technique)
         self.ctx.finish()
         t1 = time.perf_counter()
+        # no more than the frame's wall time (llvmpipe's first query reads 2^32 ns)
+        shadow_ms = (min(self._shadow_timer.elapsed * 1e-6, 1e3 * (t1 - t0))
+                     if self._shadow_count else 0.0)
         img = self._read_image()
         s = self.supersample
         if s > 1:
@@ -488,6 +511,8 @@ class Viewer:
         self.last_info = {"technique": technique, "width": self.width, "height": self.height,
                           "supersample": s, "lights": len(lights),
                           "light_types": sorted({getattr(lt, "type", "?") for lt in lights}),
+                          "shadows": self.shadow_description,
+                          "shadow_maps": self._shadow_count, "shadow_ms": shadow_ms,
                           "draw_ms": 1e3 * (t1 - t0), "frame_ms": 1e3 * (t2 - t0)}
         return img
 
@@ -499,15 +524,18 @@ class Viewer:
 
     def time_frames(self, camera: Camera, lights: Sequence[Light], technique: str,
                     frames: int = 5) -> dict[str, float]:
-        """Median ``draw_ms`` / ``frame_ms`` over ``frames`` renders (after one warm-up)."""
+        """Median ``draw_ms`` / ``frame_ms`` / ``shadow_ms`` over ``frames`` renders (after
+        one warm-up)."""
         self.render_rgba(camera, lights, technique)
-        draw, frame = [], []
+        keys = ("draw_ms", "frame_ms", "shadow_ms")
+        times: dict[str, list[float]] = {k: [] for k in keys}
         for _ in range(max(1, frames)):
             self.render_rgba(camera, lights, technique)
-            draw.append(self.last_info["draw_ms"])
-            frame.append(self.last_info["frame_ms"])
-        return {"draw_ms": statistics.median(draw), "frame_ms": statistics.median(frame),
-                "frames": max(1, frames)}
+            for k in keys:
+                times[k].append(self.last_info[k])
+        out: dict[str, float] = {k: statistics.median(v) for k, v in times.items()}
+        out["frames"] = max(1, frames)
+        return out
 
     @property
     def center(self) -> np.ndarray:
@@ -533,6 +561,10 @@ class Viewer:
                 obj.release()
             setattr(self, group, {})
         self._release_framebuffer()
+        if getattr(self, "_shadow_maps", None) is not None:
+            self._shadow_maps.release()
+            self._shadow_maps = None
+        self._shadow_timer = None  # moderngl queries live as long as their context
         if getattr(self, "_vbo", None) is not None:
             self._vbo.release()
             self._vbo = None

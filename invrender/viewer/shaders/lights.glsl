@@ -10,7 +10,8 @@
 // with chord lengths, and cosine-weighted hemisphere samples about N.
 //
 // MAX_LIGHTS is #defined by the viewer; `Params` and `brdf` come from <model>,
-// `diffuse_reflectance` too (the classic ambient term).
+// `diffuse_reflectance` too (the classic ambient term). Shadows (shadows.glsl) multiply
+// each light's contribution on top of the horizon rule; ambient light is not occluded.
 //
 // One packed array of lights (invrender.viewer.glsl.pack_lights fills it):
 //   type           position        color        axis0               axis1    radius
@@ -279,28 +280,46 @@ vec3 shade_ambient(int k, ShadePoint sp, Params prm) {
     return sum;
 }
 
-// Every light of the packed array.
+#if SHADOWS
+#include "shadows.glsl"
+#endif
+
+// Light k's contribution, before shadows.
+vec3 shade_light(int k, ShadePoint sp, Params prm) {
+    int type = u_light_type[k];
+    vec3 c = vec3(0.0);
+    if (type == LIGHT_POINT) {
+        c = shade_point(k, sp, prm);
+    } else if (type == LIGHT_DIRECTIONAL) {
+        c = shade_directional(k, sp, prm);
+    } else if (type == LIGHT_RECTANGLE) {
+        c = shade_rectangle(k, sp, prm);
+    } else if (type == LIGHT_DISK) {
+        c = shade_disk(k, sp, prm);
+    } else if (type == LIGHT_SPHERE) {
+        c = shade_sphere(k, sp, prm);
+    } else if (type == LIGHT_BOX_VOLUME) {
+        c = shade_volume(k, sp, prm, true);
+    } else if (type == LIGHT_SPHERE_VOLUME) {
+        c = shade_volume(k, sp, prm, false);
+    } else if (type == LIGHT_AMBIENT) {
+        c = shade_ambient(k, sp, prm);
+    }
+    return c;
+}
+
+// Every light of the packed array. With SHADOWS (#defined 1 by the viewer where
+// RenderSettings.shadows asks for them), a light with a shadow map (shadows.glsl) is
+// multiplied by its visibility, looked up only where it contributes.
 vec3 shade_lights(ShadePoint sp, Params prm) {
     vec3 radiance = vec3(0.0);
     for (int k = 0; k < u_num_lights; ++k) {
-        int type = u_light_type[k];
-        if (type == LIGHT_POINT) {
-            radiance += shade_point(k, sp, prm);
-        } else if (type == LIGHT_DIRECTIONAL) {
-            radiance += shade_directional(k, sp, prm);
-        } else if (type == LIGHT_RECTANGLE) {
-            radiance += shade_rectangle(k, sp, prm);
-        } else if (type == LIGHT_DISK) {
-            radiance += shade_disk(k, sp, prm);
-        } else if (type == LIGHT_SPHERE) {
-            radiance += shade_sphere(k, sp, prm);
-        } else if (type == LIGHT_BOX_VOLUME) {
-            radiance += shade_volume(k, sp, prm, true);
-        } else if (type == LIGHT_SPHERE_VOLUME) {
-            radiance += shade_volume(k, sp, prm, false);
-        } else if (type == LIGHT_AMBIENT) {
-            radiance += shade_ambient(k, sp, prm);
-        }
+        vec3 c = shade_light(k, sp, prm);
+#if SHADOWS
+        bool needed = u_shadow_layer[k] >= 0 && any(greaterThan(c, vec3(0.0)));
+        c *= shadow_visibility(k, sp, needed);
+#endif
+        radiance += c;
     }
     return radiance;
 }

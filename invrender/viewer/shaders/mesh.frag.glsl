@@ -3,13 +3,14 @@
 // (lights.glsl: point, directional, area, volume and ambient lights), plus the light
 // map, and the alpha map. A light sample counts where it is above both the
 // interpolated normal and the triangle's face normal (the one horizon rule, as in
-// invrender.render.image.render; lights.glsl).
+// invrender.render.image.render; lights.glsl); with SHADOWS, each light's shadow-map
+// visibility multiplies it on top (shadows.glsl).
 //
 // `#include <name>` blocks are supplied by invrender.viewer.glsl.assemble_shader:
 // <technique> the chosen technique's file, <brdf> the model's GLSL file and source,
 // <model> the block generated from the model's ModelSpec (struct Params, read_params,
-// brdf, diffuse_reflectance). ALPHA_MODE (0 opaque, 1 test, 2 blend) and HAS_LIGHTMAP
-// are #defined by the viewer.
+// brdf, diffuse_reflectance). ALPHA_MODE (0 opaque, 1 test, 2 blend), HAS_LIGHTMAP and
+// SHADOWS (0 / 1: RenderSettings.shadows and the mesh) are #defined by the viewer.
 //
 // Output: premultiplied colour (alpha * L, alpha): the framebuffer composites it with
 // glBlendFunc(ONE, ONE_MINUS_SRC_ALPHA), i.e. straight alpha "over" the background.

@@ -1,0 +1,108 @@
+"""A global search of the specular lobe per texel, with the diffuse colour solved in
+closed form for each candidate (variable projection).
+
+Gradient descent on the lobe (roughness, shininess, …) stalls in local minima: the
+diffuse colour absorbs whatever the lobe gets wrong early, and the two settle on a
+combination that fits the train pixels but not a new view. Once the normals have settled
+(at the end of ``fit.optim.lobe_delay``), the fit therefore searches the lobe directly:
+for each candidate value ``t`` of the lobe parameters (``G`` values spread over each
+lobe parameter's range, all lobe parameters moved together), the radiance of every
+sample is affine in the diffuse colour ``a`` (``L = a·D(t) + S(t)``, both terms from
+two evaluations of the shading core), so the least-squares colour of each texel is
+``a_t = Σ w D (y − S) / Σ w D²`` over the pixel-frames that see it (sums spread over the
+texels through the adjoint of the map lookups); the candidate with the lowest image loss
+at each texel wins and the maps restart from it. Models whose radiance is not affine in
+their diffuse parameter (``principled``: the base colour tints the specular) skip it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from invrender.fit.forward import FixedShading, SampleBatch
+from invrender.fit.losses import image_loss
+from invrender.fit.observation import _splat
+from invrender.render.core import shade_texels, texel_table
+from invrender.shading.models import Material, ParamSpec
+
+__all__ = ["lobe_search"]
+
+
+def _value(p: ParamSpec, t: float) -> float:
+    if p.log:
+        return math.exp(math.log(p.lo) + t * (math.log(p.hi) - math.log(p.lo)))
+    return p.lo + t * (p.hi - p.lo)
+
+
+def _affine(texels_of, fixed: FixedShading, material: Material) -> bool:
+    """Whether the radiance is affine in the diffuse parameter (checked at one point)."""
+    lit = [shade_texels(texels_of(a), fixed.frame, fixed.view_dir, fixed.light, material)
+           for a in (0.0, 0.5, 1.0)]
+    mid = 0.5 * (lit[0] + lit[2])
+    return bool(torch.allclose(lit[1], mid, rtol=1e-4, atol=1e-6 * float(mid.abs().max())))
+
+
+def lobe_search(batch: SampleBatch, fixed: FixedShading, maps: dict[str, torch.Tensor],
+                material: Material, size: tuple[int, int], loss: tuple[str, float],
+                candidates: int = 12) -> dict[str, torch.Tensor] | None:
+    """The best lobe parameters and diffuse colour per texel (module docstring).
+
+    Args:
+        maps: the current maps (the normal and the other parameters stay as they are).
+        loss: ``(kind, scale)`` of the image loss the candidates are ranked by.
+    Returns:
+        ``{lobe param: [H, W, 1], diffuse param: [H, W, C]}``, or None for a model
+        without lobe parameters, without a diffuse parameter, or not affine in it.
+    """
+    spec = material.spec
+    d = spec.diffuse_param
+    if not spec.lobe_params or d is None:
+        return None
+    dp = spec.param(d)
+    n, frames = batch.num_samples, fixed.frames
+    targets = batch.targets[batch.sample_pixel].reshape(n, -1)  # [N, F·3]
+    valid = batch.frame_valid[batch.sample_pixel].repeat_interleave(3, 1)
+    w = batch.weight
+
+    def texels_with(lobe_t: float, a: float | torch.Tensor) -> torch.Tensor:
+        m = dict(maps)
+        for p in spec.lobe_params:
+            m[p.name] = torch.full_like(maps[p.name], _value(p, lobe_t))
+        m[d] = torch.as_tensor(a, dtype=maps[d].dtype, device=maps[d].device).expand_as(maps[d])
+        return fixed.look_up(texel_table(m, spec))
+
+    with torch.no_grad():
+        if not _affine(lambda a: texels_with(0.5, a), fixed, material):
+            return None
+        best_cost = best_t = best_a = None
+        for t in torch.linspace(0.0, 1.0, candidates).tolist():
+            s0 = shade_texels(texels_with(t, 0.0), fixed.frame, fixed.view_dir, fixed.light,
+                              material)
+            dd = shade_texels(texels_with(t, 1.0), fixed.frame, fixed.view_dir, fixed.light,
+                              material) - s0
+            num = _splat(batch, size, (w * valid * dd * (targets - s0)).view(n, frames, 3)
+                         .sum(1), fixed)
+            den = _splat(batch, size, (w * valid * dd * dd).view(n, frames, 3).sum(1), fixed)
+            a = (num / den.clamp_min(1e-12)).clamp(dp.lo, dp.hi)[..., :dp.channels]
+            a_s = fixed.look_up(a.reshape(-1, dp.channels))
+            a_s = a_s.repeat(1, frames) if dp.channels == 3 else a_s.expand(-1, frames * 3)
+            per = image_loss(a_s * dd + s0, targets, loss[0], loss[1], reduce=False) * valid
+            cost = _splat(batch, size, w * per.sum(1, keepdim=True), fixed)[..., 0]
+            if best_cost is None:
+                best_cost, best_a = cost, a
+                best_t = torch.full_like(cost, t)
+            else:
+                better = cost < best_cost
+                best_cost = torch.where(better, cost, best_cost)
+                best_t = torch.where(better, torch.full_like(cost, t), best_t)
+                best_a = torch.where(better[..., None], a, best_a)
+        seen = den.sum(-1) > 1e-9  # texels no frame sees keep their current values
+    out = {d: torch.where(seen[..., None], best_a, maps[d])}
+    for p in spec.lobe_params:
+        lo, hi = (math.log(p.lo), math.log(p.hi)) if p.log else (p.lo, p.hi)
+        v = lo + best_t * (hi - lo)
+        v = (torch.exp(v) if p.log else v)[..., None].expand(*best_t.shape, p.channels)
+        out[p.name] = torch.where(seen[..., None], v, maps[p.name])
+    return out
