@@ -20,5 +20,6 @@ render:
   height: 256
   spp: 256
 fit:
-  stop: {max_steps: 300, time_budget_s: 0}
   render: {supersample: 2}
+  # stopping: the defaults (convergence, or 120 s from the start of the fit, or 2000
+  # steps); `fit.stop.max_steps=300 fit.stop.time_budget_s=0` fixes the step count

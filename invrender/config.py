@@ -118,10 +118,11 @@ class OptimConfig:
                            "saturated local minimum)", min=0.0, max=1.0)
     lobe_search: bool = _f(True, "at the end of lobe_delay, search the lobe parameters per "
                            "texel over their range, with the diffuse colour solved for each "
-                           "candidate, and restart the maps from the best (escapes the "
+                           "candidate, and move the well-observed texels where the best "
+                           "candidate clearly beats the current fit to it (escapes the "
                            "local minima where the diffuse colour absorbed the lobe's "
                            "error)")
-    coarse_to_fine: float = _f(0.3, "fraction of the fit over which the finer levels of "
+    coarse_to_fine: float = _f(0.0, "fraction of the fit over which the finer levels of "
                                "the map pyramids are unlocked, coarsest first (smooth "
                                "maps first, detail later: fewer local minima; 0 = every "
                                "level from the start)", min=0.0, max=1.0)

@@ -282,3 +282,27 @@ def test_fit_skips_the_pyramid_when_nothing_is_minified(dataset, tmp_path):
     assert f.train.fixed.minification < 1 and not f.train.fixed.mipmapped
     g = Fitter(dataset, fit_config(map_resolution=256), tmp_path / "g")
     assert g.train.fixed.minification > 1 and g.train.fixed.mipmapped
+
+
+def test_lobe_search_recovers_the_lobe_with_the_diffuse_solved(dataset, tmp_path):
+    """From the true normals but a wrong constant roughness and albedo, the per-texel
+    search (diffuse colour solved in closed form per candidate) lands near the true
+    roughness and albedo on the texels it restarts; ``move_to`` changes only those."""
+    from invrender.fit.lobe_search import lobe_search
+
+    f = Fitter(dataset, fit_config(), tmp_path / "fit")
+    true = f.true
+    start = {**true, "roughness": torch.full_like(true["roughness"], 0.9),
+             "albedo": torch.full_like(true["albedo"], 0.5)}
+    values, changed = lobe_search(f.train.batch, f.train.fixed, start, f.material,
+                                  f.resolution, ("log_l1", 0.1), margin=0.1)
+    assert int(changed.sum()) > 0.3 * changed.numel()
+    r_err = (values["roughness"] - true["roughness"]).abs()[changed].mean()
+    a_err = (values["albedo"] - true["albedo"]).abs()[changed].mean()
+    assert float(r_err) < 0.5 * float((0.9 - true["roughness"]).abs()[changed].mean())
+    assert float(a_err) < 0.5 * float((0.5 - true["albedo"]).abs()[changed].mean())
+    before = f.params()
+    f.params.move_to(values, changed)
+    after = f.params()
+    assert torch.allclose(after["roughness"][changed], values["roughness"][changed], atol=1e-3)
+    assert torch.equal(after["roughness"][~changed], before["roughness"][~changed])

@@ -11,8 +11,11 @@ sample is affine in the diffuse colour ``a`` (``L = a·D(t) + S(t)``, both terms
 two evaluations of the shading core), so the least-squares colour of each texel is
 ``a_t = Σ w D (y − S) / Σ w D²`` over the pixel-frames that see it (sums spread over the
 texels through the adjoint of the map lookups); the candidate with the lowest image loss
-at each texel wins and the maps restart from it. Models whose radiance is not affine in
-their diffuse parameter (``principled``: the base colour tints the specular) skip it.
+at each texel (costs blurred over a few texels, so neighbours choose coherently) wins,
+and the well-observed texels where it beats the current maps by a clear margin move to
+it (:meth:`~invrender.fit.params.MaterialParams.move_to`; the others keep their values). Models
+whose radiance is not affine in their diffuse parameter (``principled``: the base colour
+tints the specular) skip it.
 """
 
 from __future__ import annotations
@@ -36,6 +39,16 @@ def _value(p: ParamSpec, t: float) -> float:
     return p.lo + t * (p.hi - p.lo)
 
 
+def _blur(x: torch.Tensor, sigma: float = 1.5) -> torch.Tensor:
+    """``[H, W]`` separable Gaussian blur (edges replicated)."""
+    r = int(math.ceil(3 * sigma))
+    k = torch.exp(-0.5 * (torch.arange(-r, r + 1, dtype=x.dtype, device=x.device) / sigma) ** 2)
+    k = (k / k.sum()).view(1, 1, -1)
+    y = torch.nn.functional.pad(x[None, None], (r, r, r, r), mode="replicate")
+    y = torch.nn.functional.conv2d(y, k[..., None, :])
+    return torch.nn.functional.conv2d(y, k[..., :, None])[0, 0]
+
+
 def _affine(texels_of, fixed: FixedShading, material: Material) -> bool:
     """Whether the radiance is affine in the diffuse parameter (checked at one point)."""
     lit = [shade_texels(texels_of(a), fixed.frame, fixed.view_dir, fixed.light, material)
@@ -46,15 +59,25 @@ def _affine(texels_of, fixed: FixedShading, material: Material) -> bool:
 
 def lobe_search(batch: SampleBatch, fixed: FixedShading, maps: dict[str, torch.Tensor],
                 material: Material, size: tuple[int, int], loss: tuple[str, float],
-                candidates: int = 12) -> dict[str, torch.Tensor] | None:
+                candidates: int = 12, margin: float = 0.25,
+                trust: torch.Tensor | None = None
+                ) -> tuple[dict[str, torch.Tensor], torch.Tensor] | None:
     """The best lobe parameters and diffuse colour per texel (module docstring).
 
     Args:
         maps: the current maps (the normal and the other parameters stay as they are).
-        loss: ``(kind, scale)`` of the image loss the candidates are ranked by.
+        loss: ``(kind, scale)`` of the image loss the candidates are ranked by (each
+            candidate's cost per texel blurred over its neighbourhood, so neighbouring
+            texels choose coherently).
+        margin: a texel restarts only where the best candidate's cost is below
+            ``1 − margin`` times the current maps' cost, and where the candidates' costs
+            differ by more than ``margin`` of the best (the lobe is informative there:
+            elsewhere the winner would be arbitrary).
+        trust: ``[H, W]`` bool, the texels allowed to restart (well observed).
     Returns:
-        ``{lobe param: [H, W, 1], diffuse param: [H, W, C]}``, or None for a model
-        without lobe parameters, without a diffuse parameter, or not affine in it.
+        ``({lobe param: [H, W, 1], diffuse param: [H, W, C]}, changed [H, W] bool)``, or
+        None for a model without lobe parameters, without a diffuse parameter, or not
+        affine in it.
     """
     spec = material.spec
     d = spec.diffuse_param
@@ -73,10 +96,16 @@ def lobe_search(batch: SampleBatch, fixed: FixedShading, maps: dict[str, torch.T
         m[d] = torch.as_tensor(a, dtype=maps[d].dtype, device=maps[d].device).expand_as(maps[d])
         return fixed.look_up(texel_table(m, spec))
 
+    def cost_of(texels_lit: torch.Tensor) -> torch.Tensor:
+        per = image_loss(texels_lit, targets, loss[0], loss[1], reduce=False) * valid
+        return _blur(_splat(batch, size, w * per.sum(1, keepdim=True), fixed)[..., 0])
+
     with torch.no_grad():
         if not _affine(lambda a: texels_with(0.5, a), fixed, material):
             return None
-        best_cost = best_t = best_a = None
+        current = cost_of(shade_texels(fixed.look_up(texel_table(maps, spec)), fixed.frame,
+                                       fixed.view_dir, fixed.light, material))
+        best_cost = best_t = best_a = worst_cost = None
         for t in torch.linspace(0.0, 1.0, candidates).tolist():
             s0 = shade_texels(texels_with(t, 0.0), fixed.frame, fixed.view_dir, fixed.light,
                               material)
@@ -88,8 +117,8 @@ def lobe_search(batch: SampleBatch, fixed: FixedShading, maps: dict[str, torch.T
             a = (num / den.clamp_min(1e-12)).clamp(dp.lo, dp.hi)[..., :dp.channels]
             a_s = fixed.look_up(a.reshape(-1, dp.channels))
             a_s = a_s.repeat(1, frames) if dp.channels == 3 else a_s.expand(-1, frames * 3)
-            per = image_loss(a_s * dd + s0, targets, loss[0], loss[1], reduce=False) * valid
-            cost = _splat(batch, size, w * per.sum(1, keepdim=True), fixed)[..., 0]
+            cost = cost_of(a_s * dd + s0)
+            worst_cost = cost if worst_cost is None else torch.maximum(worst_cost, cost)
             if best_cost is None:
                 best_cost, best_a = cost, a
                 best_t = torch.full_like(cost, t)
@@ -98,11 +127,16 @@ def lobe_search(batch: SampleBatch, fixed: FixedShading, maps: dict[str, torch.T
                 best_cost = torch.where(better, cost, best_cost)
                 best_t = torch.where(better, torch.full_like(cost, t), best_t)
                 best_a = torch.where(better[..., None], a, best_a)
-        seen = den.sum(-1) > 1e-9  # texels no frame sees keep their current values
-    out = {d: torch.where(seen[..., None], best_a, maps[d])}
+        # texels no frame sees keep their values, and so do those the search does not
+        # improve by a clear margin (it escapes local minima; it does not add noise)
+        seen = ((den.sum(-1) > 1e-9) & (best_cost < (1.0 - margin) * current)
+                & (worst_cost - best_cost > margin * best_cost))
+        if trust is not None:
+            seen &= trust
+    out = {d: best_a}
     for p in spec.lobe_params:
         lo, hi = (math.log(p.lo), math.log(p.hi)) if p.log else (p.lo, p.hi)
         v = lo + best_t * (hi - lo)
-        v = (torch.exp(v) if p.log else v)[..., None].expand(*best_t.shape, p.channels)
-        out[p.name] = torch.where(seen[..., None], v, maps[p.name])
-    return out
+        out[p.name] = (torch.exp(v) if p.log else v)[..., None].expand(*best_t.shape,
+                                                                       p.channels)
+    return out, seen

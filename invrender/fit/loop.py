@@ -117,7 +117,7 @@ class Fitter:
         self._init_optimizer()
         self.constrained = self._constrained()
         self.kernel: BackgroundKernel | None = None  # set by run() when fit.compile
-        self.searched, self.search_step = False, None
+        self.searched, self.search_step, self.search_changed = False, None, 0
         self.compiled_from_step: int | None = None
         self.step, self.planned_steps = 0, 0
         self.elapsed = 0.0
@@ -211,7 +211,7 @@ class Fitter:
                  "opt": self.opt.state_dict(), "curve": self.curve_rows,
                  "losses": self.losses, "rasterizations": self.rasterizations,
                  "compiled_from_step": self.compiled_from_step, "searched": self.searched,
-                 "search_step": self.search_step}
+                 "search_step": self.search_step, "search_changed": self.search_changed}
         if self.geometry is not None:
             state["geometry"] = self.geometry.state_dict()
         with atomic_path(self.checkpoint_path) as tmp:
@@ -234,6 +234,7 @@ class Fitter:
             self.compiled_from_step = state.get("compiled_from_step")
             self.searched = bool(state.get("searched", False))
             self.search_step = state.get("search_step")
+            self.search_changed = int(state.get("search_changed", 0))
         except Exception as e:
             raise InvrenderError(f"cannot resume from {self.checkpoint_path} ({e}); start "
                                  "again with --overwrite") from None
@@ -360,15 +361,20 @@ class Fitter:
                 or self._progress() < o.lobe_delay):
             return
         self.searched = True
+        obs = self.observation
+        trust = obs.confidence > 0.5
+        if obs.lobe_confidence is not None:
+            trust &= obs.lobe_confidence > 0.5
         with torch.no_grad():
             found = lobe_search(self.train.batch, self.train.fixed, self.params(),
                                 self.material, self.resolution,
-                                (self.cfg.loss.kind, self.cfg.loss.scale))
+                                (self.cfg.loss.kind, self.cfg.loss.scale), trust=trust)
         if found is None:
             return
-        self.params.restart_from(found)
-        self.opt.state.clear()  # the moments of the old levels mean nothing now
+        values, changed = found
+        self.params.move_to(values, changed)
         self.search_step = self.step
+        self.search_changed = int(changed.sum())
 
     def _one_step(self) -> float:
         self._maybe_search()
@@ -491,6 +497,7 @@ class Fitter:
             "shaded_samples_per_step": self.train.batch.num_samples * fixed.frames,
             "compiled": self.compiled_from_step is not None,
             "compiled_from_step": self.compiled_from_step, "lobe_search_step": self.search_step,
+            "lobe_search_texels": self.search_changed,
             "shadows": None if self.occlusion is None else self.occlusion.backend,
             "max_minification": round(fixed.minification, 3), "mipmapped": fixed.mipmapped,
             "resolution": list(self.resolution), "height_scale": self.height_scale,

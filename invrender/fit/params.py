@@ -106,12 +106,10 @@ class PyramidImage(torch.nn.Module):
         return out[0].permute(1, 2, 0)
 
     @torch.no_grad()
-    def restart_from(self, image: torch.Tensor) -> None:
-        """Make the image ``image [H, W, C]`` (in parameter space) the starting point:
-        the base holds it and every level restarts from zero."""
-        self.base.copy_(image.permute(2, 0, 1)[None].to(self.base.dtype))
-        for lvl in self.levels:
-            lvl.zero_()
+    def shift(self, delta: torch.Tensor) -> None:
+        """Add ``delta [H, W, C]`` (in parameter space) to the image: the base takes it,
+        the levels (and their optimiser state) are left as they are."""
+        self.base.add_(delta.permute(2, 0, 1)[None].to(self.base.dtype))
 
 
 class MaterialParams(torch.nn.Module):
@@ -161,18 +159,25 @@ class MaterialParams(torch.nn.Module):
                                              device)
         self.height = PyramidImage(h, w, 1, levels, 0.5, masks, device)
 
+    def _logit_of(self, p: ParamSpec, value: torch.Tensor) -> torch.Tensor:
+        lo, hi = _scaled(p, p.lo), _scaled(p, p.hi)
+        v = value.clamp(p.lo, p.hi)
+        v = torch.log(v) if p.log else v
+        t = ((v - lo) / (hi - lo) if hi > lo else torch.full_like(v, 0.5)).clamp(1e-4, 1 - 1e-4)
+        return torch.log(t / (1 - t))
+
     @torch.no_grad()
-    def restart_from(self, values: Mapping[str, torch.Tensor]) -> None:
-        """Restart the named parameter maps from ``values`` (``{name: [H, W, C]}`` in the
-        parameters' own units, clamped into their ranges)."""
+    def move_to(self, values: Mapping[str, torch.Tensor], where: torch.Tensor) -> None:
+        """Set the named parameter maps to ``values`` (``{name: [H, W, C]}``, in the
+        parameters' own units) at the texels ``where [H, W]`` (bool), leaving every other
+        texel, the pyramid levels and the optimiser state as they are."""
+        current = self()
         for p in self.spec.params:
             if p.name not in values:
                 continue
-            lo, hi = _scaled(p, p.lo), _scaled(p, p.hi)
-            v = values[p.name].clamp(p.lo, p.hi)
-            v = torch.log(v) if p.log else v
-            t = ((v - lo) / (hi - lo) if hi > lo else torch.full_like(v, 0.5)).clamp(0.02, 0.98)
-            self.maps[p.name].restart_from(torch.log(t / (1 - t)))
+            delta = self._logit_of(p, values[p.name]) - self._logit_of(p, current[p.name])
+            self.maps[p.name].shift(torch.where(where[..., None], delta,
+                                                torch.zeros_like(delta)))
 
     def unlock(self, progress: float, span: float) -> None:
         """Apply the coarse-to-fine schedule (:meth:`PyramidImage.unlock`) to every map."""
