@@ -20,5 +20,4 @@ render:
   height: 256
   spp: 256
 fit:
-  stop: {max_steps: 300, time_budget_s: 0}
   render: {supersample: 2}

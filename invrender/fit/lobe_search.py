@@ -30,7 +30,10 @@ from invrender.fit.observation import _splat
 from invrender.render.core import shade_texels, texel_table
 from invrender.shading.models import Material, ParamSpec
 
-__all__ = ["lobe_search"]
+__all__ = ["lobe_search", "CANDIDATES"]
+
+#: Values of the lobe tried per texel (spread over each lobe parameter's range).
+CANDIDATES = 12
 
 
 def _value(p: ParamSpec, t: float) -> float:
@@ -57,86 +60,105 @@ def _affine(texels_of, fixed: FixedShading, material: Material) -> bool:
     return bool(torch.allclose(lit[1], mid, rtol=1e-4, atol=1e-6 * float(mid.abs().max())))
 
 
+class _Search:
+    """The candidates' evaluation over one frame set (see :func:`lobe_search`)."""
+
+    def __init__(self, batch: SampleBatch, fixed: FixedShading, maps: dict[str, torch.Tensor],
+                 material: Material, size: tuple[int, int], loss: tuple[str, float]):
+        self.batch, self.fixed, self.maps, self.material = batch, fixed, maps, material
+        self.size, self.loss = size, loss
+        self.spec = material.spec
+        self.d = self.spec.diffuse_param
+        n = batch.num_samples
+        self.targets = batch.targets[batch.sample_pixel].reshape(n, -1)  # [N, F·3]
+        self.valid = batch.frame_valid[batch.sample_pixel].repeat_interleave(3, 1)
+
+    def texels_with(self, lobe_t: float, a: float | torch.Tensor) -> torch.Tensor:
+        m = dict(self.maps)
+        for p in self.spec.lobe_params:
+            m[p.name] = torch.full_like(self.maps[p.name], _value(p, lobe_t))
+        ref = self.maps[self.d]
+        m[self.d] = torch.as_tensor(a, dtype=ref.dtype, device=ref.device).expand_as(ref)
+        return self.fixed.look_up(texel_table(m, self.spec))
+
+    def shade(self, texels: torch.Tensor) -> torch.Tensor:
+        fx = self.fixed
+        return shade_texels(texels, fx.frame, fx.view_dir, fx.light, self.material)
+
+    def cost_of(self, lit: torch.Tensor) -> torch.Tensor:
+        """``[H, W]`` the image loss of radiance ``lit [N, F·3]`` per texel, blurred."""
+        per = image_loss(lit, self.targets, *self.loss, reduce=False) * self.valid
+        w = self.batch.weight * per.sum(1, keepdim=True)
+        return _blur(_splat(self.batch, self.size, w, self.fixed)[..., 0])
+
+    def candidate(self, t: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(cost [H, W], diffuse [H, W, C], observation weight [H, W])`` of the lobe at
+        ``t`` with the least-squares diffuse colour of every texel."""
+        b, fx = self.batch, self.fixed
+        n, frames, w = b.num_samples, fx.frames, b.weight
+        dp = self.spec.param(self.d)
+        s0 = self.shade(self.texels_with(t, 0.0))
+        dd = self.shade(self.texels_with(t, 1.0)) - s0
+        num = _splat(b, self.size, (w * self.valid * dd * (self.targets - s0))
+                     .view(n, frames, 3).sum(1), fx)
+        den = _splat(b, self.size, (w * self.valid * dd * dd).view(n, frames, 3).sum(1), fx)
+        a = (num / den.clamp_min(1e-12)).clamp(dp.lo, dp.hi)[..., :dp.channels]
+        a_s = fx.look_up(a.reshape(-1, dp.channels))
+        a_s = a_s.repeat(1, frames) if dp.channels == 3 else a_s.expand(-1, frames * 3)
+        return self.cost_of(a_s * dd + s0), a, den.sum(-1)
+
+
 def lobe_search(batch: SampleBatch, fixed: FixedShading, maps: dict[str, torch.Tensor],
                 material: Material, size: tuple[int, int], loss: tuple[str, float],
-                candidates: int = 12, margin: float = 0.25,
-                trust: torch.Tensor | None = None
+                trust: torch.Tensor | None = None, *, margin: float = 0.25
                 ) -> tuple[dict[str, torch.Tensor], torch.Tensor] | None:
-    """The best lobe parameters and diffuse colour per texel (module docstring).
+    """The best lobe parameters and diffuse colour per texel (module docstring), over
+    :data:`CANDIDATES` values of the lobe.
 
     Args:
         maps: the current maps (the normal and the other parameters stay as they are).
         loss: ``(kind, scale)`` of the image loss the candidates are ranked by (each
             candidate's cost per texel blurred over its neighbourhood, so neighbouring
             texels choose coherently).
-        margin: a texel restarts only where the best candidate's cost is below
+        trust: ``[H, W]`` bool, the texels allowed to move (well observed).
+        margin: a texel moves only where the best candidate's cost is below
             ``1 − margin`` times the current maps' cost, and where the candidates' costs
             differ by more than ``margin`` of the best (the lobe is informative there:
             elsewhere the winner would be arbitrary).
-        trust: ``[H, W]`` bool, the texels allowed to restart (well observed).
     Returns:
-        ``({lobe param: [H, W, 1], diffuse param: [H, W, C]}, changed [H, W] bool)``, or
+        ``({lobe param: [H, W, 1], diffuse param: [H, W, C]}, moved [H, W] bool)``, or
         None for a model without lobe parameters, without a diffuse parameter, or not
         affine in it.
     """
     spec = material.spec
-    d = spec.diffuse_param
-    if not spec.lobe_params or d is None:
+    if not spec.lobe_params or spec.diffuse_param is None:
         return None
-    dp = spec.param(d)
-    n, frames = batch.num_samples, fixed.frames
-    targets = batch.targets[batch.sample_pixel].reshape(n, -1)  # [N, F·3]
-    valid = batch.frame_valid[batch.sample_pixel].repeat_interleave(3, 1)
-    w = batch.weight
-
-    def texels_with(lobe_t: float, a: float | torch.Tensor) -> torch.Tensor:
-        m = dict(maps)
-        for p in spec.lobe_params:
-            m[p.name] = torch.full_like(maps[p.name], _value(p, lobe_t))
-        m[d] = torch.as_tensor(a, dtype=maps[d].dtype, device=maps[d].device).expand_as(maps[d])
-        return fixed.look_up(texel_table(m, spec))
-
-    def cost_of(texels_lit: torch.Tensor) -> torch.Tensor:
-        per = image_loss(texels_lit, targets, loss[0], loss[1], reduce=False) * valid
-        return _blur(_splat(batch, size, w * per.sum(1, keepdim=True), fixed)[..., 0])
-
+    search = _Search(batch, fixed, maps, material, size, loss)
     with torch.no_grad():
-        if not _affine(lambda a: texels_with(0.5, a), fixed, material):
+        if not _affine(lambda a: search.texels_with(0.5, a), fixed, material):
             return None
-        current = cost_of(shade_texels(fixed.look_up(texel_table(maps, spec)), fixed.frame,
-                                       fixed.view_dir, fixed.light, material))
-        best_cost = best_t = best_a = worst_cost = None
-        for t in torch.linspace(0.0, 1.0, candidates).tolist():
-            s0 = shade_texels(texels_with(t, 0.0), fixed.frame, fixed.view_dir, fixed.light,
-                              material)
-            dd = shade_texels(texels_with(t, 1.0), fixed.frame, fixed.view_dir, fixed.light,
-                              material) - s0
-            num = _splat(batch, size, (w * valid * dd * (targets - s0)).view(n, frames, 3)
-                         .sum(1), fixed)
-            den = _splat(batch, size, (w * valid * dd * dd).view(n, frames, 3).sum(1), fixed)
-            a = (num / den.clamp_min(1e-12)).clamp(dp.lo, dp.hi)[..., :dp.channels]
-            a_s = fixed.look_up(a.reshape(-1, dp.channels))
-            a_s = a_s.repeat(1, frames) if dp.channels == 3 else a_s.expand(-1, frames * 3)
-            cost = cost_of(a_s * dd + s0)
+        current = search.cost_of(search.shade(fixed.look_up(texel_table(maps, spec))))
+        best_cost = best_t = best_a = worst_cost = seen_weight = None
+        for t in torch.linspace(0.0, 1.0, CANDIDATES, device="cpu").tolist():
+            cost, a, seen_weight = search.candidate(t)
             worst_cost = cost if worst_cost is None else torch.maximum(worst_cost, cost)
             if best_cost is None:
-                best_cost, best_a = cost, a
-                best_t = torch.full_like(cost, t)
-            else:
-                better = cost < best_cost
-                best_cost = torch.where(better, cost, best_cost)
-                best_t = torch.where(better, torch.full_like(cost, t), best_t)
-                best_a = torch.where(better[..., None], a, best_a)
+                best_cost, best_a, best_t = cost, a, torch.full_like(cost, t)
+                continue
+            better = cost < best_cost
+            best_cost = torch.where(better, cost, best_cost)
+            best_t = torch.where(better, torch.full_like(cost, t), best_t)
+            best_a = torch.where(better[..., None], a, best_a)
         # texels no frame sees keep their values, and so do those the search does not
         # improve by a clear margin (it escapes local minima; it does not add noise)
-        seen = ((den.sum(-1) > 1e-9) & (best_cost < (1.0 - margin) * current)
-                & (worst_cost - best_cost > margin * best_cost))
+        moved = ((seen_weight > 1e-9) & (best_cost < (1.0 - margin) * current)
+                 & (worst_cost - best_cost > margin * best_cost))
         if trust is not None:
-            seen &= trust
-    out = {d: best_a}
+            moved &= trust
+    out = {spec.diffuse_param: best_a}
     for p in spec.lobe_params:
         lo, hi = (math.log(p.lo), math.log(p.hi)) if p.log else (p.lo, p.hi)
         v = lo + best_t * (hi - lo)
         out[p.name] = (torch.exp(v) if p.log else v)[..., None].expand(*best_t.shape,
                                                                        p.channels)
-    return out, seen
+    return out, moved
