@@ -122,6 +122,12 @@ class OptimConfig:
                            "candidate clearly beats the current fit to it (escapes the "
                            "local minima where the diffuse colour absorbed the lobe's "
                            "error)")
+    samples_per_step: int = _f(1_000_000, "shaded samples (pixel samples x frames x light "
+                               "samples) per step: the train pixels are dealt at random "
+                               "into equal batches of at most about this many and each "
+                               "step shades one batch (a stochastic gradient: more steps "
+                               "per second where the dataset is large); 0 = every pixel "
+                               "every step", min=0)
     coarse_to_fine: float = _f(0.0, "fraction of the fit over which the finer levels of "
                                "the map pyramids are unlocked, coarsest first (smooth "
                                "maps first, detail later: fewer local minima; 0 = every "

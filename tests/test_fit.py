@@ -14,7 +14,7 @@ import torch
 from invrender.config import FitConfig, OptimConfig, PriorConfig, StopConfig
 from invrender.data.dataset import read_dataset
 from invrender.errors import InvrenderError
-from invrender.fit.forward import make_batch, prepare_fixed, render_fixed
+from invrender.fit.forward import PixelBatch, make_batch, prepare_fixed, render_fixed
 from invrender.fit.frames import masked_psnr
 from invrender.fit.loop import Fitter
 from invrender.fit.observation import choose_resolution, level_masks
@@ -122,6 +122,48 @@ def test_resume_repeats_the_uninterrupted_fit(dataset, tmp_path, monkeypatch):
     again = Fitter(dataset, cfg, tmp_path / "r").run(resume=True, progress=False)
     assert again["steps"] == 12
     for k in ("albedo_rmse", "normal_mae_deg", "psnr_train", "psnr_test"):
+        assert again[k] == whole[k], k
+
+
+def test_pixel_batches_partition_the_pixels_and_render_as_the_whole(dataset, tmp_path):
+    """Each pixel batch renders its pixels as the full batch does (padding included);
+    together the batches hold every covered pixel once."""
+    f = Fitter(dataset, fit_config(optim=OptimConfig(samples_per_step=3_000)),
+               tmp_path / "fit")
+    assert len(f.batches) >= 3
+    maps = dataset.load_true_maps().as_dict()
+    whole = f.render(f.train, maps)  # [P, F, 3]
+    table = texel_table(maps, f.spec)
+    sizes = {int(b.fixed.sample_pixel.numel()) for b in f.batches}
+    assert len(sizes) == 1  # one set of shapes for the compiled kernel
+    seen = torch.zeros(whole.shape[0], dtype=torch.long)
+    for b in f.batches:
+        part = render_fixed(table, b.fixed, f.material)
+        idx = b.pixels
+        torch.testing.assert_close(b.targets, f.train.batch.targets[idx])
+        torch.testing.assert_close(part, whole[idx], rtol=1e-5, atol=1e-6)
+        seen[idx] += 1
+    assert bool((seen == 1).all())
+
+
+def test_resume_with_pixel_batches_repeats_the_uninterrupted_fit(dataset, tmp_path,
+                                                                  monkeypatch):
+    cfg = fit_config(9, checkpoint_every=4, optim=OptimConfig(samples_per_step=3_000))
+    whole = Fitter(dataset, cfg, tmp_path / "whole").run(progress=False)
+    part = Fitter(dataset, cfg, tmp_path / "r")
+    step = part._one_step
+
+    def interrupted():
+        if part.step == 6:  # after the checkpoint of step 4, mid-epoch
+            raise KeyboardInterrupt
+        return step()
+
+    monkeypatch.setattr(part, "_one_step", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        part.run(progress=False)
+    again = Fitter(dataset, cfg, tmp_path / "r").run(resume=True, progress=False)
+    assert again["steps"] == 9 and again["pixel_batches"] >= 3
+    for k in ("albedo_rmse", "normal_mae_deg", "psnr_train"):
         assert again[k] == whole[k], k
 
 
@@ -294,7 +336,8 @@ def test_lobe_search_recovers_the_lobe_with_the_diffuse_solved(dataset, tmp_path
     true = f.true
     start = {**true, "roughness": torch.full_like(true["roughness"], 0.9),
              "albedo": torch.full_like(true["albedo"], 0.5)}
-    values, changed = lobe_search(f.train.batch, f.train.fixed, start, f.material,
+    values, changed = lobe_search(PixelBatch(f.train.fixed, f.train.batch.targets,
+                                             f.train.batch.frame_valid), start, f.material,
                                   f.resolution, ("log_l1", 0.1), margin=0.1)
     assert int(changed.sum()) > 0.3 * changed.numel()
     r_err = (values["roughness"] - true["roughness"]).abs()[changed].mean()

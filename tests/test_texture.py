@@ -563,6 +563,23 @@ def test_mip_operator_equals_sample(filter, mip, wrap, aniso):
     assert torch.allclose(ga, gb, atol=1e-12)
 
 
+def test_operator_rows_select_rows_forward_and_backward():
+    from invrender.ops.texture import mip_operator
+
+    g = torch.Generator().manual_seed(3)
+    uv = torch.rand(500, 2, generator=g, dtype=torch.float64)
+    grad = torch.rand(500, 4, generator=g, dtype=torch.float64) * 0.05
+    op = mip_operator(uv, grad, (16, 16))
+    index = torch.tensor([5, 0, 499, 5, 17])
+    sub = op.rows(index)
+    x = torch.rand(op.shape[1], 3, dtype=torch.float64, requires_grad=True)
+    w = torch.rand(len(index), 3, dtype=torch.float64)
+    (ga,) = torch.autograd.grad((sub(x) * w).sum(), x)
+    (gb,) = torch.autograd.grad((op(x)[index] * w).sum(), x)
+    torch.testing.assert_close(sub(x), op(x)[index])
+    torch.testing.assert_close(ga, gb)
+
+
 def test_texture_operator_rows_sum_to_one_and_stay_local():
     """Box-filtered pyramid + partition-of-unity filters: each row sums to 1 (no border);
     a magnified lookup touches 4 texels, a level-2 trilinear one at most (2·4 + 2·2)²."""

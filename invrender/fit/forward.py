@@ -40,7 +40,8 @@ from invrender.shading.lights import Occlusion
 from invrender.shading.models import Material
 from invrender.shading.settings import RenderSettings
 
-__all__ = ["SampleBatch", "make_batch", "FixedShading", "prepare_fixed", "render_fixed"]
+__all__ = ["SampleBatch", "make_batch", "FixedShading", "prepare_fixed", "render_fixed",
+           "PixelBatch", "pixel_batches"]
 
 _GB_FIELDS = ("uv", "uv_grad", "position", "view_dir", "face_normal")
 
@@ -150,6 +151,8 @@ class FixedShading:
             weights, …), zero where the horizon rule or a shadow ray rejects it.
         minification: the largest texels-per-pixel of any sample.
         map_size: the maps' size when ``lookup`` reads the pyramid, else None.
+        padded: some samples are padding (copies resolved into an extra pixel that is
+            dropped), so that every pixel batch of a split has the same shapes.
     """
 
     lookup: LinearOperator
@@ -161,6 +164,7 @@ class FixedShading:
     light: LightSamples
     minification: float = 0.0
     map_size: tuple[int, int] | None = None
+    padded: bool = False
 
     @property
     def mipmapped(self) -> bool:
@@ -240,4 +244,58 @@ def render_fixed(texels_table: torch.Tensor, fixed: FixedShading, material: Mate
     fx = fixed
     rad = shade_texels(fx.look_up(texels_table), fx.frame, fx.view_dir, fx.light, material,
                        kernel)
-    return resolve(rad, fx.sample_pixel, fx.weight, fx.num_pixels).view(-1, fx.frames, 3)
+    pixels = resolve(rad, fx.sample_pixel, fx.weight, fx.num_pixels + fx.padded)
+    return pixels[:fx.num_pixels].view(-1, fx.frames, 3)
+
+
+@dataclass(frozen=True)
+class PixelBatch:
+    """A subset of a split's covered pixels with all their samples and frames: what one
+    step of a fit with pixel batches shades.
+
+    Attributes:
+        fixed: the subset's :class:`FixedShading`; targets ``[P_b, F, 3]``;
+        frame_valid ``[P_b, F]``; pixels ``[P_b]``: their rows in the whole split's
+        ``[P, ...]`` tensors (None: the whole split, in order).
+    """
+
+    fixed: FixedShading
+    targets: torch.Tensor
+    frame_valid: torch.Tensor
+    pixels: torch.Tensor | None = None
+
+
+def _subset(fixed: FixedShading, pixels: torch.Tensor, size: int) -> FixedShading:
+    """The samples of ``pixels`` ``[P_b]`` padded to ``size`` samples."""
+    dev = fixed.sample_pixel.device
+    local_of = torch.full((fixed.num_pixels,), -1, dtype=torch.long, device=dev)
+    local_of[pixels] = torch.arange(len(pixels), device=dev)
+    local = local_of[fixed.sample_pixel]
+    samples = torch.nonzero(local >= 0).squeeze(1)
+    pixel = local[samples]
+    pad = size - len(samples)
+    if pad > 0:
+        samples = torch.cat([samples, samples[:1].expand(pad)])
+        pixel = torch.cat([pixel, pixel.new_full((pad,), len(pixels))])
+    fr, light = fixed.frame, fixed.light
+    return FixedShading(
+        fixed.lookup.rows(samples), pixel, len(pixels), fixed.weight,
+        SurfaceFrame(fr.normal[samples], fr.tangent[samples], fr.bitangent[samples]),
+        fixed.view_dir[samples],
+        LightSamples(light.direction[samples], light.weight[samples], light.frames),
+        fixed.minification, fixed.map_size, pad > 0)
+
+
+def pixel_batches(batch: SampleBatch, fixed: FixedShading, count: int,
+                  seed: int = 0) -> list[PixelBatch]:
+    """The covered pixels of ``batch`` dealt at random into ``count`` batches of equal
+    size (± 1 pixel), each with its samples padded to the largest batch's sample count
+    (one set of shapes, so a compiled kernel compiles once)."""
+    dev = batch.targets.device
+    gen = torch.Generator().manual_seed(seed)
+    order = torch.randperm(batch.num_pixels, generator=gen).to(dev)
+    parts = [torch.sort(order[b::count]).values for b in range(count)]
+    per_pixel = torch.bincount(fixed.sample_pixel, minlength=fixed.num_pixels)
+    size = max(int(per_pixel[p].sum()) for p in parts)
+    return [PixelBatch(_subset(fixed, p, size), batch.targets[p], batch.frame_valid[p], p)
+            for p in parts]

@@ -24,10 +24,11 @@ import math
 
 import torch
 
-from invrender.fit.forward import FixedShading, SampleBatch
+from invrender.fit.forward import FixedShading, PixelBatch
 from invrender.fit.losses import image_loss
 from invrender.fit.observation import _splat
-from invrender.render.core import shade_texels, texel_table
+from invrender.mapping.frame import SurfaceFrame
+from invrender.render.core import LightSamples, shade_texels, texel_table
 from invrender.shading.models import Material, ParamSpec
 
 __all__ = ["lobe_search", "CANDIDATES"]
@@ -52,9 +53,13 @@ def _blur(x: torch.Tensor, sigma: float = 1.5) -> torch.Tensor:
     return torch.nn.functional.conv2d(y, k[..., :, None])[0, 0]
 
 
-def _affine(texels_of, fixed: FixedShading, material: Material) -> bool:
-    """Whether the radiance is affine in the diffuse parameter (checked at one point)."""
-    lit = [shade_texels(texels_of(a), fixed.frame, fixed.view_dir, fixed.light, material)
+def _affine(texels_of, fixed: FixedShading, material: Material, probe: int = 4096) -> bool:
+    """Whether the radiance is affine in the diffuse parameter (checked at one point, on
+    the first ``probe`` samples)."""
+    m, fr, light = probe, fixed.frame, fixed.light
+    frame = SurfaceFrame(fr.normal[:m], fr.tangent[:m], fr.bitangent[:m])
+    lights = LightSamples(light.direction[:m], light.weight[:m], light.frames)
+    lit = [shade_texels(texels_of(a)[:m], frame, fixed.view_dir[:m], lights, material)
            for a in (0.0, 0.5, 1.0)]
     mid = 0.5 * (lit[0] + lit[2])
     return bool(torch.allclose(lit[1], mid, rtol=1e-4, atol=1e-6 * float(mid.abs().max())))
@@ -63,15 +68,20 @@ def _affine(texels_of, fixed: FixedShading, material: Material) -> bool:
 class _Search:
     """The candidates' evaluation over one frame set (see :func:`lobe_search`)."""
 
-    def __init__(self, batch: SampleBatch, fixed: FixedShading, maps: dict[str, torch.Tensor],
+    def __init__(self, pixels: PixelBatch, maps: dict[str, torch.Tensor],
                  material: Material, size: tuple[int, int], loss: tuple[str, float]):
-        self.batch, self.fixed, self.maps, self.material = batch, fixed, maps, material
+        fixed = pixels.fixed
+        self.fixed, self.maps, self.material = fixed, maps, material
         self.size, self.loss = size, loss
         self.spec = material.spec
         self.d = self.spec.diffuse_param
-        n = batch.num_samples
-        self.targets = batch.targets[batch.sample_pixel].reshape(n, -1)  # [N, F·3]
-        self.valid = batch.frame_valid[batch.sample_pixel].repeat_interleave(3, 1)
+        n = fixed.sample_pixel.numel()
+        targets, valid = pixels.targets, pixels.frame_valid
+        if fixed.padded:  # padding samples read a zero-weight pixel
+            targets = torch.cat([targets, targets.new_zeros(1, *targets.shape[1:])])
+            valid = torch.cat([valid, valid.new_zeros(1, valid.shape[1])])
+        self.targets = targets[fixed.sample_pixel].reshape(n, -1)  # [N, F·3]
+        self.valid = valid[fixed.sample_pixel].repeat_interleave(3, 1)
 
     def texels_with(self, lobe_t: float, a: float | torch.Tensor) -> torch.Tensor:
         m = dict(self.maps)
@@ -88,34 +98,37 @@ class _Search:
     def cost_of(self, lit: torch.Tensor) -> torch.Tensor:
         """``[H, W]`` the image loss of radiance ``lit [N, F·3]`` per texel, blurred."""
         per = image_loss(lit, self.targets, *self.loss, reduce=False) * self.valid
-        w = self.batch.weight * per.sum(1, keepdim=True)
-        return _blur(_splat(self.batch, self.size, w, self.fixed)[..., 0])
+        w = self.fixed.weight * per.sum(1, keepdim=True)
+        return _blur(_splat(None, self.size, w, self.fixed)[..., 0])
 
     def candidate(self, t: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(cost [H, W], diffuse [H, W, C], observation weight [H, W])`` of the lobe at
         ``t`` with the least-squares diffuse colour of every texel."""
-        b, fx = self.batch, self.fixed
-        n, frames, w = b.num_samples, fx.frames, b.weight
+        fx = self.fixed
+        n, frames, w = fx.sample_pixel.numel(), fx.frames, fx.weight
         dp = self.spec.param(self.d)
         s0 = self.shade(self.texels_with(t, 0.0))
         dd = self.shade(self.texels_with(t, 1.0)) - s0
-        num = _splat(b, self.size, (w * self.valid * dd * (self.targets - s0))
+        num = _splat(None, self.size, (w * self.valid * dd * (self.targets - s0))
                      .view(n, frames, 3).sum(1), fx)
-        den = _splat(b, self.size, (w * self.valid * dd * dd).view(n, frames, 3).sum(1), fx)
+        den = _splat(None, self.size, (w * self.valid * dd * dd).view(n, frames, 3).sum(1), fx)
         a = (num / den.clamp_min(1e-12)).clamp(dp.lo, dp.hi)[..., :dp.channels]
         a_s = fx.look_up(a.reshape(-1, dp.channels))
         a_s = a_s.repeat(1, frames) if dp.channels == 3 else a_s.expand(-1, frames * 3)
         return self.cost_of(a_s * dd + s0), a, den.sum(-1)
 
 
-def lobe_search(batch: SampleBatch, fixed: FixedShading, maps: dict[str, torch.Tensor],
-                material: Material, size: tuple[int, int], loss: tuple[str, float],
+def lobe_search(pixels: PixelBatch, maps: dict[str, torch.Tensor], material: Material,
+                size: tuple[int, int], loss: tuple[str, float],
                 trust: torch.Tensor | None = None, *, margin: float = 0.25
                 ) -> tuple[dict[str, torch.Tensor], torch.Tensor] | None:
     """The best lobe parameters and diffuse colour per texel (module docstring), over
     :data:`CANDIDATES` values of the lobe.
 
     Args:
+        pixels: the pixels the candidates are ranked on (all train pixels, or a random
+            batch of them where the fit shades batches: the search then costs about as
+            much as ``2·CANDIDATES`` eager steps).
         maps: the current maps (the normal and the other parameters stay as they are).
         loss: ``(kind, scale)`` of the image loss the candidates are ranked by (each
             candidate's cost per texel blurred over its neighbourhood, so neighbouring
@@ -133,7 +146,8 @@ def lobe_search(batch: SampleBatch, fixed: FixedShading, maps: dict[str, torch.T
     spec = material.spec
     if not spec.lobe_params or spec.diffuse_param is None:
         return None
-    search = _Search(batch, fixed, maps, material, size, loss)
+    search = _Search(pixels, maps, material, size, loss)
+    fixed = pixels.fixed
     with torch.no_grad():
         if not _affine(lambda a: search.texels_with(0.5, a), fixed, material):
             return None

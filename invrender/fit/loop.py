@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import replace
+from functools import cached_property
 from pathlib import Path
 
 import torch
@@ -27,8 +28,8 @@ import torch
 from invrender.config import FitConfig
 from invrender.data.dataset import Dataset
 from invrender.errors import InvrenderError
-from invrender.fit.forward import render_fixed
-from invrender.fit.frames import FrameSet, masked_psnr, rasterize_frames
+from invrender.fit.forward import PixelBatch, pixel_batches, render_fixed
+from invrender.fit.frames import FrameSet, group_by_camera, masked_psnr, rasterize_frames
 from invrender.fit.geometry import GeometryParams
 from invrender.fit.lobe_search import lobe_search
 from invrender.fit.losses import image_loss
@@ -101,10 +102,8 @@ class Fitter:
                                  "cameras' transform_matrix (OpenGL axes: the camera looks "
                                  "down -z) and the split")
         self.resolution = self._resolution(resolution, train.batch)
-        test = rasterize_frames(dataset, self.mesh, dataset.split["test"], settings.supersample)
         self.train = train.prepare(self.resolution, settings, self.occlusion, self.refining)
-        self.test = None if test is None else test.prepare(self.resolution, settings,
-                                                           self.occlusion, self.refining)
+        self.test_cameras = len(group_by_camera(dataset, dataset.split["test"]))
         self.observation = observe(self.train.batch, self.train.fixed, self.resolution,
                                    cfg.priors.confidence_pixels)
         if not bool(self.observation.observed.any()):
@@ -112,10 +111,10 @@ class Fitter:
                                  "cameras see (every light is behind it or shadowed); check "
                                  "the lights' positions")
         self._init_params(mesh_cpu, dataset)
-        self.rasterizations = self.train.cameras + (self.test.cameras if self.test else 0)
+        self.rasterizations = self.train.cameras + self.test_cameras
         self.refine = RefinePath(self, dataset) if self.refining else None
         self._init_optimizer()
-        self.constrained = self._constrained()
+        self.batches = self._pixel_batches()
         self.kernel: BackgroundKernel | None = None  # set by run() when fit.compile
         self.searched, self.search_step, self.search_changed = False, None, 0
         self.compiled_from_step: int | None = None
@@ -178,8 +177,40 @@ class Fitter:
             groups.append({"params": geo, "factor": cfg.geometry.lr / max(cfg.optim.lr, 1e-12)})
         self.opt = torch.optim.Adam(groups, lr=cfg.optim.lr)
 
-    def _constrained(self) -> torch.Tensor | None:
-        """Lobe-constrained texels at the true maps' resolution (None without them)."""
+    def _pixel_batches(self) -> list[PixelBatch]:
+        """The train pixels in batches of about ``fit.optim.samples_per_step`` shaded
+        samples (none: every step shades them all)."""
+        limit = self.cfg.optim.samples_per_step
+        fixed = self.train.fixed
+        shaded = self.train.batch.num_samples * fixed.light.direction.shape[1]
+        if limit <= 0 or self.refining or shaded <= limit:
+            return []
+        count = min(math.ceil(shaded / limit), self.train.batch.num_pixels)
+        return pixel_batches(self.train.batch, fixed, count, self.cfg.seed)
+
+    def _batch_now(self) -> PixelBatch | None:
+        """This step's pixel batch: every batch once per epoch, in an order drawn from
+        the seed and the epoch (so a resumed fit repeats an uninterrupted one)."""
+        if not self.batches:
+            return None
+        n = len(self.batches)
+        epoch, k = divmod(self.step, n)
+        gen = torch.Generator().manual_seed(self.cfg.seed * 1_000_003 + epoch)
+        return self.batches[int(torch.randperm(n, generator=gen)[k])]
+
+    @cached_property
+    def test(self) -> FrameSet | None:
+        """The held-out frames, rasterized and prepared on first use (the fit itself
+        never reads them, so the set-up does not wait for them)."""
+        raster = rasterize_frames(self.dataset, self.mesh, self.dataset.split["test"],
+                                  self.cfg.render.supersample)
+        return None if raster is None else raster.prepare(
+            self.resolution, self.cfg.render, self.occlusion, self.refining)
+
+    @cached_property
+    def constrained(self) -> torch.Tensor | None:
+        """Lobe-constrained texels at the true maps' resolution (None without them);
+        computed on first use, by the scores."""
         if self.true is None:
             return None
         true_here = resample_maps(self.true, self.resolution)
@@ -252,11 +283,14 @@ class Fitter:
         if self.refine is not None:
             loss = self.refine.loss(maps)
         else:
-            fs = self.train
-            pred = self.render(fs, maps, self.kernel)
-            valid = fs.batch.frame_valid[..., None]
-            per = image_loss(pred, fs.batch.targets, cfg.loss.kind, cfg.loss.scale,
-                             reduce=False)
+            batch = self._batch_now()
+            fixed, targets, valid = ((self.train.fixed, self.train.batch.targets,
+                                      self.train.batch.frame_valid) if batch is None else
+                                     (batch.fixed, batch.targets, batch.frame_valid))
+            pred = render_fixed(texel_table(maps, self.spec), fixed, self.material,
+                                self.kernel)
+            valid = valid[..., None]
+            per = image_loss(pred, targets, cfg.loss.kind, cfg.loss.scale, reduce=False)
             loss = (per * valid).sum() / (valid.sum() * 3)
         if cfg.priors.height_smoothness > 0:
             loss = loss + cfg.priors.height_smoothness * laplacian_penalty(maps["height"])
@@ -320,18 +354,20 @@ class Fitter:
 
     def _plan(self, wall: float) -> None:
         """The step count the schedule runs over: ``max_steps`` without a time budget;
-        with one, the steps that fit in the budget at the recent seconds per step,
-        planned at step 4 and revised every 10 steps (so a compiled kernel taking over,
-        or a machine that slows down, moves the schedule's end with it)."""
+        with one, the steps that fit in the budget at the recent seconds per step (the
+        median of the last 10, so one slow step such as the lobe search does not shorten
+        the plan), planned at step 4 and revised every 10 steps (so a compiled kernel
+        taking over, or a machine that slows down, moves the schedule's end with it)."""
         stop = self.cfg.stop
         if stop.time_budget_s <= 0:
             self.planned_steps = stop.max_steps
             return
         if self.step < 4 or (self.planned_steps and self.step % 10):
             return
-        rows = self.curve_rows
-        window = min(10, len(rows) - 1)
-        per_step = max((rows[-1]["seconds"] - rows[-1 - window]["seconds"]) / window, 1e-6)
+        rows = self.curve_rows[-11:]
+        seconds = [r["seconds"] for r in rows]
+        durations = sorted(b - a for a, b in zip(seconds[:-1], seconds[1:], strict=True))
+        per_step = max(durations[len(durations) // 2], 1e-6)  # the median: not the search
         left = stop.time_budget_s - wall
         self.planned_steps = int(min(stop.max_steps, self.step + max(left, 0.0) / per_step))
         self.planned_steps = max(self.planned_steps, self.step)
@@ -366,7 +402,9 @@ class Fitter:
         if obs.lobe_confidence is not None:
             trust &= obs.lobe_confidence > 0.5
         with torch.no_grad():
-            found = lobe_search(self.train.batch, self.train.fixed, self.params(),
+            pixels = self.batches[0] if self.batches else PixelBatch(
+                self.train.fixed, self.train.batch.targets, self.train.batch.frame_valid)
+            found = lobe_search(pixels, self.params(),
                                 self.material, self.resolution,
                                 (self.cfg.loss.kind, self.cfg.loss.scale), trust=trust)
         if found is None:
@@ -494,7 +532,10 @@ class Fitter:
             "rasterizations": self.rasterizations,
             "refined": [k for k, on in (("cameras", self.cfg.geometry.refine_cameras),
                                         ("vertices", self.cfg.geometry.refine_vertices)) if on],
-            "shaded_samples_per_step": self.train.batch.num_samples * fixed.frames,
+            "shaded_samples_per_step": (self.train.batch.num_samples if not self.batches
+                                        else self.batches[0].fixed.sample_pixel.numel())
+                                       * fixed.light.direction.shape[1],
+            "pixel_batches": max(len(self.batches), 1),
             "compiled": self.compiled_from_step is not None,
             "compiled_from_step": self.compiled_from_step, "lobe_search_step": self.search_step,
             "lobe_search_texels": self.search_changed,

@@ -80,7 +80,7 @@ class Observation:
                 "median_pixels_per_texel": round(med, 4)}
 
 
-def _splat(batch: SampleBatch, size: tuple[int, int], values: torch.Tensor,
+def _splat(batch: SampleBatch | None, size: tuple[int, int], values: torch.Tensor,
            fixed: FixedShading | None = None) -> torch.Tensor:
     """``[H, W, C]`` the adjoint of the map lookups: each sample's ``values [N, C]``
     spread over the texels it reads — over its whole footprint where the lookups are

@@ -59,12 +59,34 @@ class LinearOperator:
     is one sparse product too). Duplicate ``(row, col)`` entries are summed."""
 
     def __init__(self, rows: torch.Tensor, cols: torch.Tensor, values: torch.Tensor,
-                 shape: tuple[int, int]):
+                 shape: tuple[int, int], matrix: torch.Tensor | None = None):
         self.shape = shape
         with warnings.catch_warnings():  # "sparse CSR support is in beta"
             warnings.simplefilter("ignore", UserWarning)
-            self.matrix = _csr(rows, cols, values, shape)
+            self.matrix = _csr(rows, cols, values, shape) if matrix is None else matrix
             self.matrix_t = _csr(cols, rows, values, (shape[1], shape[0]))
+
+    def rows(self, index: torch.Tensor) -> LinearOperator:
+        """The operator of the rows ``index`` ``[R]`` (long, repeats allowed), in that
+        order: ``op.rows(i)(x) == op(x)[i]``."""
+        m = self.matrix
+        crow, col, val = m.crow_indices(), m.col_indices(), m.values()
+        index = index.to(crow.device, torch.long)
+        counts = crow[index + 1] - crow[index]
+        total = int(counts.sum())
+        starts = torch.repeat_interleave(crow[index], counts, output_size=total)
+        first = torch.repeat_interleave(torch.cumsum(counts, 0) - counts, counts,
+                                        output_size=total)
+        entry = starts + torch.arange(total, device=crow.device) - first
+        new_rows = torch.repeat_interleave(torch.arange(len(index), device=crow.device),
+                                           counts, output_size=total)
+        shape = (len(index), self.shape[1])
+        new_crow = torch.zeros(len(index) + 1, dtype=torch.long, device=crow.device)
+        new_crow[1:] = torch.cumsum(counts, 0)
+        with warnings.catch_warnings():  # rows stay sorted and free of duplicates
+            warnings.simplefilter("ignore", UserWarning)
+            matrix = torch.sparse_csr_tensor(new_crow, col[entry], val[entry], shape)
+        return LinearOperator(new_rows, col[entry], val[entry], shape, matrix)
 
     @property
     def nnz(self) -> int:
