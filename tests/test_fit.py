@@ -14,7 +14,7 @@ import torch
 from invrender.config import FitConfig, OptimConfig, PriorConfig, StopConfig
 from invrender.data.dataset import read_dataset
 from invrender.errors import InvrenderError
-from invrender.fit.forward import PixelBatch, make_batch, prepare_fixed, render_fixed
+from invrender.fit.forward import make_batch, prepare_fixed, render_fixed
 from invrender.fit.frames import masked_psnr
 from invrender.fit.loop import Fitter
 from invrender.fit.observation import choose_resolution, level_masks
@@ -105,20 +105,25 @@ def test_time_budget_and_convergence_stop_the_fit(dataset, tmp_path):
     assert m["stop_reason"] == "converged" and m["steps"] >= 10
 
 
-def test_resume_repeats_the_uninterrupted_fit(dataset, tmp_path, monkeypatch):
-    cfg = fit_config(12, checkpoint_every=5)
-    whole = Fitter(dataset, cfg, tmp_path / "whole").run(progress=False)
-    part = Fitter(dataset, cfg, tmp_path / "r")
+def _interrupted_fit(dataset, cfg, out, at_step: int, monkeypatch) -> None:
+    """Run a fit into ``out`` and interrupt it before step ``at_step``."""
+    part = Fitter(dataset, cfg, out)
     step = part._one_step
 
     def interrupted():
-        if part.step == 7:  # after the checkpoint of step 5
+        if part.step == at_step:
             raise KeyboardInterrupt
         return step()
 
     monkeypatch.setattr(part, "_one_step", interrupted)
     with pytest.raises(KeyboardInterrupt):
         part.run(progress=False)
+
+
+def test_resume_repeats_the_uninterrupted_fit(dataset, tmp_path, monkeypatch):
+    cfg = fit_config(12, checkpoint_every=5)
+    whole = Fitter(dataset, cfg, tmp_path / "whole").run(progress=False)
+    _interrupted_fit(dataset, cfg, tmp_path / "r", 7, monkeypatch)  # after step 5's checkpoint
     again = Fitter(dataset, cfg, tmp_path / "r").run(resume=True, progress=False)
     assert again["steps"] == 12
     for k in ("albedo_rmse", "normal_mae_deg", "psnr_train", "psnr_test"):
@@ -150,17 +155,8 @@ def test_resume_with_pixel_batches_repeats_the_uninterrupted_fit(dataset, tmp_pa
                                                                   monkeypatch):
     cfg = fit_config(9, checkpoint_every=4, optim=OptimConfig(samples_per_step=3_000))
     whole = Fitter(dataset, cfg, tmp_path / "whole").run(progress=False)
-    part = Fitter(dataset, cfg, tmp_path / "r")
-    step = part._one_step
-
-    def interrupted():
-        if part.step == 6:  # after the checkpoint of step 4, mid-epoch
-            raise KeyboardInterrupt
-        return step()
-
-    monkeypatch.setattr(part, "_one_step", interrupted)
-    with pytest.raises(KeyboardInterrupt):
-        part.run(progress=False)
+    # interrupted mid-epoch, after the checkpoint of step 4
+    _interrupted_fit(dataset, cfg, tmp_path / "r", 6, monkeypatch)
     again = Fitter(dataset, cfg, tmp_path / "r").run(resume=True, progress=False)
     assert again["steps"] == 9 and again["pixel_batches"] >= 3
     for k in ("albedo_rmse", "normal_mae_deg", "psnr_train"):
@@ -336,9 +332,8 @@ def test_lobe_search_recovers_the_lobe_with_the_diffuse_solved(dataset, tmp_path
     true = f.true
     start = {**true, "roughness": torch.full_like(true["roughness"], 0.9),
              "albedo": torch.full_like(true["albedo"], 0.5)}
-    values, changed = lobe_search(PixelBatch(f.train.fixed, f.train.batch.targets,
-                                             f.train.batch.frame_valid), start, f.material,
-                                  f.resolution, ("log_l1", 0.1), margin=0.1)
+    values, changed = lobe_search(f.train.pixels, start, f.material, f.resolution,
+                                  ("log_l1", 0.1), margin=0.1)
     assert int(changed.sum()) > 0.3 * changed.numel()
     r_err = (values["roughness"] - true["roughness"]).abs()[changed].mean()
     a_err = (values["albedo"] - true["albedo"]).abs()[changed].mean()

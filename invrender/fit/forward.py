@@ -174,6 +174,11 @@ class FixedShading:
     def frames(self) -> int:
         return self.light.frames
 
+    @property
+    def shaded_samples(self) -> int:
+        """Samples × frames × light samples: the shading evaluations of one pass."""
+        return int(self.light.direction.shape[0] * self.light.direction.shape[1])
+
     def look_up(self, texels_table: torch.Tensor) -> torch.Tensor:
         """``[N, C]`` map values at the samples from the ``[R·R, C]`` texel table
         (through the pyramid when mipmapped)."""

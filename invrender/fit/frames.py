@@ -10,7 +10,13 @@ import numpy as np
 import torch
 
 from invrender.data.dataset import Dataset
-from invrender.fit.forward import FixedShading, SampleBatch, make_batch, prepare_fixed
+from invrender.fit.forward import (
+    FixedShading,
+    PixelBatch,
+    SampleBatch,
+    make_batch,
+    prepare_fixed,
+)
 from invrender.fit.geometry import ViewTarget
 from invrender.ops.metrics import psnr
 from invrender.render.gbuffer import build_gbuffers
@@ -50,6 +56,11 @@ class FrameSet:
     @property
     def frames(self) -> int:
         return sum(len(g) for g in self.groups)
+
+    @property
+    def pixels(self) -> PixelBatch:
+        """Every covered pixel as one :class:`PixelBatch`."""
+        return PixelBatch(self.fixed, self.batch.targets, self.batch.frame_valid)
 
 
 def group_by_camera(dataset: Dataset, frame_ids: list[int]) -> list[list[int]]:

@@ -181,18 +181,18 @@ class Fitter:
         """The train pixels in batches of about ``fit.optim.samples_per_step`` shaded
         samples (none: every step shades them all)."""
         limit = self.cfg.optim.samples_per_step
-        fixed = self.train.fixed
-        shaded = self.train.batch.num_samples * fixed.light.direction.shape[1]
+        shaded = self.train.fixed.shaded_samples
         if limit <= 0 or self.refining or shaded <= limit:
             return []
         count = min(math.ceil(shaded / limit), self.train.batch.num_pixels)
-        return pixel_batches(self.train.batch, fixed, count, self.cfg.seed)
+        return pixel_batches(self.train.batch, self.train.fixed, count, self.cfg.seed)
 
-    def _batch_now(self) -> PixelBatch | None:
+    def _batch_now(self) -> PixelBatch:
         """This step's pixel batch: every batch once per epoch, in an order drawn from
-        the seed and the epoch (so a resumed fit repeats an uninterrupted one)."""
+        the seed and the epoch (so a resumed fit repeats an uninterrupted one); all the
+        train pixels without batches."""
         if not self.batches:
-            return None
+            return self.train.pixels
         n = len(self.batches)
         epoch, k = divmod(self.step, n)
         gen = torch.Generator().manual_seed(self.cfg.seed * 1_000_003 + epoch)
@@ -284,13 +284,11 @@ class Fitter:
             loss = self.refine.loss(maps)
         else:
             batch = self._batch_now()
-            fixed, targets, valid = ((self.train.fixed, self.train.batch.targets,
-                                      self.train.batch.frame_valid) if batch is None else
-                                     (batch.fixed, batch.targets, batch.frame_valid))
-            pred = render_fixed(texel_table(maps, self.spec), fixed, self.material,
+            pred = render_fixed(texel_table(maps, self.spec), batch.fixed, self.material,
                                 self.kernel)
-            valid = valid[..., None]
-            per = image_loss(pred, targets, cfg.loss.kind, cfg.loss.scale, reduce=False)
+            valid = batch.frame_valid[..., None]
+            per = image_loss(pred, batch.targets, cfg.loss.kind, cfg.loss.scale,
+                             reduce=False)
             loss = (per * valid).sum() / (valid.sum() * 3)
         if cfg.priors.height_smoothness > 0:
             loss = loss + cfg.priors.height_smoothness * laplacian_penalty(maps["height"])
@@ -402,8 +400,7 @@ class Fitter:
         if obs.lobe_confidence is not None:
             trust &= obs.lobe_confidence > 0.5
         with torch.no_grad():
-            pixels = self.batches[0] if self.batches else PixelBatch(
-                self.train.fixed, self.train.batch.targets, self.train.batch.frame_valid)
+            pixels = self.batches[0] if self.batches else self.train.pixels
             found = lobe_search(pixels, self.params(),
                                 self.material, self.resolution,
                                 (self.cfg.loss.kind, self.cfg.loss.scale), trust=trust)
@@ -532,9 +529,7 @@ class Fitter:
             "rasterizations": self.rasterizations,
             "refined": [k for k, on in (("cameras", self.cfg.geometry.refine_cameras),
                                         ("vertices", self.cfg.geometry.refine_vertices)) if on],
-            "shaded_samples_per_step": (self.train.batch.num_samples if not self.batches
-                                        else self.batches[0].fixed.sample_pixel.numel())
-                                       * fixed.light.direction.shape[1],
+            "shaded_samples_per_step": self._batch_now().fixed.shaded_samples,
             "pixel_batches": max(len(self.batches), 1),
             "compiled": self.compiled_from_step is not None,
             "compiled_from_step": self.compiled_from_step, "lobe_search_step": self.search_step,

@@ -74,19 +74,20 @@ class LinearOperator:
         index = index.to(crow.device, torch.long)
         counts = crow[index + 1] - crow[index]
         total = int(counts.sum())
-        starts = torch.repeat_interleave(crow[index], counts, output_size=total)
-        first = torch.repeat_interleave(torch.cumsum(counts, 0) - counts, counts,
-                                        output_size=total)
-        entry = starts + torch.arange(total, device=crow.device) - first
-        new_rows = torch.repeat_interleave(torch.arange(len(index), device=crow.device),
-                                           counts, output_size=total)
-        shape = (len(index), self.shape[1])
         new_crow = torch.zeros(len(index) + 1, dtype=torch.long, device=crow.device)
         new_crow[1:] = torch.cumsum(counts, 0)
+        # entry k of new row r is old entry crow[index[r]] + (k − new_crow[r])
+        offset = torch.repeat_interleave(crow[index] - new_crow[:-1], counts,
+                                         output_size=total)
+        entry = torch.arange(total, device=crow.device) + offset
+        new_rows = torch.repeat_interleave(torch.arange(len(index), device=crow.device),
+                                           counts, output_size=total)
+        cols, vals = col[entry], val[entry]
+        shape = (len(index), self.shape[1])
         with warnings.catch_warnings():  # rows stay sorted and free of duplicates
             warnings.simplefilter("ignore", UserWarning)
-            matrix = torch.sparse_csr_tensor(new_crow, col[entry], val[entry], shape)
-        return LinearOperator(new_rows, col[entry], val[entry], shape, matrix)
+            matrix = torch.sparse_csr_tensor(new_crow, cols, vals, shape)
+        return LinearOperator(new_rows, cols, vals, shape, matrix)
 
     @property
     def nnz(self) -> int:
