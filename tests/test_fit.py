@@ -99,10 +99,22 @@ def test_time_budget_and_convergence_stop_the_fit(dataset, tmp_path):
     m = f.run(progress=False)
     assert m["stop_reason"].startswith("time_budget") and 4 <= m["steps"] < 100000
     assert m["fit_seconds"] < 1.05 * budget + 1.0
-    conv = replace(fit_config(), stop=StopConfig(max_steps=100000, time_budget_s=0.0,
-                                                 tolerance=0.5, patience=5))
+    conv = replace(fit_config(optim=OptimConfig(lobe_delay=0.0)),
+                   stop=StopConfig(max_steps=100000, time_budget_s=0.0, tolerance=0.5,
+                                   patience=5))
     m = Fitter(dataset, conv, tmp_path / "b").run(progress=False)
     assert m["stop_reason"] == "converged" and m["steps"] >= 10
+
+
+def test_convergence_is_not_judged_before_the_lobe_search(dataset, tmp_path):
+    """The loss is flat while the lobe is held: the convergence window starts after the
+    lobe delay, so the search runs and the fit goes on past it."""
+    cfg = replace(fit_config(optim=OptimConfig(lobe_delay=0.5)),
+                  stop=StopConfig(max_steps=40, time_budget_s=0.0, tolerance=0.5,
+                                  patience=3))
+    m = Fitter(dataset, cfg, tmp_path / "fit").run(progress=False)
+    assert m["lobe_search_step"] is not None
+    assert m["steps"] >= m["lobe_search_step"] + 2 * 3
 
 
 def _interrupted_fit(dataset, cfg, out, at_step: int, monkeypatch) -> None:

@@ -380,7 +380,11 @@ class Fitter:
             return "time_budget (hard limit)"
         n = stop.patience
         settling = max(self.cfg.optim.coarse_to_fine, self.cfg.optim.lobe_delay)
-        if stop.tolerance > 0 and len(self.losses) >= 2 * n and self._progress() > settling:
+        # the whole window must follow the settling phase: the loss is flat while the
+        # lobe is held, and the lobe search runs at its end
+        total = self.planned_steps or stop.max_steps
+        window_start = (self.step - 2 * n) / max(total - 1, 1)
+        if stop.tolerance > 0 and len(self.losses) >= 2 * n and window_start > settling:
             recent = sum(self.losses[-n:]) / n
             before = sum(self.losses[-2 * n:-n]) / n
             if before - recent < stop.tolerance * abs(before):
