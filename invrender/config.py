@@ -17,6 +17,7 @@ from typing import Any
 
 import yaml
 
+from invrender.data.dataset import SURFACES
 from invrender.errors import InvrenderError
 from invrender.shading.models import DEFAULT_MODEL, Material
 from invrender.shading.settings import RenderSettings, setting
@@ -43,6 +44,17 @@ class SceneConfig:
     map_resolution: int = _f(128, "resolution R of the square true maps (R x R)", min=4,
                              max=8192)
     height_scale: float = _f(0.02, "world units of height = 1 in the height map", min=0.0)
+    surface: str = _f("normal_map", "how Mitsuba sees the relief: 'normal_map' = the mesh "
+                      "with the height's normal map on its BSDF, 'displaced' = the height "
+                      "applied to a finely subdivided mesh (real geometry: its shadows, "
+                      "silhouettes and parallax; no normal map); the dataset's mesh is "
+                      "the undisplaced one either way", choices=list(SURFACES))
+    displacement_texels_per_edge: float = _f(1.0, "surface 'displaced': subdivide until no "
+                                             "edge spans more than this many texels of "
+                                             "the true maps", min=1e-3)
+    displacement_max_faces: int = _f(1_000_000, "surface 'displaced': at most this many "
+                                     "faces (fewer subdivisions where the density would "
+                                     "exceed it)", min=1, max=4_000_000)
     roughness_range: list[float] = _f([0.15, 0.8], "[min, max] of the true roughness",
                                       length=2, min=0.0, max=1.0)
     seed: int = _f(0, "seed of the procedural maps", min=0)

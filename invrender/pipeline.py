@@ -17,13 +17,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from invrender.config import Config
+from invrender.config import Config, SceneConfig
 from invrender.errors import InvrenderError
 from invrender.io import atomic_directory, read_json, write_exr, write_json
 from invrender.scene.camera import orbit_cameras
 from invrender.scene.lights import PointLight
 from invrender.scene.maps import encode_normal
-from invrender.scene.mesh import load_mesh, make_quad, save_obj
+from invrender.scene.mesh import Mesh, load_mesh, make_quad, save_obj
 
 DONE = ".done"
 
@@ -81,6 +81,30 @@ def scene_lights(cfg: Config) -> list[PointLight]:
     return list(DEFAULT_LIGHTS)
 
 
+def render_surface(sc: SceneConfig, mesh: Mesh, maps: dict) -> tuple[Mesh, dict, dict]:
+    """What Mitsuba renders for ``sc.surface``: ``(mesh, maps, transforms.json keys)``.
+
+    ``"normal_map"``: the base mesh and the maps as they are (the normal map on the
+    BSDF). ``"displaced"``: the base mesh subdivided (``displacement_texels_per_edge``,
+    at most ``displacement_max_faces``) and displaced by the true height
+    (:func:`invrender.mapping.displace.displaced_mesh`, bias 0), shaded with its own
+    vertex normals: the maps without ``normal``. The keys record which (and the
+    subdivision) for ``transforms.json``.
+    """
+    if sc.surface == "normal_map":
+        return mesh, maps, {"surface": sc.surface}
+    from invrender.mapping.displace import displaced_mesh, subdivision_levels
+
+    height = maps["height"][..., :1]
+    levels = subdivision_levels(mesh, (int(height.shape[0]), int(height.shape[1])),
+                                sc.displacement_texels_per_edge, sc.displacement_max_faces)
+    shown = displaced_mesh(mesh, height, sc.height_scale, 0.0, levels=levels)
+    keys = {"surface": sc.surface,
+            "displacement": {"levels": levels, "faces": shown.num_faces,
+                             "height_scale": sc.height_scale, "bias": 0.0}}
+    return shown, {k: v for k, v in maps.items() if k != "normal"}, keys
+
+
 def render_stage(cfg: Config, out: Path, log=print) -> dict:
     """Build the scene from ``cfg`` and render the dataset into ``out`` with Mitsuba."""
     from invrender.data.dataset import write_transforms
@@ -114,17 +138,20 @@ def render_stage(cfg: Config, out: Path, log=print) -> dict:
             (train if c < n_train_cams else test).append(idx)
     from tqdm import tqdm
 
+    # The images and masks are of the surface as rendered; the dataset keeps the base mesh.
+    shown, shown_maps, surface_keys = render_surface(sc, mesh, maps)
     bar = tqdm(total=len(jobs), desc="render", unit="frame", dynamic_ncols=True)
-    images = render_frames(mesh, maps, material, cameras, jobs, rc.spp, rc.seed,
+    images = render_frames(shown, shown_maps, material, cameras, jobs, rc.spp, rc.seed,
                            progress=lambda: bar.update(1))
     bar.close()
     for fr, img in zip(frames_json, images, strict=True):
         write_exr(out / fr["file_path"], img)
-    for c, mask in enumerate(render_masks(mesh, cameras, rc.spp, rc.seed)):
+    for c, mask in enumerate(render_masks(shown, cameras, rc.spp, rc.seed)):
         write_exr(out / f"masks/cam{c:03d}.exr", mask)
     # Noise: the first held-out frame rendered again with another seed.
     probe = test[0] if test else 0
-    again = render_frames(mesh, maps, material, cameras, [jobs[probe]], rc.spp, rc.seed + 1)[0]
+    again = render_frames(shown, shown_maps, material, cameras, [jobs[probe]], rc.spp,
+                          rc.seed + 1)[0]
     covered = images[probe].sum(-1) > 0
     noise_rms = float(np.sqrt(((again - images[probe]) ** 2)[covered].mean() / 2))
     save_obj(mesh, out / "mesh.obj")
@@ -137,16 +164,17 @@ def render_stage(cfg: Config, out: Path, log=print) -> dict:
                      {"train": train, "test": test},
                      {k: f"gt/{k}.exr" for k in gt},
                      extra={"camera_angle_x": float(np.radians(cam0.fov_x_deg)),
-                            "w": cam0.width, "h": cam0.height})
+                            "w": cam0.width, "h": cam0.height, **surface_keys})
     info = {"frames": len(jobs), "cameras": len(cameras), "lights": len(lights),
-            "spp": rc.spp, "mitsuba_variant": choose_variant(),
+            "spp": rc.spp, "mitsuba_variant": choose_variant(), **surface_keys,
             "noise_rms": noise_rms, "noise_psnr_db": float(-10 * np.log10(max(
                 noise_rms ** 2, 1e-30))),
             "seconds": round(time.perf_counter() - t0, 2)}
     write_json(out / "render_info.json", info)
     mark_done(out, info)
     log(f"[render] {len(jobs)} frames ({len(cameras)} cameras x {len(lights)} lights) at "
-        f"{rc.spp} spp in {info['seconds']} s; noise RMS {noise_rms:.2e} -> {out}")
+        f"{rc.spp} spp in {info['seconds']} s, surface {sc.surface} ({shown.num_faces} "
+        f"faces); noise RMS {noise_rms:.2e} -> {out}")
     return info
 
 

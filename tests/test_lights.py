@@ -12,6 +12,7 @@ import torch
 from invrender.data.dataset import _light
 from invrender.errors import InvrenderError
 from invrender.mapping.frame import surface_frame
+from invrender.mapping.techniques import SurfaceMapping
 from invrender.render.core import SurfacePoints, shade_points
 from invrender.render.image import render
 from invrender.scene import lights as L
@@ -233,7 +234,7 @@ def test_shading_frequencies():
     alb = torch.tensor([0.6, 0.4, 0.2])
     d = [L.DirectionalLight([0.3, -1.0, 0.2], [2.0, 2.0, 2.0])]
     lam = Material("lambert")
-    imgs = {f: render(quad, cam, d, lam, {"albedo": alb}, frequency=f)
+    imgs = {f: render(quad, cam, d, lam, {"albedo": alb}, mapping=SurfaceMapping(frequency=f))
             for f in ("flat", "gouraud", "phong")}
     # A flat quad under a directional light: one radiance, whatever the frequency.
     for f in ("flat", "gouraud"):
@@ -242,16 +243,16 @@ def test_shading_frequencies():
     p = [L.PointLight([0.2, 0.6, 0.1], [1.0, 1.0, 1.0])]
     prm = {"albedo": alb, "roughness": torch.tensor([0.3])}
     glossy = Material.of(DEFAULT_MODEL, k_s=0.5)
-    ph = render(quad, cam, p, glossy, prm, frequency="phong")
-    go = render(quad, cam, p, glossy, prm, frequency="gouraud")
-    fl = render(quad, cam, p, glossy, prm, frequency="flat")
+    ph = render(quad, cam, p, glossy, prm, mapping=SurfaceMapping(frequency="phong"))
+    go = render(quad, cam, p, glossy, prm, mapping=SurfaceMapping(frequency="gouraud"))
+    fl = render(quad, cam, p, glossy, prm, mapping=SurfaceMapping(frequency="flat"))
     assert (ph - go).abs().max() > 1e-3 and (ph - fl).abs().max() > 1e-3
     # Gouraud is exactly the barycentric blend of the four vertex radiances: at the
     # image centre (the quad's centre, on the shared diagonal) it is the mean of the
     # two diagonal vertices', and it never exceeds the largest vertex radiance.
     assert go[..., :3].max() <= ph[..., :3].max() + 1e-6
     with pytest.raises(ValueError, match="frequency"):
-        render(quad, cam, d, lam, {"albedo": alb}, frequency="pixel")
+        render(quad, cam, d, lam, {"albedo": alb}, mapping=SurfaceMapping(frequency="pixel"))
 
 
 def test_texture_driven_parameters_light_map_and_alpha():

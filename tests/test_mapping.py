@@ -295,5 +295,6 @@ def test_technique_registry_and_parallax_twin():
     # the lecture notes' rule: du = offset.x / |dp/du|, dv = -offset.y / |dp/dv|
     want = uv + torch.cat([hn * v_ts[:, :1] / 2.0, -hn * v_ts[:, 1:2] / 2.0], 1)
     assert torch.allclose(parallax_uv(query), want, atol=1e-12)
-    got_uv, got_n = TECHNIQUES["parallax"].surface(query)
+    hit = TECHNIQUES["parallax"].surface(query)
+    got_uv, got_n = hit.uv, hit.normal
     assert torch.allclose(got_uv, want) and torch.allclose(got_n, fr.normal.to(got_n.dtype))

@@ -8,6 +8,11 @@
   "material": {"model": "cook_torrance", "k_s": 0.5},  # a registered model and its
                                            # constants (default: lambert_ggx, k_s = 0)
   "height_scale": 0.02,
+  "surface": "normal_map",                 # how the images saw the relief: "normal_map"
+                                           # (the default: the mesh + its normal map) or
+                                           # "displaced" (the height as real geometry)
+  "displacement": {"levels": 7, "faces": 32768, "height_scale": 0.1, "bias": 0.0},
+                                           # "displaced" only: the rendered subdivision
   "lights": [{"type": "point", "position": [x, y, z], "intensity": [r, g, b]}],
   "split": {"train": [0, 1, ...], "test": [...]},
   "maps": {"albedo": "gt/albedo.exr", ...},          # optional true maps
@@ -21,6 +26,11 @@ Intrinsic keys may also appear per frame (they override the top-level ones). A m
 the fraction of each pixel the object covers, in ``[0, 1]`` (single-channel EXR, or a
 PNG's first channel / 255); the fit's silhouette term (``fit.silhouette_weight``) uses
 it when it refines the geometry or the cameras.
+
+``mesh`` is the base (undisplaced) surface whatever ``surface`` says: the fit and the
+viewer model the relief with the height and normal maps on it. With ``"displaced"``
+the images (and masks) are of the displaced surface, ``p + N · (s · h(uv) − bias)`` on
+the base mesh subdivided ``levels`` times (:func:`invrender.mapping.displace.displaced_mesh`).
 """
 
 from __future__ import annotations
@@ -40,6 +50,8 @@ from invrender.scene.mesh import Mesh, load_mesh
 from invrender.shading.models import Material
 
 FORMAT = "invrender-dataset/1"
+#: How a dataset's images saw the relief (``transforms.json`` ``"surface"``).
+SURFACES = ("normal_map", "displaced")
 
 
 @dataclass
@@ -63,6 +75,8 @@ class Dataset:
     height_scale: float
     split: dict[str, list[int]]
     maps: dict[str, Path] = field(default_factory=dict)
+    surface: str = "normal_map"
+    displacement: dict | None = None
 
     def load_mesh(self) -> Mesh:
         return load_mesh(self.mesh_path)
@@ -241,9 +255,16 @@ def read_dataset(root: str | Path) -> Dataset:
         raise InvrenderError(f"{where}: mesh not found: {mesh_path}")
     material = Material.from_json(d.get("material", {}), f"{where} material")
     maps = {k: root / p for k, p in d.get("maps", {}).items()}
+    surface = d.get("surface", SURFACES[0])
+    if surface not in SURFACES:
+        raise InvrenderError(f"{where}: 'surface' must be one of {list(SURFACES)}, "
+                             f"got {surface!r}")
+    displacement = d.get("displacement")
+    if displacement is not None and not isinstance(displacement, dict):
+        raise InvrenderError(f"{where}: 'displacement' must be a mapping, got {displacement!r}")
     return Dataset(root, frames, mesh_path, material, float(d.get("height_scale", 0.0)),
                    {"train": list(split.get("train", [])), "test": list(split.get("test", []))},
-                   maps)
+                   maps, surface, displacement)
 
 
 def write_transforms(root: str | Path, frames: list[dict], mesh: str, material: Material,

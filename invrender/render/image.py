@@ -4,7 +4,7 @@ shared shading core (:func:`~invrender.render.core.shade_texels`).
 It is the reference the image tests hold against Mitsuba and the viewer, and the
 torch side of the viewer's techniques. Beyond what the fit needs it has:
 
-- **Shading frequency** (``frequency``): ``"phong"`` — per sample (interpolated frame,
+- **Shading frequency** (``mapping.frequency``): ``"phong"`` — per sample (interpolated frame,
   what the fit does); ``"gouraud"`` — once per vertex (vertex frame, parameters at the
   vertex uv), radiance interpolated with the perspective-correct barycentrics;
   ``"flat"`` — once per triangle, at its centroid with the face normal.
@@ -15,6 +15,11 @@ torch side of the viewer's techniques. Beyond what the fit needs it has:
 - **Alpha map** (``maps["alpha"]``, ``[H, W, 1]``) with :class:`AlphaSettings`:
   ``"test"`` discards samples with ``α < cutoff``; ``"blend"`` composites
   ``α·L + (1 − α)·background`` (one layer: the nearest surface, no sorting).
+- **Mapping techniques** (``mapping``, :class:`~invrender.mapping.techniques.SurfaceMapping`):
+  the PyTorch twins of the viewer's techniques (normal, parallax, steep parallax, POM,
+  relief, relief with self-shadowing, displacement), with the march settings of
+  ``settings.relief``; every map is read at the technique's uv. Without ``mapping``
+  the normal map (when given) is applied: technique ``normal``.
 
 Pixels are box-filtered from ``supersample²`` stratified samples (Mitsuba's box
 filter); shadows are traced where the mesh can shadow itself
@@ -23,11 +28,23 @@ filter); shadows are traced where the mesh can shadow itself
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping, Sequence
 
 import torch
 
-from invrender.mapping.frame import surface_frame
+from invrender.mapping.displace import displaced_mesh
+from invrender.mapping.frame import surface_frame, to_tangent
+from invrender.mapping.metric import vertex_uv_metric
+from invrender.mapping.relief import relief_visibility
+from invrender.mapping.techniques import (
+    SurfaceHit,
+    SurfaceMapping,
+    SurfaceQuery,
+    Technique,
+    resolve_technique,
+)
+from invrender.ops.texture import sample
 from invrender.render.core import SurfacePoints, classic_ambient, look_up, shade_points
 from invrender.render.gbuffer import build_gbuffer, resolve
 from invrender.render.visibility import occluder_for
@@ -35,13 +52,13 @@ from invrender.scene.camera import Camera
 from invrender.scene.lights import Light
 from invrender.scene.mesh import Mesh, face_normals
 from invrender.shading.brdf import safe_normalize
+from invrender.shading.lights import IncidentLight, Occlusion
 from invrender.shading.models import Material
 from invrender.shading.settings import AlphaSettings, RenderSettings
 
-FREQUENCIES = ("flat", "gouraud", "phong")
 EXTRA_MAPS = ("normal", "height", "alpha", "lightmap")
 
-__all__ = ["render", "FREQUENCIES"]
+__all__ = ["render"]
 
 
 def _check_maps(material: Material, maps: Mapping) -> None:
@@ -77,14 +94,65 @@ def _texels(material: Material, maps: Mapping, uv: torch.Tensor, uv_grad: torch.
                    [p.channels for p in spec.params] + [3], uv, uv_grad, settings)
 
 
+def _surface(mesh: Mesh, gb, maps: Mapping, settings: RenderSettings, tech: Technique,
+             mapping: SurfaceMapping) -> tuple[SurfaceHit, SurfaceQuery]:
+    """The technique's twin at the samples of ``gb``."""
+    dtype = gb.uv.dtype
+    metric = gb.interpolate(vertex_uv_metric(mesh).to(gb.uv.device, dtype),
+                            mesh.faces).view(-1, 2, 2)
+    wrap = settings.texture.wrap
+    normal_map = maps.get("normal")
+    height_map = maps.get("height")
+
+    def normals(uv: torch.Tensor) -> torch.Tensor:
+        if normal_map is None:
+            return torch.tensor([0.0, 0.0, 1.0], dtype=dtype, device=uv.device).expand(len(uv), 3)
+        return look_up(normal_map.to(dtype), uv, gb.uv_grad, settings.texture)[:, :3]
+
+    heights = None if height_map is None else (
+        lambda uv: sample(height_map.to(dtype), uv, filter="linear", wrap=wrap)[..., :1])
+    query = SurfaceQuery(gb.uv, gb.frame, gb.view_dir, normals, heights, metric,
+                         float(mapping.height_scale), float(mapping.parallax_bias),
+                         settings.relief)
+    return tech.surface(query), query
+
+
+def _relief_occlusion(base: Occlusion | None, hit: SurfaceHit, query: SurfaceQuery
+                      ) -> Occlusion:
+    ray = query.ray()
+    z = hit.height if hit.height is not None else torch.zeros_like(hit.uv[:, 0])
+
+    def occlusion(position: torch.Tensor, inc: IncidentLight) -> torch.Tensor:
+        vis = relief_visibility(ray, hit.uv, z, query.frame, query.uv_per_world,
+                                inc.direction, query.relief)
+        return vis if base is None else vis * base(position, inc)
+    return occlusion
+
+
 def _radiance(mesh: Mesh, gb, eye: torch.Tensor, material: Material, maps: Mapping,
-              lights: Sequence[Light], settings: RenderSettings, frequency: str
-              ) -> torch.Tensor:
+              lights: Sequence[Light], settings: RenderSettings, frequency: str,
+              technique: tuple[Technique, SurfaceMapping] | None
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(radiance [N, 3], the uv the maps were read at [N, 2])``."""
     occlusion = occluder_for(mesh, settings.shadows)
     dtype, dev = gb.uv.dtype, gb.uv.device
+    if frequency == "phong" and technique is not None:
+        tech, mapping = technique
+        hit, query = _surface(mesh, gb, maps, settings, tech, mapping)
+        texels = dict(maps)
+        texels.pop("normal", None)
+        tex = _texels(material, texels, hit.uv, gb.uv_grad, settings)
+        tex = torch.cat([tex[:, :-3], to_tangent(gb.frame, hit.normal)], -1)
+        if tech.self_shadow:
+            occlusion = _relief_occlusion(occlusion, hit, query)
+        points = gb.points
+        if hit.height is not None:  # lit where the eye ray meets the relief
+            points = dataclasses.replace(points, position=query.ray().position(
+                points.position, points.view_dir, hit.height))
+        return shade_points(material, tex, points, lights, settings, occlusion), hit.uv
     if frequency == "phong":
         tex = _texels(material, maps, gb.uv, gb.uv_grad, settings)
-        return shade_points(material, tex, gb.points, lights, settings, occlusion)
+        return shade_points(material, tex, gb.points, lights, settings, occlusion), gb.uv
     m = mesh.to(dev)
     fnorm = face_normals(m.positions.to(dtype), m.faces, m.normals.to(dtype))
     if frequency == "gouraud":
@@ -98,12 +166,31 @@ def _radiance(mesh: Mesh, gb, eye: torch.Tensor, material: Material, maps: Mappi
     tex = _texels(material, maps, uv, None, settings)
     points = SurfacePoints(p, safe_normalize(eye - p), frame, geo)
     rad = shade_points(material, tex, points, lights, settings, occlusion)
-    return gb.interpolate(rad, m.faces) if frequency == "gouraud" else rad[gb.face]
+    return (gb.interpolate(rad, m.faces) if frequency == "gouraud" else rad[gb.face]), gb.uv
+
+
+def _technique(mesh: Mesh, maps: Mapping, settings: RenderSettings, mapping: SurfaceMapping
+               ) -> tuple[Mesh, tuple[Technique, SurfaceMapping] | None]:
+    """The mesh to draw (displaced for ``displacement``) and the technique's twin (None:
+    the plain path, normal mapping where there is a normal map)."""
+    frequency = mapping.frequency
+    if mapping == SurfaceMapping(frequency=frequency):
+        return mesh, None
+    tech = resolve_technique(mapping.technique, "height" in maps, mapping.height_scale)
+    if frequency != "phong" and tech.name not in ("normal", "none"):
+        raise ValueError(f"technique {tech.name!r} needs frequency='phong', got {frequency!r}")
+    if tech.displaces:
+        mesh = displaced_mesh(mesh, maps["height"].to(mesh.positions.dtype),
+                              mapping.height_scale, mapping.parallax_bias,
+                              texels_per_edge=settings.relief.texels_per_edge, keep_frame=True)
+        tech = resolve_technique("normal", True, 1.0)
+    return mesh, (tech, mapping)
 
 
 def render(mesh: Mesh, camera: Camera, lights: Sequence[Light], material: Material,
            maps: Mapping[str, torch.Tensor | float], settings: RenderSettings | None = None, *,
-           frequency: str = "phong", alpha: AlphaSettings | None = None) -> torch.Tensor:
+           alpha: AlphaSettings | None = None, mapping: SurfaceMapping | None = None
+           ) -> torch.Tensor:
     """Render ``mesh`` seen by ``camera`` under ``lights`` (summed).
 
     Args:
@@ -113,37 +200,41 @@ def render(mesh: Mesh, camera: Camera, lights: Sequence[Light], material: Materi
             ``"alpha"`` ``[H, W, 1]``, ``"lightmap"`` ``[H, W, 3]``.
         settings: supersampling, light and ambient samples, ambient convention,
             background, shadows and the texture filter (default :class:`RenderSettings`).
-        frequency: ``"phong"``, ``"gouraud"`` or ``"flat"`` (module docstring).
         alpha: how ``maps["alpha"]`` applies (default: blend when there is one).
+        mapping: the mapping technique, its height field and the shading frequency
+            (default: normal mapping where ``maps`` has a normal map, per sample); a
+            technique that needs the height is drawn as normal mapping without
+            ``maps["height"]`` or with a zero height scale.
     Returns:
         ``[H, W, 4]``: linear RGB composited over the background, and coverage × alpha.
         Dtype and device follow the mesh's positions.
     """
     settings = RenderSettings() if settings is None else settings
-    if frequency not in FREQUENCIES:
-        raise ValueError(f"frequency must be one of {FREQUENCIES}, got {frequency!r}")
+    mapping = SurfaceMapping() if mapping is None else mapping
     _check_maps(material, maps)
     if alpha is None:
         alpha = AlphaSettings("blend" if "alpha" in maps else "opaque")
     if alpha.mode != "opaque" and "alpha" not in maps:
         raise ValueError(f"alpha mode {alpha.mode!r} needs maps['alpha'] [H, W, 1]")
+    mesh, technique = _technique(mesh, maps, settings, mapping)
     gb = build_gbuffer(mesh, camera, settings.supersample)
     dtype, dev = gb.uv.dtype, gb.uv.device
     eye = torch.as_tensor(camera.position, dtype=dtype, device=dev)
-    rad = _radiance(mesh, gb, eye, material, maps, lights, settings, frequency)
+    rad, uv = _radiance(mesh, gb, eye, material, maps, lights, settings, mapping.frequency,
+                        technique)
     d = material.spec.diffuse_param
     if d is not None and (settings.ambient == "classic" or "lightmap" in maps):
-        rho = _values(maps, [d], [material.spec.param(d).channels], gb.uv, gb.uv_grad,
+        rho = _values(maps, [d], [material.spec.param(d).channels], uv, gb.uv_grad,
                       settings)
         amb = classic_ambient(lights, rho) if settings.ambient == "classic" else None
         if amb is not None:
             rad = rad + torch.where((gb.normal * gb.view_dir).sum(-1, keepdim=True) > 0, amb,
                                     torch.zeros_like(amb))
         if "lightmap" in maps:
-            rad = rad + rho * _values(maps, ["lightmap"], [3], gb.uv, gb.uv_grad, settings)
+            rad = rad + rho * _values(maps, ["lightmap"], [3], uv, gb.uv_grad, settings)
     a = torch.ones_like(rad[:, :1])
     if alpha.mode != "opaque":
-        a = _values(maps, ["alpha"], [1], gb.uv, gb.uv_grad, settings).clamp(0.0, 1.0)
+        a = _values(maps, ["alpha"], [1], uv, gb.uv_grad, settings).clamp(0.0, 1.0)
         if alpha.mode == "test":
             a = (a >= alpha.cutoff).to(rad.dtype)
     acc = resolve(torch.cat([rad * a, a], -1), gb.pixel, gb.weight, gb.height * gb.width)

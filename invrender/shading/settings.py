@@ -14,8 +14,8 @@ from typing import Any
 
 from invrender.errors import InvrenderError
 
-__all__ = ["RenderSettings", "TextureFilter", "AlphaSettings", "setting", "AMBIENT_MODES",
-           "ALPHA_MODES", "SHADOW_MODES", "grid_size"]
+__all__ = ["RenderSettings", "TextureFilter", "ReliefSettings", "AlphaSettings", "setting",
+           "AMBIENT_MODES", "ALPHA_MODES", "SHADOW_MODES", "grid_size"]
 
 AMBIENT_MODES = ("environment", "classic")
 ALPHA_MODES = ("opaque", "test", "blend")
@@ -73,6 +73,43 @@ class TextureFilter:
 
 
 @dataclass(frozen=True)
+class ReliefSettings:
+    """How the height-field techniques march the relief (steep parallax, POM, relief
+    mapping and its self-shadowing; :mod:`invrender.mapping.relief`), and how finely
+    displacement mapping subdivides."""
+
+    min_layers: int = setting(8, "layers of the linear search seen head-on (the count "
+                              "grows linearly to max_layers at grazing views)", min=1, max=256)
+    max_layers: int = setting(32, "layers of the linear search at grazing views", min=1,
+                              max=256)
+    refine_steps: int = setting(5, "binary-search halvings after relief mapping's linear "
+                                "search", min=0, max=16)
+    shadow_layers: int = setting(16, "samples of the relief's self-shadow ray toward each "
+                                 "light", min=1, max=256)
+    shadow_sharpness: float = setting(16.0, "k of the soft self-shadow: visibility = 1 - k * "
+                                      "(height above the light ray / distance along it); "
+                                      "large = hard shadows", min=0.0, max=1e6)
+    texels_per_edge: float = setting(1.0, "displacement: subdivide until no triangle edge "
+                                     "spans more than this many height-map texels",
+                                     min=0.05, max=64.0)
+
+    def __post_init__(self) -> None:
+        for name in ("min_layers", "max_layers", "refine_steps", "shadow_layers"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise InvrenderError(f"ReliefSettings.{name} must be an integer, got {value!r}")
+            _check_range(self, name)
+        for name in ("shadow_sharpness", "texels_per_edge"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise InvrenderError(f"ReliefSettings.{name} must be a number, got {value!r}")
+            _check_range(self, name)
+        if self.min_layers > self.max_layers:
+            raise InvrenderError(f"ReliefSettings.min_layers ({self.min_layers}) must be <= "
+                                 f"max_layers ({self.max_layers})")
+
+
+@dataclass(frozen=True)
 class RenderSettings:
     """How a renderer turns surfaces and lights into pixels."""
 
@@ -96,6 +133,8 @@ class RenderSettings:
                            "'on' or 'off'", choices=list(SHADOW_MODES))
     texture: TextureFilter = field(default_factory=TextureFilter,
                                    metadata={"help": "map lookups"})
+    relief: ReliefSettings = field(default_factory=ReliefSettings,
+                                   metadata={"help": "height-field techniques"})
 
     def __post_init__(self) -> None:
         for name in ("supersample", "light_samples", "ambient_samples"):
