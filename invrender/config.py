@@ -227,6 +227,12 @@ class FitConfig:
                              "(1 = plain per-texel)", min=1, max=12)
     eval_every: int = _f(50, "steps between map-error evaluations in curve.csv", min=1)
     checkpoint_every: int = _f(50, "steps between checkpoints", min=1)
+    relief: str = _f("auto", "parallax-aware forward model: the maps read where the eye ray "
+                     "meets the height field ('pom', 'relief', or 'relief_shadow' with the "
+                     "relief's self-shadowing; march settings in fit.render.relief), 'off', "
+                     "or 'auto' = relief_shadow where the dataset's surface is truly "
+                     "displaced, off where its relief is a normal map",
+                     choices=["auto", "off", "pom", "relief", "relief_shadow"])
     stop: StopConfig = field(default_factory=StopConfig, metadata={"help": "stopping"})
     optim: OptimConfig = field(default_factory=OptimConfig, metadata={"help": "optimiser"})
     render: RenderSettings = field(default_factory=RenderSettings,
@@ -359,6 +365,8 @@ def _convert(value: Any, tp: Any, key: str, meta: dict) -> Any:
             raise InvrenderError(f"config key '{key}' must be a number, got {value!r}")
         value = float(value)
     elif tp is str:
+        if isinstance(value, bool) and {"on", "off"} & set(meta.get("choices", ())):
+            value = "on" if value else "off"  # YAML reads a bare off / on as a boolean
         if not isinstance(value, str):
             raise InvrenderError(f"config key '{key}' must be a string, got {value!r}")
     if "choices" in meta and value not in meta["choices"]:

@@ -189,7 +189,8 @@ def fit_stage(cfg: Config, dataset_dir: Path, out: Path, resume: bool, log=print
         f"{fitter.train.cameras} cameras rasterized once in {fitter.setup_seconds:.1f} s; "
         f"maps {fitter.resolution[0]}x{fitter.resolution[1]}, "
         f"{obs['texels_unobserved']} of {obs['texels']} texels unobserved; shadows: "
-        f"{'traced' if fitter.occlusion is not None else 'none (the mesh cannot shadow itself)'}")
+        f"{'traced' if fitter.occlusion is not None else 'none (the mesh cannot shadow itself)'}"
+        f"; parallax-aware model: {fitter.relief} ({fitter.relief_reason})")
     metrics = fitter.run(resume=resume)
     mark_done(out, {"steps": metrics["steps"]})
     keys = ["albedo_rmse", "roughness_rmse_constrained", "roughness_rmse",

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import torch
 
+from invrender.fit.relief import ReliefLookup
 from invrender.mapping.frame import SurfaceFrame
 from invrender.ops.texture import (
     LinearOperator,
@@ -153,6 +154,8 @@ class FixedShading:
         map_size: the maps' size when ``lookup`` reads the pyramid, else None.
         padded: some samples are padding (copies resolved into an extra pixel that is
             dropped), so that every pixel batch of a split has the same shapes.
+        relief: the parallax-aware lookups (:mod:`invrender.fit.relief`), or None: the
+            maps are read at the fixed uv.
     """
 
     lookup: LinearOperator
@@ -165,6 +168,7 @@ class FixedShading:
     minification: float = 0.0
     map_size: tuple[int, int] | None = None
     padded: bool = False
+    relief: ReliefLookup | None = None
 
     @property
     def mipmapped(self) -> bool:
@@ -238,17 +242,23 @@ def prepare_fixed(batch: SampleBatch, map_size: tuple[int, int],
 
 
 def render_fixed(texels_table: torch.Tensor, fixed: FixedShading, material: Material,
-                 kernel: Kernel | None = None) -> torch.Tensor:
+                 kernel: Kernel | None = None, height: torch.Tensor | None = None
+                 ) -> torch.Tensor:
     """Radiance ``[P, F, 3]`` of every covered pixel in every frame.
 
     Args:
         texels_table: ``[R·R, C + 3]`` from :func:`~invrender.render.core.texel_table`.
         kernel: the shading kernel (default eager;
             :mod:`invrender.render.compile`).
+        height: ``[R, R, 1]`` the height map, for the parallax-aware lookups where
+            ``fixed.relief`` is set (None: the maps are read at the fixed uv).
     """
     fx = fixed
-    rad = shade_texels(fx.look_up(texels_table), fx.frame, fx.view_dir, fx.light, material,
-                       kernel)
+    if fx.relief is not None and height is not None:
+        texels, light = fx.relief.surface(texels_table, height, fx.frame, fx.view_dir, fx.light)
+    else:
+        texels, light = fx.look_up(texels_table), fx.light
+    rad = shade_texels(texels, fx.frame, fx.view_dir, light, material, kernel)
     pixels = resolve(rad, fx.sample_pixel, fx.weight, fx.num_pixels + fx.padded)
     return pixels[:fx.num_pixels].view(-1, fx.frames, 3)
 
@@ -288,7 +298,8 @@ def _subset(fixed: FixedShading, pixels: torch.Tensor, size: int) -> FixedShadin
         SurfaceFrame(fr.normal[samples], fr.tangent[samples], fr.bitangent[samples]),
         fixed.view_dir[samples],
         LightSamples(light.direction[samples], light.weight[samples], light.frames),
-        fixed.minification, fixed.map_size, pad > 0)
+        fixed.minification, fixed.map_size, pad > 0,
+        None if fixed.relief is None else fixed.relief.rows(samples))
 
 
 def pixel_batches(batch: SampleBatch, fixed: FixedShading, count: int,

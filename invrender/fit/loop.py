@@ -45,6 +45,7 @@ from invrender.fit.outputs import camera_rows, save_maps, write_curve
 from invrender.fit.params import MaterialParams
 from invrender.fit.priors import laplacian_penalty, weak_data_prior
 from invrender.fit.refine import RefinePath
+from invrender.fit.relief import relief_lookup, relief_plan
 from invrender.io import atomic_path, write_json, write_png
 from invrender.mapping.metric import texel_metric
 from invrender.render.compile import BackgroundKernel
@@ -111,6 +112,9 @@ class Fitter:
                                  "cameras see (every light is behind it or shadowed); check "
                                  "the lights' positions")
         self._init_params(mesh_cpu, dataset)
+        self.relief, self.relief_reason = relief_plan(cfg.relief, dataset.surface,
+                                                      dataset.height_scale)
+        self.train = self._with_relief(self.train)
         self.rasterizations = self.train.cameras + self.test_cameras
         self.refine = RefinePath(self, dataset) if self.refining else None
         self._init_optimizer()
@@ -139,6 +143,7 @@ class Fitter:
     def _init_params(self, mesh_cpu, dataset: Dataset) -> None:
         cfg = self.cfg
         metric = texel_metric(mesh_cpu, self.resolution)
+        self.metric = metric
         hs = dataset.height_scale
         if hs <= 0:  # no declared height: fit one at a nominal scale for the normal map
             hs = 0.01 * max(mesh_cpu.uv_scale())
@@ -163,6 +168,15 @@ class Fitter:
             self.lobe_weakness = kappa * (1.0 - self.observation.lobe_confidence)
         else:
             self.lobe_weakness = self.weakness
+
+    def _with_relief(self, fs: FrameSet) -> FrameSet:
+        """``fs`` with the parallax-aware lookups where :attr:`relief` is on."""
+        if self.relief == "off":
+            return fs
+        r = self.cfg.render
+        lookup = relief_lookup(fs.batch.uv, fs.batch.uv_grad, self.metric, self.height_scale,
+                               self.relief, r.relief, r.texture)
+        return replace(fs, fixed=replace(fs.fixed, relief=lookup))
 
     def _init_optimizer(self) -> None:
         cfg = self.cfg
@@ -204,8 +218,8 @@ class Fitter:
         never reads them, so the set-up does not wait for them)."""
         raster = rasterize_frames(self.dataset, self.mesh, self.dataset.split["test"],
                                   self.cfg.render.supersample)
-        return None if raster is None else raster.prepare(
-            self.resolution, self.cfg.render, self.occlusion, self.refining)
+        return None if raster is None else self._with_relief(raster.prepare(
+            self.resolution, self.cfg.render, self.occlusion, self.refining))
 
     @cached_property
     def constrained(self) -> torch.Tensor | None:
@@ -276,7 +290,8 @@ class Fitter:
                kernel: Kernel | None = None) -> torch.Tensor:
         """``[P, F, 3]`` radiance of a frame set's covered pixels (eager shading unless a
         ``kernel`` is given: the train loss uses the compiled one)."""
-        return render_fixed(texel_table(maps, self.spec), fs.fixed, self.material, kernel)
+        return render_fixed(texel_table(maps, self.spec), fs.fixed, self.material, kernel,
+                            maps["height"])
 
     def loss(self, maps: dict[str, torch.Tensor]) -> torch.Tensor:
         cfg = self.cfg
@@ -285,7 +300,7 @@ class Fitter:
         else:
             batch = self._batch_now()
             pred = render_fixed(texel_table(maps, self.spec), batch.fixed, self.material,
-                                self.kernel)
+                                self.kernel, maps["height"])
             valid = batch.frame_valid[..., None]
             per = image_loss(pred, batch.targets, cfg.loss.kind, cfg.loss.scale,
                              reduce=False)
@@ -539,6 +554,7 @@ class Fitter:
             "compiled_from_step": self.compiled_from_step, "lobe_search_step": self.search_step,
             "lobe_search_texels": self.search_changed,
             "shadows": None if self.occlusion is None else self.occlusion.backend,
+            "relief": self.relief, "relief_reason": self.relief_reason,
             "max_minification": round(fixed.minification, 3), "mipmapped": fixed.mipmapped,
             "resolution": list(self.resolution), "height_scale": self.height_scale,
             "uv_scale": list(self.uv_scale), "device": str(self.device),

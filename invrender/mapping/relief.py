@@ -64,11 +64,13 @@ class HeightRay:
     """
 
     def __init__(self, uv0: torch.Tensor, slope: torch.Tensor, view_z: torch.Tensor,
-                 height_map: Lookup, height_scale: float, bias: float) -> None:
+                 height_map: Lookup, height_scale: float, bias: float,
+                 span: tuple[float, float] = (0.0, 1.0)) -> None:
         self.uv0, self.slope, self.view_z = uv0, slope, view_z
         self.height_map = height_map
         self.scale, self.bias = float(height_scale), float(bias)
-        self.top, self.bottom = self.scale - self.bias, -self.bias
+        self.top = self.scale * float(span[1]) - self.bias
+        self.bottom = self.scale * float(span[0]) - self.bias
 
     def uv(self, z: torch.Tensor) -> torch.Tensor:
         """``[N, ..., 2]`` uv of the ray at heights ``z [N, ...]``."""
@@ -89,13 +91,14 @@ class HeightRay:
 
 def height_ray(frame: SurfaceFrame, view_dir: torch.Tensor, uv: torch.Tensor,
                uv_per_world: torch.Tensor, height_map: Lookup, height_scale: float,
-               bias: float = 0.0) -> HeightRay:
+               bias: float = 0.0, span: tuple[float, float] = (0.0, 1.0)) -> HeightRay:
     """The :class:`HeightRay` of samples at ``uv [N, 2]`` seen along ``view_dir [N, 3]``
-    (unit, toward the eye) with the surface metric ``uv_per_world [N, 2, 2]``."""
+    (unit, toward the eye) with the surface metric ``uv_per_world [N, 2, 2]``; ``span``:
+    the range of ``h`` (the layer is ``[s·lo − b, s·hi − b]``)."""
     v = to_tangent(frame, view_dir)
     vz = v[..., 2].clamp_min(MIN_COS)
     slope = (uv_per_world @ (v[..., :2] / vz[..., None])[..., None])[..., 0]
-    return HeightRay(uv, slope, v[..., 2], height_map, height_scale, bias)
+    return HeightRay(uv, slope, v[..., 2], height_map, height_scale, bias, span)
 
 
 def layer_counts(view_z: torch.Tensor, settings: ReliefSettings) -> torch.Tensor:
