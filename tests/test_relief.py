@@ -41,7 +41,8 @@ def waves(res: int = RES, dtype=torch.float64) -> torch.Tensor:
     """``[res, res, 1]`` a smooth height field in [0, 1]."""
     c = (torch.arange(res, dtype=dtype) + 0.5) / res
     v, u = torch.meshgrid(c, c, indexing="ij")
-    return (0.5 + 0.5 * torch.sin(2 * math.pi * 2 * u) * torch.cos(2 * math.pi * 1.5 * v))[..., None]
+    h = 0.5 + 0.5 * torch.sin(2 * math.pi * 2 * u) * torch.cos(2 * math.pi * 1.5 * v)
+    return h[..., None]
 
 
 def flat_frame(n: int, dtype=torch.float64) -> SurfaceFrame:

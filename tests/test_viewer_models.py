@@ -109,7 +109,7 @@ def test_model_glsl_binds_the_modelspec_by_name(model):
         kind = "vec3" if p.channels == 3 else "float"
         assert f"uniform sampler2D u_map_{p.name};" in src
         assert f"    {kind} {p.name};" in src
-        assert f"p.{p.name} = texture(u_map_{p.name}, uv)" in src
+        assert f"p.{p.name} = map_texture(u_map_{p.name}, uv)" in src
     for c in spec.constants:
         assert f"uniform float u_c_{c};" in src
     call = f"{spec.glsl.function}(n, l, v, " + ", ".join(

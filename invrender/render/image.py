@@ -33,7 +33,7 @@ from collections.abc import Mapping, Sequence
 
 import torch
 
-from invrender.mapping.displace import displaced_mesh
+from invrender.mapping.displace import displace, subdivide, subdivision_levels
 from invrender.mapping.frame import surface_frame, to_tangent
 from invrender.mapping.metric import vertex_uv_metric
 from invrender.mapping.relief import relief_visibility
@@ -174,16 +174,18 @@ def _technique(mesh: Mesh, maps: Mapping, settings: RenderSettings, mapping: Sur
     """The mesh to draw (displaced for ``displacement``) and the technique's twin (None:
     the plain path, normal mapping where there is a normal map)."""
     frequency = mapping.frequency
-    if mapping == SurfaceMapping(frequency=frequency):
-        return mesh, None
     tech = resolve_technique(mapping.technique, "height" in maps, mapping.height_scale)
+    if tech.name == "normal":
+        return mesh, None
     if frequency != "phong" and tech.name not in ("normal", "none"):
         raise ValueError(f"technique {tech.name!r} needs frequency='phong', got {frequency!r}")
     if tech.displaces:
-        mesh = displaced_mesh(mesh, maps["height"].to(mesh.positions.dtype),
-                              mapping.height_scale, mapping.parallax_bias,
-                              texels_per_edge=settings.relief.texels_per_edge, keep_frame=True)
-        tech = resolve_technique("normal", True, 1.0)
+        height = maps["height"].to(mesh.positions.dtype)
+        levels = subdivision_levels(mesh, (int(height.shape[0]), int(height.shape[1])),
+                                    settings.relief.texels_per_edge)
+        mesh = displace(subdivide(mesh, levels), height, mapping.height_scale,
+                        mapping.parallax_bias, settings.texture.wrap, keep_frame=True)
+        return mesh, None
     return mesh, (tech, mapping)
 
 

@@ -9,13 +9,16 @@
   shadow_map_size=1024)`` with ``render(camera, lights, technique) -> [H, W, 3]``
   float32 linear radiance under any mix of the lights of :mod:`invrender.scene.lights`;
   :func:`create_gl_context`, :func:`fit_camera`.
+- :mod:`invrender.viewer.displacement`: the vertex buffers and the ``displacement``
+  technique's geometry (tessellation shaders, or the CPU subdivision under GL 3.3),
+  :func:`has_relief` (where the height techniques are drawn as normal mapping).
 - :mod:`invrender.viewer.shadows`: the shadow maps (``RenderSettings.shadows``: cube
   maps for point, area and volume lights, an orthographic map for directional ones).
 - :mod:`invrender.viewer.textures`: the maps' GL sampler state.
 - :mod:`invrender.viewer.app`: :func:`view_package` ``(package_dir, cameras, lights,
   out_dir, techniques, settings, alpha, *, timing_frames)`` (screenshots),
   :func:`run_window` (needs a display and ``glfw``), :func:`screenshot`,
-  :func:`has_relief`, :func:`has_display`.
+  :func:`has_display`.
 
 Settings are the PyTorch side's objects
 (:class:`~invrender.shading.settings.RenderSettings`,

@@ -14,12 +14,13 @@ from typing import Any
 import numpy as np
 
 from invrender.errors import InvrenderError
-from invrender.export.package import Package, load_package
+from invrender.export.package import load_package
 from invrender.io import write_exr, write_json, write_png
 from invrender.mapping.techniques import TECHNIQUES, get_technique
 from invrender.scene.camera import Camera, look_at
 from invrender.scene.lights import Light
 from invrender.shading.settings import AlphaSettings, RenderSettings
+from invrender.viewer.displacement import has_relief
 from invrender.viewer.glsl import GL_REQUIRE, assemble_shader
 from invrender.viewer.renderer import DEFAULT_MAX_LIGHTS, Viewer, fit_camera
 
@@ -47,15 +48,6 @@ def screenshot(path: str | os.PathLike, image: np.ndarray) -> Path:
     else:
         raise InvrenderError(f"screenshot {path}: use a .png or .exr file name")
     return path
-
-
-def has_relief(package: Package) -> bool:
-    """Whether the package's height map displaces anything (a non-zero ``height_scale``
-    and a height map that is not constant)."""
-    h = package.maps.get("height")
-    if h is None or package.height_scale == 0:
-        return False
-    return float(h.max() - h.min()) * abs(package.height_scale) > 0.0
 
 
 def _view_info(package_dir: str | os.PathLike, viewer: Viewer, lights: Sequence[Light],
@@ -87,7 +79,9 @@ def view_package(package_dir: str | os.PathLike, cameras: Camera | Sequence[Came
     ``settings.shadows`` and the mesh) and the median ms per frame of each technique
     (the shadow pass included; its own GL time under ``"shadow_ms"``). A technique that
     displaces by the height map is drawn as normal mapping on a package without relief
-    (the same image; ``view.json`` says so under ``"skipped"``).
+    (:meth:`Viewer.drawn_technique`: the same image; ``view.json`` says so under
+    ``"skipped"``); ``"displacement"`` records how displacement was drawn
+    (``"tessellation"`` or ``"cpu subdivision"``).
 
     Args:
         package_dir: a directory written by :func:`invrender.export.export_package`.
@@ -116,15 +110,14 @@ def view_package(package_dir: str | os.PathLike, cameras: Camera | Sequence[Came
     with Viewer(package, cams[0].width, cams[0].height, settings, alpha,
                 max_lights=max(DEFAULT_MAX_LIGHTS, len(lights))) as viewer:
         info = _view_info(package_dir, viewer, lights, len(cams))
-        flat = not has_relief(package)
         for tech in techs:
-            drawn = tech.name
-            if flat and tech.needs_height:
+            drawn = viewer.drawn_technique(tech.name).name
+            if drawn != tech.name:
                 # nothing to displace: the same image as normal mapping, without the
                 # height-field work
-                drawn = "normal"
                 info.setdefault("skipped", {})[tech.name] = (
-                    "flat height map (or height_scale 0): drawn with normal mapping")
+                    f"no relief (height_scale * height - bias is 0 everywhere): drawn "
+                    f"with {drawn} mapping")
             for k, cam in enumerate(cams):
                 name = tech.name if len(cams) == 1 else f"{tech.name}_{k:03d}"
                 image = viewer.render(cam, lights, drawn)
@@ -133,6 +126,8 @@ def view_package(package_dir: str | os.PathLike, cameras: Camera | Sequence[Came
                 info["files"][name] = {"png": f"{name}.png", "exr": f"{name}.exr"}
             info["techniques"][tech.name] = viewer.time_frames(cams[0], lights, drawn,
                                                                timing_frames)
+            if viewer.last_info.get("displacement"):
+                info["displacement"] = viewer.last_info["displacement"]
     info["ms_per_frame"] = {t: v["frame_ms"] for t, v in info["techniques"].items()}
     write_json(out / "view.json", info)
     written["info"] = out / "view.json"

@@ -111,7 +111,7 @@ def _read_params_glsl(spec: ModelSpec) -> list[str]:
     lines.append("    Params p;")
     for prm in spec.params:
         swz = "rgb" if prm.channels == 3 else "r"
-        lines.append(f"    p.{prm.name} = texture(u_map_{prm.name}, uv).{swz};")
+        lines.append(f"    p.{prm.name} = map_texture(u_map_{prm.name}, uv).{swz};")
     lines += ["    p.tangent = f.T;", "    return p;", "}"]
     return lines
 
@@ -177,14 +177,15 @@ def shader_source(name: str) -> str:
 
 
 def assemble_shader(name: str, technique: Technique | None = None,
-                    defines: Mapping[str, Any] | None = None, model: str | None = None
-                    ) -> tuple[str, list[str]]:
+                    defines: Mapping[str, Any] | None = None, model: str | None = None,
+                    version: int = GL_REQUIRE) -> tuple[str, list[str]]:
     """Resolve ``#include "file.glsl"`` (each file once) and the generated blocks:
     ``#include <technique>`` (``technique.shader``), ``<brdf>`` (the model's GLSL file
     and source), ``<model>`` (:func:`model_glsl`) and ``<gauss_legendre>``.
 
     Returns:
-        ``(source, files)``: the GLSL 330 source with a ``#line 1 k`` before the text
+        ``(source, files)``: the GLSL source (``#version <version> core``, default 330;
+        the tessellation stages need 400) with a ``#line 1 k`` before the text
         of ``files[k]`` (generated blocks appear as ``<name>``), so compiler messages
         name ``k:line``.
     """
@@ -218,7 +219,7 @@ def assemble_shader(name: str, technique: Technique | None = None,
             out.append(f"#line {lineno + 1} {index}")
         return "\n".join(out)
 
-    header = [f"#version {GL_REQUIRE} core"]
+    header = [f"#version {int(version)} core"]
     header += [f"#define {k} {v}" for k, v in (defines or {}).items()]
     return "\n".join(header) + "\n" + expand(name) + "\n", files
 

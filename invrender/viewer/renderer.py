@@ -5,7 +5,7 @@ Orientation, once (DESIGN.md):
 - Textures: the map arrays are uploaded row 0 first, and OpenGL puts the first row
   of data at ``t = 0``. Our ``v = 0`` is row 0 as well, so GL's ``(s, t)`` *is* our
   ``(u, v)``: no uv or texture flip exists anywhere in the viewer (see
-  :meth:`Viewer._upload_map`, the one place that decides it).
+  :func:`invrender.viewer.textures.upload_map`, the one place that decides it).
 - Images: ``glReadPixels`` returns the bottom row first; :meth:`Viewer._read_image`
   flips it once so that row 0 is the top of the image (NDC ``y = +1``), as in the
   PyTorch renderer (:func:`invrender.render.image.render`). This is the only flip.
@@ -60,6 +60,17 @@ costs no recompile; the shadow maps of any mix share one texture array (a techni
 two programs: with and without the shadow lookups, ``#define SHADOWS``). Parallax reads
 the surface metric per fragment: each vertex carries
 :func:`invrender.mapping.metric.vertex_uv_metric`.
+
+Mapping techniques (:data:`~invrender.mapping.techniques.TECHNIQUES`): the marching ones
+(steep, pom, relief, relief_shadow; ``shaders/relief.glsl``) read ``settings.relief``
+as uniforms each frame and light the hit where the eye ray meets the relief;
+``relief_shadow`` compiles with ``#define RELIEF_SHADOW 1`` (its self-shadow dims every
+light sample); displacement draws displaced geometry (:mod:`invrender.viewer.displacement`:
+tessellation shaders, or the same subdivision on the CPU). A technique that needs the
+height is drawn as ``normal`` where there is no relief
+(:func:`~invrender.viewer.displacement.has_relief`, by
+:func:`~invrender.mapping.techniques.resolve_technique`); ``last_info["drawn"]`` says
+which was drawn.
 """
 
 from __future__ import annotations
@@ -70,16 +81,21 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-import torch
 
 from invrender.errors import InvrenderError
 from invrender.export.package import Package
-from invrender.mapping.metric import vertex_uv_metric
-from invrender.mapping.techniques import get_technique
+from invrender.mapping.techniques import SurfaceMapping, Technique, get_technique, resolve_technique
 from invrender.scene.camera import Camera
 from invrender.scene.lights import Light
-from invrender.scene.mesh import face_normals
 from invrender.shading.settings import AlphaSettings, RenderSettings, grid_size
+from invrender.viewer.displacement import (
+    TESSELLATION_GL,
+    VERTEX_LAYOUT,
+    Geometry,
+    height_range,
+    relief_extent,
+    tessellation_stages,
+)
 from invrender.viewer.glsl import (
     ALPHA_CODES,
     AMBIENT_CODES,
@@ -94,14 +110,12 @@ from invrender.viewer.shadows import (
     ShadowUniforms,
     wants_shadows,
 )
-from invrender.viewer.textures import apply_filter
+from invrender.viewer.textures import apply_filter, upload_map
 
 __all__ = ["Viewer", "create_gl_context", "fit_camera", "DEFAULT_MAX_LIGHTS"]
 
 DEFAULT_MAX_LIGHTS = 8
 
-_VERTEX_LAYOUT = (("in_position", 3), ("in_normal", 3), ("in_tangent", 4), ("in_uv", 2),
-                  ("in_face_normal", 3), ("in_uv_metric", 4))
 _GEOMETRY_SAMPLERS = ("height", "normal", "alpha", "lightmap")
 
 
@@ -125,15 +139,6 @@ def create_gl_context(backend: str | None = "egl") -> Any:
             f"cannot create an OpenGL {GL_REQUIRE // 100}.{GL_REQUIRE // 10 % 10} context "
             f"(backend={backend!r}: {msg}); install Mesa's EGL/GL drivers (Debian: libegl1 "
             "libgl1-mesa-dri) or pick another backend") from None
-
-
-def _near_far(camera: Camera, center: np.ndarray, radius: float) -> tuple[float, float]:
-    """Clip planes that enclose the mesh's bounding sphere (depth along the view axis)."""
-    w2c = camera.world_to_camera()
-    depth = -(w2c[:3, :3] @ center + w2c[:3, 3])[2]
-    far = max(depth + radius, 1e-3) * 1.01 + 1e-3
-    near = max(depth - radius, 0.0) * 0.99
-    return max(near, far * 1e-5), far
 
 
 def fit_camera(camera: Camera, width: int, height: int) -> Camera:
@@ -170,11 +175,13 @@ class Viewer:
             directional light's map), used where ``settings.shadows`` asks for shadows.
 
     ``parallax_bias`` (the lecture notes' ``b`` in ``h_n = s·h − b``, default 0: the
-    mesh is the ``height = 0`` surface) is a uniform and may be set between frames.
-    ``last_info`` holds the timings of the latest frame (``draw_ms``: the shadow pass,
-    the draw and ``glFinish``; ``frame_ms``: also readback and downsampling;
-    ``shadow_ms``: the shadow pass alone, a GL time query), its ``shadows``
-    (:attr:`shadow_description`) and ``shadow_maps`` (lights with a map).
+    mesh is the ``height = 0`` surface) is a uniform and may be set between frames;
+    :attr:`tessellation` picks displacement's path. ``last_info`` holds the timings of
+    the latest frame (``draw_ms``: the shadow pass, the draw and ``glFinish``;
+    ``frame_ms``: also readback and downsampling; ``shadow_ms``: the shadow pass alone,
+    a GL time query), its ``shadows`` (:attr:`shadow_description`), ``shadow_maps``
+    (lights with a map), ``drawn`` (the technique drawn, :meth:`drawn_technique`) and
+    ``displacement`` (``"tessellation"`` / ``"cpu subdivision"``; None for the others).
     """
 
     def __init__(self, package: Package, width: int, height: int,
@@ -191,6 +198,8 @@ class Viewer:
         self._shadow_count = 0
         self._can_shadow: bool | None = None  # can_self_shadow(mesh), computed once
         self.spec = viewer_spec(package.model)
+        SurfaceMapping("normal", package.height_scale)  # a finite height_scale >= 0
+        self._heights = height_range(package)
         self.alpha = self._resolve_alpha(package, alpha)
         self.use_lightmap = self._resolve_lightmap(package, lightmap)
         self.package = package
@@ -206,17 +215,16 @@ class Viewer:
         self._shadow_unit = len(self._units)
         self._own_ctx = ctx is None
         self.ctx = create_gl_context("egl") if ctx is None else ctx
-        # keyed by (technique, shadows drawn): one program each, whatever the lights
-        self._programs: dict[tuple[str, bool], Any] = {}
-        self._vaos: dict[tuple[str, bool], Any] = {}
+        # keyed by (technique, shadows drawn, geometry path): one each, whatever the lights
+        self._programs: dict[tuple[str, bool, str], Any] = {}
         self._textures: dict[str, Any] = {}
         self._mipmapped: set[str] = set()
         self.last_info: dict[str, Any] = {}
         try:
-            self._upload_mesh()
+            self._geometry = Geometry(self.ctx, package)
             for name in self._units:
                 if name in package.maps:
-                    self._textures[name] = self._upload_map(package.maps[name])
+                    self._textures[name] = upload_map(self.ctx, package.maps[name])
             self._apply_texture_filter()
             self._make_framebuffer()
         except BaseException:
@@ -282,41 +290,25 @@ class Viewer:
         """``"shadow maps (N px)"`` or ``"off"`` (what ``view.json`` records)."""
         return f"shadow maps ({self.shadow_map_size} px)" if self.shadows_enabled else "off"
 
+    @property
+    def tessellation(self) -> bool:
+        """Whether displacement is drawn by tessellation shaders (default: where the
+        context has OpenGL 4.0) or by uploading the CPU subdivision; settable
+        (:class:`~invrender.viewer.displacement.Geometry`)."""
+        return self._geometry.tessellation
+
+    @tessellation.setter
+    def tessellation(self, value: bool) -> None:
+        self._geometry.tessellation = value
+
+    def drawn_technique(self, technique: str) -> Technique:
+        """The technique drawn for ``technique``: ``normal`` where it needs the height
+        and there is no relief (:func:`~invrender.viewer.displacement.has_relief` with
+        the current ``parallax_bias``; exactly the same image)."""
+        relief = relief_extent(self._heights, self.package.height_scale, self.parallax_bias)
+        return resolve_technique(technique, relief > 0, self.package.height_scale)
+
     # -- resources
-
-    def _upload_mesh(self) -> None:
-        """The mesh, unindexed: three vertices per triangle (position, normal, tangent,
-        uv, the triangle's face normal, the surface metric ``P``)."""
-        mesh = self.package.mesh
-        faces = mesh.faces.long()
-        fn = face_normals(mesh.positions, faces, mesh.normals)
-        per_vertex = torch.cat([mesh.positions.float(), mesh.normals.float(),
-                                mesh.tangents.float(), mesh.uvs.float()], 1)[faces.reshape(-1)]
-        metric = vertex_uv_metric(mesh).float()[faces.reshape(-1)]
-        attrs = torch.cat([per_vertex, fn.float().repeat_interleave(3, 0), metric], 1)
-        data = np.ascontiguousarray(attrs.detach().cpu().numpy(), dtype="f4")
-        assert data.shape[1] == sum(n for _, n in _VERTEX_LAYOUT)
-        self._vbo = self.ctx.buffer(data.tobytes())
-        self._num_vertices = int(faces.numel())
-        p = mesh.positions.double().numpy()
-        self._center = 0.5 * (p.min(0) + p.max(0))
-        self._radius = float(np.linalg.norm(p - self._center, axis=1).max()) + 1e-6
-        # parallax can lift the surface by up to height_scale
-        self._radius += abs(self.package.height_scale)
-
-    def _upload_map(self, tensor: torch.Tensor) -> Any:
-        """Upload an ``[H, W, C]`` map as a float texture, row 0 first.
-
-        This decides the texture orientation for the whole viewer: GL's first row of
-        data is ``t = 0`` and our row 0 is ``v = 0``, so shaders sample at ``(u, v)``
-        unchanged (no flip of the data, nor of the uv).
-        """
-        a = tensor.detach().cpu().float().numpy()
-        h, w, c = a.shape
-        if c == 3:  # RGBA32F (three-channel float textures are not colour-renderable)
-            a = np.concatenate([a, np.ones((h, w, 1), np.float32)], axis=-1)
-        return self.ctx.texture((w, h), a.shape[-1], np.ascontiguousarray(a, "f4").tobytes(),
-                                dtype="f4")
 
     def _apply_texture_filter(self) -> None:
         for name, tex in self._textures.items():
@@ -343,21 +335,28 @@ class Viewer:
 
     def program(self, technique: str) -> Any:
         """The compiled program of ``technique`` under the current settings (compiled on
-        first use; with the shadow lookups where :attr:`shadows_enabled`)."""
+        first use; with the shadow lookups where :attr:`shadows_enabled`; displacement's
+        with tessellation stages where :attr:`tessellation`)."""
         tech = get_technique(technique)
-        key = (tech.name, self.shadows_enabled)
+        key = (tech.name, self.shadows_enabled, self._geometry.path(tech))
         if key in self._programs:
             return self._programs[key]
         defines = {"MAX_LIGHTS": self.max_lights, "ALPHA_MODE": ALPHA_CODES[self.alpha.mode],
-                   "HAS_LIGHTMAP": int(self.use_lightmap), "SHADOWS": int(key[1])}
-        vs, vfiles = assemble_shader("mesh.vert.glsl")
-        fs, ffiles = assemble_shader("mesh.frag.glsl", tech, defines, self.spec.name)
+                   "HAS_LIGHTMAP": int(self.use_lightmap), "SHADOWS": int(key[1]),
+                   "RELIEF_SHADOW": int(tech.self_shadow)}
+        tess = key[2] == "tessellation"
+        stages = (tessellation_stages() if tess
+                  else {"vertex_shader": assemble_shader("mesh.vert.glsl")})
+        stages["fragment_shader"] = assemble_shader("mesh.frag.glsl", tech, defines,
+                                                    self.spec.name,
+                                                    TESSELLATION_GL if tess else GL_REQUIRE)
         try:
-            prog = self.ctx.program(vertex_shader=vs, fragment_shader=fs)
+            prog = self.ctx.program(**{k: src for k, (src, _) in stages.items()})
         except Exception as e:
+            files = {k.replace("_shader", ""): f for k, (_, f) in stages.items()}
             raise RuntimeError(f"GLSL of technique {tech.name!r}, model {self.spec.name!r} "
-                               f"does not compile (vertex files {vfiles}, fragment files "
-                               f"{ffiles}; errors are 'file_index:line'):\n{e}") from None
+                               f"does not compile (files per stage {files}; errors are "
+                               f"'file_index:line'):\n{e}") from None
         for name, unit in self._units.items():
             sampler = f"u_{name}" if name in _GEOMETRY_SAMPLERS else f"u_map_{name}"
             self._set_if(prog, sampler, unit)
@@ -366,10 +365,9 @@ class Viewer:
             self._set_if(prog, f"u_c_{name}", float(value))
         self._set_if(prog, "u_alpha_cutoff", float(self.alpha.cutoff))
         self._set_if(prog, "u_height_scale", float(self.package.height_scale))
-        # attributes the compiler dropped are skipped in the interleaved buffer
-        fmt = " ".join(f"{n}f" if name in prog else f"{4 * n}x" for name, n in _VERTEX_LAYOUT)
-        names = [name for name, _ in _VERTEX_LAYOUT if name in prog]
-        self._vaos[key] = self.ctx.vertex_array(prog, [(self._vbo, fmt, *names)])
+        if "height" in self.package.maps:
+            h, w = self.package.maps["height"].shape[:2]
+            self._set_if(prog, "u_height_texels", (float(w), float(h)))
         self._programs[key] = prog
         return prog
 
@@ -400,30 +398,46 @@ class Viewer:
             camera: any size; its intrinsics are rescaled to the viewer's size.
             lights: at most ``max_lights`` lights of :mod:`invrender.scene.lights`, any
                 mix of types.
-            technique: a key of :data:`invrender.mapping.techniques.TECHNIQUES`.
+            technique: a key of :data:`invrender.mapping.techniques.TECHNIQUES` (drawn as
+                :meth:`drawn_technique` says).
         """
         import moderngl
 
-        prog = self.program(technique)
+        tech = self.drawn_technique(technique)
+        bias = SurfaceMapping(tech.name, self.package.height_scale,
+                              self.parallax_bias).parallax_bias  # finite, else one line
+        prog = self.program(tech.name)
         self._shadow_pass(lights).upload(prog)
         cam = fit_camera(camera, self.width, self.height)
-        near, far = _near_far(cam, self._center, self._radius)
+        geo = self._geometry
+        near, far = geo.clip_planes(cam, abs(bias))
         prog["u_world_to_clip"].write(cam.world_to_clip(near, far).T.astype("f4").tobytes())
         self._set_if(prog, "u_eye", tuple(float(x) for x in cam.position))
-        self._set_if(prog, "u_parallax_bias", float(self.parallax_bias))
+        self._set_if(prog, "u_parallax_bias", float(bias))
+        self._set_relief(prog)
         self._set_lights(prog, lights)
         for name, tex in self._textures.items():
             tex.use(location=self._units[name])
+        key = (tech.name, self.shadows_enabled, geo.path(tech))
+        vao, mode, count = geo.vertex_array(key, prog, tech, bias, self._settings)
         self.fbo.use()
         s = self.supersample
         self.ctx.viewport = (0, 0, self.width * s, self.height * s)
         self.fbo.clear(*self._settings.background, 0.0, depth=1.0)
-        vao = self._vaos[(get_technique(technique).name, self.shadows_enabled)]
         self.ctx.enable_only(moderngl.DEPTH_TEST)  # no culling: back faces shade dark
         if self.alpha.mode != "blend":
-            vao.render(moderngl.TRIANGLES, vertices=self._num_vertices)
+            vao.render(mode, vertices=count)
             return
-        self._draw_blended(vao)
+        self._draw_blended(vao, mode, count)
+
+    def _set_relief(self, prog: Any) -> None:
+        """``settings.relief`` as the uniforms of ``shaders/relief.glsl`` and
+        ``displace.tesc.glsl`` (each frame: the settings may change between frames)."""
+        r = self._settings.relief
+        for name in ("min_layers", "max_layers", "refine_steps", "shadow_layers"):
+            self._set_if(prog, f"u_{name}", int(getattr(r, name)))
+        self._set_if(prog, "u_shadow_sharpness", float(r.shadow_sharpness))
+        self._set_if(prog, "u_texels_per_edge", float(r.texels_per_edge))
 
     @property
     def shadow_map_size(self) -> int:
@@ -446,9 +460,10 @@ class Viewer:
         if not self.shadows_enabled:
             return ShadowUniforms.none(self.max_lights)
         if self._shadow_maps is None:
+            geo = self._geometry
             self._shadow_maps = ShadowMaps(
-                self.ctx, self._vbo, (sum(n for _, n in _VERTEX_LAYOUT), self._num_vertices),
-                self.shadow_map_size, (self._center, self._radius), self.max_lights)
+                self.ctx, geo.vbo, (sum(n for _, n in VERTEX_LAYOUT), geo.vertices),
+                self.shadow_map_size, (geo.center, geo.radius), self.max_lights)
             self._shadow_timer = self.ctx.query(time=True)
         pack_lights(lights, self.max_lights)  # the same checks as the frame's lights
         with self._shadow_timer:
@@ -458,7 +473,7 @@ class Viewer:
         self._shadow_count = uniforms.maps
         return uniforms
 
-    def _draw_blended(self, vao: Any) -> None:
+    def _draw_blended(self, vao: Any, mode: int, count: int) -> None:
         """A depth pre-pass keeps the nearest surface of each sample; it alone is then
         composited over the background (premultiplied "over"). moderngl applies a
         framebuffer's masks when it is bound: hence the ``use()`` calls."""
@@ -466,7 +481,7 @@ class Viewer:
 
         self.fbo.color_mask = (False, False, False, False)
         self.fbo.use()
-        vao.render(moderngl.TRIANGLES, vertices=self._num_vertices)
+        vao.render(mode, vertices=count)
         self.fbo.color_mask = (True, True, True, True)
         self.fbo.depth_mask = False
         self.fbo.use()
@@ -474,7 +489,7 @@ class Viewer:
         self.ctx.enable_only(moderngl.DEPTH_TEST | moderngl.BLEND)
         self.ctx.blend_func = moderngl.ONE, moderngl.ONE_MINUS_SRC_ALPHA
         try:
-            vao.render(moderngl.TRIANGLES, vertices=self._num_vertices)
+            vao.render(mode, vertices=count)
         finally:
             self.fbo.color_mask = (True, True, True, True)
             self.fbo.depth_mask = True
@@ -508,7 +523,11 @@ class Viewer:
             img = img.reshape(self.height, s, self.width, s, 4).mean(axis=(1, 3))
         img = np.ascontiguousarray(img, dtype=np.float32)
         t2 = time.perf_counter()
-        self.last_info = {"technique": technique, "width": self.width, "height": self.height,
+        drawn = self.drawn_technique(technique)
+        self.last_info = {"technique": technique, "drawn": drawn.name,
+                          "displacement": (self._geometry.path(drawn) if drawn.displaces
+                                           else None),
+                          "width": self.width, "height": self.height,
                           "supersample": s, "lights": len(lights),
                           "light_types": sorted({getattr(lt, "type", "?") for lt in lights}),
                           "shadows": self.shadow_description,
@@ -540,7 +559,7 @@ class Viewer:
     @property
     def center(self) -> np.ndarray:
         """``[3]`` centre of the mesh's bounding box (what the window orbits)."""
-        return self._center.copy()
+        return self._geometry.center.copy()
 
     @property
     def color_texture(self) -> Any:
@@ -556,7 +575,10 @@ class Viewer:
 
     def release(self) -> None:
         """Free the GL objects (and the context if the viewer created it)."""
-        for group in ("_vaos", "_programs", "_textures"):
+        if getattr(self, "_geometry", None) is not None:  # before the programs
+            self._geometry.release()
+            self._geometry = None
+        for group in ("_programs", "_textures"):
             for obj in getattr(self, group, {}).values():
                 obj.release()
             setattr(self, group, {})
@@ -565,9 +587,6 @@ class Viewer:
             self._shadow_maps.release()
             self._shadow_maps = None
         self._shadow_timer = None  # moderngl queries live as long as their context
-        if getattr(self, "_vbo", None) is not None:
-            self._vbo.release()
-            self._vbo = None
         if getattr(self, "_own_ctx", False) and getattr(self, "ctx", None) is not None:
             self.ctx.release()
             self.ctx = None

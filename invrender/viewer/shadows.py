@@ -20,7 +20,9 @@ the light being drawn (``gl_Layer``), one draw per light:
   environment samples too).
 
 Alpha maps do not cut holes in the shadows (the PyTorch side's rays ignore them too),
-and the maps hold the base mesh, not a parallax-displaced surface. The shader arrays
+and the maps hold the base mesh: neither a parallax-marched relief nor the displaced
+geometry of the ``displacement`` technique (:mod:`invrender.viewer.displacement`; the
+PyTorch twin traces its shadow rays against the displaced mesh). The shader arrays
 have ``MAX_LIGHTS`` rows whatever the mix of lights: nothing is recompiled.
 """
 

@@ -10,10 +10,13 @@ import ctypes.util
 import functools
 from typing import Any
 
+import numpy as np
+import torch
+
 from invrender.errors import InvrenderError
 from invrender.shading.settings import TextureFilter
 
-__all__ = ["apply_filter", "set_wrap", "gl_library"]
+__all__ = ["apply_filter", "set_wrap", "gl_library", "upload_map"]
 
 # GL enums the moderngl API does not name
 _TEXTURE_2D, _WRAP_S, _WRAP_T = 0x0DE1, 0x2802, 0x2803
@@ -68,3 +71,17 @@ def apply_filter(tex: Any, texture: TextureFilter, mipmapped: bool) -> bool:
     tex.anisotropy = float(texture.max_anisotropy if texture.mip != "none" else 1)
     set_wrap(tex, texture.wrap)
     return mipmapped
+
+
+def upload_map(ctx: Any, tensor: torch.Tensor) -> Any:
+    """Upload an ``[H, W, C]`` map as a float texture (R32F / RGBA32F), row 0 first.
+
+    This decides the texture orientation for the whole viewer: GL's first row of data
+    is ``t = 0`` and our row 0 is ``v = 0``, so shaders sample at ``(u, v)`` unchanged
+    (no flip of the data, nor of the uv).
+    """
+    a = tensor.detach().cpu().float().numpy()
+    h, w, c = a.shape
+    if c == 3:  # RGBA32F (three-channel float textures are not colour-renderable)
+        a = np.concatenate([a, np.ones((h, w, 1), np.float32)], axis=-1)
+    return ctx.texture((w, h), a.shape[-1], np.ascontiguousarray(a, "f4").tobytes(), dtype="f4")

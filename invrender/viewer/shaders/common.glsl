@@ -18,12 +18,31 @@ uniform vec3 u_eye;             // camera position (world)
 uniform float u_height_scale;   // world units of height 1
 uniform float u_parallax_bias;  // lecture notes' b in h_n = s*h - b (0: base mesh = height 0)
 
-// What a technique decides for a fragment: where to read the maps, and the
-// shading normal.
+// What a technique decides for a fragment: where to read the maps, the shading
+// normal, and where it is lit from.
 struct Surface {
     vec2 uv;
     vec3 normal;   // world-space unit shading normal
+    vec3 p;        // world point the lights are seen from: v_position, or where the eye
+                   // ray meets the relief (relief.glsl)
 };
+
+// Screen-space derivatives of the interpolated uv, set by main() before the technique:
+// every map is filtered over the base uv's footprint at the technique's uv, as the
+// PyTorch twin does (invrender.render.image: the G-buffer's uv_grad at the hit's uv);
+// the derivatives of a marched uv jump at layer and occlusion steps.
+vec2 g_uv_dx;
+vec2 g_uv_dy;
+
+void set_uv_footprint() {
+    g_uv_dx = dFdx(v_uv);
+    g_uv_dy = dFdy(v_uv);
+}
+
+// A map's filtered value at uv over the base uv's footprint.
+vec4 map_texture(sampler2D s, vec2 uv) {
+    return textureGrad(s, uv, g_uv_dx, g_uv_dy);
+}
 
 // x / |x|, finite at x = 0 (invrender.shading.brdf.safe_normalize).
 vec3 unit_or_zero(vec3 x) {
@@ -63,6 +82,6 @@ mat2 uv_metric() {
 // Normal mapping: the map's unit normal at uv in world space
 // (invrender.mapping.frame.perturb_normal; the filtered value is renormalised).
 vec3 mapped_normal(Frame f, vec2 uv) {
-    vec3 n = unit_or_zero(texture(u_normal, uv).xyz);
+    vec3 n = unit_or_zero(map_texture(u_normal, uv).xyz);
     return unit_or_zero(f.T * n.x + f.B * n.y + f.N * n.z);
 }

@@ -24,6 +24,10 @@
 //   6 sphere_vol.  center          emission     -                   -        radius
 //   7 ambient      -               radiance     -                   -        -
 
+#ifndef RELIEF_SHADOW
+#define RELIEF_SHADOW 0
+#endif
+
 #define LIGHT_POINT 0
 #define LIGHT_DIRECTIONAL 1
 #define LIGHT_RECTANGLE 2
@@ -60,12 +64,18 @@ bool above_horizon(ShadePoint sp, vec3 l) {
     return dot(sp.ni, l) > 0.0 && dot(sp.ng, l) > 0.0;
 }
 
-// One sample: f(n, l, v) E max(n.l, 0), zero below the horizon.
+// One sample: f(n, l, v) E max(n.l, 0), zero below the horizon; with RELIEF_SHADOW
+// times the relief's self-shadow toward l (relief_visibility of relief.glsl, as the
+// PyTorch twin's occlusion of every light sample, ambient samples included).
 vec3 light_sample(ShadePoint sp, Params prm, vec3 l, vec3 e) {
     if (!above_horizon(sp, l)) {
         return vec3(0.0);
     }
-    return brdf(sp.n, l, sp.v, prm) * e * max(dot(sp.n, l), 0.0);
+    vec3 c = brdf(sp.n, l, sp.v, prm) * e * max(dot(sp.n, l), 0.0);
+#if RELIEF_SHADOW
+    c *= relief_visibility(l);  // (a branch around it costs more than it saves)
+#endif
+    return c;
 }
 
 // Midpoint (s, t) of cell (i, j) of a k x k grid on the unit square (lights.grid).

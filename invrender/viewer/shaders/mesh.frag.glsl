@@ -10,7 +10,11 @@
 // <technique> the chosen technique's file, <brdf> the model's GLSL file and source,
 // <model> the block generated from the model's ModelSpec (struct Params, read_params,
 // brdf, diffuse_reflectance). ALPHA_MODE (0 opaque, 1 test, 2 blend), HAS_LIGHTMAP and
-// SHADOWS (0 / 1: RenderSettings.shadows and the mesh) are #defined by the viewer.
+// SHADOWS (0 / 1: RenderSettings.shadows and the mesh) and RELIEF_SHADOW (0 / 1:
+// Technique.self_shadow; the technique then defines relief_visibility, which
+// lights.glsl's light_sample applies) are #defined by the viewer. The technique comes
+// before lights.glsl (it uses no light). Lights are seen from the technique's point
+// (Surface.p: where the eye ray meets the relief for the marching techniques).
 //
 // Output: premultiplied colour (alpha * L, alpha): the framebuffer composites it with
 // glBlendFunc(ONE, ONE_MINUS_SRC_ALPHA), i.e. straight alpha "over" the background.
@@ -20,8 +24,8 @@
 #include "brdf_common.glsl"
 #include <brdf>
 #include <model>
-#include "lights.glsl"
 #include <technique>
+#include "lights.glsl"
 
 uniform sampler2D u_alpha;      // R32F, straight alpha in [0, 1]
 uniform sampler2D u_lightmap;   // RGBA32F, rgb = incident diffuse light (radiance units)
@@ -30,12 +34,13 @@ uniform float u_alpha_cutoff;   // alpha test: fragments with alpha < cutoff are
 out vec4 frag_color;
 
 void main() {
+    set_uv_footprint();
     Frame f = surface_frame();
     vec3 v = normalize(u_eye - v_position);
     Surface s = technique(f, v);
     float alpha = 1.0;
 #if ALPHA_MODE != 0
-    alpha = clamp(texture(u_alpha, s.uv).r, 0.0, 1.0);
+    alpha = clamp(map_texture(u_alpha, s.uv).r, 0.0, 1.0);
 #if ALPHA_MODE == 1
     if (alpha < u_alpha_cutoff) {
         discard;
@@ -44,11 +49,11 @@ void main() {
 #endif
 #endif
     Params prm = read_params(s.uv, f);
-    ShadePoint sp = ShadePoint(v_position, s.normal, f.N, v_face_normal, v);
+    ShadePoint sp = ShadePoint(s.p, s.normal, f.N, v_face_normal, v);
     vec3 radiance = shade_lights(sp, prm);
 #if HAS_LIGHTMAP
     // baked light: diffuse reflectance times the light map, added to the direct light
-    radiance += diffuse_reflectance(prm) * texture(u_lightmap, s.uv).rgb;
+    radiance += diffuse_reflectance(prm) * map_texture(u_lightmap, s.uv).rgb;
 #endif
     frag_color = vec4(radiance * alpha, alpha);
 }

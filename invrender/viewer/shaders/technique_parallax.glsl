@@ -10,9 +10,9 @@
 // diag(1 / |dp/du|, -1 / |dp/dv|) (B points toward decreasing v).
 Surface technique(Frame f, vec3 v) {
     vec3 V = to_tangent(f, v);
-    float h = texture(u_height, v_uv).r;
+    float h = textureLod(u_height, v_uv, 0.0).r;  // bilinear at level 0, as the twin
     float hn = u_height_scale * h - u_parallax_bias;
     vec2 offset = hn * V.xy;
     vec2 uv = v_uv + uv_metric() * offset;
-    return Surface(uv, mapped_normal(f, uv));
+    return Surface(uv, mapped_normal(f, uv), v_position);
 }
