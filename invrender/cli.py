@@ -106,8 +106,10 @@ def cmd_view(args: argparse.Namespace) -> int:
                    settings=cfg.view.render)
         return 0
     with stage_directory(out, args.overwrite, args.resume) as work:
-        view_stage(cfg, dataset, package, work, fit_dir=cfg.run_dir / "fit")
-    print(f"screenshots written to {out}")
+        view_stage(cfg, dataset, package, work, turntable=args.turntable,
+                   fit_dir=cfg.run_dir / "fit")
+    print(f"screenshots written to {out}"
+          + (f" (and {out / 'turntable.mp4'})" if args.turntable else ""))
     return 0
 
 
@@ -212,6 +214,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--package", help="package folder (default <run>/export)")
     sp.add_argument("--out", help="screenshot folder (default <run>/viewer)")
     sp.add_argument("--window", action="store_true", help="open a window (needs a display)")
+    sp.add_argument("--turntable", action="store_true",
+                    help="also write turntable.mp4: one turn about the mesh with the last of "
+                         "view.techniques (view.turntable_frames, view.turntable_fps)")
     add("run", cmd_run, "render, fit, export and view, then write report.md")
     add("config", cmd_config, "print the resolved config, or every key with its doc",
         config_required=False)

@@ -19,6 +19,7 @@ import yaml
 
 from invrender.data.dataset import SURFACES
 from invrender.errors import InvrenderError
+from invrender.mapping.techniques import DEFAULT_TECHNIQUES
 from invrender.shading.models import DEFAULT_MODEL, Material
 from invrender.shading.settings import RenderSettings, setting
 
@@ -284,10 +285,14 @@ class ViewConfig:
 
     camera: int = _f(-1, "dataset frame whose camera and lights the screenshots use "
                      "(-1 = first held-out frame, else first frame)")
-    techniques: list[str] = _f(["none", "normal", "parallax"], "mapping techniques to "
-                               "screenshot (invrender.mapping.techniques.TECHNIQUES)")
+    techniques: list[str] = _f(list(DEFAULT_TECHNIQUES), "mapping techniques to "
+                               "screenshot (invrender.mapping.techniques.TECHNIQUES); the "
+                               "last one is the window's and the turntable's")
     render: RenderSettings = field(default_factory=RenderSettings,
                                    metadata={"help": "the viewer's sampling"})
+    turntable_frames: int = _f(72, "views in one full turn of `invrender view --turntable`",
+                               min=2, max=3600)
+    turntable_fps: int = _f(24, "frames per second of the turntable video", min=1, max=240)
 
 
 @dataclass

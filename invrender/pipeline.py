@@ -246,10 +246,11 @@ def view_camera_index(cfg: Config, ds) -> int:
 
 
 def view_stage(cfg: Config, dataset_dir: Path, package_dir: Path, out: Path,
-               window: bool = False, log=print, fit_dir: Path | None = None) -> dict:
-    """Screenshots of the package from a dataset frame's camera under its lights; where
-    ``fit_dir`` holds refined poses (``cameras.json``, ``fit.refine_cameras``) the
-    frame's refined pose is used."""
+               turntable: bool = False, log=print, fit_dir: Path | None = None) -> dict:
+    """Screenshots of the package from a dataset frame's camera under its lights (and,
+    with ``turntable``, ``turntable.mp4``: one turn about the mesh with the last of
+    ``view.techniques``); where ``fit_dir`` holds refined poses (``cameras.json``,
+    ``fit.refine_cameras``) the frame's refined pose is used."""
     from invrender.data.dataset import read_dataset
     from invrender.viewer import view_package
 
@@ -268,6 +269,16 @@ def view_stage(cfg: Config, dataset_dir: Path, package_dir: Path, out: Path,
                         techniques=tuple(vc.techniques), settings=vc.render)
     info = {"frame": idx, "refined_pose": camera is not frame.camera,
             **{k: (str(v) if isinstance(v, Path) else v) for k, v in info.items()}}
+    if turntable:
+        from invrender.viewer.turntable import write_turntable
+
+        info["turntable"] = write_turntable(package_dir, camera, frame.lights,
+                                            out / "turntable.mp4", vc.techniques[-1],
+                                            vc.render, frames=vc.turntable_frames,
+                                            fps=vc.turntable_fps)
+        info["turntable"]["path"] = "turntable.mp4"
+        view_json = out / "view.json"
+        write_json(view_json, {**read_json(view_json), "turntable": info["turntable"]})
     mark_done(out, info)
     log(f"[view] screenshots of frame {idx} -> {out}")
     return info

@@ -84,6 +84,15 @@ def test_two_step_run_end_to_end(tmp_path, capsys, tiny_overrides, mitsuba_or_sk
     code, out, err = _run(args + ["--resume"], capsys)
     assert code == 0, err
     assert "dataset: done earlier, kept" in out and "fit: done earlier, kept" in out
+    # the viewer again, with the relief techniques' screenshots and a turntable video
+    code, out, err = _run(["view", "configs/demo.yaml", f"output_dir={tmp_path}", "name=tiny",
+                           *tiny_overrides, "view.turntable_frames=3", "--turntable",
+                           "--overwrite"], capsys)
+    assert code == 0, err
+    for name in ("pom.png", "relief_shadow.png", "displacement.png", "turntable.mp4"):
+        assert (run / "viewer" / name).is_file(), name
+    view = json.loads((run / "viewer/view.json").read_text())
+    assert view["turntable"]["frames"] == 3 and view["turntable"]["path"] == "turntable.mp4"
 
 
 def test_config_error_is_one_line(capsys):

@@ -1,12 +1,15 @@
 """Relief display against the truth: every mapping technique, drawn by the viewer from
 the true maps and from the maps a fit recovered, against Mitsuba 3's image of the truly
-displaced surface at the held-out grazing views (≥ 70° from the normal); and each
-technique's frame time.
+displaced surface at the held-out grazing views (≥ 70° from the normal); each
+technique's frame time; and the fit with its parallax-aware forward model (the default
+on a displaced dataset, ``fit.relief=auto``: relief mapping with its self-shadow), with
+parallax occlusion mapping (``fit.relief=pom``) and with the normal-only model
+(``fit.relief=off``), each at the same time budget.
 
 One command regenerates the dataset (if absent), the fit (if absent), the table and the
 pictures::
 
-    .venv/bin/python benchmarks/relief/run.py [--fit-budget 90] [--size 1024]
+    .venv/bin/python benchmarks/relief/run.py [--fit-budget 120] [--size 1024]
 
 Writes ``docs/relief/results.json``, ``docs/relief/table.md`` and
 ``docs/relief/comparison.png`` (rows: true maps, recovered maps; columns: Mitsuba's
@@ -49,15 +52,22 @@ def _cli(*args: str) -> None:
     subprocess.run(cmd, check=True, cwd=ROOT)
 
 
+FIT_MODELS = {"fit": "auto", "fit_pom": "pom", "fit_normal_only": "off"}
+FIT_KEYS = ("height_rmse", "normal_mae_deg", "albedo_rmse", "roughness_rmse", "psnr_train",
+            "psnr_test", "psnr_test_true_maps", "seconds_per_step", "steps", "setup_seconds",
+            "relief")
+
+
 def prepare(run: Path, fit_budget: float) -> tuple[Path, Path, Path]:
-    """The dataset, the true-map package and the recovered-map package (made where
-    missing, through the CLI as a user would)."""
+    """The dataset, the two fits, the true-map package and the recovered-map package of
+    the default fit (made where missing, through the CLI as a user would)."""
     data, fit, recovered = run / "data", run / "fit", run / "recovered"
     if not (data / "transforms.json").is_file():
         _cli("render", str(CONFIG), "--out", str(data), "--overwrite")
-    if not (fit / "metrics.json").is_file():
-        _cli("fit", str(CONFIG), "--dataset", str(data), "--out", str(fit), "--overwrite",
-             f"fit.stop.time_budget_s={fit_budget}")
+    for name, mode in FIT_MODELS.items():
+        if not (run / name / "metrics.json").is_file():
+            _cli("fit", str(CONFIG), "--dataset", str(data), "--out", str(run / name),
+                 "--overwrite", f"fit.stop.time_budget_s={fit_budget}", f"fit.relief={mode}")
     if not (recovered / "manifest.json").is_file():
         _cli("export", str(CONFIG), "--dataset", str(data), "--fit", str(fit), "--out",
              str(recovered), "--overwrite")
@@ -129,6 +139,16 @@ def table(results: dict) -> str:
         lines.append(f"| {name} | {t[name]['psnr']:.2f} dB | {r[name]['psnr']:.2f} dB | "
                      f"{ms:.1f} | {ms / normal:.2f} |")
     lines.append("")
+    fits = results["fits"]
+    lines += ["| fit model | relief | height RMSE | normal error | albedo RMSE | held-out PSNR "
+              "(grazing) | PSNR of the true maps | s/step | steps |", "|---|---|---|---|---|---|"
+              "---|---|---|"]
+    for name, m in fits.items():
+        lines.append(f"| {name} | {m['relief']} | {m['height_rmse']:.3f} | "
+                     f"{m['normal_mae_deg']:.2f}° | {m['albedo_rmse']:.4f} | "
+                     f"{m['psnr_test']:.2f} dB | {m['psnr_test_true_maps']:.2f} dB | "
+                     f"{m['seconds_per_step']:.3f} | {m['steps']} |")
+    lines.append("")
     lines.append(f"Mitsuba 3's images of the displaced quad at held-out frames "
                  f"{results['frames']} (≥ {GRAZING_DEG:.0f}° from the normal); viewer on "
                  f"{results['times']['device']}; relief depth {results['depth_texels']:.1f} "
@@ -144,7 +164,7 @@ def picture(truth: np.ndarray, rows: list[dict]) -> np.ndarray:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--run", type=Path, default=ROOT / "runs" / "relief")
-    ap.add_argument("--fit-budget", type=float, default=90.0)
+    ap.add_argument("--fit-budget", type=float, default=120.0)
     ap.add_argument("--size", type=int, default=1024, help="frame-time image size")
     args = ap.parse_args()
     data, truth_pkg, recovered_pkg = prepare(args.run, args.fit_budget)
@@ -163,7 +183,9 @@ def main() -> int:
     results = {"frames": frames_idx, "true": true_scores, "recovered": rec_scores,
                "times": times, "height_scale": ds.height_scale,
                "depth_texels": ds.height_scale / world_per_texel,
-               "fit": json.loads((args.run / "fit" / "metrics.json").read_text())}
+               "fit_budget_s": args.fit_budget,
+               "fits": {name: {k: json.loads((args.run / name / "metrics.json").read_text())
+                               .get(k) for k in FIT_KEYS} for name in FIT_MODELS}}
     DOCS.mkdir(parents=True, exist_ok=True)
     write_json(DOCS / "results.json", results)
     write_text(DOCS / "table.md", table(results))

@@ -41,6 +41,7 @@ from invrender.mapping.relief import height_ray, march
 from invrender.shading.settings import ReliefSettings
 
 __all__ = ["Technique", "SurfaceQuery", "SurfaceHit", "SurfaceMapping", "TECHNIQUES",
+           "DEFAULT_TECHNIQUES",
            "register_technique", "get_technique", "parallax_uv", "resolve_technique"]
 
 Lookup = Callable[[torch.Tensor], torch.Tensor]
@@ -151,6 +152,10 @@ class Technique:
 
 
 TECHNIQUES: dict[str, Technique] = {}
+DEFAULT_TECHNIQUES: tuple[str, ...] = ("none", "normal", "parallax", "pom", "relief_shadow",
+                                       "displacement")
+"""What the viewer screenshots by default: no mapping, normal and parallax mapping, and
+the relief techniques (POM, relief with self-shadowing, displacement)."""
 
 
 def register_technique(technique: Technique) -> Technique:

@@ -7,7 +7,7 @@ import math
 import os
 import time
 from collections.abc import Sequence
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -16,7 +16,7 @@ import numpy as np
 from invrender.errors import InvrenderError
 from invrender.export.package import load_package
 from invrender.io import write_exr, write_json, write_png
-from invrender.mapping.techniques import TECHNIQUES, get_technique
+from invrender.mapping.techniques import DEFAULT_TECHNIQUES, TECHNIQUES, get_technique
 from invrender.scene.camera import Camera, look_at
 from invrender.scene.lights import Light
 from invrender.shading.settings import AlphaSettings, RenderSettings
@@ -27,7 +27,6 @@ from invrender.viewer.renderer import DEFAULT_MAX_LIGHTS, Viewer, fit_camera
 __all__ = ["DEFAULT_TECHNIQUES", "has_display", "has_relief", "screenshot", "view_package",
            "run_window"]
 
-DEFAULT_TECHNIQUES: tuple[str, ...] = ("none", "normal", "parallax")
 _USE_SCREENSHOTS = "use offscreen screenshots (`invrender view`)"
 
 
@@ -227,11 +226,61 @@ def _keys(glfw: Any, window: Any) -> dict[str, float]:
     def down(key: int) -> float:
         return float(glfw.get_key(window, key) == glfw.PRESS)
 
+    x, y = glfw.get_cursor_pos(window)
     return {"right": down(glfw.KEY_RIGHT) - down(glfw.KEY_LEFT),
             "up": down(glfw.KEY_UP) - down(glfw.KEY_DOWN),
             "zoom_out": down(glfw.KEY_MINUS) - down(glfw.KEY_EQUAL),
+            "relief": down(glfw.KEY_RIGHT_BRACKET) - down(glfw.KEY_LEFT_BRACKET),
+            "layers": down(glfw.KEY_PERIOD) - down(glfw.KEY_COMMA),
+            "drag": float(glfw.get_mouse_button(window, glfw.MOUSE_BUTTON_LEFT) == glfw.PRESS),
+            "cursor": (float(x), float(y)),
             "save": down(glfw.KEY_S), "quit": down(glfw.KEY_ESCAPE),
             **{f"tech{i}": down(glfw.KEY_1 + i) for i in range(9)}}
+
+
+class _Controls:
+    """What the window's keys and mouse change besides the camera: the height scale
+    (``[`` / ``]``, 3 % per frame held), the march's layer counts (``,`` / ``.``, one
+    step of 4 per press) and, dragging with the left button, the first light with a
+    position (orbited about the mesh's centre)."""
+
+    def __init__(self, viewer: Viewer, lights: Sequence[Light]) -> None:
+        self.viewer, self.lights = viewer, list(lights)
+        self.cursor: tuple[float, float] | None = None
+        self.layers_held = 0.0
+
+    def apply(self, keys: dict[str, Any]) -> None:
+        v = self.viewer
+        if keys["relief"]:
+            v.height_scale = v.height_scale * (1.03 if keys["relief"] > 0 else 1 / 1.03)
+        if keys["layers"] and keys["layers"] != self.layers_held:
+            r = v.settings.relief
+            top = int(np.clip(r.max_layers + 4 * keys["layers"], r.min_layers, 256))
+            v.settings = replace(v.settings, relief=replace(r, max_layers=top))
+        self.layers_held = keys["layers"]
+        cursor = keys["cursor"] if keys["drag"] else None
+        if cursor is not None and self.cursor is not None:
+            self._drag_light(cursor[0] - self.cursor[0], cursor[1] - self.cursor[1])
+        self.cursor = cursor
+
+    def _drag_light(self, dx: float, dy: float) -> None:
+        k = next((i for i, lt in enumerate(self.lights) if hasattr(lt, "position")), None)
+        if k is None:
+            return
+        centre = self.viewer.center
+        offset = np.asarray(self.lights[k].position, dtype=float) - centre
+        r = float(np.linalg.norm(offset)) or 1.0
+        az = math.atan2(offset[0], offset[2]) + 0.01 * dx
+        el = float(np.clip(math.asin(float(np.clip(offset[1] / r, -1, 1))) - 0.01 * dy,
+                           -1.5, 1.5))
+        pos = centre + r * np.array([math.cos(el) * math.sin(az), math.sin(el),
+                                     math.cos(el) * math.cos(az)])
+        self.lights[k] = replace(self.lights[k], position=[float(x) for x in pos])
+
+    def title(self, technique: str, ms: float) -> str:
+        r = self.viewer.settings.relief
+        return (f"invrender — {technique} — {ms:.1f} ms — height scale "
+                f"{self.viewer.height_scale:.4g} — layers {r.min_layers}-{r.max_layers}")
 
 
 def _window_loop(glfw: Any, window: Any, viewer: Viewer, presenter: _Presenter,
@@ -240,20 +289,22 @@ def _window_loop(glfw: Any, window: Any, viewer: Viewer, presenter: _Presenter,
     max_frames, screenshot_path = limits
     names = list(TECHNIQUES)[:9]
     frames, total_ms = 0, 0.0
+    controls = _Controls(viewer, lights)
     while not glfw.window_should_close(window):
         glfw.poll_events()
         keys = _keys(glfw, window)
         if keys["quit"]:
             break
         orbit.step(keys["right"], keys["up"], keys["zoom_out"])
+        controls.apply(keys)
         technique = next((n for i, n in enumerate(names) if keys[f"tech{i}"]), technique)
         t0 = time.perf_counter()
-        viewer.draw(orbit.view(), lights, technique)
+        viewer.draw(orbit.view(), controls.lights, technique)
         presenter.show()
         viewer.ctx.finish()
         ms = 1e3 * (time.perf_counter() - t0)
         frames, total_ms = frames + 1, total_ms + ms
-        glfw.set_window_title(window, f"invrender — {technique} — {ms:.1f} ms")
+        glfw.set_window_title(window, controls.title(technique, ms))
         last = max_frames is not None and frames >= max_frames
         if screenshot_path is not None and (last or keys["save"]):
             presenter.save(screenshot_path)
@@ -273,8 +324,10 @@ def run_window(package_dir: str | os.PathLike, camera: Camera, lights: Sequence[
     centre).
 
     Keys: arrows orbit, ``+``/``-`` zoom, ``1``… switch technique (in
-    :data:`~invrender.mapping.techniques.TECHNIQUES` order), ``S`` saves
-    ``screenshot_path``, ``Esc`` quits. The title shows ms per frame.
+    :data:`~invrender.mapping.techniques.TECHNIQUES` order), ``[``/``]`` the height
+    scale, ``,``/``.`` the march's layer count, the left mouse button drags the first
+    positioned light around the mesh, ``S`` saves ``screenshot_path``, ``Esc`` quits.
+    The title shows the technique, ms per frame, the height scale and the layer counts.
 
     Args:
         settings, alpha: as :class:`~invrender.viewer.renderer.Viewer`.

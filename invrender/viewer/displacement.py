@@ -211,6 +211,12 @@ class Geometry:
         self._displaced: DisplacedGeometry | None = None
         self._vaos: dict[tuple, Any] = {}
 
+    def rescale(self, package: Package) -> None:
+        """Follow a new height scale (the bound grows with it; the CPU-displaced mesh is
+        rebuilt at its next use)."""
+        self.radius += abs(package.height_scale) - abs(self.package.height_scale)
+        self.package = package
+
     @property
     def tessellation(self) -> bool:
         """Whether displacement is drawn by tessellation shaders (default: where the

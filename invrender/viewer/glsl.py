@@ -47,7 +47,7 @@ from invrender.shading.models import MODELS, ModelSpec, get_model
 # VIEWER_MODELS is served by the module's __getattr__ (it follows the model registry)
 __all__ = ["GL_REQUIRE", "LIGHT_CODES", "AMBIENT_CODES", "ALPHA_CODES", "viewer_models",  # noqa: F822
            "viewer_spec", "model_glsl", "gauss_legendre_glsl", "shader_source",
-           "assemble_shader", "pack_lights", "VIEWER_MODELS"]
+           "assemble_shader", "pack_lights", "VIEWER_MODELS", "create_gl_context"]
 
 GL_REQUIRE = 330
 #: The shader's light type codes (``LIGHT_*`` in ``shaders/lights.glsl``).
@@ -288,3 +288,25 @@ def pack_lights(lights: Sequence[Light], max_lights: int) -> dict[str, np.ndarra
     out = {name: a.astype(np.float32) for name, a in arrays.items()}
     out["u_light_type"] = kind
     return out
+
+
+def create_gl_context(backend: str | None = "egl") -> Any:
+    """A standalone (offscreen) moderngl context, OpenGL 3.3 core or newer.
+
+    Args:
+        backend: ``"egl"`` (headless, e.g. Mesa llvmpipe) or ``None`` for the platform
+            default (GLX/WGL/CGL, needs a display on Linux).
+    Raises:
+        InvrenderError: no context could be created.
+    """
+    import moderngl
+
+    try:
+        kwargs = {"backend": backend} if backend else {}
+        return moderngl.create_standalone_context(require=GL_REQUIRE, **kwargs)
+    except Exception as e:
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise InvrenderError(
+            f"cannot create an OpenGL {GL_REQUIRE // 100}.{GL_REQUIRE // 10 % 10} context "
+            f"(backend={backend!r}: {msg}); install Mesa's EGL/GL drivers (Debian: libegl1 "
+            "libgl1-mesa-dri) or pick another backend") from None

@@ -75,6 +75,7 @@ which was drawn.
 
 from __future__ import annotations
 
+import dataclasses
 import statistics
 import time
 from collections.abc import Sequence
@@ -101,6 +102,7 @@ from invrender.viewer.glsl import (
     AMBIENT_CODES,
     GL_REQUIRE,
     assemble_shader,
+    create_gl_context,
     pack_lights,
     viewer_spec,
 )
@@ -117,28 +119,6 @@ __all__ = ["Viewer", "create_gl_context", "fit_camera", "DEFAULT_MAX_LIGHTS"]
 DEFAULT_MAX_LIGHTS = 8
 
 _GEOMETRY_SAMPLERS = ("height", "normal", "alpha", "lightmap")
-
-
-def create_gl_context(backend: str | None = "egl") -> Any:
-    """A standalone (offscreen) moderngl context, OpenGL 3.3 core or newer.
-
-    Args:
-        backend: ``"egl"`` (headless, e.g. Mesa llvmpipe) or ``None`` for the platform
-            default (GLX/WGL/CGL, needs a display on Linux).
-    Raises:
-        InvrenderError: no context could be created.
-    """
-    import moderngl
-
-    try:
-        kwargs = {"backend": backend} if backend else {}
-        return moderngl.create_standalone_context(require=GL_REQUIRE, **kwargs)
-    except Exception as e:
-        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise InvrenderError(
-            f"cannot create an OpenGL {GL_REQUIRE // 100}.{GL_REQUIRE // 10 % 10} context "
-            f"(backend={backend!r}: {msg}); install Mesa's EGL/GL drivers (Debian: libegl1 "
-            "libgl1-mesa-dri) or pick another backend") from None
 
 
 def fit_camera(camera: Camera, width: int, height: int) -> Camera:
@@ -364,7 +344,6 @@ class Viewer:
         for name, value in self.constants.items():
             self._set_if(prog, f"u_c_{name}", float(value))
         self._set_if(prog, "u_alpha_cutoff", float(self.alpha.cutoff))
-        self._set_if(prog, "u_height_scale", float(self.package.height_scale))
         if "height" in self.package.maps:
             h, w = self.package.maps["height"].shape[:2]
             self._set_if(prog, "u_height_texels", (float(w), float(h)))
@@ -414,6 +393,7 @@ class Viewer:
         prog["u_world_to_clip"].write(cam.world_to_clip(near, far).T.astype("f4").tobytes())
         self._set_if(prog, "u_eye", tuple(float(x) for x in cam.position))
         self._set_if(prog, "u_parallax_bias", float(bias))
+        self._set_if(prog, "u_height_scale", float(self.package.height_scale))
         self._set_relief(prog)
         self._set_lights(prog, lights)
         for name, tex in self._textures.items():
@@ -438,6 +418,17 @@ class Viewer:
             self._set_if(prog, f"u_{name}", int(getattr(r, name)))
         self._set_if(prog, "u_shadow_sharpness", float(r.shadow_sharpness))
         self._set_if(prog, "u_texels_per_edge", float(r.texels_per_edge))
+
+    @property
+    def height_scale(self) -> float:
+        """World units of height 1: the package's, settable between frames."""
+        return self.package.height_scale
+
+    @height_scale.setter
+    def height_scale(self, value: float) -> None:
+        SurfaceMapping("normal", value)  # finite and >= 0, else a one-line error
+        self.package = dataclasses.replace(self.package, height_scale=float(value))
+        self._geometry.rescale(self.package)
 
     @property
     def shadow_map_size(self) -> int:
