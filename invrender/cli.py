@@ -98,11 +98,13 @@ def cmd_view(args: argparse.Namespace) -> int:
         raise InvrenderError(f"no package in {package}; run `invrender export` first")
     if args.window:
         from invrender.data.dataset import read_dataset
+        from invrender.export.package import load_package
         from invrender.viewer import run_window
 
         ds = read_dataset(dataset)
         frame = ds.frames[view_camera_index(cfg, ds)]
-        run_window(package, frame.camera, frame.lights, technique=cfg.view.techniques[-1],
+        pkg = load_package(package, compressed=cfg.view.compressed_textures)
+        run_window(pkg, frame.camera, frame.lights, technique=cfg.view.techniques[-1],
                    settings=cfg.view.render)
         return 0
     with stage_directory(out, args.overwrite, args.resume) as work:

@@ -277,6 +277,9 @@ class ExportConfig:
     """The real-time package."""
 
     glb: bool = _f(True, "write material.glb (glTF 2.0)")
+    compress: bool = _f(True, "also write BC1 copies of the colour maps and a BC5 copy of "
+                        "the normal map, with full mip chains, as DDS files (the viewer's "
+                        "compressed textures; the EXRs stay the exact data)")
 
 
 @dataclass
@@ -293,6 +296,9 @@ class ViewConfig:
     turntable_frames: int = _f(72, "views in one full turn of `invrender view --turntable`",
                                min=2, max=3600)
     turntable_fps: int = _f(24, "frames per second of the turntable video", min=1, max=240)
+    compressed_textures: bool = _f(True, "screenshots, window and turntable: upload the "
+                                   "package's BC1 / BC5 maps where it has them and the "
+                                   "driver decodes them (false: the float maps)")
 
 
 @dataclass

@@ -230,7 +230,8 @@ def export_stage(cfg: Config, dataset_dir: Path, fit_dir: Path, out: Path, log=p
     maps.update(height=height, normal=decode_normal(m["normal"][..., :3]))
     refined = fit_dir / "mesh.obj"  # written by fit.refine_vertices
     mesh = load_mesh(refined) if refined.is_file() else ds.load_mesh()
-    manifest = export_package(out, mesh, maps, ds.material, height_scale)
+    manifest = export_package(out, mesh, maps, ds.material, height_scale,
+                              compress=cfg.export.compress)
     mark_done(out, {"files": len(manifest.get("files", {}))})
     log(f"[export] package -> {out}")
     return manifest
@@ -252,6 +253,7 @@ def view_stage(cfg: Config, dataset_dir: Path, package_dir: Path, out: Path,
     ``view.techniques``); where ``fit_dir`` holds refined poses (``cameras.json``,
     ``fit.refine_cameras``) the frame's refined pose is used."""
     from invrender.data.dataset import read_dataset
+    from invrender.export.package import load_package
     from invrender.viewer import view_package
 
     ds = read_dataset(dataset_dir)
@@ -265,14 +267,15 @@ def view_stage(cfg: Config, dataset_dir: Path, package_dir: Path, out: Path,
             camera = dataclasses.replace(
                 camera, camera_to_world=np.asarray(rows[idx], dtype=np.float64))
     vc = cfg.view
-    info = view_package(package_dir, [camera], frame.lights, out,
+    package = load_package(package_dir, compressed=vc.compressed_textures)
+    info = view_package(package, [camera], frame.lights, out,
                         techniques=tuple(vc.techniques), settings=vc.render)
     info = {"frame": idx, "refined_pose": camera is not frame.camera,
             **{k: (str(v) if isinstance(v, Path) else v) for k, v in info.items()}}
     if turntable:
         from invrender.viewer.turntable import write_turntable
 
-        info["turntable"] = write_turntable(package_dir, camera, frame.lights,
+        info["turntable"] = write_turntable(package, camera, frame.lights,
                                             out / "turntable.mp4", vc.techniques[-1],
                                             vc.render, frames=vc.turntable_frames,
                                             fps=vc.turntable_fps)

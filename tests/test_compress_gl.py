@@ -1,6 +1,7 @@
 """``ops.compress`` decoders against OpenGL's (moderngl, EGL): blocks uploaded as
-compressed textures with ``glCompressedTexImage2D`` (through ctypes; moderngl's own
-``write`` refuses the size), read back with ``glGetTexImage`` and sampled with
+compressed textures with ``glCompressedTexImage2D`` (the viewer's
+:func:`~invrender.viewer.textures.compressed_texture`; moderngl's own ``write`` refuses
+the size), read back with ``glGetTexImage`` and sampled with
 ``texelFetch``; both must equal our decoding bit for bit. Also our encoders against the
 compressor the GL driver runs when handed raw texels with a compressed internal format.
 """
@@ -19,6 +20,7 @@ from invrender.ops.compress import (
     encode_normals_bc5,
 )
 from invrender.ops.metrics import angular_error_deg, psnr
+from invrender.viewer.textures import compressed_texture
 from tests import gl_utils
 from tests.test_texture_gl import RGBA, TEXTURE_2D, GLFunctions
 
@@ -53,11 +55,8 @@ class GLTexels:
 
     def compressed(self, blocks: torch.Tensor, fmt: int):
         bh, bw = blocks.shape[:2]
-        tex = self._texture(4 * bw, 4 * bh)
-        a = np.ascontiguousarray(blocks.numpy())
-        self.gl.CompressedTexImage2D(TEXTURE_2D, 0, fmt, 4 * bw, 4 * bh, 0, a.nbytes,
-                                     a.ctypes.data)
-        self.gl.check("glCompressedTexImage2D")
+        tex = compressed_texture(self.ctx, [blocks.numpy()], [(4 * bh, 4 * bw)], fmt)
+        self.gl.BindTexture(TEXTURE_2D, tex.glo)
         return self._finish(tex)
 
     def driver_compressed(self, texels8: np.ndarray, fmt: int, src_format: int):

@@ -73,8 +73,9 @@ def test_cached_relief_lookups_shade_what_the_twin_shades(technique):
     gb = build_gbuffer(mesh, cam, 1)
     batch = make_batch([gb], [[0]], [[lights]], None)
     fixed = prepare_fixed(batch, (RES, RES), settings)
-    lookup = relief_lookup(batch.uv, batch.uv_grad, texel_metric(mesh, (RES, RES)), scale,
-                           technique, settings.relief, settings.texture)
+    lookup = relief_lookup(batch.uv, batch.uv_grad, batch.sample_pixel,
+                           texel_metric(mesh, (RES, RES)), scale, technique, settings.relief,
+                           settings.texture)
     fixed = type(fixed)(**{**fixed.__dict__, "relief": lookup})
     height = maps["height"].clone().requires_grad_(True)
     got = render_fixed(texel_table({**maps, "height": height}, material.spec), fixed,
@@ -100,3 +101,12 @@ def test_fit_on_a_displaced_dataset_uses_the_relief_model(tmp_path, tiny_overrid
     off = load_config(CONFIG, tiny_overrides + ["render.views=2", "fit.relief=off"])
     assert fit_stage(off, data, tmp_path / "off", resume=False,
                      log=lambda *_: None)["relief"] == "off"
+
+
+def test_shadow_rays_are_traced_once_per_pixel():
+    from invrender.fit.relief import _one_per_pixel
+
+    pixel = torch.tensor([3, 3, 0, 7, 0, 3, 7, 9])
+    first, of = _one_per_pixel(pixel)
+    assert torch.equal(pixel[first][of], pixel)  # each sample maps to a sample of its pixel
+    assert len(first) == 4 and all(int(first[of[i]]) <= i for i in range(len(pixel)))

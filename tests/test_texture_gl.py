@@ -127,7 +127,6 @@ class GLFunctions:
 
         self.BindTexture = get("glBindTexture", u, u)
         self.TexImage2D = get("glTexImage2D", u, i, i, i, i, i, u, u, p)
-        self.CompressedTexImage2D = get("glCompressedTexImage2D", u, i, u, i, i, i, i, p)
         self.TexParameteri = get("glTexParameteri", u, u, i)
         self.TexParameterf = get("glTexParameterf", u, u, f)
         self.TexParameterfv = get("glTexParameterfv", u, u, ctypes.POINTER(f))

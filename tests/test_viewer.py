@@ -21,7 +21,12 @@ from invrender.export import Package, export_package, load_package
 from invrender.io import linear_to_srgb, read_exr, read_json, read_png
 from invrender.mapping.height import normal_from_height
 from invrender.mapping.metric import affine_metric, vertex_uv_metric
-from invrender.mapping.techniques import TECHNIQUES, SurfaceQuery, parallax_uv
+from invrender.mapping.techniques import (
+    DEFAULT_TECHNIQUES,
+    TECHNIQUES,
+    SurfaceQuery,
+    parallax_uv,
+)
 from invrender.ops.texture import sample
 from invrender.render.gbuffer import build_gbuffer
 from invrender.render.image import render as torch_render
@@ -553,8 +558,8 @@ def test_view_package_writes_screenshots_and_timings(gl_ctx, tmp_path):
     out = tmp_path / "view"
     cam = oblique_camera(48)
     written = view_package(pkg_dir, cam, LIGHTS, out, timing_frames=1)
-    assert set(written) == {"none", "normal", "parallax", "info"}
-    for tech in ("none", "normal", "parallax"):
+    assert set(written) == {*DEFAULT_TECHNIQUES, "info"}
+    for tech in DEFAULT_TECHNIQUES:
         png, exr = out / f"{tech}.png", out / f"{tech}.exr"
         assert written[tech] == png and png.is_file() and exr.is_file()
         lin = read_exr(exr)
@@ -562,7 +567,7 @@ def test_view_package_writes_screenshots_and_timings(gl_ctx, tmp_path):
         srgb = read_png(png)[..., :3]
         assert np.abs(srgb - linear_to_srgb(lin)).max() <= 0.5 / 255 + 1e-6
     info = read_json(written["info"])
-    assert set(info["ms_per_frame"]) == {"none", "normal", "parallax"}
+    assert set(info["ms_per_frame"]) == set(DEFAULT_TECHNIQUES)
     assert all(ms > 0 for ms in info["ms_per_frame"].values())
     assert info["width"] == 48 and info["supersample"] == 2 and info["device"]
     assert info["model"] == MODEL and info["alpha_mode"] == "opaque"

@@ -1,7 +1,10 @@
 """Export recovered material maps: glTF 2.0 (.glb) + EXR/PNG maps + manifest.
 
 - :mod:`invrender.export.package`: :class:`Package`, :func:`export_package` ``(out_dir,
-  mesh, maps, material, height_scale, *, alpha=None)``, :func:`load_package`;
+  mesh, maps, material, height_scale, *, alpha=None, compress=False)``,
+  :func:`load_package` ``(path, *, compressed=True)``;
+- :mod:`invrender.export.dds`: the BC1 / BC5 DDS files of a package (:func:`read_dds`,
+  :func:`write_dds`, :func:`compress_map`);
 - :mod:`invrender.export.gltf`: :func:`glb_bytes`, the glb writer and its helpers.
 """
 

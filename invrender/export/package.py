@@ -15,10 +15,13 @@ A package is one directory::
     alpha.exr        optional [H, W, 1] straight (unassociated) alpha in [0, 1]
     lightmap.exr     optional [H, W, 3] precomputed diffuse light (see below)
     mesh.obj         the mesh (``vt`` with ``v`` up, as OBJ expects)
+    <map>.bc1.dds    optional (``compress``): BC1 / BC5 block-compressed copies with full
+    normal.bc5.dds   mip chains for real-time viewers (:mod:`invrender.export.dds`)
     manifest.json    format version, material (model and constants), conventions, files
 
 The EXRs and ``mesh.obj`` are the authoritative data (the viewer reads them); the glb
-is the interchange copy for other tools.
+is the interchange copy for other tools. The DDS files (manifest ``"compressed"``) are
+lossy copies of the colour parameters and the normal map beside the exact EXRs.
 
 - **Alpha map** (``alpha.exr``, manifest ``"alpha"``): straight coverage ``α``; the
   manifest's ``mode`` is ``"blend"`` (composite ``α·L + (1 − α)·background``) or
@@ -49,6 +52,14 @@ import torch
 
 from invrender import __version__
 from invrender.errors import InvrenderError
+from invrender.export.dds import (
+    CompressedMap,
+    compress_map,
+    compressible_maps,
+    manifest_entries,
+    read_compressed,
+    write_dds,
+)
 from invrender.export.gltf import glb_bytes
 from invrender.io import (
     atomic_directory,
@@ -126,6 +137,9 @@ class Package:
         height_scale: world units of height 1.
         manifest: the parsed ``manifest.json``.
         path: the package directory.
+        compressed: block-compressed mip chains by map name (``albedo`` BC1,
+            ``normal`` BC5, ...) where the package has them
+            (:class:`~invrender.export.dds.CompressedMap`).
     """
 
     mesh: Mesh
@@ -134,6 +148,7 @@ class Package:
     height_scale: float
     manifest: dict
     path: Path | None = field(default=None)
+    compressed: dict[str, CompressedMap] = field(default_factory=dict)
 
     @property
     def model(self) -> str:
@@ -256,7 +271,8 @@ def _check_alpha(arrays: Mapping[str, np.ndarray], alpha: AlphaSettings | None
 
 
 def _manifest(arrays: Mapping[str, np.ndarray], material: Material, height_scale: float,
-              mesh: Mesh, alpha: AlphaSettings | None) -> dict:
+              mesh: Mesh, alpha: AlphaSettings | None,
+              compressed: Mapping[str, CompressedMap]) -> dict:
     spec = material.spec
     res = {k: [int(a.shape[0]), int(a.shape[1])] for k, a in arrays.items()}
     params = [p.name for p in spec.params]
@@ -294,13 +310,19 @@ def _manifest(arrays: Mapping[str, np.ndarray], material: Material, height_scale
     if "lightmap" in arrays:
         manifest["lightmap"] = {"multiplies": spec.diffuse_param,
                                 "convention": LIGHTMAP_CONVENTION}
+    if compressed:
+        manifest["compressed"] = manifest_entries(compressed)
+        manifest["files"]["compressed"] = {k: v["file"] for k, v in
+                                           manifest["compressed"]["maps"].items()}
     return manifest
 
 
 def _write_all(stage: Path, mesh: Mesh, arrays: Mapping[str, np.ndarray], manifest: dict,
-               alpha: AlphaSettings | None) -> None:
+               alpha: AlphaSettings | None, compressed: Mapping[str, CompressedMap]) -> None:
     for name, a in arrays.items():
         write_exr(stage / map_file(name), a)
+    for name, cm in compressed.items():
+        write_dds(stage / manifest["files"]["compressed"][name], cm)
     write_png(stage / FILES["height_png"], arrays["height"][..., 0], srgb=False, bits=16)
     save_obj(mesh, stage / FILES["obj"])
     data = glb_bytes(mesh, arrays, manifest["model"], alpha)
@@ -312,10 +334,11 @@ def _write_all(stage: Path, mesh: Mesh, arrays: Mapping[str, np.ndarray], manife
 def package_files(manifest: dict) -> set[str]:
     """The file names a package's manifest claims (fixed files and its maps)."""
     files = set(FIXED_FILES)
-    try:
-        files |= {str(f) for f in manifest["files"]["maps"].values()}
-    except (KeyError, TypeError, AttributeError):
-        pass
+    for group in ("maps", "compressed"):
+        try:
+            files |= {str(f) for f in manifest["files"][group].values()}
+        except (KeyError, TypeError, AttributeError):
+            pass
     return files
 
 
@@ -340,7 +363,7 @@ def _keep_foreign_files(out_dir: Path, stage: Path, ours: set[str]) -> None:
 
 def export_package(out_dir: str | os.PathLike, mesh: Mesh, maps: MapsLike,
                    material: Material, height_scale: float, *,
-                   alpha: AlphaSettings | None = None) -> dict:
+                   alpha: AlphaSettings | None = None, compress: bool = False) -> dict:
     """Write a package (see the module docstring) into ``out_dir``, atomically.
 
     Files of an existing package that are not package files (e.g. notes) are kept;
@@ -359,6 +382,8 @@ def export_package(out_dir: str | os.PathLike, mesh: Mesh, maps: MapsLike,
         height_scale: world units of height 1.
         alpha: how viewers apply the alpha map (``"blend"`` or ``"test"`` with its
             cutoff); None: blend where there is an alpha map.
+        compress: also write BC1 copies of the colour parameters and a BC5 copy of the
+            normal map, with full mip chains (:mod:`invrender.export.dds`).
     Returns:
         The manifest dict (as written to ``manifest.json``).
     Raises:
@@ -380,9 +405,12 @@ def export_package(out_dir: str | os.PathLike, mesh: Mesh, maps: MapsLike,
     if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / FILES["manifest"]).is_file():
         raise InvrenderError(f"{out_dir} is not empty and holds no {FILES['manifest']}; refusing "
                              "to replace it: export into a new or empty directory")
-    manifest = _manifest(arrays, material, float(height_scale), mesh, alpha)
+    compressed = ({k: compress_map(arrays[k], fmt)
+                   for k, fmt in compressible_maps(material.spec, list(arrays)).items()}
+                  if compress else {})
+    manifest = _manifest(arrays, material, float(height_scale), mesh, alpha, compressed)
     with atomic_directory(out_dir) as stage:
-        _write_all(stage, mesh, arrays, manifest, alpha)
+        _write_all(stage, mesh, arrays, manifest, alpha, compressed)
         _keep_foreign_files(out_dir, stage, package_files(manifest))
     return manifest
 
@@ -488,10 +516,11 @@ def _read_material(manifest: dict, mpath: Path) -> Material:
         raise InvrenderError(f"{e}; upgrade invrender or {_REEXPORT}") from None
 
 
-def load_package(path: str | os.PathLike) -> Package:
+def load_package(path: str | os.PathLike, *, compressed: bool = True) -> Package:
     """Load a package written by :func:`export_package`.
 
-    Reads format versions 1 (the default model's maps only) and 2.
+    Reads format versions 1 (the default model's maps only) and 2; with ``compressed``
+    also its BC1 / BC5 maps (``Package.compressed``; otherwise left empty).
 
     Returns:
         A :class:`Package` with float32 CPU maps (normal as unit vectors).
@@ -532,9 +561,18 @@ def load_package(path: str | os.PathLike) -> Package:
     _check_magic(root / glb_file, b"glTF", "glTF binary (.glb)")
     _check_magic(root / png_file, b"\x89PNG\r\n\x1a\n", "PNG")
     return Package(mesh=mesh, maps=maps, material=material, height_scale=height_scale,
-                   manifest=manifest, path=root)
+                   manifest=manifest, path=root,
+                   compressed=read_compressed(root, manifest, mpath,
+                                              {k: tuple(v.shape[:2]) for k, v in maps.items()})
+                   if compressed else {})
+
+
+def as_package(package: str | os.PathLike | Package) -> Package:
+    """``package`` itself, or the package loaded from that directory."""
+    return package if isinstance(package, Package) else load_package(package)
+
 
 
 __all__ = ["FILES", "FIXED_FILES", "FORMAT", "FORMAT_VERSION", "GEOMETRY_MAPS",
-           "MAP_CHANNELS", "OPTIONAL_MAPS", "Package", "expected_channels", "export_package",
-           "glb_bytes", "load_package", "map_file", "package_files"]
+           "MAP_CHANNELS", "OPTIONAL_MAPS", "Package", "as_package", "expected_channels",
+           "export_package", "glb_bytes", "load_package", "map_file", "package_files"]

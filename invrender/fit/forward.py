@@ -299,7 +299,7 @@ def _subset(fixed: FixedShading, pixels: torch.Tensor, size: int) -> FixedShadin
         fixed.view_dir[samples],
         LightSamples(light.direction[samples], light.weight[samples], light.frames),
         fixed.minification, fixed.map_size, pad > 0,
-        None if fixed.relief is None else fixed.relief.rows(samples))
+        None if fixed.relief is None else fixed.relief.rows(samples, pixel))
 
 
 def pixel_batches(batch: SampleBatch, fixed: FixedShading, count: int,

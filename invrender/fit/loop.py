@@ -174,8 +174,9 @@ class Fitter:
         if self.relief == "off":
             return fs
         r = self.cfg.render
-        lookup = relief_lookup(fs.batch.uv, fs.batch.uv_grad, self.metric, self.height_scale,
-                               self.relief, r.relief, r.texture)
+        lookup = relief_lookup(fs.batch.uv, fs.batch.uv_grad, fs.batch.sample_pixel,
+                               self.metric, self.height_scale, self.relief, r.relief,
+                               r.texture)
         return replace(fs, fixed=replace(fs.fixed, relief=lookup))
 
     def _init_optimizer(self) -> None:

@@ -7,7 +7,9 @@ Per sample the base uv, footprint, frame and view stay those of the cached G-buf
 each step marches the current height map (``s · h`` in world units, the layer spanning
 the map's current range), reads every map at the hit (bilinear, or prefiltered over the
 base footprint where minified), and, with self-shadowing, multiplies each light
-sample's weight by :func:`~invrender.mapping.relief.relief_visibility`. Light
+sample's weight by :func:`~invrender.mapping.relief.relief_visibility`, traced once per
+pixel (from its first sample's hit; the shadow rays are most of a step's cost, and a
+pixel's samples lie within a pixel of each other). Light
 directions stay those of the base point (the relief's depth is small next to the
 lights' distance). Gradients reach the height through the marches' final secant step
 and the self-shadow, and every map through the lookups at the hit.
@@ -49,7 +51,9 @@ class ReliefLookup:
         uv_per_world: ``[N, 2, 2]`` the surface metric at the samples;
         map_size: the maps' ``(H, W)``; height_scale: world units of height 1;
         kind: ``"pom"`` or ``"relief"``; self_shadow: dim the light by the relief;
-        settings: the marches' layer counts; texture: the lookups' filter.
+        settings: the marches' layer counts; texture: the lookups' filter;
+        shadow_rays: ``[Q]`` the samples whose shadow rays are traced (one per pixel);
+        shadow_of: ``[N]`` each sample's entry in them.
     """
 
     uv: torch.Tensor
@@ -61,12 +65,16 @@ class ReliefLookup:
     self_shadow: bool
     settings: ReliefSettings
     texture: TextureFilter
+    shadow_rays: torch.Tensor
+    shadow_of: torch.Tensor
 
-    def rows(self, index: torch.Tensor) -> ReliefLookup:
-        """The lookup of the samples ``index`` ``[M]``."""
+    def rows(self, index: torch.Tensor, sample_pixel: torch.Tensor) -> ReliefLookup:
+        """The lookup of the samples ``index`` ``[M]``, whose pixels are now
+        ``sample_pixel`` ``[M]``."""
+        rays, of = _one_per_pixel(sample_pixel)
         return ReliefLookup(self.uv[index], self.uv_grad[index], self.uv_per_world[index],
                             self.map_size, self.height_scale, self.kind, self.self_shadow,
-                            self.settings, self.texture)
+                            self.settings, self.texture, rays, of)
 
     def surface(self, texels_table: torch.Tensor, height: torch.Tensor, frame: SurfaceFrame,
                 view_dir: torch.Tensor, light: LightSamples
@@ -86,11 +94,23 @@ class ReliefLookup:
         texels = look_up(texels_table.view(h, w, -1), uv, self.uv_grad, self.texture)
         if not self.self_shadow:
             return texels, light
-        n = len(uv)
-        directions = light.direction.view(n, -1, 3)
-        vis = relief_visibility(ray, uv, z, frame, self.uv_per_world, directions,
-                                self.settings)
-        return texels, LightSamples(light.direction, light.weight * vis, light.frames)
+        q = self.shadow_rays
+        rep = SurfaceFrame(frame.normal[q], frame.tangent[q], frame.bitangent[q])
+        vis = relief_visibility(ray.rows(q), uv[q], z[q], rep, self.uv_per_world[q],
+                                light.direction[q], self.settings)
+        return texels, LightSamples(light.direction, light.weight * vis[self.shadow_of],
+                                    light.frames)
+
+
+def _one_per_pixel(sample_pixel: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(first [Q], of [N])``: the first sample of each of the ``Q`` pixels in
+    ``sample_pixel [N]``, and each sample's pixel among them."""
+    _, of = torch.unique(sample_pixel, return_inverse=True)
+    n = len(sample_pixel)
+    first = torch.full((int(of.max()) + 1 if n else 0,), n, dtype=torch.long,
+                       device=sample_pixel.device)
+    first.scatter_reduce_(0, of, torch.arange(n, device=sample_pixel.device), "amin")
+    return first, of
 
 
 def relief_plan(mode: str, surface: str, height_scale: float) -> tuple[str, str]:
@@ -108,14 +128,15 @@ def relief_plan(mode: str, surface: str, height_scale: float) -> tuple[str, str]
     return mode, "fit.relief"
 
 
-def relief_lookup(uv: torch.Tensor, uv_grad: torch.Tensor, metric: SurfaceMetric,
-                  height_scale: float, technique: str, settings: ReliefSettings,
-                  texture: TextureFilter) -> ReliefLookup:
-    """The :class:`ReliefLookup` of samples at ``uv`` with the per-texel ``metric`` (read
-    at the nearest texel)."""
+def relief_lookup(uv: torch.Tensor, uv_grad: torch.Tensor, sample_pixel: torch.Tensor,
+                  metric: SurfaceMetric, height_scale: float, technique: str,
+                  settings: ReliefSettings, texture: TextureFilter) -> ReliefLookup:
+    """The :class:`ReliefLookup` of samples at ``uv`` (in the pixels ``sample_pixel``)
+    with the per-texel ``metric`` (read at the nearest texel)."""
     h, w = metric.size
     table = metric.uv_per_world.to(uv.device, uv.dtype).reshape(h, w, 4)
     per_sample = sample(table, uv, filter="nearest", wrap="clamp").view(-1, 2, 2)
     kind = "relief" if technique == "relief_shadow" else technique
     return ReliefLookup(uv, uv_grad, per_sample, (h, w), float(height_scale), kind,
-                        technique == "relief_shadow", settings, texture)
+                        technique == "relief_shadow", settings, texture,
+                        *_one_per_pixel(sample_pixel))

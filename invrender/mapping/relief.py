@@ -72,6 +72,13 @@ class HeightRay:
         self.top = self.scale * float(span[1]) - self.bias
         self.bottom = self.scale * float(span[0]) - self.bias
 
+    def rows(self, index: torch.Tensor) -> HeightRay:
+        """The rays of the samples ``index`` ``[M]``."""
+        ray = HeightRay(self.uv0[index], self.slope[index], self.view_z[index],
+                        self.height_map, self.scale, self.bias)
+        ray.top, ray.bottom = self.top, self.bottom
+        return ray
+
     def uv(self, z: torch.Tensor) -> torch.Tensor:
         """``[N, ..., 2]`` uv of the ray at heights ``z [N, ...]``."""
         shape = (len(self.uv0),) + (1,) * (z.ndim - 1) + (2,)

@@ -6,7 +6,7 @@
   whose ``ModelSpec`` has a GLSL function), :func:`pack_lights`.
 - :mod:`invrender.viewer.renderer`: :class:`Viewer` ``(package, width, height,
   settings=None, alpha=None, lightmap=None, *, ctx=None, max_lights=8,
-  shadow_map_size=1024)`` with ``render(camera, lights, technique) -> [H, W, 3]``
+  compressed_textures=True)`` with ``render(camera, lights, technique) -> [H, W, 3]``
   float32 linear radiance under any mix of the lights of :mod:`invrender.scene.lights`;
   :func:`create_gl_context`, :func:`fit_camera`.
 - :mod:`invrender.viewer.displacement`: the vertex buffers and the ``displacement``
@@ -14,7 +14,8 @@
   :func:`has_relief` (where the height techniques are drawn as normal mapping).
 - :mod:`invrender.viewer.shadows`: the shadow maps (``RenderSettings.shadows``: cube
   maps for point, area and volume lights, an orthographic map for directional ones).
-- :mod:`invrender.viewer.textures`: the maps' GL sampler state.
+- :mod:`invrender.viewer.textures`: the maps' upload (float, or the package's BC1 /
+  BC5 mip chains) and GL sampler state.
 - :mod:`invrender.viewer.app`: :func:`view_package` ``(package_dir, cameras, lights,
   out_dir, techniques, settings, alpha, *, timing_frames)`` (screenshots),
   :func:`run_window` (needs a display and ``glfw``), :func:`screenshot`,

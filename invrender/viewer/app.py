@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from invrender.errors import InvrenderError
-from invrender.export.package import load_package
+from invrender.export.package import Package, as_package
 from invrender.io import write_exr, write_json, write_png
 from invrender.mapping.techniques import DEFAULT_TECHNIQUES, TECHNIQUES, get_technique
 from invrender.scene.camera import Camera, look_at
@@ -49,7 +49,7 @@ def screenshot(path: str | os.PathLike, image: np.ndarray) -> Path:
     return path
 
 
-def _view_info(package_dir: str | os.PathLike, viewer: Viewer, lights: Sequence[Light],
+def _view_info(package_dir: str | os.PathLike | None, viewer: Viewer, lights: Sequence[Light],
                cameras: int) -> dict[str, Any]:
     s = viewer.settings
     return {"package": str(package_dir), "width": viewer.width, "height": viewer.height,
@@ -61,10 +61,11 @@ def _view_info(package_dir: str | os.PathLike, viewer: Viewer, lights: Sequence[
             "shadow_mode": s.shadows, "cameras": cameras,
             "device": viewer.device, "model": viewer.spec.name,
             "alpha_mode": viewer.alpha.mode, "alpha_cutoff": viewer.alpha.cutoff,
-            "lightmap": viewer.use_lightmap, "techniques": {}, "files": {}}
+            "lightmap": viewer.use_lightmap, "textures": dict(viewer.texture_formats),
+            "compressed_fallback": viewer.compressed_note, "techniques": {}, "files": {}}
 
 
-def view_package(package_dir: str | os.PathLike, cameras: Camera | Sequence[Camera],
+def view_package(package_dir: str | os.PathLike | Package, cameras: Camera | Sequence[Camera],
                  lights: Sequence[Light], out_dir: str | os.PathLike,
                  techniques: Sequence[str] = DEFAULT_TECHNIQUES,
                  settings: RenderSettings | None = None, alpha: AlphaSettings | None = None,
@@ -83,7 +84,11 @@ def view_package(package_dir: str | os.PathLike, cameras: Camera | Sequence[Came
     (``"tessellation"`` or ``"cpu subdivision"``).
 
     Args:
-        package_dir: a directory written by :func:`invrender.export.export_package`.
+        package_dir: a directory written by :func:`invrender.export.export_package`, or
+            the :class:`~invrender.export.package.Package` loaded from one
+            (``load_package(dir, compressed=False)``: the float maps only). Its BC1 / BC5
+            maps are used where the driver decodes them (``view.json``: ``"textures"``,
+            each map's format, and ``"compressed_fallback"``, the note where one was not).
         cameras: one camera or several; the images have the first one's size (the
             others' intrinsics are rescaled to it: pass ``fit_camera(camera, w, h)``
             for another size).
@@ -103,12 +108,12 @@ def view_package(package_dir: str | os.PathLike, cameras: Camera | Sequence[Came
     techs = [get_technique(t) for t in techniques]
     if not techs:
         raise InvrenderError(f"no technique to view; choose from {', '.join(TECHNIQUES)}")
-    package = load_package(package_dir)
+    package = as_package(package_dir)
     out = Path(out_dir)
     written: dict[str, Path] = {}
     with Viewer(package, cams[0].width, cams[0].height, settings, alpha,
                 max_lights=max(DEFAULT_MAX_LIGHTS, len(lights))) as viewer:
-        info = _view_info(package_dir, viewer, lights, len(cams))
+        info = _view_info(package.path, viewer, lights, len(cams))
         for tech in techs:
             drawn = viewer.drawn_technique(tech.name).name
             if drawn != tech.name:
@@ -315,7 +320,7 @@ def _window_loop(glfw: Any, window: Any, viewer: Viewer, presenter: _Presenter,
             "technique": technique}
 
 
-def run_window(package_dir: str | os.PathLike, camera: Camera, lights: Sequence[Light],
+def run_window(package_dir: str | os.PathLike | Package, camera: Camera, lights: Sequence[Light],
                technique: str = "normal", settings: RenderSettings | None = None,
                alpha: AlphaSettings | None = None, *, max_frames: int | None = None,
                screenshot_path: str | os.PathLike | None = None) -> dict[str, Any]:
@@ -330,6 +335,8 @@ def run_window(package_dir: str | os.PathLike, camera: Camera, lights: Sequence[
     The title shows the technique, ms per frame, the height scale and the layer counts.
 
     Args:
+        package_dir: a package directory or its loaded ``Package`` (as
+            :func:`view_package`).
         settings, alpha: as :class:`~invrender.viewer.renderer.Viewer`.
         max_frames: stop after this many frames (``None``: until closed).
         screenshot_path: where ``S`` (and the last frame) is saved as the sRGB PNG
@@ -344,7 +351,7 @@ def run_window(package_dir: str | os.PathLike, camera: Camera, lights: Sequence[
     get_technique(technique)
     import moderngl
 
-    package = load_package(package_dir)
+    package = as_package(package_dir)
     if not glfw.init():
         raise InvrenderError(f"GLFW could not initialise the display; {_USE_SCREENSHOTS}")
     try:

@@ -112,7 +112,7 @@ from invrender.viewer.shadows import (
     ShadowUniforms,
     wants_shadows,
 )
-from invrender.viewer.textures import apply_filter, upload_map
+from invrender.viewer.textures import apply_filter, upload_maps
 
 __all__ = ["Viewer", "create_gl_context", "fit_camera", "DEFAULT_MAX_LIGHTS"]
 
@@ -136,7 +136,7 @@ class Viewer:
 
     The mesh is uploaded once, unindexed (positions, normals, tangents with ``w``, uv,
     the face normal and the surface metric per vertex), and every map of the package as
-    a float texture (RGBA32F / R32F).
+    a float texture (RGBA32F / R32F) or its BC1 / BC5 chain (``compressed_textures``).
 
     Args:
         package: the loaded package (any model whose ``ModelSpec`` has a GLSL function;
@@ -153,6 +153,9 @@ class Viewer:
         max_lights: size of the shader's packed light array (lights of any type).
         shadow_map_size: texels on a side of each shadow map (a cube face or a
             directional light's map), used where ``settings.shadows`` asks for shadows.
+        compressed_textures: upload the package's BC1 / BC5 mip chains where it has them
+            and the driver decodes them (:func:`~invrender.viewer.textures.upload_maps`;
+            :attr:`texture_formats` and ``last_info["textures"]`` say what was used).
 
     ``parallax_bias`` (the lecture notes' ``b`` in ``h_n = s·h − b``, default 0: the
     mesh is the ``height = 0`` surface) is a uniform and may be set between frames;
@@ -167,7 +170,7 @@ class Viewer:
     def __init__(self, package: Package, width: int, height: int,
                  settings: RenderSettings | None = None, alpha: AlphaSettings | None = None,
                  lightmap: bool | None = None, *, ctx: Any = None,
-                 max_lights: int = DEFAULT_MAX_LIGHTS) -> None:
+                 max_lights: int = DEFAULT_MAX_LIGHTS, compressed_textures: bool = True) -> None:
         if int(width) < 1 or int(height) < 1:
             raise ValueError(f"width and height must be >= 1, got {width}x{height}")
         if int(max_lights) < 1:
@@ -199,12 +202,14 @@ class Viewer:
         self._programs: dict[tuple[str, bool, str], Any] = {}
         self._textures: dict[str, Any] = {}
         self._mipmapped: set[str] = set()
+        self.texture_formats: dict[str, str] = {}  # map → "float" or its BC format
+        self.compressed_note: str | None = None  # why a compressed map fell back
         self.last_info: dict[str, Any] = {}
         try:
             self._geometry = Geometry(self.ctx, package)
-            for name in self._units:
-                if name in package.maps:
-                    self._textures[name] = upload_map(self.ctx, package.maps[name])
+            self._textures, self.texture_formats, self.compressed_note = upload_maps(
+                self.ctx, package, self._units, compressed_textures)
+            self._mipmapped = {k for k, f in self.texture_formats.items() if f != "float"}
             self._apply_texture_filter()
             self._make_framebuffer()
         except BaseException:
@@ -323,7 +328,9 @@ class Viewer:
             return self._programs[key]
         defines = {"MAX_LIGHTS": self.max_lights, "ALPHA_MODE": ALPHA_CODES[self.alpha.mode],
                    "HAS_LIGHTMAP": int(self.use_lightmap), "SHADOWS": int(key[1]),
-                   "RELIEF_SHADOW": int(tech.self_shadow)}
+                   "RELIEF_SHADOW": int(tech.self_shadow),
+                   **({"NORMAL_BC5": 1} if self.texture_formats.get("normal") == "BC5_UNORM"
+                      else {})}
         tess = key[2] == "tessellation"
         stages = (tessellation_stages() if tess
                   else {"vertex_shader": assemble_shader("mesh.vert.glsl")})
@@ -523,6 +530,8 @@ class Viewer:
                           "light_types": sorted({getattr(lt, "type", "?") for lt in lights}),
                           "shadows": self.shadow_description,
                           "shadow_maps": self._shadow_count, "shadow_ms": shadow_ms,
+                          "textures": dict(self.texture_formats),
+                          "compressed_fallback": self.compressed_note,
                           "draw_ms": 1e3 * (t1 - t0), "frame_ms": 1e3 * (t2 - t0)}
         return img
 

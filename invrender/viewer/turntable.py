@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from invrender.errors import InvrenderError
-from invrender.export.package import load_package
+from invrender.export.package import Package, as_package
 from invrender.io import atomic_path, linear_to_srgb
 from invrender.mapping.techniques import get_technique
 from invrender.scene.camera import Camera, look_at
@@ -51,13 +51,15 @@ def _writer(path: Path, fps: int) -> Any:
                               quality=8, macro_block_size=1, pixelformat="yuv420p")
 
 
-def write_turntable(package_dir: str | os.PathLike, camera: Camera, lights: Sequence[Light],
-                    path: str | os.PathLike, technique: str = "relief_shadow",
-                    settings: RenderSettings | None = None, *, frames: int = 72,
-                    fps: int = 24) -> dict:
+def write_turntable(package_dir: str | os.PathLike | Package, camera: Camera,
+                    lights: Sequence[Light], path: str | os.PathLike,
+                    technique: str = "relief_shadow", settings: RenderSettings | None = None,
+                    *, frames: int = 72, fps: int = 24) -> dict:
     """Write a turntable video of the package to ``path`` (``.mp4``).
 
     Args:
+        package_dir: a package directory or its loaded ``Package`` (as
+            :func:`~invrender.viewer.app.view_package`).
         camera: the first frame's camera (its size, rounded up to even for H.264, and
             its distance and height from the mesh's centre); lights: fixed in the world.
         technique: a key of :data:`~invrender.mapping.techniques.TECHNIQUES` (drawn as
@@ -72,7 +74,7 @@ def write_turntable(package_dir: str | os.PathLike, camera: Camera, lights: Sequ
     if isinstance(frames, bool) or int(frames) < 2 or isinstance(fps, bool) or int(fps) < 1:
         raise InvrenderError(f"a turntable needs frames >= 2 and fps >= 1, got {frames}, {fps}")
     width, height = camera.width + camera.width % 2, camera.height + camera.height % 2
-    package = load_package(package_dir)
+    package = as_package(package_dir)
     path = Path(path)
     with Viewer(package, width, height, settings,
                 max_lights=max(DEFAULT_MAX_LIGHTS, len(lights))) as viewer:

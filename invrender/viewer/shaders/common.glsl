@@ -12,7 +12,8 @@ in vec4 v_uv_metric;            // surface metric P, row-major (P00, P01, P10, P
 flat in vec3 v_face_normal;     // unit face normal, oriented like the vertex normals
 
 uniform sampler2D u_height;     // R32F, height in [0, 1]
-uniform sampler2D u_normal;     // RGBA32F, xyz = unit tangent-space normal (not encoded)
+uniform sampler2D u_normal;     // RGBA32F, xyz = unit tangent-space normal (not encoded);
+                                // with NORMAL_BC5: RG = 0.5 * xy + 0.5 (BC5), z rebuilt
 
 uniform vec3 u_eye;             // camera position (world)
 uniform float u_height_scale;   // world units of height 1
@@ -82,6 +83,11 @@ mat2 uv_metric() {
 // Normal mapping: the map's unit normal at uv in world space
 // (invrender.mapping.frame.perturb_normal; the filtered value is renormalised).
 vec3 mapped_normal(Frame f, vec2 uv) {
+#ifdef NORMAL_BC5
+    vec2 xy = 2.0 * map_texture(u_normal, uv).rg - 1.0;
+    vec3 n = unit_or_zero(vec3(xy, sqrt(max(1.0 - dot(xy, xy), 0.0))));
+#else
     vec3 n = unit_or_zero(map_texture(u_normal, uv).xyz);
+#endif
     return unit_or_zero(f.T * n.x + f.B * n.y + f.N * n.z);
 }
