@@ -18,10 +18,10 @@ and the self-shadow, and every map through the lookups at the hit.
 relief mapping with its self-shadow where the dataset records a truly displaced surface
 (``"surface": "displaced"``) and declares a height scale; never without a height. On
 the relief benchmark's dataset (``benchmarks/relief``, 120 s each on 2 cores) it
-reached albedo RMSE 0.128 against POM's 0.229 (POM bakes the cast shadows into the
-albedo) and a lower height error, in 37 steps against POM's 150: its step is about 4×
-POM's (the shadow rays' backward dominates), and ``fit.relief=pom`` is the cheaper
-choice where the relief casts no long shadows.
+brought the albedo RMSE to 0.14 against POM's 0.20 (POM bakes the cast shadows into the
+albedo) with a lower height error, in about half as many steps (the shadow rays'
+backward dominates its step); ``fit.relief=pom`` is the cheaper choice where the relief
+casts no long shadows.
 """
 
 from __future__ import annotations
