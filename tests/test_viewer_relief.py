@@ -316,3 +316,16 @@ def test_bad_relief_inputs_are_one_line_errors(gl_ctx, bumpy):
         with pytest.raises(InvrenderError, match="parallax_bias") as e:
             viewer.render(camera(size=8), LIGHTS, "pom")
         assert "\n" not in str(e.value)
+
+
+@pytest.mark.gl
+def test_the_height_map_is_sampled_plain_bilinear(gl_ctx, bumpy):
+    """The height is read only at level 0 (``textureLod``), so it carries no mipmapped or
+    anisotropic sampler state, whatever ``settings.texture`` says for the other maps."""
+    import moderngl
+
+    with Viewer(bumpy, 16, 16, RenderSettings(), ctx=gl_ctx) as viewer:
+        height, albedo = viewer._textures["height"], viewer._textures["albedo"]
+        assert height.filter == (moderngl.LINEAR, moderngl.LINEAR)
+        assert height.anisotropy == 1.0
+        assert albedo.filter[0] == moderngl.LINEAR_MIPMAP_LINEAR and albedo.anisotropy == 16.0

@@ -297,7 +297,7 @@ class Viewer:
 
     def _apply_texture_filter(self) -> None:
         for name, tex in self._textures.items():
-            if apply_filter(tex, self._settings.texture, name in self._mipmapped):
+            if apply_filter(tex, self._settings.texture, name in self._mipmapped, name == "height"):
                 self._mipmapped.add(name)
 
     def _make_framebuffer(self) -> None:

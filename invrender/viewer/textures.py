@@ -19,6 +19,7 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import functools
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -83,10 +84,19 @@ def set_wrap(tex: Any, wrap: str) -> None:
         lib.glTexParameteri(_TEXTURE_2D, axis, _WRAP_CODES[wrap])
 
 
-def apply_filter(tex: Any, texture: TextureFilter, mipmapped: bool) -> bool:
+def apply_filter(tex: Any, texture: TextureFilter, mipmapped: bool,
+                 level0_only: bool = False) -> bool:
     """Give ``tex`` the sampler state of ``texture``; returns whether it has mipmaps now
-    (they are built once, on the first mipmapped filter)."""
+    (they are built once, on the first mipmapped filter). ``level0_only``: a map that
+    the shaders read only at level 0 (the height: the marches and the tessellator use
+    ``textureLod(·, 0)``) is filtered plain bilinear, the same values without the
+    mipmapped, anisotropic sampler state (which made every such read several times
+    slower on llvmpipe: relief + self-shadow at 1024² went from 5.8× to 2.6× the frame
+    time of normal mapping when the whole viewer ran without anisotropy)."""
     import moderngl
+
+    if level0_only:
+        texture = replace(texture, mip="none", max_anisotropy=1)
 
     if texture.mip != "none" and not mipmapped:
         tex.build_mipmaps()
