@@ -37,7 +37,7 @@ import torch
 
 from invrender.errors import InvrenderError
 from invrender.mapping.frame import SurfaceFrame, perturb_normal, to_tangent
-from invrender.mapping.relief import height_ray, march
+from invrender.mapping.relief import HeightRay, height_ray, march
 from invrender.shading.settings import ReliefSettings
 
 __all__ = ["Technique", "SurfaceQuery", "SurfaceHit", "SurfaceMapping", "TECHNIQUES",
@@ -72,7 +72,7 @@ class SurfaceQuery:
     parallax_bias: float = 0.0
     relief: ReliefSettings = ReliefSettings()
 
-    def ray(self):
+    def ray(self) -> HeightRay:
         """The eye ray through the relief (:func:`~invrender.mapping.relief.height_ray`)."""
         if self.height_map is None or self.uv_per_world is None:
             raise ValueError("height-field techniques need a height map and the surface metric")
