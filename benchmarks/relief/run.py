@@ -37,7 +37,6 @@ from invrender.export.package import export_package, load_package  # noqa: E402
 from invrender.io import read_exr, write_json, write_png, write_text  # noqa: E402
 from invrender.mapping.techniques import TECHNIQUES  # noqa: E402
 from invrender.ops.metrics import psnr  # noqa: E402
-from invrender.scene.maps import decode_normal  # noqa: E402
 from invrender.shading.settings import RenderSettings  # noqa: E402
 from invrender.viewer import Viewer  # noqa: E402
 
@@ -74,11 +73,10 @@ def prepare(run: Path, fit_budget: float) -> tuple[Path, Path, Path]:
     truth = run / "true"
     if not (truth / "manifest.json").is_file():
         ds = read_dataset(data)
-        maps = {k: torch.from_numpy(read_exr(p)) for k, p in ds.maps.items()}
         spec = ds.material.spec
+        maps = ds.load_maps([p.name for p in spec.params] + ["height", "normal"])
         out = {p.name: maps[p.name][..., :p.channels] for p in spec.params}
-        out["height"] = maps["height"][..., :1]
-        out["normal"] = decode_normal(maps["normal"][..., :3])
+        out.update(height=maps["height"][..., :1], normal=maps["normal"])
         export_package(truth, ds.load_mesh(), out, ds.material, ds.height_scale)
     return data, truth, recovered
 

@@ -137,13 +137,13 @@ def subdivision_levels(mesh: Mesh, map_size: tuple[int, int], texels_per_edge: f
 
 
 def displaced_mesh(mesh: Mesh, height: torch.Tensor, height_scale: float, bias: float = 0.0,
-                   levels: int | None = None, max_faces: int = 1_000_000, *,
-                   texels_per_edge: float = 1.0, keep_frame: bool = False) -> Mesh:
-    """:func:`subdivide` (``levels``, default :func:`subdivision_levels` with
-    ``texels_per_edge``) then :func:`displace`: the truly displaced surface of a height
-    map (``keep_frame``: with the base surface's frame, as displacement mapping draws)."""
+                   levels: int | None = None, *, keep_frame: bool = False,
+                   wrap: str = "clamp") -> Mesh:
+    """:func:`subdivide` (``levels`` rounds, default :func:`subdivision_levels` of the
+    height map's size) then :func:`displace` (``wrap``: the height map's wrap mode): the
+    truly displaced surface of a height map (``keep_frame``: with the base surface's
+    frame, as displacement mapping draws)."""
     if levels is None:
-        size = tuple(height.shape[:2])
-        levels = subdivision_levels(mesh, (int(size[0]), int(size[1])), texels_per_edge,
-                                    max_faces)
-    return displace(subdivide(mesh, levels), height, height_scale, bias, keep_frame=keep_frame)
+        levels = subdivision_levels(mesh, (int(height.shape[0]), int(height.shape[1])))
+    return displace(subdivide(mesh, levels), height, height_scale, bias, wrap,
+                    keep_frame=keep_frame)

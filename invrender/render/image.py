@@ -33,10 +33,10 @@ from collections.abc import Mapping, Sequence
 
 import torch
 
-from invrender.mapping.displace import displace, subdivide, subdivision_levels
+from invrender.mapping.displace import displaced_mesh, subdivision_levels
 from invrender.mapping.frame import surface_frame, to_tangent
 from invrender.mapping.metric import vertex_uv_metric
-from invrender.mapping.relief import relief_visibility
+from invrender.mapping.relief import HeightRay, relief_visibility
 from invrender.mapping.techniques import (
     SurfaceHit,
     SurfaceMapping,
@@ -117,13 +117,11 @@ def _surface(mesh: Mesh, gb, maps: Mapping, settings: RenderSettings, tech: Tech
     return tech.surface(query), query
 
 
-def _relief_occlusion(base: Occlusion | None, hit: SurfaceHit, query: SurfaceQuery
-                      ) -> Occlusion:
-    ray = query.ray()
-    z = hit.height if hit.height is not None else torch.zeros_like(hit.uv[:, 0])
-
+def _relief_occlusion(base: Occlusion | None, hit: SurfaceHit, query: SurfaceQuery,
+                      ray: HeightRay) -> Occlusion:
+    """``base`` times the relief's self-shadow from the marched ``hit``."""
     def occlusion(position: torch.Tensor, inc: IncidentLight) -> torch.Tensor:
-        vis = relief_visibility(ray, hit.uv, z, query.frame, query.uv_per_world,
+        vis = relief_visibility(ray, hit.uv, hit.height, query.frame, query.uv_per_world,
                                 inc.direction, query.relief)
         return vis if base is None else vis * base(position, inc)
     return occlusion
@@ -143,12 +141,13 @@ def _radiance(mesh: Mesh, gb, eye: torch.Tensor, material: Material, maps: Mappi
         texels.pop("normal", None)
         tex = _texels(material, texels, hit.uv, gb.uv_grad, settings)
         tex = torch.cat([tex[:, :-3], to_tangent(gb.frame, hit.normal)], -1)
-        if tech.self_shadow:
-            occlusion = _relief_occlusion(occlusion, hit, query)
         points = gb.points
-        if hit.height is not None:  # lit where the eye ray meets the relief
-            points = dataclasses.replace(points, position=query.ray().position(
+        if hit.height is not None:  # a marched hit: lit where the eye ray meets the relief
+            ray = query.ray()
+            points = dataclasses.replace(points, position=ray.position(
                 points.position, points.view_dir, hit.height))
+            if tech.self_shadow:
+                occlusion = _relief_occlusion(occlusion, hit, query, ray)
         return shade_points(material, tex, points, lights, settings, occlusion), hit.uv
     if frequency == "phong":
         tex = _texels(material, maps, gb.uv, gb.uv_grad, settings)
@@ -183,9 +182,8 @@ def _technique(mesh: Mesh, maps: Mapping, settings: RenderSettings, mapping: Sur
         height = maps["height"].to(mesh.positions.dtype)
         levels = subdivision_levels(mesh, (int(height.shape[0]), int(height.shape[1])),
                                     settings.relief.texels_per_edge)
-        mesh = displace(subdivide(mesh, levels), height, mapping.height_scale,
-                        mapping.parallax_bias, settings.texture.wrap, keep_frame=True)
-        return mesh, None
+        return displaced_mesh(mesh, height, mapping.height_scale, mapping.parallax_bias,
+                              levels, keep_frame=True, wrap=settings.texture.wrap), None
     return mesh, (tech, mapping)
 
 

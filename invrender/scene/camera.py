@@ -90,6 +90,24 @@ def look_at(eye, target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0)) -> np.ndarray:
     return m
 
 
+def orbit_point(center, radius: float, azimuth: float, elevation: float) -> np.ndarray:
+    """``[3]`` the point at ``radius`` from ``center`` in the direction of ``azimuth``
+    (radians about ``+y``, 0 toward ``+z``, π/2 toward ``+x``) and ``elevation`` (radians
+    above the ``xz`` plane)."""
+    return np.asarray(center, dtype=np.float64) + radius * np.array(
+        [math.cos(elevation) * math.sin(azimuth), math.sin(elevation),
+         math.cos(elevation) * math.cos(azimuth)])
+
+
+def orbit_angles(offset) -> tuple[float, float, float]:
+    """``(radius, azimuth, elevation)`` of ``offset [3]`` from an orbit's centre (the
+    inverse of :func:`orbit_point`; radius 1 for a zero offset)."""
+    offset = np.asarray(offset, dtype=np.float64)
+    radius = float(np.linalg.norm(offset)) or 1.0
+    return (radius, math.atan2(offset[0], offset[2]),
+            math.asin(float(np.clip(offset[1] / radius, -1.0, 1.0))))
+
+
 def orbit_cameras(count: int, radius: float, elevations_deg: list[float], width: int,
                   height: int, fov_x_deg: float, azimuth_offset_deg: float = 0.0,
                   target=(0.0, 0.0, 0.0)) -> list[Camera]:
@@ -103,8 +121,7 @@ def orbit_cameras(count: int, radius: float, elevations_deg: list[float], width:
     for i in range(count):
         az = math.radians(azimuth_offset_deg + i * golden)
         el = math.radians(elevations_deg[i % len(elevations_deg)])
-        eye = np.array(target) + radius * np.array(
-            [math.cos(el) * math.sin(az), math.sin(el), math.cos(el) * math.cos(az)])
+        eye = orbit_point(target, radius, az, el)
         cams.append(Camera.from_fov(look_at(eye, target), width, height, fov_x_deg))
     return cams
 

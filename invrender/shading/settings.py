@@ -51,6 +51,17 @@ def _check_range(obj: Any, name: str) -> None:
                              f"got {value!r}")
 
 
+def _check_numbers(obj: Any, names: tuple[str, ...], integer: bool) -> None:
+    """Each field of ``names`` is an integer (``integer``) or a number (not a bool), and
+    within its range."""
+    kinds, what = (int, "an integer") if integer else (int | float, "a number")
+    for name in names:
+        value = getattr(obj, name)
+        if isinstance(value, bool) or not isinstance(value, kinds):
+            raise InvrenderError(f"{type(obj).__name__}.{name} must be {what}, got {value!r}")
+        _check_range(obj, name)
+
+
 @dataclass(frozen=True)
 class TextureFilter:
     """How maps are looked up (OpenGL semantics, :func:`invrender.ops.texture.sample`):
@@ -94,16 +105,9 @@ class ReliefSettings:
                                      min=0.05, max=64.0)
 
     def __post_init__(self) -> None:
-        for name in ("min_layers", "max_layers", "refine_steps", "shadow_layers"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise InvrenderError(f"ReliefSettings.{name} must be an integer, got {value!r}")
-            _check_range(self, name)
-        for name in ("shadow_sharpness", "texels_per_edge"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | float):
-                raise InvrenderError(f"ReliefSettings.{name} must be a number, got {value!r}")
-            _check_range(self, name)
+        _check_numbers(self, ("min_layers", "max_layers", "refine_steps", "shadow_layers"),
+                       integer=True)
+        _check_numbers(self, ("shadow_sharpness", "texels_per_edge"), integer=False)
         if self.min_layers > self.max_layers:
             raise InvrenderError(f"ReliefSettings.min_layers ({self.min_layers}) must be <= "
                                  f"max_layers ({self.max_layers})")
@@ -137,11 +141,7 @@ class RenderSettings:
                                    metadata={"help": "height-field techniques"})
 
     def __post_init__(self) -> None:
-        for name in ("supersample", "light_samples", "ambient_samples"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise InvrenderError(f"RenderSettings.{name} must be an integer, got {value!r}")
-            _check_range(self, name)
+        _check_numbers(self, ("supersample", "light_samples", "ambient_samples"), integer=True)
         _check_range(self, "ambient")
         _check_range(self, "shadows")
         bg = tuple(float(x) for x in self.background)

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import math
 import os
 import time
 from collections.abc import Sequence
@@ -17,7 +16,7 @@ from invrender.errors import InvrenderError
 from invrender.export.package import Package, as_package
 from invrender.io import write_exr, write_json, write_png
 from invrender.mapping.techniques import DEFAULT_TECHNIQUES, TECHNIQUES, get_technique
-from invrender.scene.camera import Camera, look_at
+from invrender.scene.camera import Camera, look_at, orbit_angles, orbit_point
 from invrender.scene.lights import Light
 from invrender.shading.settings import AlphaSettings, RenderSettings
 from invrender.viewer.displacement import has_relief
@@ -147,10 +146,7 @@ class _Orbit:
 
     def __init__(self, camera: Camera, target: np.ndarray) -> None:
         self.camera, self.target = camera, target
-        offset = camera.position - target
-        self.radius = float(np.linalg.norm(offset)) or 1.0
-        self.azimuth = math.atan2(offset[0], offset[2])
-        self.elevation = math.asin(float(np.clip(offset[1] / self.radius, -1.0, 1.0)))
+        self.radius, self.azimuth, self.elevation = orbit_angles(camera.position - target)
 
     def step(self, right: float, up: float, zoom_out: float) -> None:
         self.azimuth += 0.03 * right
@@ -158,9 +154,7 @@ class _Orbit:
         self.radius *= 1.0 + 0.02 * zoom_out
 
     def view(self) -> Camera:
-        e, a = self.elevation, self.azimuth
-        eye = self.target + self.radius * np.array([math.cos(e) * math.sin(a), math.sin(e),
-                                                    math.cos(e) * math.cos(a)])
+        eye = orbit_point(self.target, self.radius, self.azimuth, self.elevation)
         c = self.camera
         return Camera(look_at(eye, self.target), c.width, c.height, c.fl_x, c.fl_y, c.cx, c.cy)
 
@@ -273,13 +267,8 @@ class _Controls:
         if k is None:
             return
         centre = self.viewer.center
-        offset = np.asarray(self.lights[k].position, dtype=float) - centre
-        r = float(np.linalg.norm(offset)) or 1.0
-        az = math.atan2(offset[0], offset[2]) + 0.01 * dx
-        el = float(np.clip(math.asin(float(np.clip(offset[1] / r, -1, 1))) - 0.01 * dy,
-                           -1.5, 1.5))
-        pos = centre + r * np.array([math.cos(el) * math.sin(az), math.sin(el),
-                                     math.cos(el) * math.cos(az)])
+        r, az, el = orbit_angles(np.asarray(self.lights[k].position, dtype=float) - centre)
+        pos = orbit_point(centre, r, az + 0.01 * dx, float(np.clip(el - 0.01 * dy, -1.5, 1.5)))
         self.lights[k] = replace(self.lights[k], position=[float(x) for x in pos])
 
     def title(self, technique: str, ms: float) -> str:

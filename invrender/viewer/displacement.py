@@ -41,7 +41,7 @@ import torch
 
 from invrender.errors import InvrenderError
 from invrender.export.package import Package
-from invrender.mapping.displace import displace, subdivide, subdivision_levels
+from invrender.mapping.displace import displaced_mesh, subdivide, subdivision_levels
 from invrender.mapping.metric import vertex_uv_metric
 from invrender.mapping.techniques import Technique
 from invrender.scene.camera import Camera
@@ -169,10 +169,11 @@ class DisplacedGeometry:
         size = (int(self.height.shape[0]), int(self.height.shape[1]))
         if path == "tessellation":
             mesh = subdivide(self.mesh, presubdivision_levels(self.mesh, size, relief))
-        else:  # displaced_mesh(..., texels_per_edge=tpe, keep_frame=True), in ``wrap``
-            mesh = displace(subdivide(self.mesh, subdivision_levels(self.mesh, size, tpe)),
-                            self.height.to(self.mesh.positions.dtype), float(height_scale),
-                            float(bias), wrap, keep_frame=True)
+        else:
+            mesh = displaced_mesh(self.mesh, self.height.to(self.mesh.positions.dtype),
+                                  float(height_scale), float(bias),
+                                  subdivision_levels(self.mesh, size, tpe), keep_frame=True,
+                                  wrap=wrap)
         data = vertex_data(mesh)
         self.release()
         self.vbo = self.ctx.buffer(data.tobytes())

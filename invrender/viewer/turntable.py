@@ -17,7 +17,7 @@ from invrender.errors import InvrenderError
 from invrender.export.package import Package, as_package
 from invrender.io import atomic_path, linear_to_srgb
 from invrender.mapping.techniques import get_technique
-from invrender.scene.camera import Camera, look_at
+from invrender.scene.camera import Camera, look_at, orbit_angles, orbit_point
 from invrender.scene.lights import Light
 from invrender.shading.settings import RenderSettings
 from invrender.viewer.renderer import DEFAULT_MAX_LIGHTS, Viewer, fit_camera
@@ -28,16 +28,11 @@ __all__ = ["orbit_cameras_about", "write_turntable"]
 def orbit_cameras_about(camera: Camera, center: np.ndarray, frames: int) -> list[Camera]:
     """``frames`` cameras at ``camera``'s distance and height from ``center``, evenly
     spaced in azimuth about ``+y`` from ``camera``'s position, aimed at ``center``."""
-    offset = camera.position - center
-    radius_xz = float(math.hypot(offset[0], offset[2]))
-    start = math.atan2(offset[0], offset[2])
-    out = []
-    for k in range(frames):
-        a = start + 2.0 * math.pi * k / frames
-        eye = center + np.array([radius_xz * math.sin(a), offset[1], radius_xz * math.cos(a)])
-        out.append(Camera(look_at(eye, center), camera.width, camera.height, camera.fl_x,
-                          camera.fl_y, camera.cx, camera.cy))
-    return out
+    radius, start, elevation = orbit_angles(camera.position - center)
+    return [Camera(look_at(orbit_point(center, radius, start + 2.0 * math.pi * k / frames,
+                                       elevation), center),
+                   camera.width, camera.height, camera.fl_x, camera.fl_y, camera.cx, camera.cy)
+            for k in range(frames)]
 
 
 def _writer(path: Path, fps: int) -> Any:
