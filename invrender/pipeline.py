@@ -202,15 +202,17 @@ def fit_stage(cfg: Config, dataset_dir: Path, out: Path, resume: bool, log=print
 
 
 def normalize_height(height: torch.Tensor, height_scale: float
-                     ) -> tuple[torch.Tensor, float]:
-    """The same surface with the height in [0, 1] and 1 at the top: the fit recovers the
-    height up to a constant, so shift it to ``max = 1``; where its range exceeds 1,
-    rescale it and multiply ``height_scale`` by the range (slopes are unchanged)."""
+                     ) -> tuple[torch.Tensor, float, float]:
+    """``(h, scale, bias)``: the same surface, ``scale · h − bias = height_scale · height``,
+    with ``h`` in [0, 1] and 1 at the top: shifted to ``max = 1``, and where its range
+    exceeds 1 rescaled with ``scale = height_scale · range`` (slopes are unchanged). The
+    bias keeps the fitted relief where the fit put it relative to the mesh (a
+    parallax-aware fit places it; a normal-only fit leaves its level arbitrary)."""
     lo, hi = float(height.min()), float(height.max())
     span = hi - lo
     if span > 1.0:
-        return (height - lo) / span, height_scale * span
-    return height - hi + 1.0, height_scale
+        return (height - lo) / span, height_scale * span, -height_scale * lo
+    return height - hi + 1.0, height_scale, height_scale * (1.0 - hi)
 
 
 def export_stage(cfg: Config, dataset_dir: Path, fit_dir: Path, out: Path, log=print) -> dict:
@@ -224,14 +226,14 @@ def export_stage(cfg: Config, dataset_dir: Path, fit_dir: Path, out: Path, log=p
     spec = ds.material.spec
     m = {k: torch.from_numpy(read_exr(maps_dir / f"{k}.exr"))
          for k in [p.name for p in spec.params] + ["height", "normal"]}
-    height, height_scale = normalize_height(m["height"][..., :1],
-                                            float(fm.get("height_scale", ds.height_scale)))
+    height, height_scale, height_bias = normalize_height(
+        m["height"][..., :1], float(fm.get("height_scale", ds.height_scale)))
     maps = {p.name: m[p.name][..., :p.channels] for p in spec.params}
     maps.update(height=height, normal=decode_normal(m["normal"][..., :3]))
     refined = fit_dir / "mesh.obj"  # written by fit.refine_vertices
     mesh = load_mesh(refined) if refined.is_file() else ds.load_mesh()
     manifest = export_package(out, mesh, maps, ds.material, height_scale,
-                              compress=cfg.export.compress)
+                              height_bias=height_bias, compress=cfg.export.compress)
     mark_done(out, {"files": len(manifest.get("files", {}))})
     log(f"[export] package -> {out}")
     return manifest

@@ -281,7 +281,38 @@ def test_bad_inputs():
     assert "\n" not in str(e.value)
     with pytest.raises(InvrenderError, match="height_scale"):
         export_package("unused", mesh, maps, MATERIAL, -1.0)
+    with pytest.raises(InvrenderError, match="height_bias"):
+        export_package("unused", mesh, maps, MATERIAL, HEIGHT_SCALE, height_bias=math.inf)
     assert not Path("unused").exists()
+
+
+def test_height_bias_round_trip_and_default(tmp_path):
+    mesh = wavy_mesh()
+    out = tmp_path / "pkg"
+    manifest = export_package(out, mesh, random_maps(mesh=mesh), MATERIAL, HEIGHT_SCALE,
+                              height_bias=-0.0125)
+    assert manifest["height_bias"] == -0.0125
+    assert load_package(out).height_bias == -0.0125
+    # a package written before the field reads with the mesh as the h = 0 surface
+    del manifest["height_bias"]
+    write_json(out / "manifest.json", manifest)
+    assert load_package(out).height_bias == 0.0
+    write_json(out / "manifest.json", {**manifest, "height_bias": "nan"})
+    with pytest.raises(InvrenderError, match="height_bias") as e:
+        load_package(out)
+    assert "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("lo,hi", [(-1.6, 1.25), (0.2, 0.7), (0.5, 0.5)])
+def test_normalize_height_keeps_the_fitted_surface(lo, hi):
+    from invrender.pipeline import normalize_height
+
+    g = torch.Generator().manual_seed(3)
+    fitted = lo + (hi - lo) * torch.rand(9, 7, 1, generator=g, dtype=torch.float64)
+    fitted.view(-1)[0], fitted.view(-1)[1] = lo, hi
+    h, scale, bias = normalize_height(fitted, 0.05)
+    assert float(h.min()) >= -1e-12 and float(h.max()) == pytest.approx(1.0)
+    torch.testing.assert_close(scale * h - bias, 0.05 * fitted, atol=1e-12, rtol=0)
 
 
 # --------------------------------------------------------------------------- atomicity

@@ -329,3 +329,21 @@ def test_the_height_map_is_sampled_plain_bilinear(gl_ctx, bumpy):
         assert height.filter == (moderngl.LINEAR, moderngl.LINEAR)
         assert height.anisotropy == 1.0
         assert albedo.filter[0] == moderngl.LINEAR_MIPMAP_LINEAR and albedo.anisotropy == 16.0
+
+
+@pytest.mark.gl
+def test_displacement_casts_shadows_of_its_displaced_mesh(gl_ctx, bumpy):
+    """The quad cannot shadow itself, its displaced mesh can: under ``shadows="auto"``
+    displacement's frame draws shadow maps of the displaced mesh and matches the twin,
+    which traces its rays against the same mesh; normal mapping draws none."""
+    auto = dataclasses.replace(SETTINGS, shadows="auto")
+    cam = camera()
+    want = twin(bumpy, cam, "displacement", auto)
+    assert psnr_peak(want[..., :3], twin(bumpy, cam, "displacement")[..., :3]) < 35.0
+    with Viewer(bumpy, SIZE, SIZE, auto, ctx=gl_ctx) as viewer:
+        got = viewer.render_rgba(cam, LIGHTS, "displacement")
+        assert viewer.last_info["shadows"] == "shadow maps (1024 px)"
+        assert viewer.last_info["shadow_maps"] == len(LIGHTS)
+        viewer.render_rgba(cam, LIGHTS, "normal")
+        assert viewer.last_info["shadows"] == "off" and viewer.last_info["shadow_maps"] == 0
+    assert psnr_peak(got[..., :3], want[..., :3]) >= 42.0

@@ -5,7 +5,8 @@ A package is one directory::
     material.glb     glTF 2.0 binary: the mesh (positions, normals, uv, TANGENT) and a
                      metallic-roughness PBR material approximating the model
                      (:mod:`invrender.export.gltf`)
-    height.png       16-bit grayscale height in [0, 1] (times ``height_scale``)
+    height.png       16-bit grayscale height in [0, 1] (the relief is
+                     ``height_scale · h − height_bias`` world units above the mesh)
     <param>.exr      one map per parameter of the shading model (its ``ParamSpec`` name:
                      ``albedo.exr`` [H, W, 3] and ``roughness.exr`` [H, W, 1] for the
                      default model, ``specular.exr`` and ``shininess.exr`` for Phong,
@@ -136,6 +137,9 @@ class Package:
         material: the model and all its constants.
         height_scale: world units of height 1.
         manifest: the parsed ``manifest.json``.
+        height_bias: the lecture notes' ``b``: the relief is ``height_scale · h − b``
+            world units above the mesh (viewers' default parallax bias; 0 in packages
+            that predate it).
         path: the package directory.
         compressed: block-compressed mip chains by map name (``albedo`` BC1,
             ``normal`` BC5, ...) where the package has them
@@ -149,6 +153,7 @@ class Package:
     manifest: dict
     path: Path | None = field(default=None)
     compressed: dict[str, CompressedMap] = field(default_factory=dict)
+    height_bias: float = 0.0
 
     @property
     def model(self) -> str:
@@ -271,7 +276,7 @@ def _check_alpha(arrays: Mapping[str, np.ndarray], alpha: AlphaSettings | None
 
 
 def _manifest(arrays: Mapping[str, np.ndarray], material: Material, height_scale: float,
-              mesh: Mesh, alpha: AlphaSettings | None,
+              height_bias: float, mesh: Mesh, alpha: AlphaSettings | None,
               compressed: Mapping[str, CompressedMap]) -> dict:
     spec = material.spec
     res = {k: [int(a.shape[0]), int(a.shape[1])] for k, a in arrays.items()}
@@ -286,6 +291,7 @@ def _manifest(arrays: Mapping[str, np.ndarray], material: Material, height_scale
         "model": material.model, "constants": dict(material.constants),
         "material": material.to_json(), "parameters": params,
         "diffuse_param": spec.diffuse_param, "height_scale": float(height_scale),
+        "height_bias": float(height_bias),
         "uv_scale": [su, sv], "resolution": res[main], "map_resolution": res,
         "maps": {k: {"file": map_file(k), "channels": int(a.shape[-1]), "role": roles[k]}
                  for k, a in arrays.items()},
@@ -297,8 +303,8 @@ def _manifest(arrays: Mapping[str, np.ndarray], material: Material, height_scale
                   "vt with v up",
             "albedo": "linear in the EXRs; sRGB 8-bit in the glb baseColorTexture",
             "roughness": "perceptual; GGX alpha = roughness^2; glb metallicRoughness G",
-            "height": "[0, 1] times height_scale world units, 1 = top; height.png is 16-bit "
-                      "linear",
+            "height": "h in [0, 1]; the relief is height_scale * h - height_bias world units "
+                      "above the mesh along its normal; height.png is 16-bit linear",
         },
         "normal_map": {"convention": NORMAL_CONVENTION,
                        "exr_encoding": "unit",  # normal.exr holds n itself
@@ -362,7 +368,7 @@ def _keep_foreign_files(out_dir: Path, stage: Path, ours: set[str]) -> None:
 
 
 def export_package(out_dir: str | os.PathLike, mesh: Mesh, maps: MapsLike,
-                   material: Material, height_scale: float, *,
+                   material: Material, height_scale: float, *, height_bias: float = 0.0,
                    alpha: AlphaSettings | None = None, compress: bool = False) -> dict:
     """Write a package (see the module docstring) into ``out_dir``, atomically.
 
@@ -380,6 +386,8 @@ def export_package(out_dir: str | os.PathLike, mesh: Mesh, maps: MapsLike,
             module docstring), as :func:`invrender.render.image.render` takes them.
         material: the model and its constants (all written, defaults included).
         height_scale: world units of height 1.
+        height_bias: the relief's offset ``b``: the surface is ``height_scale · h − b``
+            above the mesh (0: the mesh is the ``h = 0`` surface).
         alpha: how viewers apply the alpha map (``"blend"`` or ``"test"`` with its
             cutoff); None: blend where there is an alpha map.
         compress: also write BC1 copies of the colour parameters and a BC5 copy of the
@@ -400,6 +408,9 @@ def export_package(out_dir: str | os.PathLike, mesh: Mesh, maps: MapsLike,
     if isinstance(height_scale, bool) or not isinstance(height_scale, int | float) \
             or not math.isfinite(height_scale) or height_scale < 0:
         raise InvrenderError(f"height_scale must be a finite number >= 0, got {height_scale!r}")
+    if isinstance(height_bias, bool) or not isinstance(height_bias, int | float) \
+            or not math.isfinite(height_bias):
+        raise InvrenderError(f"height_bias must be a finite number, got {height_bias!r}")
     if out_dir.exists() and not out_dir.is_dir():
         raise InvrenderError(f"export target {out_dir} is a file; pass a directory path")
     if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / FILES["manifest"]).is_file():
@@ -408,7 +419,8 @@ def export_package(out_dir: str | os.PathLike, mesh: Mesh, maps: MapsLike,
     compressed = ({k: compress_map(arrays[k], fmt)
                    for k, fmt in compressible_maps(material.spec, list(arrays)).items()}
                   if compress else {})
-    manifest = _manifest(arrays, material, float(height_scale), mesh, alpha, compressed)
+    manifest = _manifest(arrays, material, float(height_scale), float(height_bias), mesh,
+                         alpha, compressed)
     with atomic_directory(out_dir) as stage:
         _write_all(stage, mesh, arrays, manifest, alpha, compressed)
         _keep_foreign_files(out_dir, stage, package_files(manifest))
@@ -535,6 +547,10 @@ def load_package(path: str | os.PathLike, *, compressed: bool = True) -> Package
     want = expected_channels(material.model)
     try:
         height_scale = float(_require(manifest, "height_scale", mpath))
+        height_bias = float(manifest.get("height_bias", 0.0))
+        if not (math.isfinite(height_scale) and height_scale >= 0 and math.isfinite(height_bias)):
+            raise ValueError(f"height_scale {height_scale} or height_bias {height_bias} is "
+                             "not finite (or the scale is negative)")
         listed = {str(k): str(f) for k, f in dict(files["maps"]).items()}
         mesh_file, glb_file = str(files["mesh"]), str(files["glb"])
         png_file = str(files["height_png"])
@@ -561,7 +577,7 @@ def load_package(path: str | os.PathLike, *, compressed: bool = True) -> Package
     _check_magic(root / glb_file, b"glTF", "glTF binary (.glb)")
     _check_magic(root / png_file, b"\x89PNG\r\n\x1a\n", "PNG")
     return Package(mesh=mesh, maps=maps, material=material, height_scale=height_scale,
-                   manifest=manifest, path=root,
+                   manifest=manifest, path=root, height_bias=height_bias,
                    compressed=read_compressed(root, manifest, mpath,
                                               {k: tuple(v.shape[:2]) for k, v in maps.items()})
                    if compressed else {})

@@ -140,6 +140,8 @@ class Technique:
             (:func:`~invrender.mapping.relief.relief_visibility`) from the hit.
         displaces: the geometry itself is displaced (subdivided and moved by the height)
             before ``surface`` runs on it.
+        march: the eye ray's march through the relief (``"steep"``, ``"pom"`` or
+            ``"relief"``, :func:`~invrender.mapping.relief.march`); None: no march.
     """
 
     name: str
@@ -149,6 +151,7 @@ class Technique:
     needs_height: bool = False
     self_shadow: bool = False
     displaces: bool = False
+    march: str | None = None
 
 
 TECHNIQUES: dict[str, Technique] = {}
@@ -224,16 +227,18 @@ register_technique(Technique("parallax", "technique_parallax.glsl",
                              _parallax, needs_height=True))
 register_technique(Technique("steep", "technique_steep.glsl",
                              "steep parallax mapping (linear search of the height field)",
-                             _marched("steep"), needs_height=True))
+                             _marched("steep"), needs_height=True, march="steep"))
 register_technique(Technique("pom", "technique_pom.glsl",
                              "parallax occlusion mapping (linear search, interpolation of "
-                             "the last two layers)", _marched("pom"), needs_height=True))
+                             "the last two layers)", _marched("pom"), needs_height=True,
+                             march="pom"))
 register_technique(Technique("relief", "technique_relief.glsl",
                              "relief mapping (linear then binary search)", _marched("relief"),
-                             needs_height=True))
+                             needs_height=True, march="relief"))
 register_technique(Technique("relief_shadow", "technique_relief_shadow.glsl",
                              "relief mapping with soft self-shadowing toward each light",
-                             _marched("relief"), needs_height=True, self_shadow=True))
+                             _marched("relief"), needs_height=True, self_shadow=True,
+                             march="relief"))
 register_technique(Technique("displacement", "technique_normal.glsl",
                              "displacement mapping: subdivided, displaced geometry, then "
                              "normal mapping", _normal, needs_height=True, displaces=True))

@@ -42,6 +42,8 @@ class GBuffer:
         face_normal: ``[N, 3]`` unit geometric normal of the sample's triangle.
         coverage: ``[H·W]`` fraction of each pixel's samples on the mesh.
         height, width: the image size; supersample: ``s``.
+        sample: ``[N]`` int64 sub-pixel sample ``row · W·s + col`` of the ``s``-times
+            larger grid (which samples of two G-buffers of one camera coincide).
     """
 
     pixel: torch.Tensor
@@ -57,6 +59,7 @@ class GBuffer:
     height: int
     width: int
     supersample: int
+    sample: torch.Tensor
 
     @property
     def num_samples(self) -> int:
@@ -75,6 +78,33 @@ class GBuffer:
     def points(self) -> SurfacePoints:
         """The samples as :class:`~invrender.render.core.SurfacePoints`."""
         return SurfacePoints(self.position, self.view_dir, self.frame, self.face_normal)
+
+    def rows(self, index: torch.Tensor) -> GBuffer:
+        """The samples ``index`` (``[M]`` int64 or ``[N]`` bool), coverage recounted."""
+        return self.merged(self, index)
+
+    @staticmethod
+    def merged(first: GBuffer, keep_first: torch.Tensor, second: GBuffer | None = None,
+               keep_second: torch.Tensor | None = None) -> GBuffer:
+        """The samples ``keep_first`` of ``first`` followed by ``keep_second`` of
+        ``second`` (a G-buffer of the same camera and ``s``), coverage recounted."""
+        parts = [(first, keep_first)] + ([] if second is None else [(second, keep_second)])
+
+        def cat(get):
+            return torch.cat([get(g)[k] for g, k in parts])
+
+        pixel = cat(lambda g: g.pixel)
+        frame = SurfaceFrame(cat(lambda g: g.frame.normal), cat(lambda g: g.frame.tangent),
+                             cat(lambda g: g.frame.bitangent))
+        position = cat(lambda g: g.position)
+        coverage = torch.zeros_like(first.coverage).index_add_(
+            0, pixel, torch.full((len(pixel),), first.weight, dtype=first.coverage.dtype,
+                                 device=pixel.device))
+        return GBuffer(pixel, cat(lambda g: g.face), cat(lambda g: g.bary),
+                       cat(lambda g: g.uv), cat(lambda g: g.uv_grad), position,
+                       cat(lambda g: g.view_dir), frame, cat(lambda g: g.face_normal),
+                       coverage, first.height, first.width, first.supersample,
+                       cat(lambda g: g.sample))
 
     def interpolate(self, vertex_values: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
         """Per-vertex values ``[V, C]`` at the samples ``[N, C]`` (barycentric)."""
@@ -111,7 +141,7 @@ def _gbuffer(mesh: Mesh, rast: Rasterization, camera: Camera, s: int, pos: torch
     coverage = torch.zeros(camera.height * camera.width, dtype=dtype, device=device).index_add_(
         0, pixel, torch.full((len(pixel),), 1.0 / (s * s), dtype=dtype, device=device))
     return GBuffer(pixel, face, bary, a[:, 0:2], uv_grad, p, safe_normalize(eye - p), frame,
-                   geo.to(dtype), coverage, camera.height, camera.width, s)
+                   geo.to(dtype), coverage, camera.height, camera.width, s, idx)
 
 
 def build_gbuffer(mesh: Mesh, camera: Camera, supersample: int = 2, *,

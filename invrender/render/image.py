@@ -18,8 +18,11 @@ torch side of the viewer's techniques. Beyond what the fit needs it has:
 - **Mapping techniques** (``mapping``, :class:`~invrender.mapping.techniques.SurfaceMapping`):
   the PyTorch twins of the viewer's techniques (normal, parallax, steep parallax, POM,
   relief, relief with self-shadowing, displacement), with the march settings of
-  ``settings.relief``; every map is read at the technique's uv. Without ``mapping``
-  the normal map (when given) is applied: technique ``normal``.
+  ``settings.relief``; every map is read at the technique's uv. The marching ones also
+  draw the relief layer's top shell where ``settings.relief.silhouettes`` asks
+  (:mod:`invrender.mapping.silhouette`): its samples that meet the relief inside the uv
+  layout replace the base's at the same sub-pixel sample. Without ``mapping`` the
+  normal map (when given) is applied: technique ``normal``.
 
 Pixels are box-filtered from ``supersample²`` stratified samples (Mitsuba's box
 filter); shadows are traced where the mesh can shadow itself
@@ -36,7 +39,14 @@ import torch
 from invrender.mapping.displace import displaced_mesh, subdivision_levels
 from invrender.mapping.frame import surface_frame, to_tangent
 from invrender.mapping.metric import vertex_uv_metric
-from invrender.mapping.relief import HeightRay, relief_visibility
+from invrender.mapping.relief import HeightRay, height_ray, march, relief_visibility
+from invrender.mapping.silhouette import (
+    chart_mask,
+    draws_silhouettes,
+    inside_chart,
+    shell_offset,
+    shell_to_base,
+)
 from invrender.mapping.techniques import (
     SurfaceHit,
     SurfaceMapping,
@@ -46,7 +56,7 @@ from invrender.mapping.techniques import (
 )
 from invrender.ops.texture import sample
 from invrender.render.core import SurfacePoints, classic_ambient, look_up, shade_points
-from invrender.render.gbuffer import build_gbuffer, resolve
+from invrender.render.gbuffer import GBuffer, build_gbuffer, resolve
 from invrender.render.visibility import occluder_for
 from invrender.scene.camera import Camera
 from invrender.scene.lights import Light
@@ -94,27 +104,66 @@ def _texels(material: Material, maps: Mapping, uv: torch.Tensor, uv_grad: torch.
                    [p.channels for p in spec.params] + [3], uv, uv_grad, settings)
 
 
+def _height_lookup(maps: Mapping, settings: RenderSettings, dtype: torch.dtype):
+    """The height map's bilinear lookup ``uv [N, 2] -> [N, 1]`` at level 0 (None: none)."""
+    height_map = maps.get("height")
+    if height_map is None:
+        return None
+    return lambda uv: sample(height_map.to(dtype), uv, filter="linear",
+                             wrap=settings.texture.wrap)[..., :1]
+
+
+def _sample_metric(mesh: Mesh, gb: GBuffer) -> torch.Tensor:
+    """``[N, 2, 2]`` the surface metric ``P`` at the samples (per-vertex, interpolated)."""
+    return gb.interpolate(vertex_uv_metric(mesh).to(gb.uv.device, gb.uv.dtype),
+                          mesh.faces).view(-1, 2, 2)
+
+
 def _surface(mesh: Mesh, gb, maps: Mapping, settings: RenderSettings, tech: Technique,
              mapping: SurfaceMapping) -> tuple[SurfaceHit, SurfaceQuery]:
     """The technique's twin at the samples of ``gb``."""
     dtype = gb.uv.dtype
-    metric = gb.interpolate(vertex_uv_metric(mesh).to(gb.uv.device, dtype),
-                            mesh.faces).view(-1, 2, 2)
-    wrap = settings.texture.wrap
     normal_map = maps.get("normal")
-    height_map = maps.get("height")
 
     def normals(uv: torch.Tensor) -> torch.Tensor:
         if normal_map is None:
             return torch.tensor([0.0, 0.0, 1.0], dtype=dtype, device=uv.device).expand(len(uv), 3)
         return look_up(normal_map.to(dtype), uv, gb.uv_grad, settings.texture)[:, :3]
 
-    heights = None if height_map is None else (
-        lambda uv: sample(height_map.to(dtype), uv, filter="linear", wrap=wrap)[..., :1])
-    query = SurfaceQuery(gb.uv, gb.frame, gb.view_dir, normals, heights, metric,
+    query = SurfaceQuery(gb.uv, gb.frame, gb.view_dir, normals,
+                         _height_lookup(maps, settings, dtype), _sample_metric(mesh, gb),
                          float(mapping.height_scale), float(mapping.parallax_bias),
                          settings.relief)
     return tech.surface(query), query
+
+
+def _with_shell(mesh: Mesh, camera: Camera, gb: GBuffer, maps: Mapping,
+                settings: RenderSettings, tech: Technique, mapping: SurfaceMapping
+                ) -> GBuffer:
+    """``gb`` with the samples of the relief layer's top shell that meet the relief
+    inside the uv layout in place of the base's (:mod:`invrender.mapping.silhouette`),
+    moved to where their eye rays cross the base plane."""
+    offset = shell_offset(mapping.height_scale, mapping.parallax_bias)
+    if offset <= 0 or not draws_silhouettes(settings.relief.silhouettes, mesh):
+        return gb
+    dtype = gb.uv.dtype
+    normals = safe_normalize(mesh.normals.to(mesh.positions.dtype))
+    shell = build_gbuffer(mesh, camera, settings.supersample,
+                          positions=mesh.positions + offset * normals)
+    heights = _height_lookup(maps, settings, dtype)
+    ray = height_ray(shell.frame, shell.view_dir, shell.uv, _sample_metric(mesh, shell),
+                     heights, mapping.height_scale, mapping.parallax_bias)
+    uv0, p0 = shell_to_base(shell.uv, shell.position, shell.view_dir, ray.slope, ray.view_z,
+                            offset)
+    with torch.no_grad():
+        base_ray = HeightRay(uv0, ray.slope, ray.view_z, heights, mapping.height_scale,
+                             mapping.parallax_bias)
+        hit_uv, _ = march(base_ray, settings.relief, tech.march)
+        size = tuple(int(x) for x in maps["height"].shape[:2])
+        keep = inside_chart(hit_uv, chart_mask(mesh, size))
+    shell = dataclasses.replace(shell, uv=uv0, position=p0)
+    covered = torch.isin(gb.sample, shell.sample[keep])
+    return GBuffer.merged(shell, keep, gb, ~covered)
 
 
 def _relief_occlusion(base: Occlusion | None, hit: SurfaceHit, query: SurfaceQuery,
@@ -218,6 +267,8 @@ def render(mesh: Mesh, camera: Camera, lights: Sequence[Light], material: Materi
         raise ValueError(f"alpha mode {alpha.mode!r} needs maps['alpha'] [H, W, 1]")
     mesh, technique = _technique(mesh, maps, settings, mapping)
     gb = build_gbuffer(mesh, camera, settings.supersample)
+    if technique is not None and technique[0].march is not None:
+        gb = _with_shell(mesh, camera, gb, maps, settings, *technique)
     dtype, dev = gb.uv.dtype, gb.uv.device
     eye = torch.as_tensor(camera.position, dtype=dtype, device=dev)
     rad, uv = _radiance(mesh, gb, eye, material, maps, lights, settings, mapping.frequency,

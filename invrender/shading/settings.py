@@ -103,11 +103,17 @@ class ReliefSettings:
     texels_per_edge: float = setting(1.0, "displacement: subdivide until no triangle edge "
                                      "spans more than this many height-map texels",
                                      min=0.05, max=64.0)
+    silhouettes: str = setting("auto", "the marching techniques also drawn on the relief "
+                               "layer's top shell, so relief standing above the mesh's open "
+                               "borders shows past its outline "
+                               "(invrender.mapping.silhouette): 'auto' (planar meshes with uv "
+                               "in [0, 1]), 'on' or 'off'", choices=["auto", "on", "off"])
 
     def __post_init__(self) -> None:
         _check_numbers(self, ("min_layers", "max_layers", "refine_steps", "shadow_layers"),
                        integer=True)
         _check_numbers(self, ("shadow_sharpness", "texels_per_edge"), integer=False)
+        _check_range(self, "silhouettes")
         if self.min_layers > self.max_layers:
             raise InvrenderError(f"ReliefSettings.min_layers ({self.min_layers}) must be <= "
                                  f"max_layers ({self.max_layers})")

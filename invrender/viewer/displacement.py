@@ -144,7 +144,8 @@ class DisplacedGeometry:
 
     Attributes:
         vbo: the buffer (:data:`VERTEX_LAYOUT`), None before :meth:`update`;
-        vertices: its vertex count; path: the path it was built for.
+        vertices: its vertex count; path: the path it was built for;
+        built: the mesh in the buffer; key: what it was built from.
     """
 
     def __init__(self, ctx: Any, mesh: Mesh, height: torch.Tensor) -> None:
@@ -154,7 +155,8 @@ class DisplacedGeometry:
         self.vbo: Any = None
         self.vertices = 0
         self.path: str | None = None
-        self._key: tuple | None = None
+        self.built: Mesh | None = None
+        self.key: tuple | None = None
 
     def update(self, path: str, height_scale: float, bias: float, relief: ReliefSettings,
                wrap: str) -> bool:
@@ -164,7 +166,7 @@ class DisplacedGeometry:
         tpe = float(relief.texels_per_edge)
         key = ((path, tpe) if path == "tessellation" else
                (path, tpe, float(height_scale), float(bias), wrap))
-        if key == self._key:
+        if key == self.key:
             return False
         size = (int(self.height.shape[0]), int(self.height.shape[1]))
         if path == "tessellation":
@@ -177,7 +179,7 @@ class DisplacedGeometry:
         data = vertex_data(mesh)
         self.release()
         self.vbo = self.ctx.buffer(data.tobytes())
-        self.vertices, self.path, self._key = len(data), path, key
+        self.vertices, self.path, self.key, self.built = len(data), path, key, mesh
         return True
 
     def release(self) -> None:
@@ -185,7 +187,7 @@ class DisplacedGeometry:
         if self.vbo is not None:
             self.vbo.release()
             self.vbo = None
-        self._key = None
+        self.key = None
 
 
 class Geometry:
@@ -210,6 +212,8 @@ class Geometry:
         self.radius += abs(package.height_scale)
         self._tessellation = can_tessellate(ctx)
         self._displaced: DisplacedGeometry | None = None
+        self._caster: DisplacedGeometry | None = None  # displacement's shadow-map geometry
+        self._can_shadow: dict[Any, bool] = {}  # can_self_shadow by caster key (mesh: None)
         self._vaos: dict[tuple, Any] = {}
 
     def rescale(self, package: Package) -> None:
@@ -273,14 +277,41 @@ class Geometry:
         self.ctx.patch_vertices = 3
         return self._vaos[key], moderngl.PATCHES, count
 
+    def caster(self, tech: Technique, bias: float, settings: RenderSettings
+               ) -> DisplacedGeometry | None:
+        """What the shadow maps of ``tech`` hold where it is not the mesh itself:
+        displacement's displaced mesh (the CPU subdivision, whichever path draws the
+        frame); None for the other techniques."""
+        if not tech.displaces:
+            return None
+        if self._caster is None:
+            self._caster = DisplacedGeometry(self.ctx, self.package.mesh,
+                                             self.package.maps["height"])
+        self._caster.update(DISPLACEMENT_PATHS[1], self.package.height_scale, bias,
+                            settings.relief, settings.texture.wrap)
+        return self._caster
+
+    def can_shadow(self, tech: Technique, bias: float, settings: RenderSettings) -> bool:
+        """Whether the geometry ``tech`` draws can shadow itself (cached;
+        :func:`~invrender.render.visibility.can_self_shadow`)."""
+        from invrender.render.visibility import can_self_shadow
+
+        caster = self.caster(tech, bias, settings)
+        key = None if caster is None else caster.key
+        if key not in self._can_shadow:
+            mesh = self.package.mesh if caster is None else caster.built
+            self._can_shadow[key] = can_self_shadow(mesh)
+        return self._can_shadow[key]
+
     def release(self) -> None:
         """Free the buffers and vertex arrays."""
         for vao in self._vaos.values():
             vao.release()
         self._vaos = {}
-        if self._displaced is not None:
-            self._displaced.release()
-            self._displaced = None
+        for name in ("_displaced", "_caster"):
+            if getattr(self, name) is not None:
+                getattr(self, name).release()
+                setattr(self, name, None)
         if self.vbo is not None:
             self.vbo.release()
             self.vbo = None

@@ -63,7 +63,9 @@ the surface metric per fragment: each vertex carries
 
 Mapping techniques (:data:`~invrender.mapping.techniques.TECHNIQUES`): the marching ones
 (steep, pom, relief, relief_shadow; ``shaders/relief.glsl``) read ``settings.relief``
-as uniforms each frame and light the hit where the eye ray meets the relief;
+as uniforms each frame and light the hit where the eye ray meets the relief; where
+``settings.relief.silhouettes`` asks they draw the relief layer's top shell first
+(``u_shell``, :mod:`invrender.mapping.silhouette`), then the mesh behind it;
 ``relief_shadow`` compiles with ``#define RELIEF_SHADOW 1`` (its self-shadow dims every
 light sample); displacement draws displaced geometry (:mod:`invrender.viewer.displacement`:
 tessellation shaders, or the same subdivision on the CPU). A technique that needs the
@@ -85,7 +87,13 @@ import numpy as np
 
 from invrender.errors import InvrenderError
 from invrender.export.package import Package
-from invrender.mapping.techniques import SurfaceMapping, Technique, get_technique, resolve_technique
+from invrender.mapping.techniques import (
+    TECHNIQUES,
+    SurfaceMapping,
+    Technique,
+    get_technique,
+    resolve_technique,
+)
 from invrender.scene.camera import Camera
 from invrender.scene.lights import Light
 from invrender.shading.settings import AlphaSettings, RenderSettings, grid_size
@@ -106,11 +114,11 @@ from invrender.viewer.glsl import (
     pack_lights,
     viewer_spec,
 )
+from invrender.viewer.layers import Shell, draw_surface
 from invrender.viewer.shadows import (
     DEFAULT_SHADOW_MAP_SIZE,
     ShadowMaps,
     ShadowUniforms,
-    wants_shadows,
 )
 from invrender.viewer.textures import apply_filter, upload_maps
 
@@ -157,8 +165,9 @@ class Viewer:
             and the driver decodes them (:func:`~invrender.viewer.textures.upload_maps`;
             :attr:`texture_formats` and ``last_info["textures"]`` say what was used).
 
-    ``parallax_bias`` (the lecture notes' ``b`` in ``h_n = s·h − b``, default 0: the
-    mesh is the ``height = 0`` surface) is a uniform and may be set between frames;
+    ``parallax_bias`` (the lecture notes' ``b`` in ``h_n = s·h − b``; starts at the
+    package's ``height_bias``, 0 in most: the mesh is the ``height = 0`` surface) is a
+    uniform and may be set between frames;
     :attr:`tessellation` picks displacement's path. ``last_info`` holds the timings of
     the latest frame (``draw_ms``: the shadow pass, the draw and ``glFinish``;
     ``frame_ms``: also readback and downsampling; ``shadow_ms``: the shadow pass alone,
@@ -179,7 +188,6 @@ class Viewer:
         self._shadow_maps: ShadowMaps | None = None
         self._shadow_timer: Any = None  # GL time query of the shadow pass
         self._shadow_count = 0
-        self._can_shadow: bool | None = None  # can_self_shadow(mesh), computed once
         self.spec = viewer_spec(package.model)
         SurfaceMapping("normal", package.height_scale)  # a finite height_scale >= 0
         self._heights = height_range(package)
@@ -188,7 +196,7 @@ class Viewer:
         self.package = package
         self.width, self.height = int(width), int(height)
         self.max_lights = int(max_lights)
-        self.parallax_bias = 0.0
+        self.parallax_bias = float(package.height_bias)
         self.constants = dict(package.constants)
         self._settings = self._check_settings(settings)
         # texture units: geometry, alpha, light map, then the model's parameters
@@ -196,6 +204,7 @@ class Viewer:
         self._units.update({p.name: len(_GEOMETRY_SAMPLERS) + k
                             for k, p in enumerate(self.spec.params)})
         self._shadow_unit = len(self._units)
+        self._chart_unit = self._shadow_unit + 1
         self._own_ctx = ctx is None
         self.ctx = create_gl_context("egl") if ctx is None else ctx
         # keyed by (technique, shadows drawn, geometry path): one each, whatever the lights
@@ -207,6 +216,8 @@ class Viewer:
         self.last_info: dict[str, Any] = {}
         try:
             self._geometry = Geometry(self.ctx, package)
+            self._shell = Shell(self.ctx, package.mesh,
+                                tuple(int(x) for x in package.maps["height"].shape[:2]))
             self._textures, self.texture_formats, self.compressed_note = upload_maps(
                 self.ctx, package, self._units, compressed_textures)
             self._mipmapped = {k for k, f in self.texture_formats.items() if f != "float"}
@@ -263,12 +274,18 @@ class Viewer:
 
     @property
     def shadows_enabled(self) -> bool:
-        """Whether the next frame draws shadow maps (``settings.shadows``: ``"on"``, or
-        ``"auto"`` on a mesh that can shadow itself)."""
-        mode = self._settings.shadows
-        if mode == "auto" and self._can_shadow is None:
-            self._can_shadow = wants_shadows(self.package.mesh, "auto")
-        return wants_shadows(self.package.mesh, mode, self._can_shadow)
+        """Whether a frame of the mesh itself draws shadow maps (:meth:`shadows_for`)."""
+        return self.shadows_for(TECHNIQUES["normal"])
+
+    def shadows_for(self, tech: Technique, bias: float | None = None) -> bool:
+        """Whether a frame of ``tech`` draws shadow maps: under ``"auto"``, where the
+        geometry it draws can shadow itself (displacement: its displaced mesh, with
+        ``bias``, default :attr:`parallax_bias`)."""
+        if self._settings.shadows != "auto":
+            return self._settings.shadows == "on"
+        drawn = self.drawn_technique(tech.name)
+        return self._geometry.can_shadow(drawn, self.parallax_bias if bias is None else bias,
+                                         self._settings)
 
     @property
     def shadow_description(self) -> str:
@@ -320,10 +337,10 @@ class Viewer:
 
     def program(self, technique: str) -> Any:
         """The compiled program of ``technique`` under the current settings (compiled on
-        first use; with the shadow lookups where :attr:`shadows_enabled`; displacement's
+        first use; with the shadow lookups where :meth:`shadows_for`; displacement's
         with tessellation stages where :attr:`tessellation`)."""
         tech = get_technique(technique)
-        key = (tech.name, self.shadows_enabled, self._geometry.path(tech))
+        key = (tech.name, self.shadows_for(tech), self._geometry.path(tech))
         if key in self._programs:
             return self._programs[key]
         defines = {"MAX_LIGHTS": self.max_lights, "ALPHA_MODE": ALPHA_CODES[self.alpha.mode],
@@ -348,6 +365,7 @@ class Viewer:
             sampler = f"u_{name}" if name in _GEOMETRY_SAMPLERS else f"u_map_{name}"
             self._set_if(prog, sampler, unit)
         self._set_if(prog, "u_shadow_maps", self._shadow_unit)
+        self._set_if(prog, "u_chart", self._chart_unit)
         for name, value in self.constants.items():
             self._set_if(prog, f"u_c_{name}", float(value))
         self._set_if(prog, "u_alpha_cutoff", float(self.alpha.cutoff))
@@ -387,16 +405,15 @@ class Viewer:
             technique: a key of :data:`invrender.mapping.techniques.TECHNIQUES` (drawn as
                 :meth:`drawn_technique` says).
         """
-        import moderngl
 
         tech = self.drawn_technique(technique)
         bias = SurfaceMapping(tech.name, self.package.height_scale,
                               self.parallax_bias).parallax_bias  # finite, else one line
         prog = self.program(tech.name)
-        self._shadow_pass(lights).upload(prog)
+        self._shadow_pass(lights, tech, bias).upload(prog)
         cam = fit_camera(camera, self.width, self.height)
         geo = self._geometry
-        near, far = geo.clip_planes(cam, abs(bias))
+        near, far = geo.clip_planes(cam, abs(bias) + self.package.height_scale)
         prog["u_world_to_clip"].write(cam.world_to_clip(near, far).T.astype("f4").tobytes())
         self._set_if(prog, "u_eye", tuple(float(x) for x in cam.position))
         self._set_if(prog, "u_parallax_bias", float(bias))
@@ -405,17 +422,18 @@ class Viewer:
         self._set_lights(prog, lights)
         for name, tex in self._textures.items():
             tex.use(location=self._units[name])
-        key = (tech.name, self.shadows_enabled, geo.path(tech))
+        key = (tech.name, self.shadows_for(tech, bias), geo.path(tech))
         vao, mode, count = geo.vertex_array(key, prog, tech, bias, self._settings)
+        shell = self._shell.offset(tech, self.package.height_scale, bias,
+                                   self._settings.relief.silhouettes)
+        if shell > 0:
+            self._shell.bind(self._chart_unit)
         self.fbo.use()
         s = self.supersample
         self.ctx.viewport = (0, 0, self.width * s, self.height * s)
         self.fbo.clear(*self._settings.background, 0.0, depth=1.0)
-        self.ctx.enable_only(moderngl.DEPTH_TEST)  # no culling: back faces shade dark
-        if self.alpha.mode != "blend":
-            vao.render(mode, vertices=count)
-            return
-        self._draw_blended(vao, mode, count)
+        draw_surface(self.ctx, self.fbo, prog, vao, mode, count, shell,
+                     self.alpha.mode == "blend")
 
     def _set_relief(self, prog: Any) -> None:
         """``settings.relief`` as the uniforms of ``shaders/relief.glsl`` and
@@ -452,10 +470,12 @@ class Viewer:
             self._shadow_maps = None
         self._shadow_map_size = int(size)
 
-    def _shadow_pass(self, lights: Sequence[Light]) -> ShadowUniforms:
-        """Draw the shadow maps of ``lights`` when shadows are on (and bind them)."""
+    def _shadow_pass(self, lights: Sequence[Light], tech: Technique, bias: float
+                     ) -> ShadowUniforms:
+        """Draw the shadow maps of ``lights`` for a frame of ``tech`` when it has
+        shadows (and bind them)."""
         self._shadow_count = 0
-        if not self.shadows_enabled:
+        if not self.shadows_for(tech, bias):
             return ShadowUniforms.none(self.max_lights)
         if self._shadow_maps is None:
             geo = self._geometry
@@ -464,36 +484,14 @@ class Viewer:
                 self.shadow_map_size, (geo.center, geo.radius), self.max_lights)
             self._shadow_timer = self.ctx.query(time=True)
         pack_lights(lights, self.max_lights)  # the same checks as the frame's lights
+        caster = self._geometry.caster(tech, bias, self._settings)
         with self._shadow_timer:
-            uniforms = self._shadow_maps.render(lights)
+            uniforms = self._shadow_maps.render(
+                lights, None if caster is None else (caster.vbo, caster.vertices))
         if self._shadow_maps.texture is not None:
             self._shadow_maps.texture.use(location=self._shadow_unit)
         self._shadow_count = uniforms.maps
         return uniforms
-
-    def _draw_blended(self, vao: Any, mode: int, count: int) -> None:
-        """A depth pre-pass keeps the nearest surface of each sample; it alone is then
-        composited over the background (premultiplied "over"). moderngl applies a
-        framebuffer's masks when it is bound: hence the ``use()`` calls."""
-        import moderngl
-
-        self.fbo.color_mask = (False, False, False, False)
-        self.fbo.use()
-        vao.render(mode, vertices=count)
-        self.fbo.color_mask = (True, True, True, True)
-        self.fbo.depth_mask = False
-        self.fbo.use()
-        self.ctx.depth_func = "<="
-        self.ctx.enable_only(moderngl.DEPTH_TEST | moderngl.BLEND)
-        self.ctx.blend_func = moderngl.ONE, moderngl.ONE_MINUS_SRC_ALPHA
-        try:
-            vao.render(mode, vertices=count)
-        finally:
-            self.fbo.color_mask = (True, True, True, True)
-            self.fbo.depth_mask = True
-            self.fbo.use()
-            self.ctx.depth_func = "<"
-            self.ctx.enable_only(moderngl.DEPTH_TEST)
 
     def _read_image(self) -> np.ndarray:
         """The framebuffer as ``[H·s, W·s, 4]`` float32, row 0 at the top: the one
@@ -528,7 +526,8 @@ class Viewer:
                           "width": self.width, "height": self.height,
                           "supersample": s, "lights": len(lights),
                           "light_types": sorted({getattr(lt, "type", "?") for lt in lights}),
-                          "shadows": self.shadow_description,
+                          "shadows": (f"shadow maps ({self.shadow_map_size} px)"
+                                      if self.shadows_for(drawn) else "off"),
                           "shadow_maps": self._shadow_count, "shadow_ms": shadow_ms,
                           "textures": dict(self.texture_formats),
                           "compressed_fallback": self.compressed_note,
@@ -583,6 +582,8 @@ class Viewer:
                 obj.release()
             setattr(self, group, {})
         self._release_framebuffer()
+        if getattr(self, "_shell", None) is not None:
+            self._shell.release()
         if getattr(self, "_shadow_maps", None) is not None:
             self._shadow_maps.release()
             self._shadow_maps = None

@@ -1,9 +1,11 @@
 """Shadow maps of the viewer: :class:`ShadowMaps` renders one map per light before the
 frame, and hands the fragment shader what ``shaders/shadows.glsl`` reads.
 
-When (:func:`wants_shadows`, the rule of :func:`invrender.render.visibility.occluder_for`):
-``RenderSettings.shadows == "off"``: none; ``"on"``: always; ``"auto"``: where
-:func:`~invrender.render.visibility.can_self_shadow` says the mesh can shadow itself.
+When (:meth:`Viewer.shadows_for <invrender.viewer.renderer.Viewer.shadows_for>`, the
+rule of :func:`invrender.render.visibility.occluder_for`): ``RenderSettings.shadows ==
+"off"``: none; ``"on"``: always; ``"auto"``: where
+:func:`~invrender.render.visibility.can_self_shadow` says the geometry drawn can shadow
+itself.
 
 What (layout in ``shaders/shadow_space.glsl``): one R32F 2D texture array of
 ``size × size`` layers, no depth buffer (layers are cleared to a huge distance and drawn
@@ -19,11 +21,14 @@ the light being drawn (``gl_Layer``), one draw per light:
 - ambient light: no map, no occlusion (the PyTorch side and Mitsuba occlude the
   environment samples too).
 
-Alpha maps do not cut holes in the shadows (the PyTorch side's rays ignore them too),
-and the maps hold the base mesh: neither a parallax-marched relief nor the displaced
-geometry of the ``displacement`` technique (:mod:`invrender.viewer.displacement`; the
-PyTorch twin traces its shadow rays against the displaced mesh). The shader arrays
-have ``MAX_LIGHTS`` rows whatever the mix of lights: nothing is recompiled.
+Alpha maps do not cut holes in the shadows (the PyTorch side's rays ignore them too).
+The maps hold the geometry drawn: the mesh, or for the ``displacement`` technique its
+displaced mesh (:meth:`~invrender.viewer.displacement.Geometry.caster`, the CPU
+subdivision also where the frame tessellates; the PyTorch twin traces its shadow rays
+against the same displaced mesh, and ``"auto"`` asks whether that mesh can shadow
+itself). A parallax-marched relief is not in them: ``relief_shadow`` shadows itself
+by its own march. The shader arrays have ``MAX_LIGHTS`` rows whatever the mix of
+lights: nothing is recompiled.
 """
 
 from __future__ import annotations
@@ -47,30 +52,15 @@ from invrender.scene.lights import (
     SphereLight,
     SphereVolumeLight,
 )
-from invrender.scene.mesh import Mesh
 from invrender.viewer.glsl import assemble_shader
 
-__all__ = ["DEFAULT_SHADOW_MAP_SIZE", "ShadowMaps", "ShadowUniforms", "wants_shadows",
+__all__ = ["DEFAULT_SHADOW_MAP_SIZE", "ShadowMaps", "ShadowUniforms",
            "light_size", "ortho_matrix", "light_centre"]
 
 DEFAULT_SHADOW_MAP_SIZE = 1024
 #: What every layer is cleared to (no surface in that direction).
 _FAR = 1e30
 _CUBE_LAYERS = 6
-
-
-def wants_shadows(mesh: Mesh, mode: str, can_shadow: bool | None = None) -> bool:
-    """Whether ``RenderSettings.shadows == mode`` asks for shadows on ``mesh``
-    (``can_shadow``: a cached :func:`~invrender.render.visibility.can_self_shadow`)."""
-    if mode == "off":
-        return False
-    if mode == "on":
-        return True
-    if can_shadow is None:
-        from invrender.render.visibility import can_self_shadow
-
-        can_shadow = can_self_shadow(mesh)
-    return bool(can_shadow)
 
 
 def light_size(light: Light) -> float:
@@ -191,13 +181,18 @@ class ShadowMaps:
         fs, _ = assemble_shader("shadow.frag.glsl")
         self._texture: Any = None
         self._fbo: Any = None
+        self._stride = stride
         self.prog = ctx.program(vertex_shader=vs, geometry_shader=gs, fragment_shader=fs)
         try:
-            self.vao = ctx.vertex_array(self.prog, [(vbo, f"3f {4 * (stride - 3)}x",
-                                                     "in_position")])
+            self.vao = self._vertex_array(vbo)
         except BaseException:
             self.prog.release()
             raise
+        self._other: tuple[Any, Any] | None = None  # (buffer, vertex array) of a caster
+
+    def _vertex_array(self, vbo: Any) -> Any:
+        return self.ctx.vertex_array(self.prog, [(vbo, f"3f {4 * (self._stride - 3)}x",
+                                                  "in_position")])
 
     @property
     def texture(self) -> Any:
@@ -232,10 +227,21 @@ class ShadowMaps:
         self._texture.repeat_x = self._texture.repeat_y = False
         self._fbo = self.ctx.framebuffer(color_attachments=[self._texture])
 
-    def render(self, lights: Sequence[Light]) -> ShadowUniforms:
+    def render(self, lights: Sequence[Light], caster: tuple[Any, int] | None = None
+               ) -> ShadowUniforms:
         """Draw the maps of ``lights`` (the frame's, in the order packed) and return the
-        uniforms of the fragment shader. Leaves blending off, with ``FUNC_ADD``."""
+        uniforms of the fragment shader; ``caster``: ``(buffer, vertices)`` of geometry
+        to draw instead of the viewer's mesh (same layout). Leaves blending off, with
+        ``FUNC_ADD``."""
         import moderngl
+
+        vao, vertices = self.vao, self._vertices
+        if caster is not None:
+            if self._other is None or self._other[0] is not caster[0]:
+                if self._other is not None:
+                    self._other[1].release()
+                self._other = (caster[0], self._vertex_array(caster[0]))
+            vao, vertices = self._other[1], int(caster[1])
 
         first = self._layers(lights)
         total = max((f + (1 if isinstance(lt, DirectionalLight) else _CUBE_LAYERS)
@@ -253,6 +259,7 @@ class ShadowMaps:
             for k, (lt, layer) in enumerate(zip(lights, first, strict=True)):
                 if layer >= 0:
                     self._draw_light(lt, layer, uniforms, k)
+                    vao.render(moderngl.TRIANGLES, vertices=vertices)
         finally:
             self.ctx.blend_equation = moderngl.FUNC_ADD
             self.ctx.enable_only(moderngl.NOTHING)
@@ -261,9 +268,7 @@ class ShadowMaps:
                               2.0 / self.size, 1e-4 * self.radius)
 
     def _draw_light(self, light: Light, layer: int, uniforms: ShadowUniforms, k: int) -> None:
-        """One light's layers; fills row ``k`` of ``uniforms``' size and matrix."""
-        import moderngl
-
+        """Set up one light's layers; fills row ``k`` of ``uniforms``' size and matrix."""
         prog = self.prog
         prog["u_first_layer"].value = layer
         ortho = isinstance(light, DirectionalLight)
@@ -280,7 +285,6 @@ class ShadowMaps:
             reach = float(np.linalg.norm(centre - self.center)) + self.radius
             prog["u_light"].value = tuple(float(x) for x in centre)
             prog["u_near_far"].value = (1e-5 * reach, 2.0 * reach + 1e-6)
-        self.vao.render(moderngl.TRIANGLES, vertices=self._vertices)
 
     def _release_target(self) -> None:
         for name in ("_fbo", "_texture"):
@@ -292,6 +296,9 @@ class ShadowMaps:
     def release(self) -> None:
         """Free the GL objects."""
         self._release_target()
+        if getattr(self, "_other", None) is not None:
+            self._other[1].release()
+            self._other = None
         for name in ("vao", "prog"):
             obj = getattr(self, name, None)
             if obj is not None:

@@ -8,8 +8,11 @@
 // invrender.mapping.metric.vertex_uv_metric), interpolated for the parallax step.
 // The mesh is drawn unindexed (three vertices per triangle), so that each vertex can
 // carry its triangle's face normal (in_face_normal, the same at all three).
+// u_shell > 0 draws the relief layer's top shell: the mesh moved that far along its
+// vertex normals (invrender.mapping.silhouette; relief.glsl maps it back to the base).
 
 uniform mat4 u_world_to_clip;
+uniform float u_shell;          // 0: the mesh itself
 
 in vec3 in_position;
 in vec3 in_normal;
@@ -26,11 +29,11 @@ out vec4 v_uv_metric;
 flat out vec3 v_face_normal;
 
 void main() {
-    v_position = in_position;
+    v_position = in_position + normalize(in_normal) * u_shell;
     v_normal = in_normal;
     v_tangent = in_tangent;
     v_uv = in_uv;
     v_uv_metric = in_uv_metric;
     v_face_normal = in_face_normal;
-    gl_Position = u_world_to_clip * vec4(in_position, 1.0);
+    gl_Position = u_world_to_clip * vec4(v_position, 1.0);
 }

@@ -24,12 +24,19 @@
 // and vis = 1 where L.z <= 0 or z* = top (the horizon rule dims those already).
 //
 // Heights are read with textureLod(u_height, uv, 0): a loop has no screen derivatives.
+//
+// Silhouettes (invrender.mapping.silhouette): in the shell pass (u_shell = s - b > 0, the
+// mesh drawn that far along its normals) the fragment's eye ray is taken back to the
+// base plane, uv0 = v_uv - slope u_shell, and the fragment is discarded where the hit
+// leaves the uv layout (in_chart); the base pass (u_shell = 0) then fills the rest.
 
 uniform int u_min_layers;       // ReliefSettings.min_layers (head-on)
 uniform int u_max_layers;       // ReliefSettings.max_layers (grazing)
 uniform int u_refine_steps;     // ReliefSettings.refine_steps (binary-search halvings)
 uniform int u_shadow_layers;    // ReliefSettings.shadow_layers (samples toward a light)
 uniform float u_shadow_sharpness;  // ReliefSettings.shadow_sharpness (k)
+uniform float u_shell;          // the shell pass's offset above the base (0: the base pass)
+uniform sampler2D u_chart;      // R8, 1 on the texels the uv layout covers (shell pass)
 
 const float MIN_COS = 0.05;     // invrender.mapping.relief.MIN_COS
 
@@ -63,8 +70,8 @@ vec2 ray_uv(HeightRay r, float z) {
 HeightRay height_ray(Frame f, vec3 v) {
     vec3 V = to_tangent(f, v);
     HeightRay r;
-    r.uv0 = v_uv;
     r.slope = uv_metric() * (V.xy / max(V.z, MIN_COS));
+    r.uv0 = v_uv - r.slope * u_shell;
     r.view_z = V.z;
     r.top = u_height_scale - u_parallax_bias;
     r.bottom = -u_parallax_bias;
@@ -130,16 +137,29 @@ float relief_march(HeightRay r, int kind) {
     return secant(r, z_above, z_below);
 }
 
+// Whether uv lies in [0, 1]^2 on a texel the uv layout covers (silhouette.inside_chart).
+bool in_chart(vec2 uv) {
+    if (any(lessThan(uv, vec2(0.0))) || any(greaterThan(uv, vec2(1.0)))) {
+        return false;
+    }
+    ivec2 size = textureSize(u_chart, 0);
+    ivec2 texel = min(ivec2(floor(uv * vec2(size))), size - 1);
+    return texelFetch(u_chart, texel, 0).r > 0.5;
+}
+
 // A marching technique: normal mapping at the hit, lit from the eye ray's point there.
 Surface relief_surface(Frame f, vec3 v, int kind) {
     HeightRay r = height_ray(f, v);
     float z = relief_march(r, kind);
     vec2 uv = ray_uv(r, z);
+    if (u_shell > 0.0 && !in_chart(uv)) {
+        discard;  // the shell's ray passes beside the mesh
+    }
     g_relief_ray = r;
     g_relief_uv = uv;
     g_relief_z = z;
     g_relief_frame = f;
-    vec3 p = v_position + v * (z / max(r.view_z, MIN_COS));
+    vec3 p = v_position + v * ((z - u_shell) / max(r.view_z, MIN_COS));
     return Surface(uv, mapped_normal(f, uv), p);
 }
 
