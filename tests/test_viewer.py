@@ -675,6 +675,7 @@ def test_run_window_shows_the_offscreen_image(gl_ctx, tmp_path, x_display):
     assert proc.returncode == 0, proc.stderr[-2000:]
     info = json.loads(proc.stdout.strip().splitlines()[-1])
     assert info["frames"] == 3 and info["ms_per_frame"] > 0
+    assert info["overlay"][0].startswith("parallax  ") and " ms (" in info["overlay"][0]
     with Viewer(load_package(pkg_dir), 48, 48, ctx=gl_ctx) as viewer:
         want = linear_to_srgb(viewer.render(cam, LIGHTS, "parallax"))
     got = read_png(shot)[..., :3]

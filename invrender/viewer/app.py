@@ -21,6 +21,7 @@ from invrender.scene.lights import Light
 from invrender.shading.settings import AlphaSettings, RenderSettings
 from invrender.viewer.displacement import has_relief
 from invrender.viewer.glsl import GL_REQUIRE, assemble_shader
+from invrender.viewer.overlay import Overlay
 from invrender.viewer.renderer import DEFAULT_MAX_LIGHTS, Viewer, fit_camera
 
 __all__ = ["DEFAULT_TECHNIQUES", "has_display", "has_relief", "screenshot", "view_package",
@@ -272,14 +273,20 @@ class _Controls:
         self.lights[k] = replace(self.lights[k], position=[float(x) for x in pos])
 
     def title(self, technique: str, ms: float) -> str:
+        return "invrender — " + " — ".join(self.status(technique, ms))
+
+    def status(self, technique: str, ms: float) -> list[str]:
+        """The overlay's lines: the technique and frame time, then the relief controls."""
         r = self.viewer.settings.relief
-        return (f"invrender — {technique} — {ms:.1f} ms — height scale "
-                f"{self.viewer.height_scale:.4g} — layers {r.min_layers}-{r.max_layers}")
+        return [f"{technique}  {ms:.1f} ms ({1e3 / max(ms, 1e-6):.0f} fps)",
+                f"height scale {self.viewer.height_scale:.4g}  layers "
+                f"{r.min_layers}-{r.max_layers}"]
 
 
 def _window_loop(glfw: Any, window: Any, viewer: Viewer, presenter: _Presenter,
                  orbit: _Orbit, lights: Sequence[Light], technique: str,
-                 limits: tuple[int | None, str | os.PathLike | None]) -> dict[str, Any]:
+                 limits: tuple[int | None, str | os.PathLike | None],
+                 overlay: Overlay | None) -> dict[str, Any]:
     max_frames, screenshot_path = limits
     names = list(TECHNIQUES)[:9]
     frames, total_ms = 0, 0.0
@@ -301,18 +308,21 @@ def _window_loop(glfw: Any, window: Any, viewer: Viewer, presenter: _Presenter,
         glfw.set_window_title(window, controls.title(technique, ms))
         last = max_frames is not None and frames >= max_frames
         if screenshot_path is not None and (last or keys["save"]):
-            presenter.save(screenshot_path)
+            presenter.save(screenshot_path)  # the frame, without the overlay
+        if overlay is not None:
+            overlay.draw(controls.status(technique, ms), presenter.size)
         glfw.swap_buffers(window)
         if last:
             break
     return {"frames": frames, "ms_per_frame": total_ms / max(frames, 1),
-            "technique": technique}
+            "technique": technique, "overlay": [] if overlay is None else overlay.lines}
 
 
 def run_window(package_dir: str | os.PathLike | Package, camera: Camera, lights: Sequence[Light],
                technique: str = "normal", settings: RenderSettings | None = None,
                alpha: AlphaSettings | None = None, *, max_frames: int | None = None,
-               screenshot_path: str | os.PathLike | None = None) -> dict[str, Any]:
+               screenshot_path: str | os.PathLike | None = None, overlay: bool = True
+               ) -> dict[str, Any]:
     """An interactive window (GLFW) of ``camera``'s size: orbit the camera around the
     mesh's centre, starting from ``camera``'s position (the view is re-aimed at the
     centre).
@@ -321,7 +331,8 @@ def run_window(package_dir: str | os.PathLike | Package, camera: Camera, lights:
     :data:`~invrender.mapping.techniques.TECHNIQUES` order), ``[``/``]`` the height
     scale, ``,``/``.`` the march's layer count, the left mouse button drags the first
     positioned light around the mesh, ``S`` saves ``screenshot_path``, ``Esc`` quits.
-    The title shows the technique, ms per frame, the height scale and the layer counts.
+    The title and an overlay in the top-left corner (:class:`~invrender.viewer.overlay.Overlay`)
+    show the technique, ms per frame, the height scale and the layer counts.
 
     Args:
         package_dir: a package directory or its loaded ``Package`` (as
@@ -329,9 +340,11 @@ def run_window(package_dir: str | os.PathLike | Package, camera: Camera, lights:
         settings, alpha: as :class:`~invrender.viewer.renderer.Viewer`.
         max_frames: stop after this many frames (``None``: until closed).
         screenshot_path: where ``S`` (and the last frame) is saved as the sRGB PNG
-            shown on screen.
+            shown on screen, without the overlay.
+        overlay: draw the overlay.
     Returns:
-        ``{"frames": n, "ms_per_frame": mean, "technique": last technique}``.
+        ``{"frames": n, "ms_per_frame": mean, "technique": last technique,
+        "overlay": the last frame's overlay lines}``.
     Raises:
         InvrenderError: no display (``DISPLAY``/``WAYLAND_DISPLAY`` unset), no ``glfw``
             module, or no window could be opened.
@@ -353,7 +366,8 @@ def run_window(package_dir: str | os.PathLike | Package, camera: Camera, lights:
         try:
             orbit = _Orbit(fit_camera(camera, *size), viewer.center)
             return _window_loop(glfw, window, viewer, presenter, orbit, lights, technique,
-                                (max_frames, screenshot_path))
+                                (max_frames, screenshot_path),
+                                Overlay(ctx) if overlay else None)
         finally:
             presenter.release()
             viewer.release()
