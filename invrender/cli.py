@@ -101,7 +101,7 @@ def cmd_view(args: argparse.Namespace) -> int:
         from invrender.export.package import load_package
         from invrender.viewer import run_window
 
-        ds = read_dataset(dataset)
+        ds = read_dataset(dataset, allow_outside=cfg.allow_outside_paths)
         frame = ds.frames[view_camera_index(cfg, ds)]
         pkg = load_package(package, compressed=cfg.view.compressed_textures)
         run_window(pkg, frame.camera, frame.lights, technique=cfg.view.techniques[-1],

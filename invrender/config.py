@@ -307,6 +307,9 @@ class Config:
 
     name: str = _f("demo", "run name; outputs go to <output_dir>/<name>")
     output_dir: str = _f("runs", "folder of the run directories")
+    allow_outside_paths: bool = _f(False, "let a dataset's transforms.json name files outside "
+                                   "its folder (its mesh, images, masks and maps); by default "
+                                   "such a path is a one-line error")
     scene: SceneConfig = field(default_factory=SceneConfig, metadata={"help": "scene"})
     material: MaterialConfig = field(default_factory=MaterialConfig,
                                      metadata={"help": "material"})

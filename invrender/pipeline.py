@@ -182,7 +182,7 @@ def fit_stage(cfg: Config, dataset_dir: Path, out: Path, resume: bool, log=print
     from invrender.data.dataset import read_dataset
     from invrender.fit.loop import Fitter
 
-    ds = read_dataset(dataset_dir)
+    ds = read_dataset(dataset_dir, allow_outside=cfg.allow_outside_paths)
     fitter = Fitter(ds, cfg.fit, out)
     obs = fitter.observation.summary()
     log(f"[fit] {len(ds.split['train'])} train / {len(ds.split['test'])} test frames, "
@@ -220,7 +220,7 @@ def export_stage(cfg: Config, dataset_dir: Path, fit_dir: Path, out: Path, log=p
     from invrender.export.package import export_package
     from invrender.io import read_exr
     from invrender.scene.maps import decode_normal
-    ds = read_dataset(dataset_dir)
+    ds = read_dataset(dataset_dir, allow_outside=cfg.allow_outside_paths)
     fm = read_json(fit_dir / "metrics.json")
     maps_dir = fit_dir / "maps"
     spec = ds.material.spec
@@ -258,7 +258,7 @@ def view_stage(cfg: Config, dataset_dir: Path, package_dir: Path, out: Path,
     from invrender.export.package import load_package
     from invrender.viewer import view_package
 
-    ds = read_dataset(dataset_dir)
+    ds = read_dataset(dataset_dir, allow_outside=cfg.allow_outside_paths)
     idx = view_camera_index(cfg, ds)
     frame = ds.frames[idx]
     camera = frame.camera

@@ -38,13 +38,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from invrender.data import checks
 from invrender.errors import InvrenderError
 from invrender.io import read_exr, read_json, read_png, srgb_to_linear, write_json
 from invrender.scene.camera import Camera
-from invrender.scene.lights import Light, PointLight, light_from_json
+from invrender.scene.lights import Light, light_from_json
 from invrender.scene.maps import MAP_NAMES, MaterialMaps, decode_normal
 from invrender.scene.mesh import Mesh, load_mesh
 from invrender.shading.models import Material
@@ -60,7 +62,7 @@ class Frame:
 
     image_path: Path
     camera: Camera
-    lights: list[PointLight]
+    lights: list[Light]
     mask_path: Path | None = None
 
 
@@ -89,9 +91,16 @@ class Dataset:
         """
         frame = self.frames[index]
         path = frame.image_path
-        img = read_png(path)[..., :3] if path.suffix.lower() == ".png" else read_exr(path)
+        img = read_png(path) if path.suffix.lower() == ".png" else read_exr(path)
+        img = img[..., None] if img.ndim == 2 else img
+        if img.ndim != 3 or img.shape[-1] not in (1, 2, 3, 4):
+            raise InvrenderError(f"{path}: an image must be H x W with 1 (grey), 3 (RGB) or 4 "
+                                 f"(RGBA) channels, got shape {list(img.shape)}")
+        if img.shape[-1] == 2:
+            raise InvrenderError(f"{path}: 2 channels (grey + alpha?) are ambiguous; write "
+                                 "1 (grey), 3 (RGB) or 4 (RGBA) channels")
         if path.suffix.lower() == ".png":
-            img = srgb_to_linear(img).astype(np.float32)
+            img = srgb_to_linear(img[..., :3]).astype(np.float32)
         if img.shape[-1] == 1:
             img = np.repeat(img, 3, axis=-1)
         img = img[..., :3]
@@ -158,113 +167,150 @@ class Dataset:
                             normal=decode_normal(m["normal"][..., :3]))
 
 
+_INTRINSICS = ("camera_angle_x", "camera_angle_y", "fl_x", "fl_y", "cx", "cy", "w", "h")
+
+
 def _intrinsics(d: dict, base: dict, where: str) -> dict:
-    merged = {**base, **{k: d[k] for k in ("camera_angle_x", "camera_angle_y", "fl_x", "fl_y",
-                                           "cx", "cy", "w", "h") if k in d}}
+    merged = {**base, **{k: d[k] for k in _INTRINSICS if k in d}}
     if "w" not in merged or "h" not in merged:
         raise InvrenderError(f"{where}: image size missing; add 'w' and 'h' to transforms.json")
-    w, h = int(merged["w"]), int(merged["h"])
+    w = checks.integer(merged["w"], f"{where}: 'w'", 1, 1 << 16)
+    h = checks.integer(merged["h"], f"{where}: 'h'", 1, 1 << 16)
+    angle = math.pi * (1 - 1e-6)
     if "fl_x" in merged:
-        fx = float(merged["fl_x"])
-        fy = float(merged.get("fl_y", fx))
+        fx = checks.number(merged["fl_x"], f"{where}: 'fl_x'", 0.0, lo_open=True)
+        fy = checks.number(merged.get("fl_y", fx), f"{where}: 'fl_y'", 0.0, lo_open=True)
     elif "camera_angle_x" in merged:
-        fx = 0.5 * w / math.tan(0.5 * float(merged["camera_angle_x"]))
-        fy = (0.5 * h / math.tan(0.5 * float(merged["camera_angle_y"]))
-              if "camera_angle_y" in merged else fx)
+        ax = checks.number(merged["camera_angle_x"], f"{where}: 'camera_angle_x' (radians)",
+                           0.0, angle, lo_open=True)
+        fx = 0.5 * w / math.tan(0.5 * ax)
+        fy = fx
+        if "camera_angle_y" in merged:
+            ay = checks.number(merged["camera_angle_y"], f"{where}: 'camera_angle_y' (radians)",
+                               0.0, angle, lo_open=True)
+            fy = 0.5 * h / math.tan(0.5 * ay)
     else:
         raise InvrenderError(f"{where}: no focal length; add 'camera_angle_x' or 'fl_x'")
-    return {"w": w, "h": h, "fx": fx, "fy": fy, "cx": float(merged.get("cx", w / 2)),
-            "cy": float(merged.get("cy", h / 2))}
+    cx = checks.number(merged.get("cx", w / 2), f"{where}: 'cx'")
+    cy = checks.number(merged.get("cy", h / 2), f"{where}: 'cy'")
+    return {"w": w, "h": h, "fx": fx, "fy": fy, "cx": cx, "cy": cy}
 
 
-def _light(d: dict, where: str) -> Light:
-    kind = d.get("type", "point")
-    if kind != "point":
-        try:
-            return light_from_json(d)
-        except ValueError as e:
-            raise InvrenderError(f"{where}: {e}") from None
+def _light(d: Any, where: str) -> Light:
     try:
-        pos = [float(x) for x in d["position"]]
-        inten = d["intensity"]
-        inten = [float(inten)] * 3 if isinstance(inten, int | float) else [float(x) for x in inten]
-    except (KeyError, TypeError, ValueError):
-        raise InvrenderError(f"{where}: a point light needs 'position' [x,y,z] and "
-                             "'intensity' [r,g,b]") from None
-    if len(pos) != 3 or len(inten) != 3:
-        raise InvrenderError(f"{where}: 'position' and 'intensity' need 3 numbers each")
-    return PointLight(pos, inten, float(d.get("kc", 0.0)), float(d.get("kl", 0.0)),
-                      float(d.get("kq", 1.0)))
+        return light_from_json(d)
+    except ValueError as e:
+        raise InvrenderError(f"{where}: {e}") from None
 
 
-def read_dataset(root: str | Path) -> Dataset:
+def _lights(value: Any, where: str) -> list[Light]:
+    return [_light(x, f"{where}[{i}]") for i, x in enumerate(checks.sequence(value, where))]
+
+
+def _camera_to_world(value: Any, where: str) -> np.ndarray:
+    try:
+        m = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
+        m = None
+    if m is None or m.shape != (4, 4) or not np.isfinite(m).all():
+        raise InvrenderError(f"{where}: 'transform_matrix' must be a finite 4x4 matrix")
+    rot = m[:3, :3]
+    if not abs(np.linalg.det(rot)) > 1e-12 * max(1.0, float(np.abs(rot).max()) ** 3):
+        raise InvrenderError(f"{where}: 'transform_matrix' has a singular rotation part; "
+                             "give the camera-to-world pose (OpenGL axes)")
+    if not np.allclose(m[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6):
+        raise InvrenderError(f"{where}: 'transform_matrix' must end with the row [0, 0, 0, 1]")
+    return m
+
+
+def _frame(fr: Any, index: int, base: dict, top_lights: list[Light], root: Path,
+           where: str, allow_outside: bool) -> Frame:
+    fw = f"{where} frames[{index}]"
+    fr = checks.mapping(fr, fw)
+    if "file_path" not in fr or "transform_matrix" not in fr:
+        raise InvrenderError(f"{fw}: needs 'file_path' and 'transform_matrix'")
+    m = _camera_to_world(fr["transform_matrix"], fw)
+    intr = _intrinsics(fr, base, fw)
+    cam = Camera(m, intr["w"], intr["h"], intr["fx"], intr["fy"], intr["cx"], intr["cy"])
+    lights = _lights(fr["lights"], f"{fw} lights") if "lights" in fr else top_lights
+    if not lights:
+        raise InvrenderError(f"{fw}: no lights; add a top-level or per-frame 'lights' list")
+    path = checks.path_inside(root, fr["file_path"], f"{fw}: 'file_path'", allow_outside)
+    if path.suffix == "":
+        path = path.with_suffix(".exr")
+    if not path.is_file():
+        raise InvrenderError(f"{fw}: image not found: {path}")
+    mask = None
+    if fr.get("mask_path") is not None:
+        mask = checks.path_inside(root, fr["mask_path"], f"{fw}: 'mask_path'", allow_outside)
+        if not mask.is_file():
+            raise InvrenderError(f"{fw}: mask not found: {mask}")
+    return Frame(path, cam, lights, mask)
+
+
+def _split(value: Any, n: int, where: str) -> dict[str, list[int]]:
+    split = checks.mapping(value, f"{where}: 'split'")
+    unknown = sorted(set(split) - {"train", "test"})
+    if unknown:
+        raise InvrenderError(f"{where}: 'split' has only 'train' and 'test', got {unknown}")
+    out = {}
+    for k in ("train", "test"):
+        idx = checks.sequence(split.get(k, []), f"{where}: split '{k}'")
+        if any(isinstance(i, bool) or not isinstance(i, int) or i < 0 or i >= n for i in idx):
+            raise InvrenderError(f"{where}: split '{k}' must list frame indices in [0, {n})")
+        out[k] = list(idx)
+    if not out["train"]:
+        raise InvrenderError(f"{where}: split 'train' is empty")
+    return out
+
+
+def read_dataset(root: str | Path, *, allow_outside: bool = False) -> Dataset:
     """Read and validate ``root/transforms.json`` (images are read lazily).
 
+    Every field is checked (types, finiteness, ranges: see :mod:`invrender.data.checks`);
+    file paths must stay inside ``root`` unless ``allow_outside`` (the config's
+    ``allow_outside_paths``). Accepted as documented: unknown top-level keys (ignored),
+    a frame listed in both splits or twice in one.
+
     Raises:
-        InvrenderError: missing folder/file/key, malformed values, missing images.
+        InvrenderError: missing folder/file/key, malformed values, missing images
+            (one line naming the field).
     """
     root = Path(root)
     tf = root / "transforms.json"
     if not tf.is_file():
         raise InvrenderError(f"no transforms.json in {root}; point --dataset at a dataset folder")
-    d = read_json(tf)
     where = str(tf)
+    d = checks.mapping(read_json(tf), where)
     for key in ("frames", "mesh"):
         if key not in d:
             raise InvrenderError(f"{where}: missing key '{key}'")
-    base = {k: d[k] for k in ("camera_angle_x", "camera_angle_y", "fl_x", "fl_y", "cx", "cy",
-                              "w", "h") if k in d}
-    top_lights = [_light(x, f"{where} lights[{i}]") for i, x in enumerate(d.get("lights", []))]
-    frames = []
-    for i, fr in enumerate(d["frames"]):
-        fw = f"{where} frames[{i}]"
-        if "file_path" not in fr or "transform_matrix" not in fr:
-            raise InvrenderError(f"{fw}: needs 'file_path' and 'transform_matrix'")
-        m = np.asarray(fr["transform_matrix"], dtype=np.float64)
-        if m.shape != (4, 4) or not np.isfinite(m).all():
-            raise InvrenderError(f"{fw}: 'transform_matrix' must be a finite 4x4 matrix")
-        intr = _intrinsics(fr, base, fw)
-        cam = Camera(m, intr["w"], intr["h"], intr["fx"], intr["fy"], intr["cx"], intr["cy"])
-        lights = ([_light(x, f"{fw} lights[{k}]") for k, x in enumerate(fr["lights"])]
-                  if "lights" in fr else top_lights)
-        if not lights:
-            raise InvrenderError(f"{fw}: no lights; add a top-level or per-frame 'lights' list")
-        path = root / fr["file_path"]
-        if path.suffix == "":
-            path = path.with_suffix(".exr")
-        if not path.is_file():
-            raise InvrenderError(f"{fw}: image not found: {path}")
-        mask = None
-        if fr.get("mask_path"):
-            mask = root / fr["mask_path"]
-            if not mask.is_file():
-                raise InvrenderError(f"{fw}: mask not found: {mask}")
-        frames.append(Frame(path, cam, lights, mask))
+    base = {k: d[k] for k in _INTRINSICS if k in d}
+    top_lights = _lights(d.get("lights", []), f"{where} lights")
+    frames = [_frame(fr, i, base, top_lights, root, where, allow_outside)
+              for i, fr in enumerate(checks.sequence(d["frames"], f"{where}: 'frames'"))]
     n = len(frames)
     if n == 0:
         raise InvrenderError(f"{where}: 'frames' is empty")
-    split = d.get("split", {"train": list(range(n)), "test": []})
-    for k in ("train", "test"):
-        idx = split.get(k, [])
-        if any((not isinstance(i, int)) or i < 0 or i >= n for i in idx):
-            raise InvrenderError(f"{where}: split '{k}' must list frame indices in [0, {n})")
-    if not split.get("train"):
-        raise InvrenderError(f"{where}: split 'train' is empty")
-    mesh_path = root / d["mesh"]
+    split = _split(d.get("split", {"train": list(range(n)), "test": []}), n, where)
+    mesh_path = checks.path_inside(root, d["mesh"], f"{where}: 'mesh'", allow_outside)
     if not mesh_path.is_file():
         raise InvrenderError(f"{where}: mesh not found: {mesh_path}")
     material = Material.from_json(d.get("material", {}), f"{where} material")
-    maps = {k: root / p for k, p in d.get("maps", {}).items()}
+    maps = {}
+    for k, rel in checks.mapping(d.get("maps", {}), f"{where}: 'maps'").items():
+        maps[k] = checks.path_inside(root, rel, f"{where}: maps '{k}'", allow_outside)
     surface = d.get("surface", SURFACES[0])
-    if surface not in SURFACES:
+    if not isinstance(surface, str) or surface not in SURFACES:
         raise InvrenderError(f"{where}: 'surface' must be one of {list(SURFACES)}, "
-                             f"got {surface!r}")
+                             f"got {checks.short(surface)}")
     displacement = d.get("displacement")
     if displacement is not None and not isinstance(displacement, dict):
-        raise InvrenderError(f"{where}: 'displacement' must be a mapping, got {displacement!r}")
-    return Dataset(root, frames, mesh_path, material, float(d.get("height_scale", 0.0)),
-                   {"train": list(split.get("train", [])), "test": list(split.get("test", []))},
-                   maps, surface, displacement)
+        raise InvrenderError(f"{where}: 'displacement' must be a mapping, got "
+                             f"{checks.short(displacement)}")
+    height_scale = checks.number(d.get("height_scale", 0.0), f"{where}: 'height_scale'", 0.0)
+    return Dataset(root, frames, mesh_path, material, height_scale, split, maps, surface,
+                   displacement)
 
 
 def write_transforms(root: str | Path, frames: list[dict], mesh: str, material: Material,

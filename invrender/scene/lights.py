@@ -192,6 +192,29 @@ _FIELDS: dict[str, tuple[type, tuple[str, ...], dict]] = {
     "ambient": (AmbientLight, ("radiance",), {}),
 }
 _SCALARS = {"radius", "kc", "kl", "kq"}
+_NON_NEGATIVE = {"intensity", "irradiance", "radiance", "emission", "kc", "kl", "kq",
+                 "half_size"}
+_NON_ZERO = {"direction", "normal", "u_axis", "v_axis"}
+
+
+def _check_light(kind: str, kw: dict) -> None:
+    """Finite values, non-negative colours and attenuation, non-zero directions and
+    sizes (ValueError naming the key)."""
+    for k, v in kw.items():
+        values = v if isinstance(v, list) else [v]
+        if not all(math.isfinite(x) for x in values):
+            raise ValueError(f"a {kind} light's '{k}' must be finite, got {v}")
+        if k in _NON_NEGATIVE and min(values) < 0:
+            raise ValueError(f"a {kind} light's '{k}' must be >= 0, got {v}")
+        if k in _NON_ZERO and not any(x != 0 for x in values):
+            raise ValueError(f"a {kind} light's '{k}' must not be the zero vector")
+    if kind == "point" and not kw["kc"] + kw["kl"] + kw["kq"] > 0:
+        raise ValueError("a point light needs kc + kl + kq > 0 (attenuation "
+                         "1 / (kc + kl d + kq d^2))")
+    if kind == "box_volume" and not min(kw["half_size"]) > 0:
+        raise ValueError(f"a box_volume light needs 'half_size' > 0, got {kw['half_size']}")
+    if kind == "rectangle" and not RectangleLight(**kw).area > 0:
+        raise ValueError("a rectangle light's 'u_axis' and 'v_axis' must not be parallel")
 
 
 def light_from_json(d: dict) -> Light:
@@ -199,11 +222,15 @@ def light_from_json(d: dict) -> Light:
     one number for grey).
 
     Raises:
-        ValueError: unknown type, missing key, or a malformed value (one line, naming
+        ValueError: unknown type, missing key, or a malformed value: non-finite, a
+            negative colour or attenuation, a zero direction or size (one line, naming
             the type and its keys).
     """
+    if not isinstance(d, dict):
+        raise ValueError(f"a light must be a JSON object like {{\"type\": \"point\", ...}}, "
+                         f"got {type(d).__name__}")
     kind = d.get("type", "point")
-    if kind not in _FIELDS:
+    if not isinstance(kind, str) or kind not in _FIELDS:
         raise ValueError(f"light type {kind!r} is not supported; use one of {list(LIGHT_TYPES)}")
     cls, required, optional = _FIELDS[kind]
     try:
@@ -218,4 +245,5 @@ def light_from_json(d: dict) -> Light:
                          "colours)") from None
     if "radius" in kw and not kw["radius"] > 0:
         raise ValueError(f"a {kind} light needs 'radius' > 0, got {kw['radius']}")
+    _check_light(kind, kw)
     return cls(**kw)
