@@ -244,6 +244,12 @@ def main(argv: list[str] | None = None) -> int:
     except InvrenderError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # a full disk, a read-only or vanished folder: the outputs so far stay
+        where = f" on {e.filename}" if e.filename else ""
+        print(f"error: file system error{where}: {e.strerror or e}; free space or fix the "
+              "folder's permissions, then rerun (with --resume to continue; earlier outputs "
+              "are kept)", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("interrupted; outputs written so far are kept (continue with --resume)",
               file=sys.stderr)

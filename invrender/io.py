@@ -91,6 +91,80 @@ def _swap_directory(stage: Path, path: Path) -> None:
     os.replace(old, stage)
 
 
+def pid_alive(pid: int) -> bool:
+    """Whether process ``pid`` runs on this host (True where that cannot be told)."""
+    if os.name == "nt":  # os.kill would terminate it
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # another user's process
+        return True
+    return True
+
+
+def _lock_owner(lock: Path) -> tuple[int, str] | None:
+    """``(pid, host)`` written in ``lock`` (None: unreadable or half written)."""
+    try:
+        d = json.loads(lock.read_text())
+        return int(d["pid"]), str(d["host"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+@contextlib.contextmanager
+def directory_lock(path: str | os.PathLike, what: str = "a run") -> Iterator[Path]:
+    """Hold ``<path>.lock`` (this process's pid and host, made with ``O_EXCL``) while the
+    block runs, so that two processes never work on ``path`` at once.
+
+    A lock whose process no longer runs on this host (killed, out of memory) is broken
+    and taken, with a printed note; a half-written one older than a minute too. A live
+    owner's lock is a one-line error naming its pid.
+    """
+    import socket
+    import time
+
+    path = Path(path)
+    lock = path.with_name(path.name + ".lock")
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    host = socket.gethostname()
+    me = json.dumps({"pid": os.getpid(), "host": host, "started": time.time()})
+    for _ in range(3):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            owner = _lock_owner(lock)
+            if owner is None:
+                try:
+                    young = time.time() - lock.stat().st_mtime < 60.0
+                except FileNotFoundError:
+                    continue
+                if young:
+                    raise InvrenderError(f"{path} is being started by another process "
+                                         f"({lock} is new); wait a moment and retry") from None
+            elif owner[1] != host or pid_alive(owner[0]):
+                where = "" if owner[1] == host else f" on {owner[1]}"
+                raise InvrenderError(f"{path} is in use by {what} of process {owner[0]}{where}"
+                                     f" ({lock}); wait for it to finish or stop it") from None
+            print(f"note: {lock} was left by process "
+                  f"{owner[0] if owner else '?'}, which no longer runs; taking it over")
+            with contextlib.suppress(FileNotFoundError):
+                lock.unlink()
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(me)
+        break
+    else:
+        raise InvrenderError(f"could not take {lock}; remove it if no run uses {path}")
+    try:
+        yield lock
+    finally:
+        if _lock_owner(lock) == (os.getpid(), host):
+            with contextlib.suppress(FileNotFoundError):
+                lock.unlink()
+
+
 @contextlib.contextmanager
 def atomic_directory(path: str | os.PathLike, partial: str | os.PathLike | None = None
                      ) -> Iterator[Path]:

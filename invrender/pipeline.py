@@ -19,7 +19,7 @@ import torch
 
 from invrender.config import Config, SceneConfig
 from invrender.errors import InvrenderError
-from invrender.io import atomic_directory, read_json, write_exr, write_json
+from invrender.io import atomic_directory, directory_lock, read_json, write_exr, write_json
 from invrender.scene.camera import orbit_cameras
 from invrender.scene.lights import PointLight
 from invrender.scene.maps import encode_normal
@@ -48,9 +48,11 @@ def stage_directory(stage_dir: Path, overwrite: bool, resume: bool) -> Iterator[
     """The folder a stage writes into, without ever losing earlier outputs
     (:func:`invrender.io.atomic_directory`).
 
-    The stage works in ``<stage>.partial`` and the result replaces ``stage_dir`` only
-    when it succeeds; a failed or interrupted stage leaves ``stage_dir`` as it was and
-    its partial outputs (checkpoints) for ``resume``. An existing, non-empty
+    The stage holds ``<stage>.lock`` (:func:`invrender.io.directory_lock`: a second
+    process on the same stage is refused, naming the first's pid) and works in
+    ``<stage>.partial``; the result replaces ``stage_dir`` only when it succeeds; a
+    failed or interrupted stage leaves ``stage_dir`` as it was and its partial outputs
+    (checkpoints) for ``resume``. An existing, non-empty
     ``stage_dir`` is an error unless ``overwrite`` (a fresh start) or ``resume`` (the
     stage continues its partial outputs, or the finished ones).
 
@@ -63,12 +65,13 @@ def stage_directory(stage_dir: Path, overwrite: bool, resume: bool) -> Iterator[
     if exists and not (overwrite or resume):
         raise InvrenderError(f"{stage_dir} already exists; pass --overwrite to replace it "
                              "or --resume to continue it")
-    if not resume and partial.exists():
-        shutil.rmtree(partial)
-    if resume and exists and not partial.exists():
-        shutil.copytree(stage_dir, partial)
-    with atomic_directory(stage_dir, partial) as work:
-        yield work
+    with directory_lock(stage_dir, "a stage"):
+        if not resume and partial.exists():
+            shutil.rmtree(partial)
+        if resume and exists and not partial.exists():
+            shutil.copytree(stage_dir, partial)
+        with atomic_directory(stage_dir, partial) as work:
+            yield work
 
 
 def mark_done(stage_dir: Path, info: dict) -> None:

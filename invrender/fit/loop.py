@@ -268,7 +268,7 @@ class Fitter:
             return False
         try:
             state = torch.load(self.checkpoint_path, map_location=self.device,
-                               weights_only=False)
+                               weights_only=True)  # tensors and plain data: no pickled code
             self.params.load_state_dict(state["params"])
             if self.geometry is not None:
                 self.geometry.load_state_dict(state["geometry"])
@@ -282,8 +282,10 @@ class Fitter:
             self.search_step = state.get("search_step")
             self.search_changed = int(state.get("search_changed", 0))
         except Exception as e:
-            raise InvrenderError(f"cannot resume from {self.checkpoint_path} ({e}); start "
-                                 "again with --overwrite") from None
+            why = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
+            raise InvrenderError(f"cannot resume from {self.checkpoint_path}: it is damaged or "
+                                 f"from another version ({why}); start again with --overwrite"
+                                 ) from None
         return True
 
     # -- the objective --------------------------------------------------------------

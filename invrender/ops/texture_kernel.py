@@ -56,6 +56,8 @@ from typing import Any
 
 import torch
 
+from invrender.io import pid_alive
+
 FILTER_CODE = {"nearest": 0, "linear": 1, "cubic": 2, "bspline": 3}
 MIP_CODE = {"none": 0, "nearest": 1, "linear": 2}
 WRAP_CODE = {"repeat": 0, "mirror": 1, "clamp": 2, "border": 3}
@@ -126,18 +128,6 @@ def _private_build_dir(root: str, name: str) -> str:
             continue
 
 
-def _pid_alive(pid: int) -> bool:
-    if os.name == "nt":  # os.kill would terminate it; never treat a build as stale
-        return True
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except OSError:  # another user's process
-        return True
-    return True
-
-
 def _remove_stale_builds(root: str) -> None:
     """Remove the private build folders that processes of this host left when they were
     killed mid-build (their pid no longer runs)."""
@@ -145,7 +135,7 @@ def _remove_stale_builds(root: str) -> None:
     pattern = re.compile(rf"\.{_PREFIX}_\w+\.build-{re.escape(host)}-(\d+)-.*")
     for entry in os.listdir(root):
         m = pattern.fullmatch(entry)
-        if m and not _pid_alive(int(m.group(1))):
+        if m and not pid_alive(int(m.group(1))):
             shutil.rmtree(os.path.join(root, entry), ignore_errors=True)
 
 

@@ -286,7 +286,7 @@ class _Controls:
 def _window_loop(glfw: Any, window: Any, viewer: Viewer, presenter: _Presenter,
                  orbit: _Orbit, lights: Sequence[Light], technique: str,
                  limits: tuple[int | None, str | os.PathLike | None],
-                 overlay: Overlay | None) -> dict[str, Any]:
+                 overlay: Overlay) -> dict[str, Any]:
     max_frames, screenshot_path = limits
     names = list(TECHNIQUES)[:9]
     frames, total_ms = 0, 0.0
@@ -309,20 +309,18 @@ def _window_loop(glfw: Any, window: Any, viewer: Viewer, presenter: _Presenter,
         last = max_frames is not None and frames >= max_frames
         if screenshot_path is not None and (last or keys["save"]):
             presenter.save(screenshot_path)  # the frame, without the overlay
-        if overlay is not None:
-            overlay.draw(controls.status(technique, ms), presenter.size)
+        overlay.draw(controls.status(technique, ms), presenter.size)
         glfw.swap_buffers(window)
         if last:
             break
     return {"frames": frames, "ms_per_frame": total_ms / max(frames, 1),
-            "technique": technique, "overlay": [] if overlay is None else overlay.lines}
+            "technique": technique, "overlay": overlay.lines}
 
 
 def run_window(package_dir: str | os.PathLike | Package, camera: Camera, lights: Sequence[Light],
                technique: str = "normal", settings: RenderSettings | None = None,
                alpha: AlphaSettings | None = None, *, max_frames: int | None = None,
-               screenshot_path: str | os.PathLike | None = None, overlay: bool = True
-               ) -> dict[str, Any]:
+               screenshot_path: str | os.PathLike | None = None) -> dict[str, Any]:
     """An interactive window (GLFW) of ``camera``'s size: orbit the camera around the
     mesh's centre, starting from ``camera``'s position (the view is re-aimed at the
     centre).
@@ -341,7 +339,6 @@ def run_window(package_dir: str | os.PathLike | Package, camera: Camera, lights:
         max_frames: stop after this many frames (``None``: until closed).
         screenshot_path: where ``S`` (and the last frame) is saved as the sRGB PNG
             shown on screen, without the overlay.
-        overlay: draw the overlay.
     Returns:
         ``{"frames": n, "ms_per_frame": mean, "technique": last technique,
         "overlay": the last frame's overlay lines}``.
@@ -366,8 +363,7 @@ def run_window(package_dir: str | os.PathLike | Package, camera: Camera, lights:
         try:
             orbit = _Orbit(fit_camera(camera, *size), viewer.center)
             return _window_loop(glfw, window, viewer, presenter, orbit, lights, technique,
-                                (max_frames, screenshot_path),
-                                Overlay(ctx) if overlay else None)
+                                (max_frames, screenshot_path), Overlay(ctx))
         finally:
             presenter.release()
             viewer.release()
