@@ -9,7 +9,10 @@ float16 and bfloat16 inputs, and under float16/bfloat16 CPU autocast. It records
 largest ``|f_r|``, the largest gradient magnitude (of every parameter and of ``n, l,
 v``) and the number of NaN/Inf values or gradients (which must be 0).
 
-``invrender bench stability`` runs :func:`main`; exit status 1 when any NaN/Inf.
+``invrender bench stability`` runs :func:`main`: this table, then the sections of
+:mod:`invrender.bench.stress` (the GLSL BRDFs and techniques, the soft rasterizer, the
+height-to-normal conversion, shading points on and inside emitters); exit status 1 when
+any NaN/Inf.
 """
 
 from __future__ import annotations
@@ -21,6 +24,8 @@ import time
 from dataclasses import dataclass
 
 import torch
+
+from invrender.bench import stress
 
 EXTREMES: dict[str, tuple[float, ...]] = {
     "roughness": (0.0, 1e-7, 1.0),
@@ -214,7 +219,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--modes", default=",".join(DTYPES),
                     help=f"comma-separated evaluation modes from {list(DTYPES)}")
     ap.add_argument("--random", type=int, default=256, help="random direction pairs")
+    ap.add_argument("--sections", default=",".join(stress.SECTIONS),
+                    help=f"comma-separated sections after the model table, from "
+                         f"{list(stress.SECTIONS)} ('' for none)")
     args = ap.parse_args(argv)
+    sections = tuple(s for s in args.sections.split(",") if s)
+    if any(s not in stress.SECTIONS for s in sections):
+        ap.error(f"unknown section(s) {[s for s in sections if s not in stress.SECTIONS]}; "
+                 f"use {list(stress.SECTIONS)}")
     modes = tuple(m for m in args.modes.split(",") if m)
     unknown = [m for m in modes if m not in DTYPES]
     if unknown:
@@ -231,7 +243,10 @@ def main(argv: list[str] | None = None) -> int:
           f"pairs x modes {list(modes)} ({time.perf_counter() - t0:.1f} s, "
           f"{torch.get_num_threads()} threads)")
     print(format_table(results))
-    bad = sum(r.nonfinite for r in results)
+    extra = stress.run_sections(sections) if sections else []
+    if extra:
+        print(stress.format_sections(extra))
+    bad = sum(r.nonfinite for r in results) + sum(s.nonfinite for s in extra)
     print(f"[bench stability] NaN/Inf total: {bad}" + ("" if bad == 0 else "  FAIL"))
     return 0 if bad == 0 and all(math.isfinite(r.max_value) for r in results) else 1
 

@@ -180,10 +180,12 @@ def _cone(x: torch.Tensor, center: torch.Tensor, radius: float, samples: int
     d2 = (oc * oc).sum(-1, keepdim=True).clamp_min(1e-12)
     w = oc * torch.rsqrt(d2)
     sin2 = (radius * radius) / d2
-    cos_max = torch.where(sin2 < 1.0, torch.sqrt((1.0 - sin2).clamp_min(0.0)),
+    # sqrt of at least 1e-24: a finite gradient on the sphere itself (sin2 = 1) and for
+    # a sphere too far to subtend an angle (cos_t = 1)
+    cos_max = torch.where(sin2 < 1.0, torch.sqrt((1.0 - sin2).clamp_min(1e-24)),
                           -torch.ones_like(sin2))
     cos_t = 1.0 - s * (1.0 - cos_max)  # [..., S]
-    sin_t = torch.sqrt((1.0 - cos_t * cos_t).clamp_min(0.0))
+    sin_t = torch.sqrt((1.0 - cos_t * cos_t).clamp_min(1e-24))
     phi = 2.0 * math.pi * t
     a, b = orthonormal_basis(w)
     l = (sin_t * torch.cos(phi))[..., None] * a[..., None, :] + \
