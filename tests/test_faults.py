@@ -25,7 +25,7 @@ from invrender.errors import InvrenderError
 from invrender.pipeline import DONE, stage_directory
 
 ROOT = Path(__file__).resolve().parents[1]
-STEPS = 10
+STEPS = 30
 
 
 def _cli(args: list, capsys) -> tuple[int, str, str]:
@@ -87,25 +87,29 @@ def uninterrupted(_synthetic_datasets, tmp_path_factory) -> tuple[Path, dict]:
 @pytest.mark.slow
 def test_a_fit_killed_at_random_points_resumes_to_the_uninterrupted_result(
         uninterrupted, tmp_path, capsys):
-    """SIGKILL before the first step (during the set-up) and between or during steps."""
+    """SIGKILL before the first step (during the set-up) and between or during steps:
+    once at start-up, then twice at a random moment after the first checkpoint."""
     dataset, want = uninterrupted
     rng = random.Random(7)
     interrupted = []
-    for trial, delay in enumerate([0.3, *(rng.uniform(0.5, 8.0) for _ in range(2))]):
+    for trial in range(3):
         out = tmp_path / f"fit{trial}"
+        ckpt = out.with_name(out.name + ".partial") / "checkpoints" / "last.pt"
         proc = _spawn(_fit_args(dataset, out))
-        time.sleep(delay)
+        if trial == 0:
+            time.sleep(0.3)
+        else:
+            _wait_for(ckpt, proc)
+            time.sleep(rng.uniform(0.0, 0.4))
         _kill(proc)
         if (out / DONE).exists():  # it finished before the signal: still the same result
             assert _fit_result(out) == want
             continue
-        partial = out.with_name(out.name + ".partial")
-        ckpt = partial / "checkpoints" / "last.pt"
         interrupted.append("in the steps" if ckpt.exists() else "in the set-up")
         assert not out.exists() or not any(out.iterdir()), "a killed fit left a stage dir"
         code, _, err = _cli(_fit_args(dataset, out, "--resume"), capsys)
         assert code == 0, err
-        assert _fit_result(out) == want, f"trial {trial} (killed after {delay:.1f} s)"
+        assert _fit_result(out) == want, f"trial {trial}"
     print(f"fit killed: {interrupted}")
     assert "in the set-up" in interrupted and "in the steps" in interrupted, interrupted
 
@@ -303,3 +307,34 @@ def test_a_killed_render_leaves_no_half_dataset_and_reruns(tmp_path, capsys, tin
     code, _, err = _cli(args + ["--resume"], capsys)
     assert code == 0, err
     assert (out / DONE).exists() and (out / "transforms.json").is_file()
+
+
+_HOLD_COMPILE_LOCK = """
+import sys, time
+from torch.utils._filelock import FileLock
+with FileLock(sys.argv[1]):
+    print("held", flush=True)
+    time.sleep(600)
+"""
+
+
+def test_torch_compiles_cache_lock_dies_with_its_process(tmp_path):
+    """torch.compile's caches lock with ``FileLock`` (``flock``): the kernel drops a
+    killed holder's lock, so the next compile waits for nobody."""
+    from torch.utils._filelock import FileLock
+
+    lock = tmp_path / "inductor.lock"
+    holder = subprocess.Popen([sys.executable, "-c", _HOLD_COMPILE_LOCK, str(lock)],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        from filelock import Timeout
+
+        with pytest.raises(Timeout):
+            FileLock(str(lock), timeout=0.2).acquire()
+    finally:
+        _kill(holder)
+    t0 = time.monotonic()
+    with FileLock(str(lock), timeout=5.0):
+        pass
+    assert time.monotonic() - t0 < 5.0
