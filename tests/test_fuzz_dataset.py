@@ -30,7 +30,7 @@ from invrender.io import write_exr
 from tests.synthetic import write_torch_dataset
 
 EXAMPLES = int(os.environ.get("FUZZ_EXAMPLES", "2000"))
-FIT_EVERY = 10  # one accepted case in this many also runs a two-step fit
+FIT_EVERY = 10  # about one accepted case in this many also runs a two-step fit
 
 JUNK = st.one_of(
     st.none(), st.booleans(),
@@ -177,8 +177,9 @@ def test_fuzzed_datasets_are_accepted_or_one_line_errors(base_dataset):
               suppress_health_check=list(HealthCheck))
     @given(muts=mutations(base_doc),
            image_fault=st.one_of(st.none(), st.none(), st.none(),
-                                 st.tuples(st.integers(0, 5), st.sampled_from(IMAGE_FAULTS))))
-    def case(muts, image_fault):
+                                 st.tuples(st.integers(0, 5), st.sampled_from(IMAGE_FAULTS))),
+           fit_it=st.integers(0, FIT_EVERY - 1).map(lambda k: k == 0))
+    def case(muts, image_fault, fit_it):
         doc, changed = _apply(copy.deepcopy(base_doc), muts)
         with tempfile.TemporaryDirectory() as tmp:
             root = Path(tmp) / "ds"
@@ -186,7 +187,7 @@ def test_fuzzed_datasets_are_accepted_or_one_line_errors(base_dataset):
             try:
                 ds = read_dataset(root)
                 _load_everything(ds)
-                if counts["accepted"] % FIT_EVERY == 0:
+                if fit_it:
                     counts["fits"] += 1
                     cfg = FitConfig(compile=False, stop=StopConfig(max_steps=2,
                                                                     time_budget_s=0.0))
@@ -200,7 +201,7 @@ def test_fuzzed_datasets_are_accepted_or_one_line_errors(base_dataset):
     print(f"fuzzed datasets: {counts}")
     assert counts["accepted"] + counts["errors"] == EXAMPLES
     assert counts["accepted"] > EXAMPLES // 20 and counts["errors"] > EXAMPLES // 4
-    assert counts["fits"] >= counts["accepted"] // FIT_EVERY
+    assert counts["fits"] >= counts["accepted"] // (2 * FIT_EVERY)
 
 
 @pytest.mark.parametrize("field,value,named", [

@@ -151,7 +151,10 @@ class Dataset:
 
         out = {}
         for k in names:
-            t = torch.from_numpy(read_exr(self.maps[k]))
+            try:
+                t = torch.from_numpy(read_exr(self.maps[k]))
+            except InvrenderError as e:
+                raise InvrenderError(f"true map '{k}' (transforms.json 'maps'): {e}") from None
             out[k] = decode_normal(t[..., :3]) if k == "normal" else t
         return out
 
@@ -214,8 +217,12 @@ def _camera_to_world(value: Any, where: str) -> np.ndarray:
         m = None
     if m is None or m.shape != (4, 4) or not np.isfinite(m).all():
         raise InvrenderError(f"{where}: 'transform_matrix' must be a finite 4x4 matrix")
+    if np.abs(m).max() > 1e12:
+        raise InvrenderError(f"{where}: 'transform_matrix' has entries beyond ±1e12 (a unit "
+                             "mix-up?); give the camera-to-world pose in world units")
     rot = m[:3, :3]
-    if not abs(np.linalg.det(rot)) > 1e-12 * max(1.0, float(np.abs(rot).max()) ** 3):
+    norms = np.linalg.norm(rot, axis=0)
+    if not (norms.min() > 1e-9 and abs(np.linalg.det(rot)) > 1e-6 * float(np.prod(norms))):
         raise InvrenderError(f"{where}: 'transform_matrix' has a singular rotation part; "
                              "give the camera-to-world pose (OpenGL axes)")
     if not np.allclose(m[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6):
@@ -300,6 +307,8 @@ def read_dataset(root: str | Path, *, allow_outside: bool = False) -> Dataset:
     maps = {}
     for k, rel in checks.mapping(d.get("maps", {}), f"{where}: 'maps'").items():
         maps[k] = checks.path_inside(root, rel, f"{where}: maps '{k}'", allow_outside)
+        if not maps[k].is_file():
+            raise InvrenderError(f"{where}: maps '{k}': file not found: {maps[k]}")
     surface = d.get("surface", SURFACES[0])
     if not isinstance(surface, str) or surface not in SURFACES:
         raise InvrenderError(f"{where}: 'surface' must be one of {list(SURFACES)}, "

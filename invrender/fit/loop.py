@@ -73,6 +73,20 @@ def _cosine(progress: float, lr: float, final: float) -> float:
     return lr * (final + (1 - final) * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0))))
 
 
+#: The deepest relief the fit accepts, in diameters of the mesh (a normal map of relief
+#: deeper than the object is a unit or scale mix-up, and its slopes overflow float32).
+MAX_RELIEF_DIAMETERS = 100.0
+
+
+def _check_height_scale(dataset: Dataset, mesh) -> None:
+    p = mesh.positions.double()
+    diameter = float((p.amax(0) - p.amin(0)).norm()) if len(p) else 0.0
+    if dataset.height_scale > MAX_RELIEF_DIAMETERS * diameter:
+        raise InvrenderError(f"{dataset.root}: 'height_scale' {dataset.height_scale:g} is more "
+                             f"than {MAX_RELIEF_DIAMETERS:g} times the mesh's size "
+                             f"({diameter:.4g}); give it in the mesh's world units")
+
+
 class Fitter:
     """Fits maps to a dataset; writes ``maps/``, ``metrics.json``, ``curve.csv`` and
     ``checkpoints/`` under ``out_dir``.
@@ -90,6 +104,7 @@ class Fitter:
         self.material = dataset.material
         self.spec = self.material.spec
         mesh_cpu = dataset.load_mesh()
+        _check_height_scale(dataset, mesh_cpu)
         self.mesh = mesh_cpu.to(self.device)
         names = [p.name for p in self.spec.params] + ["height", "normal"]
         true = dataset.load_maps(names)
@@ -440,8 +455,13 @@ class Fitter:
         maps = self.params()
         loss = self.loss(maps)
         if not torch.isfinite(loss):
-            raise InvrenderError(f"the loss became {float(loss)} at step {self.step}; lower "
-                                 "fit.optim.lr or check the dataset images")
+            if self.step == 0:  # the images are checked finite: the model or its inputs
+                raise InvrenderError(f"the loss is {float(loss.detach())} at the first step, "
+                                     "before any update: the forward model is not finite "
+                                     "for this dataset; check its lights, material "
+                                     "constants and height_scale")
+            raise InvrenderError(f"the loss became {float(loss.detach())} at step "
+                                 f"{self.step}; lower fit.optim.lr")
         loss.backward()
         self.opt.step()
         self.step += 1

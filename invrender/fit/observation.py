@@ -117,7 +117,7 @@ def observe(batch: SampleBatch, fixed: FixedShading, size: tuple[int, int],
     pixels, pf = stats[..., 0], stats[..., 1]
     fore = stats[..., 2] / pixels.clamp_min(1e-12)
     cov = stats[..., 3:12].reshape(*size, 3, 3)
-    ev = torch.linalg.eigvalsh(cov.double()).clamp_min(0.0)
+    ev = torch.linalg.eigvalsh(cov.double().nan_to_num(0.0, 0.0, 0.0)).clamp_min(0.0)
     p = ev / ev.sum(-1, keepdim=True).clamp_min(1e-30)
     rank = torch.exp(-(p * torch.log(p.clamp_min(1e-30))).sum(-1)).to(w.dtype)
     rank = torch.where(pf > 0, rank, torch.zeros_like(rank))

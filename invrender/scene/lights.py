@@ -195,6 +195,8 @@ _SCALARS = {"radius", "kc", "kl", "kq"}
 _NON_NEGATIVE = {"intensity", "irradiance", "radiance", "emission", "kc", "kl", "kq",
                  "half_size"}
 _NON_ZERO = {"direction", "normal", "u_axis", "v_axis"}
+#: Larger magnitudes are refused: a unit mix-up, and their squares overflow float32.
+LIGHT_VALUE_LIMIT = 1e12
 
 
 def _check_light(kind: str, kw: dict) -> None:
@@ -204,6 +206,9 @@ def _check_light(kind: str, kw: dict) -> None:
         values = v if isinstance(v, list) else [v]
         if not all(math.isfinite(x) for x in values):
             raise ValueError(f"a {kind} light's '{k}' must be finite, got {v}")
+        if max(abs(x) for x in values) > LIGHT_VALUE_LIMIT:
+            raise ValueError(f"a {kind} light's '{k}' must lie within ±{LIGHT_VALUE_LIMIT:g}, "
+                             f"got {v}")
         if k in _NON_NEGATIVE and min(values) < 0:
             raise ValueError(f"a {kind} light's '{k}' must be >= 0, got {v}")
         if k in _NON_ZERO and not any(x != 0 for x in values):
