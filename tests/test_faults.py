@@ -88,16 +88,20 @@ def uninterrupted(_synthetic_datasets, tmp_path_factory) -> tuple[Path, dict]:
 def test_a_fit_killed_at_random_points_resumes_to_the_uninterrupted_result(
         uninterrupted, tmp_path, capsys):
     """SIGKILL before the first step (during the set-up) and between or during steps:
-    once at start-up, then twice at a random moment after the first checkpoint."""
+    at start-up, at a random moment once the stage has begun (its set-up or first
+    step), then twice at a random moment after the first checkpoint."""
     dataset, want = uninterrupted
     rng = random.Random(7)
     interrupted = []
-    for trial in range(3):
+    for trial in range(4):
         out = tmp_path / f"fit{trial}"
         ckpt = out.with_name(out.name + ".partial") / "checkpoints" / "last.pt"
         proc = _spawn(_fit_args(dataset, out))
         if trial == 0:
             time.sleep(0.3)
+        elif trial == 1:
+            _wait_for(out.with_name(out.name + ".lock"), proc)
+            time.sleep(rng.uniform(0.2, 3.0))
         else:
             _wait_for(ckpt, proc)
             time.sleep(rng.uniform(0.0, 0.4))
