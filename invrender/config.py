@@ -221,6 +221,10 @@ class FitConfig:
     seed: int = _f(0, "seed of the fit", min=0)
     compile: bool = _f(True, "fuse the per-sample shading with torch.compile where that is "
                        "faster end to end (falls back to eager when no compiler works)")
+    compile_min_seconds: float = _f(40.0, "with a time budget, compile only when at least this "
+                                    "many seconds of it are left after the set-up: a cold "
+                                    "compile stalls about 20 s of a 2-core machine, which a "
+                                    "shorter fit spends better on eager steps", min=0.0)
     map_resolution: int = _f(0, "resolution R of the recovered square maps (0 = that of "
                              "the dataset's true maps when it lists them, else chosen from "
                              "the sampling density)", min=0, max=8192)

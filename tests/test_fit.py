@@ -356,3 +356,19 @@ def test_lobe_search_recovers_the_lobe_with_the_diffuse_solved(dataset, tmp_path
     after = f.params()
     assert torch.allclose(after["roughness"][changed], values["roughness"][changed], atol=1e-3)
     assert torch.equal(after["roughness"][~changed], before["roughness"][~changed])
+
+
+def test_short_budgets_shade_eagerly_instead_of_compiling(dataset, tmp_path):
+    """A cold compile stalls ~20 s of a 2-core machine: a fit with less than
+    ``fit.compile_min_seconds`` of its budget left after the set-up does not start one
+    (and says why in metrics.json)."""
+    def plan(**stop) -> str:
+        cfg = FitConfig(compile=True, stop=StopConfig(**stop), compile_min_seconds=40.0)
+        return Fitter(dataset, cfg, tmp_path / "fit")._compile_plan(switched=False)
+
+    short = plan(max_steps=10, time_budget_s=20.0)
+    assert short.startswith("eager: ") and "fit.compile_min_seconds (40)" in short
+    assert plan(max_steps=10, time_budget_s=600.0) == "compiled"
+    assert plan(max_steps=10, time_budget_s=0.0) == "compiled"  # a step-count fit
+    f = Fitter(dataset, fit_config(steps=2), tmp_path / "eager")
+    assert f.run(progress=False)["compile_plan"] == "eager: fit.compile is off"

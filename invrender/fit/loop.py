@@ -135,6 +135,7 @@ class Fitter:
         self._init_optimizer()
         self.batches = self._pixel_batches()
         self.kernel: BackgroundKernel | None = None  # set by run() when fit.compile
+        self.compile_plan = ""  # set by run(): "compiled" or why not
         self.searched, self.search_step, self.search_changed = False, None, 0
         self.compiled_from_step: int | None = None
         self.step, self.planned_steps = 0, 0
@@ -448,6 +449,20 @@ class Fitter:
         self.search_step = self.step
         self.search_changed = int(changed.sum())
 
+    def _compile_plan(self, switched: bool) -> str:
+        """``"compiled"``, or why the fit shades eagerly (``metrics.json``
+        ``compile_plan``)."""
+        cfg = self.cfg
+        if not cfg.compile:
+            return "eager: fit.compile is off"
+        if self.refine is not None:
+            return "eager: the geometry is refined (the shapes change every step)"
+        left = cfg.stop.time_budget_s - self.setup_seconds
+        if cfg.stop.time_budget_s > 0 and not switched and left < cfg.compile_min_seconds:
+            return (f"eager: {max(left, 0.0):.0f} s of the budget are left after the set-up, "
+                    f"under fit.compile_min_seconds ({cfg.compile_min_seconds:g})")
+        return "compiled"
+
     def _one_step(self) -> float:
         self._maybe_search()
         self._set_lr()
@@ -477,10 +492,11 @@ class Fitter:
             self.planned_steps = cfg.stop.max_steps
         if resumed:
             print(f"[fit] resumed at step {self.step}/{self.planned_steps or cfg.stop.max_steps}")
-        if cfg.compile and self.refine is None:
+        switched = self.compiled_from_step is not None
+        self.compile_plan = self._compile_plan(switched)
+        if self.compile_plan == "compiled":
             # compiles in the background while the first steps shade eagerly; a fit
             # resumed after the switch compiles first, to repeat the run's numerics
-            switched = self.compiled_from_step is not None
             self.kernel = BackgroundKernel(blocking=switched)
         t_run = time.perf_counter() - self.elapsed  # elapsed counts the set-up once
         if not resume or self.step == 0:
@@ -574,6 +590,7 @@ class Fitter:
             "shaded_samples_per_step": self._batch_now().fixed.shaded_samples,
             "pixel_batches": max(len(self.batches), 1),
             "compiled": self.compiled_from_step is not None,
+            "compile_plan": self.compile_plan,
             "compiled_from_step": self.compiled_from_step, "lobe_search_step": self.search_step,
             "lobe_search_texels": self.search_changed,
             "shadows": None if self.occlusion is None else self.occlusion.backend,
