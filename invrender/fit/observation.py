@@ -32,8 +32,9 @@ import torch.nn.functional as F
 
 from invrender.fit.forward import FixedShading, SampleBatch
 from invrender.fit.params import pyramid_shapes
+from invrender.mapping.frame import SurfaceFrame
 from invrender.ops.texture import bilinear_operator
-from invrender.render.core import shade_texels
+from invrender.render.core import LightSamples, shade_texels
 from invrender.shading.models import Material
 
 __all__ = ["Observation", "observe", "lobe_sensitivity", "level_masks", "choose_resolution"]
@@ -126,6 +127,11 @@ def observe(batch: SampleBatch, fixed: FixedShading, size: tuple[int, int],
     return Observation(pixels, pf, cameras, fore, rank, conf)
 
 
+#: The most shading evaluations (samples × light samples) :func:`lobe_sensitivity`
+#: spends; beyond it every m-th sample stands for its neighbours.
+SENSITIVITY_EVALUATIONS = 8_000_000
+
+
 def lobe_sensitivity(batch: SampleBatch, fixed: FixedShading, texels: torch.Tensor,
                      material: Material, size: tuple[int, int], loss_scale: float,
                      step: float = 0.05) -> torch.Tensor:
@@ -134,14 +140,24 @@ def lobe_sensitivity(batch: SampleBatch, fixed: FixedShading, texels: torch.Tens
     that see it (pixel area weighted): ``Σ |Δy| / step`` for a change of ``step`` of every
     lobe parameter's range, at the maps ``texels [N, C + 3]`` (the fit's start). Where no
     frame shows a texel's highlight this is near zero: the images say little about its
-    lobe, however many pixels see it."""
+    lobe, however many pixels see it. With many light samples (area lights) every m-th
+    sample is shaded, weighted m, so that at most :data:`SENSITIVITY_EVALUATIONS`
+    evaluations are spent (a sample's neighbours see the same texels)."""
     spec = material.spec
     if not spec.lobe_params:
         return torch.zeros(size, dtype=batch.uv.dtype, device=batch.uv.device)
-    args = (fixed.frame, fixed.view_dir, fixed.light, material)
+    n = len(texels)
+    light = fixed.light
+    stride = max(1, math.ceil(n * int(light.direction.shape[1]) / SENSITIVITY_EVALUATIONS))
+    rows = torch.arange(0, n, stride, device=texels.device)
+    fr = fixed.frame
+    frame = SurfaceFrame(fr.normal[rows], fr.tangent[rows], fr.bitangent[rows])
+    args = (frame, fixed.view_dir[rows],
+            LightSamples(light.direction[rows], light.weight[rows], light.frames), material)
     with torch.no_grad():
-        base = shade_texels(texels, *args)
-        moved = texels.clone()
+        sub = texels[rows]
+        base = shade_texels(sub, *args)
+        moved = sub.clone()
         start = 0
         for p in spec.params:
             if p.lobe:
@@ -150,7 +166,9 @@ def lobe_sensitivity(batch: SampleBatch, fixed: FixedShading, texels: torch.Tens
             start += p.channels
         other = shade_texels(moved, *args)
         dy = (torch.log1p(other / loss_scale) - torch.log1p(base / loss_scale)).abs()
-        per_sample = dy.view(len(texels), fixed.frames, 3).mean(-1).sum(-1, keepdim=True)
+        per_sample = texels.new_zeros(n, 1)
+        per_sample[rows] = stride * dy.view(len(rows), fixed.frames, 3).mean(-1).sum(
+            -1, keepdim=True)
         w = batch.weight * per_sample / step
     return _splat(batch, size, w, fixed)[..., 0]
 
