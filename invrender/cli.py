@@ -1,4 +1,4 @@
-"""The ``invrender`` command line: render, fit, export, view, run, config.
+"""The ``invrender`` command line: render, fit, export, view, run, config, bench, sweep.
 
 Every command takes a YAML config and dotted overrides::
 
@@ -172,6 +172,25 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return int(module.main(args.rest) or 0)
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from invrender.sweep import load_sweep, run_sweep
+
+    spec = load_sweep(args.sweep)
+    if args.address is not None:
+        spec = replace(spec, address=args.address)
+    if args.workers is not None:
+        if args.workers < 1:
+            raise InvrenderError(f"--workers must be >= 1, got {args.workers}")
+        spec = replace(spec, workers=args.workers)
+    rows = run_sweep(spec)
+    failed = [r["trial"] for r in rows if "error" in r]
+    print(f"[sweep] {len(rows) - len(failed)} of {len(rows)} trials finished; table in "
+          f"{spec.out / 'results.md'}" + (f"; failed: {', '.join(failed)}" if failed else ""))
+    return 0
+
+
 def cmd_config(args: argparse.Namespace) -> int:
     if args.config:
         print(to_yaml(_config(args)), end="")
@@ -227,6 +246,13 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("name", choices=sorted(BENCHES))
     sp.add_argument("rest", nargs=argparse.REMAINDER, help="options of the report")
     sp.set_defaults(fn=cmd_bench)
+    sp = sub.add_parser("sweep", help="a grid of configs x datasets as Ray tasks, one table "
+                        "of results (see invrender.sweep)")
+    sp.add_argument("sweep", help="the sweep file (YAML)")
+    sp.add_argument("--address", help="a Ray cluster's address (default: the file's, else "
+                    "a local Ray)")
+    sp.add_argument("--workers", type=int, help="tasks at once on a local Ray")
+    sp.set_defaults(fn=cmd_sweep)
     return p
 
 

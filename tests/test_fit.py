@@ -22,6 +22,7 @@ from invrender.fit.params import MaterialParams
 from invrender.fit.priors import laplacian_penalty
 from invrender.mapping.height import height_slopes
 from invrender.mapping.metric import affine_metric
+from invrender.render.compile import compile_plan
 from invrender.render.core import texel_table
 from invrender.render.gbuffer import build_gbuffer
 from invrender.render.image import render
@@ -364,7 +365,8 @@ def test_short_budgets_shade_eagerly_instead_of_compiling(dataset, tmp_path):
     (and says why in metrics.json)."""
     def plan(**stop) -> str:
         cfg = FitConfig(compile=True, stop=StopConfig(**stop), compile_min_seconds=40.0)
-        return Fitter(dataset, cfg, tmp_path / "fit")._compile_plan(switched=False)
+        return compile_plan(cfg, Fitter(dataset, cfg, tmp_path / "fit").setup_seconds,
+                            refining=False, switched=False)
 
     short = plan(max_steps=10, time_budget_s=20.0)
     assert short.startswith("eager: ") and "fit.compile_min_seconds (40)" in short

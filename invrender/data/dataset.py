@@ -52,6 +52,8 @@ from invrender.scene.mesh import Mesh, load_mesh
 from invrender.shading.models import Material
 
 FORMAT = "invrender-dataset/1"
+#: The deepest relief a dataset may declare, in diameters of its mesh.
+MAX_RELIEF_DIAMETERS = 100.0
 #: How a dataset's images saw the relief (``transforms.json`` ``"surface"``).
 SURFACES = ("normal_map", "displaced")
 
@@ -82,6 +84,16 @@ class Dataset:
 
     def load_mesh(self) -> Mesh:
         return load_mesh(self.mesh_path)
+
+    def check_height_scale(self, mesh: Mesh) -> None:
+        """A one-line error where ``height_scale`` exceeds :data:`MAX_RELIEF_DIAMETERS`
+        diameters of ``mesh`` (a unit or scale mix-up; its slopes overflow float32)."""
+        p = mesh.positions.double()
+        diameter = float((p.amax(0) - p.amin(0)).norm()) if len(p) else 0.0
+        if self.height_scale > MAX_RELIEF_DIAMETERS * diameter:
+            raise InvrenderError(f"{self.root}: 'height_scale' {self.height_scale:g} is more "
+                                 f"than {MAX_RELIEF_DIAMETERS:g} times the mesh's size "
+                                 f"({diameter:.4g}); give it in the mesh's world units")
 
     def load_image(self, index: int) -> np.ndarray:
         """Frame ``index``'s image ``[H, W, 3]`` float32 linear radiance.

@@ -48,7 +48,7 @@ from invrender.fit.refine import RefinePath
 from invrender.fit.relief import relief_lookup, relief_plan
 from invrender.io import atomic_path, write_json, write_png
 from invrender.mapping.metric import texel_metric
-from invrender.render.compile import BackgroundKernel
+from invrender.render.compile import BackgroundKernel, compile_plan
 from invrender.render.core import Kernel, texel_table
 from invrender.render.visibility import occluder_for
 from invrender.scene.mesh import save_obj
@@ -73,20 +73,6 @@ def _cosine(progress: float, lr: float, final: float) -> float:
     return lr * (final + (1 - final) * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0))))
 
 
-#: The deepest relief the fit accepts, in diameters of the mesh (a normal map of relief
-#: deeper than the object is a unit or scale mix-up, and its slopes overflow float32).
-MAX_RELIEF_DIAMETERS = 100.0
-
-
-def _check_height_scale(dataset: Dataset, mesh) -> None:
-    p = mesh.positions.double()
-    diameter = float((p.amax(0) - p.amin(0)).norm()) if len(p) else 0.0
-    if dataset.height_scale > MAX_RELIEF_DIAMETERS * diameter:
-        raise InvrenderError(f"{dataset.root}: 'height_scale' {dataset.height_scale:g} is more "
-                             f"than {MAX_RELIEF_DIAMETERS:g} times the mesh's size "
-                             f"({diameter:.4g}); give it in the mesh's world units")
-
-
 class Fitter:
     """Fits maps to a dataset; writes ``maps/``, ``metrics.json``, ``curve.csv`` and
     ``checkpoints/`` under ``out_dir``.
@@ -104,7 +90,7 @@ class Fitter:
         self.material = dataset.material
         self.spec = self.material.spec
         mesh_cpu = dataset.load_mesh()
-        _check_height_scale(dataset, mesh_cpu)
+        dataset.check_height_scale(mesh_cpu)
         self.mesh = mesh_cpu.to(self.device)
         names = [p.name for p in self.spec.params] + ["height", "normal"]
         true = dataset.load_maps(names)
@@ -449,20 +435,6 @@ class Fitter:
         self.search_step = self.step
         self.search_changed = int(changed.sum())
 
-    def _compile_plan(self, switched: bool) -> str:
-        """``"compiled"``, or why the fit shades eagerly (``metrics.json``
-        ``compile_plan``)."""
-        cfg = self.cfg
-        if not cfg.compile:
-            return "eager: fit.compile is off"
-        if self.refine is not None:
-            return "eager: the geometry is refined (the shapes change every step)"
-        left = cfg.stop.time_budget_s - self.setup_seconds
-        if cfg.stop.time_budget_s > 0 and not switched and left < cfg.compile_min_seconds:
-            return (f"eager: {max(left, 0.0):.0f} s of the budget are left after the set-up, "
-                    f"under fit.compile_min_seconds ({cfg.compile_min_seconds:g})")
-        return "compiled"
-
     def _one_step(self) -> float:
         self._maybe_search()
         self._set_lr()
@@ -493,7 +465,8 @@ class Fitter:
         if resumed:
             print(f"[fit] resumed at step {self.step}/{self.planned_steps or cfg.stop.max_steps}")
         switched = self.compiled_from_step is not None
-        self.compile_plan = self._compile_plan(switched)
+        self.compile_plan = compile_plan(cfg, self.setup_seconds, self.refine is not None,
+                                         switched)
         if self.compile_plan == "compiled":
             # compiles in the background while the first steps shade eagerly; a fit
             # resumed after the switch compiles first, to repeat the run's numerics

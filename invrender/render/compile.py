@@ -20,7 +20,7 @@ import torch
 
 from invrender.render.core import _shade_kernel
 
-__all__ = ["compiled_kernel", "BackgroundKernel"]
+__all__ = ["compiled_kernel", "BackgroundKernel", "compile_plan"]
 
 Kernel = Callable[..., torch.Tensor]
 
@@ -46,6 +46,23 @@ def compiled_kernel() -> Kernel | None:
             return _shade_kernel(*args)
 
     return call
+
+
+def compile_plan(cfg, setup_seconds: float, refining: bool, switched: bool) -> str:
+    """``"compiled"``, or why a fit with ``FitConfig`` ``cfg`` shades eagerly
+    (``metrics.json`` ``compile_plan``): a cold compile stalls about 20 s of a 2-core
+    machine, so a budget with less than ``fit.compile_min_seconds`` left after the
+    set-up is better spent on eager steps. ``switched``: a resumed fit that had
+    switched (it compiles, to repeat the run's numerics)."""
+    if not cfg.compile:
+        return "eager: fit.compile is off"
+    if refining:
+        return "eager: the geometry is refined (the shapes change every step)"
+    left = cfg.stop.time_budget_s - setup_seconds
+    if cfg.stop.time_budget_s > 0 and not switched and left < cfg.compile_min_seconds:
+        return (f"eager: {max(left, 0.0):.0f} s of the budget are left after the set-up, "
+                f"under fit.compile_min_seconds ({cfg.compile_min_seconds:g})")
+    return "compiled"
 
 
 def _detached(x):
