@@ -121,7 +121,7 @@ def load_sweep(path: str | os.PathLike) -> SweepSpec:
 
 def _resolve(base: Path, value: str) -> Path:
     p = Path(value)
-    return p if p.is_absolute() else base / p
+    return Path(os.path.normpath(p if p.is_absolute() else base / p))
 
 
 def _combinations(grid: dict[str, list]) -> list[list[str]]:
