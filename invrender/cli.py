@@ -162,7 +162,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-BENCHES = {"stability": "invrender.bench.stability"}
+BENCHES = {"stability": "invrender.bench.stability", "fit": "invrender.bench.fit_speed"}
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
