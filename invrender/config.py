@@ -457,25 +457,32 @@ def _merge(base: dict, extra: dict) -> dict:
     return out
 
 
+def read_yaml_mapping(path: str | Path, what: str, hint: str) -> dict:
+    """The mapping in the YAML file ``path`` (an empty file: ``{}``); one-line errors
+    name a missing file (``<what> file not found``), the line of malformed YAML, and a
+    file that is not a mapping (``<path> <hint>``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InvrenderError(f"{what} file not found: {path}")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" (line {mark.line + 1})" if mark else ""
+        raise InvrenderError(f"{path} is not valid YAML{where}") from None
+    if not isinstance(data, dict):
+        raise InvrenderError(f"{path} {hint}")
+    return data
+
+
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
     """Load a YAML config (or the defaults) and apply dotted overrides.
 
     Raises:
         InvrenderError: missing file, malformed YAML, unknown key, wrong type or range.
     """
-    data: dict = {}
-    if path is not None:
-        path = Path(path)
-        if not path.is_file():
-            raise InvrenderError(f"config file not found: {path}")
-        try:
-            data = yaml.safe_load(path.read_text()) or {}
-        except yaml.YAMLError as e:
-            mark = getattr(e, "problem_mark", None)
-            where = f" (line {mark.line + 1})" if mark else ""
-            raise InvrenderError(f"{path} is not valid YAML{where}") from None
-        if not isinstance(data, dict):
-            raise InvrenderError(f"{path} must hold a mapping of config keys")
+    data = ({} if path is None else
+            read_yaml_mapping(path, "config", "must hold a mapping of config keys"))
     data = _merge(data, parse_overrides(overrides or []))
     cfg = _build(Config, data)
     validate(cfg)

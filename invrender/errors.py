@@ -9,3 +9,10 @@ class InvrenderError(Exception):
     The CLI prints ``error: <message>`` and exits with status 2, no traceback.
     The message is one line and says what to change.
     """
+
+
+def first_line(e: BaseException, limit: int | None = None) -> str:
+    """The first line of ``e``'s message (its type's name where it has none), cut to
+    ``limit`` characters: what a one-line error quotes of an exception."""
+    line = (str(e).strip().splitlines() or [type(e).__name__])[0]
+    return line if limit is None else line[:limit]

@@ -72,18 +72,11 @@ class SweepSpec:
 def load_sweep(path: str | os.PathLike) -> SweepSpec:
     """Read and check a sweep file (one-line :class:`InvrenderError` on any fault; every
     combination of the grid is checked against the config's keys first)."""
-    from invrender.config import load_config
+    from invrender.config import load_config, read_yaml_mapping
 
     path = Path(path)
-    if not path.is_file():
-        raise InvrenderError(f"sweep file not found: {path}")
-    try:
-        d = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as e:
-        raise InvrenderError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
-    if not isinstance(d, dict):
-        raise InvrenderError(f"{path}: a sweep file is a mapping with 'config', 'datasets' "
-                             "and 'grid'")
+    d = read_yaml_mapping(path, "sweep", "must hold a mapping with 'config', 'datasets' and "
+                          "'grid'")
     unknown = sorted(set(d) - _KEYS)
     if unknown:
         raise InvrenderError(f"{path}: unknown key(s) {unknown}; a sweep has {sorted(_KEYS)}")

@@ -60,25 +60,10 @@ class Section:
 
 # ------------------------------------------------------------------------- GLSL BRDFs
 
-def _glsl_type(channels: int) -> str:
-    return "vec3" if channels == 3 else "float"
-
-
-def _texture(ctx, data: np.ndarray):
-    h, w = data.shape[:2]
-    rgba = np.zeros((h, w, 4), np.float32)
-    rgba[..., :3] = data
-    tex = ctx.texture((w, h), 4, rgba.tobytes(), dtype="f4")
-    import moderngl
-
-    tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
-    return tex
-
-
 def _glsl_program(ctx, spec):
-    from invrender.viewer.glsl import assemble_shader
+    from invrender.viewer.glsl import assemble_shader, glsl_type
 
-    decl = " ".join([f"uniform {_glsl_type(p.channels)} u_p_{p.name};" for p in spec.params]
+    decl = " ".join([f"uniform {glsl_type(p.channels)} u_p_{p.name};" for p in spec.params]
                     + [f"uniform float u_c_{c};" for c in spec.constants])
     args = ["n", "l", "v", *[f"u_p_{p.name}" for p in spec.params],
             *[f"u_c_{c}" for c in spec.constants]] + (["t"] if spec.needs_tangent else [])
@@ -94,6 +79,7 @@ def glsl_brdfs(ctx) -> Section:
 
     from invrender.bench.stability import param_sets, stress_directions
     from invrender.viewer.glsl import viewer_models, viewer_spec
+    from invrender.viewer.textures import upload_map
 
     sec = Section("glsl_brdfs")
     n, l, v = (x.float().numpy() for x in stress_directions())
@@ -108,7 +94,7 @@ def glsl_brdfs(ctx) -> Section:
 
     tangent = np.tile(np.array([1.0, 0.0, 0.0], np.float32), (m, 1))
     tangent[-1] = 0.0  # a zero-length tangent, as the PyTorch sweep
-    textures = [_texture(ctx, grid(x)) for x in (n, l, v, tangent)]
+    textures = [upload_map(ctx, torch.from_numpy(grid(x))) for x in (n, l, v, tangent)]
     target = ctx.texture((width, rows), 4, dtype="f4")
     fbo = ctx.framebuffer([target])
     vao_progs = []
@@ -333,11 +319,12 @@ def run_sections(names: tuple[str, ...] = SECTIONS, ctx=None) -> list[Section]:
     own = ctx is None
     if own:
         try:
+            from invrender.errors import first_line
             from invrender.viewer.glsl import create_gl_context
 
             ctx = create_gl_context("egl")
         except Exception as e:  # no EGL / no driver: say so
-            why = (str(e).strip().splitlines() or [type(e).__name__])[0][:160]
+            why = first_line(e, 160)
             return out + [Section(n, skipped=f"no OpenGL 3.3 context ({why})") for n in gl]
     try:
         out += [GL_SECTIONS[n](ctx) for n in gl]

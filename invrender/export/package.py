@@ -52,6 +52,7 @@ import numpy as np
 import torch
 
 from invrender import __version__
+from invrender.data import checks
 from invrender.errors import InvrenderError
 from invrender.export.dds import (
     CompressedMap,
@@ -405,12 +406,8 @@ def export_package(out_dir: str | os.PathLike, mesh: Mesh, maps: MapsLike,
                              f"'model': '{DEFAULT_MODEL}'}})), got {type(material).__name__}")
     arrays = _check_maps(mesh, maps, material.spec)
     alpha = _check_alpha(arrays, alpha)
-    if isinstance(height_scale, bool) or not isinstance(height_scale, int | float) \
-            or not math.isfinite(height_scale) or height_scale < 0:
-        raise InvrenderError(f"height_scale must be a finite number >= 0, got {height_scale!r}")
-    if isinstance(height_bias, bool) or not isinstance(height_bias, int | float) \
-            or not math.isfinite(height_bias):
-        raise InvrenderError(f"height_bias must be a finite number, got {height_bias!r}")
+    height_scale = checks.number(height_scale, "height_scale", 0.0)
+    height_bias = checks.number(height_bias, "height_bias")
     if out_dir.exists() and not out_dir.is_dir():
         raise InvrenderError(f"export target {out_dir} is a file; pass a directory path")
     if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / FILES["manifest"]).is_file():
@@ -419,8 +416,7 @@ def export_package(out_dir: str | os.PathLike, mesh: Mesh, maps: MapsLike,
     compressed = ({k: compress_map(arrays[k], fmt)
                    for k, fmt in compressible_maps(material.spec, list(arrays)).items()}
                   if compress else {})
-    manifest = _manifest(arrays, material, float(height_scale), float(height_bias), mesh,
-                         alpha, compressed)
+    manifest = _manifest(arrays, material, height_scale, height_bias, mesh, alpha, compressed)
     with atomic_directory(out_dir) as stage:
         _write_all(stage, mesh, arrays, manifest, alpha, compressed)
         _keep_foreign_files(out_dir, stage, package_files(manifest))

@@ -200,7 +200,7 @@ def _light_tables(batch: SampleBatch, settings: RenderSettings,
         sel = torch.nonzero(batch.sample_camera == c).squeeze(1)
         fr = batch.frame
         points = SurfacePoints(batch.position[sel], batch.view_dir[sel],
-                               SurfaceFrame(fr.normal[sel], fr.tangent[sel], fr.bitangent[sel]),
+                               fr.rows(sel),
                                batch.face_normal[sel])
         per_camera.append((sel, *frame_incident(cam_lights, points, settings, occlusion)))
     k = max([d.shape[2] for _, d, _ in per_camera], default=1)
@@ -292,12 +292,9 @@ def _subset(fixed: FixedShading, pixels: torch.Tensor, size: int) -> FixedShadin
     if pad > 0:
         samples = torch.cat([samples, samples[:1].expand(pad)])
         pixel = torch.cat([pixel, pixel.new_full((pad,), len(pixels))])
-    fr, light = fixed.frame, fixed.light
     return FixedShading(
         fixed.lookup.rows(samples), pixel, len(pixels), fixed.weight,
-        SurfaceFrame(fr.normal[samples], fr.tangent[samples], fr.bitangent[samples]),
-        fixed.view_dir[samples],
-        LightSamples(light.direction[samples], light.weight[samples], light.frames),
+        fixed.frame.rows(samples), fixed.view_dir[samples], fixed.light.rows(samples),
         fixed.minification, fixed.map_size, pad > 0,
         None if fixed.relief is None else fixed.relief.rows(samples, pixel))
 

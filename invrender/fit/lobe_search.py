@@ -27,8 +27,7 @@ import torch
 from invrender.fit.forward import FixedShading, PixelBatch
 from invrender.fit.losses import image_loss
 from invrender.fit.observation import _splat
-from invrender.mapping.frame import SurfaceFrame
-from invrender.render.core import LightSamples, shade_texels, texel_table
+from invrender.render.core import shade_texels, texel_table
 from invrender.shading.models import Material, ParamSpec
 
 __all__ = ["lobe_search", "CANDIDATES"]
@@ -57,9 +56,8 @@ def _affine(texels_of, fixed: FixedShading, material: Material, probe: int = 409
     """Whether the radiance is affine in the diffuse parameter (checked at one point, on
     the first ``probe`` samples)."""
     m, fr, light = probe, fixed.frame, fixed.light
-    frame = SurfaceFrame(fr.normal[:m], fr.tangent[:m], fr.bitangent[:m])
-    lights = LightSamples(light.direction[:m], light.weight[:m], light.frames)
-    lit = [shade_texels(texels_of(a)[:m], frame, fixed.view_dir[:m], lights, material)
+    lit = [shade_texels(texels_of(a)[:m], fr.rows(slice(m)), fixed.view_dir[:m],
+                        light.rows(slice(m)), material)
            for a in (0.0, 0.5, 1.0)]
     mid = 0.5 * (lit[0] + lit[2])
     return bool(torch.allclose(lit[1], mid, rtol=1e-4, atol=1e-6 * float(mid.abs().max())))

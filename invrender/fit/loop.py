@@ -27,7 +27,7 @@ import torch
 
 from invrender.config import FitConfig
 from invrender.data.dataset import Dataset
-from invrender.errors import InvrenderError
+from invrender.errors import InvrenderError, first_line
 from invrender.fit.forward import PixelBatch, pixel_batches, render_fixed
 from invrender.fit.frames import FrameSet, group_by_camera, masked_psnr, rasterize_frames
 from invrender.fit.geometry import GeometryParams
@@ -284,7 +284,7 @@ class Fitter:
             self.search_step = state.get("search_step")
             self.search_changed = int(state.get("search_changed", 0))
         except Exception as e:
-            why = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
+            why = first_line(e, 200)
             raise InvrenderError(f"cannot resume from {self.checkpoint_path}: it is damaged or "
                                  f"from another version ({why}); start again with --overwrite"
                                  ) from None

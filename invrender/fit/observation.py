@@ -32,9 +32,8 @@ import torch.nn.functional as F
 
 from invrender.fit.forward import FixedShading, SampleBatch
 from invrender.fit.params import pyramid_shapes
-from invrender.mapping.frame import SurfaceFrame
 from invrender.ops.texture import bilinear_operator
-from invrender.render.core import LightSamples, shade_texels
+from invrender.render.core import shade_texels
 from invrender.shading.models import Material
 
 __all__ = ["Observation", "observe", "lobe_sensitivity", "level_masks", "choose_resolution"]
@@ -147,13 +146,9 @@ def lobe_sensitivity(batch: SampleBatch, fixed: FixedShading, texels: torch.Tens
     if not spec.lobe_params:
         return torch.zeros(size, dtype=batch.uv.dtype, device=batch.uv.device)
     n = len(texels)
-    light = fixed.light
-    stride = max(1, math.ceil(n * int(light.direction.shape[1]) / SENSITIVITY_EVALUATIONS))
+    stride = max(1, math.ceil(fixed.shaded_samples / SENSITIVITY_EVALUATIONS))
     rows = torch.arange(0, n, stride, device=texels.device)
-    fr = fixed.frame
-    frame = SurfaceFrame(fr.normal[rows], fr.tangent[rows], fr.bitangent[rows])
-    args = (frame, fixed.view_dir[rows],
-            LightSamples(light.direction[rows], light.weight[rows], light.frames), material)
+    args = (fixed.frame.rows(rows), fixed.view_dir[rows], fixed.light.rows(rows), material)
     with torch.no_grad():
         sub = texels[rows]
         base = shade_texels(sub, *args)

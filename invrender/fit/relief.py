@@ -95,8 +95,7 @@ class ReliefLookup:
         if not self.self_shadow:
             return texels, light
         q = self.shadow_rays
-        rep = SurfaceFrame(frame.normal[q], frame.tangent[q], frame.bitangent[q])
-        vis = relief_visibility(ray.rows(q), uv[q], z[q], rep, self.uv_per_world[q],
+        vis = relief_visibility(ray.rows(q), uv[q], z[q], frame.rows(q), self.uv_per_world[q],
                                 light.direction[q], self.settings)
         return texels, LightSamples(light.direction, light.weight * vis[self.shadow_of],
                                     light.frames)

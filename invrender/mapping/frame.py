@@ -29,6 +29,10 @@ class SurfaceFrame:
     tangent: torch.Tensor
     bitangent: torch.Tensor
 
+    def rows(self, index) -> SurfaceFrame:
+        """The frames of the points ``index`` (any index of the leading dimension)."""
+        return SurfaceFrame(self.normal[index], self.tangent[index], self.bitangent[index])
+
 
 def surface_frame(normal: torch.Tensor, tangent: torch.Tensor) -> SurfaceFrame:
     """The frame from an interpolated (not necessarily unit) normal ``[..., 3]`` and a

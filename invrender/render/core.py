@@ -73,6 +73,10 @@ class LightSamples:
         """``K``, the light samples of each frame."""
         return int(self.direction.shape[1]) // max(self.frames, 1)
 
+    def rows(self, index) -> LightSamples:
+        """The light at the points ``index`` (any index of the leading dimension)."""
+        return LightSamples(self.direction[index], self.weight[index], self.frames)
+
 
 @dataclass(frozen=True)
 class SurfacePoints:

@@ -79,16 +79,12 @@ class GBuffer:
         """The samples as :class:`~invrender.render.core.SurfacePoints`."""
         return SurfacePoints(self.position, self.view_dir, self.frame, self.face_normal)
 
-    def rows(self, index: torch.Tensor) -> GBuffer:
-        """The samples ``index`` (``[M]`` int64 or ``[N]`` bool), coverage recounted."""
-        return self.merged(self, index)
-
     @staticmethod
-    def merged(first: GBuffer, keep_first: torch.Tensor, second: GBuffer | None = None,
-               keep_second: torch.Tensor | None = None) -> GBuffer:
+    def merged(first: GBuffer, keep_first: torch.Tensor, second: GBuffer,
+               keep_second: torch.Tensor) -> GBuffer:
         """The samples ``keep_first`` of ``first`` followed by ``keep_second`` of
         ``second`` (a G-buffer of the same camera and ``s``), coverage recounted."""
-        parts = [(first, keep_first)] + ([] if second is None else [(second, keep_second)])
+        parts = [(first, keep_first), (second, keep_second)]
 
         def cat(get):
             return torch.cat([get(g)[k] for g, k in parts])
@@ -96,12 +92,11 @@ class GBuffer:
         pixel = cat(lambda g: g.pixel)
         frame = SurfaceFrame(cat(lambda g: g.frame.normal), cat(lambda g: g.frame.tangent),
                              cat(lambda g: g.frame.bitangent))
-        position = cat(lambda g: g.position)
         coverage = torch.zeros_like(first.coverage).index_add_(
             0, pixel, torch.full((len(pixel),), first.weight, dtype=first.coverage.dtype,
                                  device=pixel.device))
         return GBuffer(pixel, cat(lambda g: g.face), cat(lambda g: g.bary),
-                       cat(lambda g: g.uv), cat(lambda g: g.uv_grad), position,
+                       cat(lambda g: g.uv), cat(lambda g: g.uv_grad), cat(lambda g: g.position),
                        cat(lambda g: g.view_dir), frame, cat(lambda g: g.face_normal),
                        coverage, first.height, first.width, first.supersample,
                        cat(lambda g: g.sample))

@@ -157,6 +157,7 @@ class DisplacedGeometry:
         self.path: str | None = None
         self.built: Mesh | None = None
         self.key: tuple | None = None
+        self._can_shadow: bool | None = None  # of ``built``, computed on first use
 
     def update(self, path: str, height_scale: float, bias: float, relief: ReliefSettings,
                wrap: str) -> bool:
@@ -180,7 +181,17 @@ class DisplacedGeometry:
         self.release()
         self.vbo = self.ctx.buffer(data.tobytes())
         self.vertices, self.path, self.key, self.built = len(data), path, key, mesh
+        self._can_shadow = None
         return True
+
+    def can_shadow(self) -> bool:
+        """Whether :attr:`built` can shadow itself
+        (:func:`~invrender.render.visibility.can_self_shadow`, once per build)."""
+        if self._can_shadow is None:
+            from invrender.render.visibility import can_self_shadow
+
+            self._can_shadow = can_self_shadow(self.built)
+        return self._can_shadow
 
     def release(self) -> None:
         """Free the buffer."""
@@ -213,7 +224,7 @@ class Geometry:
         self._tessellation = can_tessellate(ctx)
         self._displaced: DisplacedGeometry | None = None
         self._caster: DisplacedGeometry | None = None  # displacement's shadow-map geometry
-        self._can_shadow: dict[Any, bool] = {}  # can_self_shadow by caster key (mesh: None)
+        self._mesh_can_shadow: bool | None = None  # can_self_shadow(mesh), computed once
         self._vaos: dict[tuple, Any] = {}
 
     def rescale(self, package: Package) -> None:
@@ -294,14 +305,14 @@ class Geometry:
     def can_shadow(self, tech: Technique, bias: float, settings: RenderSettings) -> bool:
         """Whether the geometry ``tech`` draws can shadow itself (cached;
         :func:`~invrender.render.visibility.can_self_shadow`)."""
-        from invrender.render.visibility import can_self_shadow
-
         caster = self.caster(tech, bias, settings)
-        key = None if caster is None else caster.key
-        if key not in self._can_shadow:
-            mesh = self.package.mesh if caster is None else caster.built
-            self._can_shadow[key] = can_self_shadow(mesh)
-        return self._can_shadow[key]
+        if caster is not None:
+            return caster.can_shadow()
+        if self._mesh_can_shadow is None:
+            from invrender.render.visibility import can_self_shadow
+
+            self._mesh_can_shadow = can_self_shadow(self.package.mesh)
+        return self._mesh_can_shadow
 
     def release(self) -> None:
         """Free the buffers and vertex arrays."""

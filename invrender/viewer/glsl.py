@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from invrender.errors import InvrenderError
+from invrender.errors import InvrenderError, first_line
 from invrender.mapping.techniques import Technique
 from invrender.scene.lights import (
     LIGHT_TYPES,
@@ -91,7 +91,7 @@ def viewer_spec(model: str) -> ModelSpec:
     return spec
 
 
-def _glsl_type(channels: int) -> str:
+def glsl_type(channels: int) -> str:
     if channels == 3:
         return "vec3"
     if channels == 1:
@@ -104,7 +104,7 @@ def _read_params_glsl(spec: ModelSpec) -> list[str]:
              f"[{p.lo:g}, {p.hi:g}]" for p in spec.params]
     lines += [f"uniform float u_c_{c};" for c in spec.constants]
     lines.append("struct Params {")
-    lines += [f"    {_glsl_type(p.channels)} {p.name};" for p in spec.params]
+    lines += [f"    {glsl_type(p.channels)} {p.name};" for p in spec.params]
     lines.append("    vec3 tangent;  // T of the frame (dp/du orthogonal to the normal)")
     lines.append("};")
     lines.append("Params read_params(vec2 uv, Frame f) {")
@@ -305,7 +305,7 @@ def create_gl_context(backend: str | None = "egl") -> Any:
         kwargs = {"backend": backend} if backend else {}
         return moderngl.create_standalone_context(require=GL_REQUIRE, **kwargs)
     except Exception as e:
-        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        msg = first_line(e)
         raise InvrenderError(
             f"cannot create an OpenGL {GL_REQUIRE // 100}.{GL_REQUIRE // 10 % 10} context "
             f"(backend={backend!r}: {msg}); install Mesa's EGL/GL drivers (Debian: libegl1 "

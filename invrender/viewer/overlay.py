@@ -64,6 +64,3 @@ class Overlay:
                 self.writer.draw((pad + 0.5 * self.char_width, centre_y), size=self.size)
         finally:
             self.ctx.enable_only(moderngl.NOTHING)
-
-    def release(self) -> None:
-        self.writer = None

@@ -290,7 +290,10 @@ class Viewer:
     @property
     def shadow_description(self) -> str:
         """``"shadow maps (N px)"`` or ``"off"`` (what ``view.json`` records)."""
-        return f"shadow maps ({self.shadow_map_size} px)" if self.shadows_enabled else "off"
+        return self._shadows_text(TECHNIQUES["normal"])
+
+    def _shadows_text(self, tech: Technique) -> str:
+        return f"shadow maps ({self.shadow_map_size} px)" if self.shadows_for(tech) else "off"
 
     @property
     def tessellation(self) -> bool:
@@ -405,7 +408,6 @@ class Viewer:
             technique: a key of :data:`invrender.mapping.techniques.TECHNIQUES` (drawn as
                 :meth:`drawn_technique` says).
         """
-
         tech = self.drawn_technique(technique)
         bias = SurfaceMapping(tech.name, self.package.height_scale,
                               self.parallax_bias).parallax_bias  # finite, else one line
@@ -526,8 +528,7 @@ class Viewer:
                           "width": self.width, "height": self.height,
                           "supersample": s, "lights": len(lights),
                           "light_types": sorted({getattr(lt, "type", "?") for lt in lights}),
-                          "shadows": (f"shadow maps ({self.shadow_map_size} px)"
-                                      if self.shadows_for(drawn) else "off"),
+                          "shadows": self._shadows_text(drawn),
                           "shadow_maps": self._shadow_count, "shadow_ms": shadow_ms,
                           "textures": dict(self.texture_formats),
                           "compressed_fallback": self.compressed_note,
