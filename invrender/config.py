@@ -212,6 +212,22 @@ class GeometryConfig:
 
 
 @dataclass
+class SkipConfig:
+    """What the fit leaves out where the scene does not need it. Each is on by default
+    and changes no result beyond rounding; turn one off only to measure what it saves
+    (``benchmarks/specialisation.py``). The resolved plan is ``fit/plan.json``."""
+
+    unlit: bool = _f(True, "shade only the non-zero (sample, frame, light sample) entries: "
+                     "none for back-facing, unlit or shadowed samples, lights behind the "
+                     "surface or of zero intensity, frames padded to the camera with most")
+    constant_lobe: bool = _f(True, "hold the lobe maps (roughness, shininess...) at their "
+                             "initial values where nothing constrains them: a constant "
+                             "k_s = 0, or no texel whose highlight the frames show")
+    flat_height: bool = _f(True, "fit no height (flat normals) where the dataset declares "
+                           "height_scale 0")
+
+
+@dataclass
 class FitConfig:
     """The optimisation that recovers the maps."""
 
@@ -247,6 +263,8 @@ class FitConfig:
     init: InitConfig = field(default_factory=InitConfig, metadata={"help": "initial maps"})
     geometry: GeometryConfig = field(default_factory=GeometryConfig,
                                      metadata={"help": "camera and vertex refinement"})
+    skip: SkipConfig = field(default_factory=SkipConfig,
+                             metadata={"help": "what the fit leaves out where not needed"})
 
 
 #: Keys of earlier releases → where they live now (a one-line error names the new place).

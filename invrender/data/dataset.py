@@ -81,6 +81,7 @@ class Dataset:
     maps: dict[str, Path] = field(default_factory=dict)
     surface: str = "normal_map"
     displacement: dict | None = None
+    flat: bool = False  # it declares height_scale 0: a surface without relief
 
     def load_mesh(self) -> Mesh:
         return load_mesh(self.mesh_path)
@@ -330,8 +331,9 @@ def read_dataset(root: str | Path, *, allow_outside: bool = False) -> Dataset:
         raise InvrenderError(f"{where}: 'displacement' must be a mapping, got "
                              f"{checks.short(displacement)}")
     height_scale = checks.number(d.get("height_scale", 0.0), f"{where}: 'height_scale'", 0.0)
+    flat = "height_scale" in d and height_scale == 0.0
     return Dataset(root, frames, mesh_path, material, height_scale, split, maps, surface,
-                   displacement)
+                   displacement, flat)
 
 
 def write_transforms(root: str | Path, frames: list[dict], mesh: str, material: Material,

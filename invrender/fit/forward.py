@@ -14,7 +14,7 @@ the shading core (:func:`~invrender.render.core.shade_texels`) and the box filte
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -36,13 +36,13 @@ from invrender.render.core import (
     shade_texels,
 )
 from invrender.render.gbuffer import GBuffer, resolve
-from invrender.scene.lights import Light
+from invrender.scene.lights import Light, is_dark
 from invrender.shading.lights import Occlusion
 from invrender.shading.models import Material
 from invrender.shading.settings import RenderSettings
 
 __all__ = ["SampleBatch", "make_batch", "FixedShading", "prepare_fixed", "render_fixed",
-           "PixelBatch", "pixel_batches"]
+           "PixelBatch", "pixel_batches", "LitEntries", "with_lit_entries", "dark_lights"]
 
 _GB_FIELDS = ("uv", "uv_grad", "position", "view_dir", "face_normal")
 
@@ -140,6 +140,32 @@ def make_batch(gbuffers: Sequence[GBuffer], frame_ids: Sequence[Sequence[int]],
 
 
 @dataclass(frozen=True)
+class LitEntries:
+    """The ``E`` non-zero (sample, light slot) pairs of a :class:`FixedShading`'s light
+    table, with what shading them needs gathered once.
+
+    Attributes:
+        sample: ``[E]`` the entry's sample; flat: ``[E]`` its row of the ``[N·F·K]``
+        light table (``sample·F·K + slot``); out: ``[E]`` its pixel and frame
+        (``pixel·F + frame``, into ``[P + padded, F]``); frame, view_dir: the sample's,
+        ``[E, 3]`` each; light: the entry's direction and weight (``[E, 1, 3]``, one
+        frame of one sample). Padding entries (equal shapes across pixel batches) have
+        zero weight.
+    """
+
+    sample: torch.Tensor
+    flat: torch.Tensor
+    out: torch.Tensor
+    frame: SurfaceFrame
+    view_dir: torch.Tensor
+    light: LightSamples
+
+    @property
+    def count(self) -> int:
+        return int(self.sample.shape[0])
+
+
+@dataclass(frozen=True)
 class FixedShading:
     """Everything of a :class:`SampleBatch` that stays constant while only the maps
     change.
@@ -156,6 +182,8 @@ class FixedShading:
             dropped), so that every pixel batch of a split has the same shapes.
         relief: the parallax-aware lookups (:mod:`invrender.fit.relief`), or None: the
             maps are read at the fixed uv.
+        entries: the lit entries (:func:`with_lit_entries`): :func:`render_fixed` shades
+            only those; None: the whole table.
     """
 
     lookup: LinearOperator
@@ -169,6 +197,7 @@ class FixedShading:
     map_size: tuple[int, int] | None = None
     padded: bool = False
     relief: ReliefLookup | None = None
+    entries: LitEntries | None = None
 
     @property
     def mipmapped(self) -> bool:
@@ -179,9 +208,19 @@ class FixedShading:
         return self.light.frames
 
     @property
-    def shaded_samples(self) -> int:
-        """Samples × frames × light samples: the shading evaluations of one pass."""
+    def table_entries(self) -> int:
+        """Samples × frames × light samples: the size of the light table."""
         return int(self.light.direction.shape[0] * self.light.direction.shape[1])
+
+    @property
+    def shaded_samples(self) -> int:
+        """The shading evaluations of one pass: the lit entries where they are listed,
+        else the whole light table."""
+        return self.table_entries if self.entries is None else self.entries.count
+
+    def lit_count(self) -> int:
+        """The light table's non-zero entries."""
+        return int((self.light.weight != 0).any(-1).sum())
 
     def look_up(self, texels_table: torch.Tensor) -> torch.Tensor:
         """``[N, C]`` map values at the samples from the ``[R·R, C]`` texel table
@@ -194,15 +233,15 @@ class FixedShading:
 
 def _light_tables(batch: SampleBatch, settings: RenderSettings,
                   occlusion: Occlusion | None) -> tuple[torch.Tensor, torch.Tensor, int]:
-    """``[N, F, K, 3]`` light directions and weights of every camera's samples."""
+    """``[N, F, K, 3]`` light directions and weights of every camera's samples (lights
+    that emit nothing left out: :func:`dark_lights`)."""
     per_camera = []
     for c, cam_lights in enumerate(batch.lights):
         sel = torch.nonzero(batch.sample_camera == c).squeeze(1)
-        fr = batch.frame
         points = SurfacePoints(batch.position[sel], batch.view_dir[sel],
-                               fr.rows(sel),
-                               batch.face_normal[sel])
-        per_camera.append((sel, *frame_incident(cam_lights, points, settings, occlusion)))
+                               batch.frame.rows(sel), batch.face_normal[sel])
+        emitting = [[lt for lt in lights if not is_dark(lt)] for lights in cam_lights]
+        per_camera.append((sel, *frame_incident(emitting, points, settings, occlusion)))
     k = max([d.shape[2] for _, d, _ in per_camera], default=1)
     n, f = batch.num_samples, batch.frames
     light_dir = batch.uv.new_zeros(n, f, k, 3)
@@ -211,6 +250,11 @@ def _light_tables(batch: SampleBatch, settings: RenderSettings,
         light_dir[sel, :d.shape[1], :d.shape[2]] = d
         light_scale[sel, :e.shape[1], :e.shape[2]] = e
     return light_dir, light_scale, k
+
+
+def dark_lights(batch: SampleBatch) -> int:
+    """The (frame, light) pairs of ``batch`` whose light emits nothing."""
+    return sum(is_dark(lt) for cam in batch.lights for lights in cam for lt in lights)
 
 
 def prepare_fixed(batch: SampleBatch, map_size: tuple[int, int],
@@ -258,9 +302,46 @@ def render_fixed(texels_table: torch.Tensor, fixed: FixedShading, material: Mate
         texels, light = fx.relief.surface(texels_table, height, fx.frame, fx.view_dir, fx.light)
     else:
         texels, light = fx.look_up(texels_table), fx.light
-    rad = shade_texels(texels, fx.frame, fx.view_dir, light, material, kernel)
-    pixels = resolve(rad, fx.sample_pixel, fx.weight, fx.num_pixels + fx.padded)
-    return pixels[:fx.num_pixels].view(-1, fx.frames, 3)
+    rows = fx.num_pixels + fx.padded
+    ent = fx.entries
+    if ent is None:
+        rad = shade_texels(texels, fx.frame, fx.view_dir, light, material, kernel)
+        pixels = resolve(rad, fx.sample_pixel, fx.weight, rows)
+        return pixels[:fx.num_pixels].view(-1, fx.frames, 3)
+    if light is not fx.light:  # the relief's self-shadow changed the weights
+        flat = (light.direction.reshape(-1, 3)[ent.flat], light.weight.reshape(-1, 3)[ent.flat])
+        entry_light = LightSamples(flat[0][:, None], flat[1][:, None], 1)
+    else:
+        entry_light = ent.light
+    rad = shade_texels(texels.index_select(0, ent.sample), ent.frame, ent.view_dir,
+                       entry_light, material, kernel)
+    pixels = resolve(rad, ent.out, fx.weight, rows * fx.frames)
+    return pixels.view(rows, fx.frames, 3)[:fx.num_pixels]
+
+
+def with_lit_entries(fixed: FixedShading, size: int | None = None) -> FixedShading:
+    """``fixed`` with its lit entries listed (:class:`LitEntries`), padded with
+    zero-weight entries to ``size`` (default: no padding; at least the lit count)."""
+    n, fk = fixed.light.weight.shape[:2]
+    k = fixed.light.per_frame
+    flat = torch.nonzero((fixed.light.weight != 0).any(-1).reshape(-1)).squeeze(1)
+    if size is not None and size > len(flat):
+        pad = flat.new_zeros(size - len(flat)) if len(flat) == 0 else flat[:1].expand(
+            size - len(flat))
+        zero = torch.zeros(len(flat), dtype=torch.bool, device=flat.device)
+        padding = torch.cat([zero, torch.ones(len(pad), dtype=torch.bool, device=flat.device)])
+        flat = torch.cat([flat, pad])
+    else:
+        padding = None
+    sample = flat // fk
+    out = fixed.sample_pixel[sample] * fixed.frames + (flat % fk) // k
+    weight = fixed.light.weight.reshape(-1, 3)[flat]
+    if padding is not None:
+        weight = torch.where(padding[:, None], torch.zeros_like(weight), weight)
+    light = LightSamples(fixed.light.direction.reshape(-1, 3)[flat][:, None], weight[:, None], 1)
+    entries = LitEntries(sample, flat, out, fixed.frame.rows(sample), fixed.view_dir[sample],
+                         light)
+    return replace(fixed, entries=entries)
 
 
 @dataclass(frozen=True)
@@ -300,15 +381,20 @@ def _subset(fixed: FixedShading, pixels: torch.Tensor, size: int) -> FixedShadin
 
 
 def pixel_batches(batch: SampleBatch, fixed: FixedShading, count: int,
-                  seed: int = 0) -> list[PixelBatch]:
+                  seed: int = 0, lit_entries: bool = False) -> list[PixelBatch]:
     """The covered pixels of ``batch`` dealt at random into ``count`` batches of equal
     size (± 1 pixel), each with its samples padded to the largest batch's sample count
-    (one set of shapes, so a compiled kernel compiles once)."""
+    (one set of shapes, so a compiled kernel compiles once); with ``lit_entries`` each
+    lists its lit entries (:func:`with_lit_entries`), padded to the largest batch's."""
     dev = batch.targets.device
     gen = torch.Generator().manual_seed(seed)
     order = torch.randperm(batch.num_pixels, generator=gen).to(dev)
     parts = [torch.sort(order[b::count]).values for b in range(count)]
     per_pixel = torch.bincount(fixed.sample_pixel, minlength=fixed.num_pixels)
     size = max(int(per_pixel[p].sum()) for p in parts)
-    return [PixelBatch(_subset(fixed, p, size), batch.targets[p], batch.frame_valid[p], p)
-            for p in parts]
+    subsets = [_subset(fixed, p, size) for p in parts]
+    if lit_entries:
+        entries = max(s.lit_count() for s in subsets)
+        subsets = [with_lit_entries(s, entries) for s in subsets]
+    return [PixelBatch(s, batch.targets[p], batch.frame_valid[p], p)
+            for s, p in zip(subsets, parts, strict=True)]

@@ -28,7 +28,13 @@ import torch
 from invrender.config import FitConfig
 from invrender.data.dataset import Dataset
 from invrender.errors import InvrenderError, first_line
-from invrender.fit.forward import PixelBatch, pixel_batches, render_fixed
+from invrender.fit.forward import (
+    PixelBatch,
+    dark_lights,
+    pixel_batches,
+    render_fixed,
+    with_lit_entries,
+)
 from invrender.fit.frames import FrameSet, group_by_camera, masked_psnr, rasterize_frames
 from invrender.fit.geometry import GeometryParams
 from invrender.fit.lobe_search import lobe_search
@@ -41,8 +47,16 @@ from invrender.fit.observation import (
     lobe_sensitivity,
     observe,
 )
-from invrender.fit.outputs import camera_rows, save_maps, write_curve
+from invrender.fit.outputs import camera_rows, run_info, save_maps, write_curve
 from invrender.fit.params import MaterialParams
+from invrender.fit.plan import (
+    fit_plan,
+    height_held,
+    lobe_held,
+    lobe_unconstrained,
+    use_lit_entries,
+    write_plan,
+)
 from invrender.fit.priors import laplacian_penalty, weak_data_prior
 from invrender.fit.refine import RefinePath
 from invrender.fit.relief import relief_lookup, relief_plan
@@ -112,6 +126,9 @@ class Fitter:
             raise InvrenderError(f"{dataset.root}: no train frame lights the surface its "
                                  "cameras see (every light is behind it or shadowed); check "
                                  "the lights' positions")
+        self.height_reason = height_held(dataset.flat, cfg.skip)
+        self.lobe_reason = lobe_held(self.material, cfg.skip)
+        self.dark_lights = dark_lights(self.train.batch)
         self._init_params(mesh_cpu, dataset)
         self.relief, self.relief_reason = relief_plan(cfg.relief, dataset.surface,
                                                       dataset.height_scale)
@@ -160,16 +177,21 @@ class Fitter:
         kappa = cfg.priors.confidence_pixels
         self.weakness = kappa * (1.0 - obs.confidence)
         self.observations = float(self.train.batch.frame_valid.sum())
+        self.lobe_weakness = self.weakness
         if self.spec.lobe_params:
-            with torch.no_grad():
-                start = self.train.fixed.look_up(texel_table(self.params(), self.spec))
-            s = lobe_sensitivity(self.train.batch, self.train.fixed, start, self.material,
-                                 self.resolution, cfg.loss.scale)
-            self.observation = replace(obs, lobe_confidence=(1.0 - torch.exp(-s / kappa))
-                                       * obs.confidence)
-            self.lobe_weakness = kappa * (1.0 - self.observation.lobe_confidence)
-        else:
-            self.lobe_weakness = self.weakness
+            if self.lobe_reason:  # the lobe is off: nothing to measure
+                conf = torch.zeros_like(obs.confidence)
+            else:
+                with torch.no_grad():
+                    start = self.train.fixed.look_up(texel_table(self.params(), self.spec))
+                s = lobe_sensitivity(self.train.batch, self.train.fixed, start, self.material,
+                                     self.resolution, cfg.loss.scale)
+                conf = (1.0 - torch.exp(-s / kappa)) * obs.confidence
+                self.lobe_reason = lobe_unconstrained(conf, cfg.skip)
+            self.observation = replace(obs, lobe_confidence=conf)
+            self.lobe_weakness = kappa * (1.0 - conf)
+        held = [p.name for p in self.spec.lobe_params] if self.lobe_reason else []
+        self.params.freeze(held + (["height"] if self.height_reason else []))
 
     def _with_relief(self, fs: FrameSet) -> FrameSet:
         """``fs`` with the parallax-aware lookups where :attr:`relief` is on."""
@@ -183,12 +205,13 @@ class Fitter:
 
     def _init_optimizer(self) -> None:
         cfg = self.cfg
-        groups = [{"params": list(self.params.height.parameters()), "factor": 1.0}]
+        groups = [{"params": self.params.trainable("height"), "factor": 1.0}]
         for p in self.spec.params:
-            group = {"params": list(self.params.maps[p.name].parameters()), "factor": 1.0}
+            group = {"params": self.params.trainable(p.name), "factor": 1.0}
             if p.lobe:
                 group.update(factor=cfg.optim.lobe_lr_factor, delay=cfg.optim.lobe_delay)
             groups.append(group)
+        groups = [g for g in groups if g["params"]]  # frozen maps: nothing to move
         if self.refine is not None:
             geo = [t for t in self.refine.geometry.parameters() if t.requires_grad]
             groups.append({"params": geo, "factor": cfg.geometry.lr / max(cfg.optim.lr, 1e-12)})
@@ -198,11 +221,18 @@ class Fitter:
         """The train pixels in batches of about ``fit.optim.samples_per_step`` shaded
         samples (none: every step shades them all)."""
         limit = self.cfg.optim.samples_per_step
-        shaded = self.train.fixed.shaded_samples
-        if limit <= 0 or self.refining or shaded <= limit:
+        fixed = self.train.fixed
+        shaded = fixed.table_entries  # lit entries or not, the same batches: the same steps
+        self.lit_plan = use_lit_entries(fixed, self.cfg.skip)
+        lit = self.lit_plan[0]
+        if self.refining:
+            self.lit_plan = (False, "the geometry is refined: the tables change every step")
             return []
+        if limit <= 0 or shaded <= limit:
+            return [PixelBatch(with_lit_entries(fixed), self.train.batch.targets,
+                               self.train.batch.frame_valid)] if lit else []
         count = min(math.ceil(shaded / limit), self.train.batch.num_pixels)
-        return pixel_batches(self.train.batch, self.train.fixed, count, self.cfg.seed)
+        return pixel_batches(self.train.batch, fixed, count, self.cfg.seed, lit)
 
     def _batch_now(self) -> PixelBatch:
         """This step's pixel batch: every batch once per epoch, in an order drawn from
@@ -416,7 +446,7 @@ class Fitter:
         first step past ``fit.optim.lobe_delay`` (the normals have settled by then)."""
         o = self.cfg.optim
         if (self.searched or not o.lobe_search or o.lobe_delay <= 0 or self.refine is not None
-                or self._progress() < o.lobe_delay):
+                or self.lobe_reason or self._progress() < o.lobe_delay):
             return
         self.searched = True
         obs = self.observation
@@ -467,6 +497,8 @@ class Fitter:
         switched = self.compiled_from_step is not None
         self.compile_plan = compile_plan(cfg, self.setup_seconds, self.refine is not None,
                                          switched)
+        for line in write_plan(self.out_dir / "plan.json", fit_plan(self)):
+            print(line)
         if self.compile_plan == "compiled":
             # compiles in the background while the first steps shade eagerly; a fit
             # resumed after the switch compiles first, to repeat the run's numerics
@@ -540,43 +572,7 @@ class Fitter:
         if self.geometry is not None:
             self.save_geometry()
             metrics.update({k: round(v, 6) for k, v in self.geometry.pose_change().items()})
-        metrics.update(self._run_info())
+        metrics.update(run_info(self))
         write_json(self.out_dir / "metrics.json", metrics)
         write_curve(self.out_dir / "curve.csv", self.curve_rows)
         return metrics
-
-    def _run_info(self) -> dict:
-        fixed = self.train.fixed
-        return {
-            "model": self.spec.name, "steps": self.step, "stop_reason": self.stop_reason,
-            "planned_steps": self.planned_steps,
-            "fit_seconds": round(self.elapsed, 2),
-            "seconds_per_step": round(self.elapsed / max(self.step, 1), 4),
-            "setup_seconds": round(self.setup_seconds, 2),
-            "train_frames": self.train.frames,
-            "test_frames": self.test.frames if self.test is not None else 0,
-            "cameras_rasterized": self.train.cameras + (
-                self.test.cameras if self.test is not None else 0),
-            "rasterizations": self.rasterizations,
-            "refined": [k for k, on in (("cameras", self.cfg.geometry.refine_cameras),
-                                        ("vertices", self.cfg.geometry.refine_vertices)) if on],
-            "shaded_samples_per_step": self._batch_now().fixed.shaded_samples,
-            "pixel_batches": max(len(self.batches), 1),
-            "compiled": self.compiled_from_step is not None,
-            "compile_plan": self.compile_plan,
-            "compiled_from_step": self.compiled_from_step, "lobe_search_step": self.search_step,
-            "lobe_search_texels": self.search_changed,
-            "shadows": None if self.occlusion is None else self.occlusion.backend,
-            "relief": self.relief, "relief_reason": self.relief_reason,
-            "max_minification": round(fixed.minification, 3), "mipmapped": fixed.mipmapped,
-            "resolution": list(self.resolution), "height_scale": self.height_scale,
-            "uv_scale": list(self.uv_scale), "device": str(self.device),
-            "threads": torch.get_num_threads(), **self.observation.summary(),
-            "well_observed_fraction": round(float((self.observation.confidence > 0.5)
-                                                  .float().mean()), 4),
-            **({} if self.observation.lobe_confidence is None else {
-                "lobe_well_observed_fraction": round(float(
-                    (self.observation.lobe_confidence > 0.5).float().mean()), 4)}),
-            **({} if self.constrained is None else {
-                "constrained_fraction": round(float(self.constrained.float().mean()), 4)}),
-        }

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import io
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -15,7 +16,7 @@ from invrender.io import write_exr, write_png, write_text
 from invrender.scene.maps import encode_normal
 from invrender.shading.models import ModelSpec
 
-__all__ = ["save_maps", "write_curve", "camera_rows"]
+__all__ = ["save_maps", "write_curve", "camera_rows", "run_info"]
 
 
 def save_maps(out_dir: Path, maps: dict[str, torch.Tensor], spec: ModelSpec) -> None:
@@ -63,3 +64,45 @@ def camera_rows(dataset: Dataset, groups: list[list[int]], geometry: GeometryPar
         rows += [{"frame": i, "file_path": _relative(dataset.frames[i].image_path, dataset.root),
                   "transform_matrix": np.asarray(c2w).tolist()} for i in fids]
     return rows
+
+
+def run_info(f: Any) -> dict:
+    """The run's facts for ``metrics.json``: steps, timings, sizes and the plan's decisions
+    of a finished :class:`~invrender.fit.loop.Fitter`."""
+    fixed = f.train.fixed
+    return {
+        "model": f.spec.name, "steps": f.step, "stop_reason": f.stop_reason,
+        "planned_steps": f.planned_steps,
+        "fit_seconds": round(f.elapsed, 2),
+        "seconds_per_step": round(f.elapsed / max(f.step, 1), 4),
+        "setup_seconds": round(f.setup_seconds, 2),
+        "train_frames": f.train.frames,
+        "test_frames": f.test.frames if f.test is not None else 0,
+        "cameras_rasterized": f.train.cameras + (
+            f.test.cameras if f.test is not None else 0),
+        "rasterizations": f.rasterizations,
+        "refined": [k for k, on in (("cameras", f.cfg.geometry.refine_cameras),
+                                    ("vertices", f.cfg.geometry.refine_vertices)) if on],
+        "shaded_samples_per_step": f._batch_now().fixed.shaded_samples,
+        "table_entries_per_step": f._batch_now().fixed.table_entries,
+        "lit_entries": f.lit_plan[0], "lobe_held": bool(f.lobe_reason),
+        "height_held": bool(f.height_reason), "dark_lights": f.dark_lights,
+        "pixel_batches": max(len(f.batches), 1),
+        "compiled": f.compiled_from_step is not None,
+        "compile_plan": f.compile_plan,
+        "compiled_from_step": f.compiled_from_step, "lobe_search_step": f.search_step,
+        "lobe_search_texels": f.search_changed,
+        "shadows": None if f.occlusion is None else f.occlusion.backend,
+        "relief": f.relief, "relief_reason": f.relief_reason,
+        "max_minification": round(fixed.minification, 3), "mipmapped": fixed.mipmapped,
+        "resolution": list(f.resolution), "height_scale": f.height_scale,
+        "uv_scale": list(f.uv_scale), "device": str(f.device),
+        "threads": torch.get_num_threads(), **f.observation.summary(),
+        "well_observed_fraction": round(float((f.observation.confidence > 0.5)
+                                              .float().mean()), 4),
+        **({} if f.observation.lobe_confidence is None else {
+            "lobe_well_observed_fraction": round(float(
+                (f.observation.lobe_confidence > 0.5).float().mean()), 4)}),
+        **({} if f.constrained is None else {
+            "constrained_fraction": round(float(f.constrained.float().mean()), 4)}),
+    }

@@ -12,7 +12,7 @@ the map keeps only the coarser levels' detail there.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -158,6 +158,24 @@ class MaterialParams(torch.nn.Module):
             self.maps[p.name] = PyramidImage(h, w, p.channels, levels, _logit(t), masks,
                                              device)
         self.height = PyramidImage(h, w, 1, levels, 0.5, masks, device)
+        self.frozen: set[str] = set()
+        self._held_height: tuple[torch.Tensor, torch.Tensor] | None = None
+
+    def freeze(self, names: Iterable[str]) -> None:
+        """Hold the named maps (parameter names, or ``"height"``, which holds the normal
+        map with it) at their current values: no gradient, and the optimiser leaves
+        them out (:meth:`trainable`)."""
+        for name in names:
+            module = self.height if name == "height" else self.maps[name]
+            for t in module.parameters():
+                t.requires_grad_(False)
+            self.frozen.add(name)
+        self._held_height = None
+
+    def trainable(self, name: str) -> list[torch.nn.Parameter]:
+        """The parameters the optimiser moves for map ``name`` (none when frozen)."""
+        module = self.height if name == "height" else self.maps[name]
+        return [t for t in module.parameters() if t.requires_grad]
 
     def _logit_of(self, p: ParamSpec, value: torch.Tensor) -> torch.Tensor:
         lo, hi = _scaled(p, p.lo), _scaled(p, p.hi)
@@ -190,6 +208,14 @@ class MaterialParams(torch.nn.Module):
             lo, hi = _scaled(p, p.lo), _scaled(p, p.hi)
             x = lo + (hi - lo) * torch.sigmoid(self.maps[p.name]())
             out[p.name] = torch.exp(x) if p.log else x
-        out["height"] = self.height()
-        out["normal"] = normal_from_height(out["height"], self.height_scale, self.metric)
+        if "height" not in self.frozen:
+            out["height"] = self.height()
+            out["normal"] = normal_from_height(out["height"], self.height_scale, self.metric)
+            return out
+        if self._held_height is None:
+            with torch.no_grad():
+                held = self.height()
+                self._held_height = (held, normal_from_height(held, self.height_scale,
+                                                              self.metric))
+        out["height"], out["normal"] = self._held_height
         return out

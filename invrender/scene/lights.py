@@ -192,6 +192,15 @@ _FIELDS: dict[str, tuple[type, tuple[str, ...], dict]] = {
     "ambient": (AmbientLight, ("radiance",), {}),
 }
 _SCALARS = {"radius", "kc", "kl", "kq"}
+_COLOURS = ("intensity", "irradiance", "radiance", "emission")
+
+
+def is_dark(light: Light) -> bool:
+    """The light emits nothing (its colour is zero): it lights no point."""
+    colour = next(getattr(light, k) for k in _COLOURS if hasattr(light, k))
+    return all(float(x) == 0.0 for x in colour)
+
+
 _NON_NEGATIVE = {"intensity", "irradiance", "radiance", "emission", "kc", "kl", "kq",
                  "half_size"}
 _NON_ZERO = {"direction", "normal", "u_axis", "v_axis"}

@@ -95,6 +95,9 @@ class ModelSpec:
             orthogonal to the mapped normal).
         diffuse_param: the parameter that is the diffuse reflectance (what ambient
             light and light maps multiply), or None.
+        lobe_weight: the constant that scales the lobe parameters' whole effect
+            (``k_s`` of ``(1 − k_s)·diffuse + k_s·lobe``), or None: at 0 the lobe is
+            off, and the fit holds the lobe maps constant.
     """
 
     name: str
@@ -107,6 +110,7 @@ class ModelSpec:
     doc: str = ""
     needs_tangent: bool = False
     diffuse_param: str | None = None
+    lobe_weight: str | None = None
 
     def channels(self) -> tuple[int, ...]:
         return tuple(p.channels for p in self.params)
@@ -207,6 +211,13 @@ class Material:
     def spec(self) -> ModelSpec:
         return get_model(self.model)
 
+    @property
+    def lobe_off(self) -> bool:
+        """The model's lobe weight (``ModelSpec.lobe_weight``) is 0: its lobe parameters
+        change nothing."""
+        w = self.spec.lobe_weight
+        return w is not None and self.constants[w] == 0.0
+
     def to_json(self) -> dict:
         return {"model": self.model, **self.constants}
 
@@ -247,7 +258,7 @@ def _register_all() -> None:
         DEFAULT_MODEL, lambert_ggx, (albedo, roughness), {"k_s": 0.0}, UNIT_KS,
         GlslFunction(f"brdf_{DEFAULT_MODEL}", "microfacet.glsl"), DEFAULT_MODEL,
         doc="(1 - k_s) Lambert + k_s GGX microfacet (separable Smith, Fresnel 1)",
-        diffuse_param="albedo"))
+        diffuse_param="albedo", lobe_weight="k_s"))
     specular = ParamSpec("specular", 3, 0.0, 1.0, 0.2)
     shininess = ParamSpec("shininess", 1, 1.0, 2000.0, 32.0, lobe=True, log=True,
                           demo_range=(5.0, 400.0))
@@ -291,12 +302,13 @@ def _register_microfacet(albedo: ParamSpec, roughness: ParamSpec, specular: Para
             {**UNIT_KS, "eta": (1e-3, 100.0)},
             _cook_torrance_glsl(name, params, constants, d, g, fr), "cook_torrance",
             doc=f"(1 - k_s) Lambert + k_s Cook-Torrance D={d} G={g} F={fr}",
-            diffuse_param="albedo"))
+            diffuse_param="albedo", lobe_weight="k_s"))
     register_model(ModelSpec("gaussian", microfacet.gaussian, (albedo, roughness),
                              {"k_s": 0.2}, UNIT_KS,
                              GlslFunction("brdf_gaussian", "microfacet.glsl"), "cook_torrance",
                              doc="(1 - k_s) Lambert + k_s Gaussian microfacet (V-cavity, "
-                                 "Fresnel 1)", diffuse_param="albedo"))
+                                 "Fresnel 1)", diffuse_param="albedo",
+                             lobe_weight="k_s"))
     alpha_x = ParamSpec("alpha_x", 1, 0.02, 1.0, 0.3, lobe=True)
     alpha_y = ParamSpec("alpha_y", 1, 0.02, 1.0, 0.3, lobe=True)
     register_model(ModelSpec("ward", microfacet.ward, (albedo, specular, alpha_x, alpha_y),

@@ -1,0 +1,120 @@
+"""What a fit leaves out where the scene does not need it, and why.
+
+Each decision is taken once, before the first step, from the dataset and the train
+G-buffers (``fit.skip`` turns the optional ones off, to measure them). The resolved plan
+is printed when the fit starts and written to ``fit/plan.json``: one entry per stage of
+the model, with ``used`` (False: skipped) and the reason in words.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from invrender.config import SkipConfig
+from invrender.fit.forward import FixedShading
+from invrender.io import write_json
+from invrender.shading.models import Material
+
+__all__ = ["PlanEntry", "LIT_FRACTION", "lobe_held", "lobe_unconstrained", "height_held",
+           "use_lit_entries", "fit_plan", "write_plan"]
+
+#: Shade only the lit entries where at most this share of the light table is lit. A
+#: lit entry costs about 1.3–1.4× a dense one (its gathers, and the scatter into pixels
+#: and frames), measured on the compiled CPU step of the generalization suite: the
+#: break-even is near 0.72.
+LIT_FRACTION = 0.7
+
+
+@dataclass(frozen=True)
+class PlanEntry:
+    """One stage of the fit's model: ``used`` or skipped, and why."""
+
+    name: str
+    used: bool
+    why: str
+
+
+def lobe_held(material: Material, skip: SkipConfig) -> str:
+    """Why the lobe maps are held constant before anything is measured (``""``: they
+    are not): the model's lobe weight is the constant 0."""
+    if not material.spec.lobe_params or not skip.constant_lobe or not material.lobe_off:
+        return ""
+    return (f"{material.spec.lobe_weight} = 0: the material has no lobe, so its lobe maps "
+            "stay at their initial values")
+
+
+def lobe_unconstrained(lobe_confidence: torch.Tensor | None, skip: SkipConfig) -> str:
+    """Why the lobe maps are held constant after the observation statistics (``""``:
+    they are not): no texel's lobe confidence exceeds 0.5."""
+    if lobe_confidence is None or not skip.constant_lobe or bool((lobe_confidence > 0.5).any()):
+        return ""
+    return ("no train frame shows a texel's highlight (lobe confidence <= 0.5 everywhere): "
+            "the lobe maps stay at their initial values")
+
+
+def height_held(flat: bool, skip: SkipConfig) -> str:
+    """Why no height is fitted (``""``: one is)."""
+    if not (flat and skip.flat_height):
+        return ""
+    return "the dataset declares height_scale 0 (no relief): flat normals, no height"
+
+
+def use_lit_entries(fixed: FixedShading, skip: SkipConfig) -> tuple[bool, str]:
+    """Whether the step shades only the lit entries of ``fixed``'s light table, and why."""
+    total, lit = fixed.table_entries, fixed.lit_count()
+    share = lit / max(total, 1)
+    what = f"{lit:,} of {total:,} light-table entries lit ({100 * share:.1f} %)"
+    if not skip.unlit:
+        return False, f"{what}; fit.skip.unlit is off"
+    if share > LIT_FRACTION:
+        return False, (f"{what}: above {100 * LIT_FRACTION:.0f} %, the dense table is "
+                       "faster")
+    return True, (f"{what}: only those are shaded (back-facing, unlit, shadowed and "
+                  "padded entries skipped)")
+
+
+def fit_plan(fitter: Any) -> list[PlanEntry]:
+    """The resolved plan of a :class:`~invrender.fit.loop.Fitter` (after its set-up)."""
+    f, cfg = fitter, fitter.cfg
+    fixed = f.train.fixed
+    spec = f.spec
+    entries = [PlanEntry("lit_entries", *f.lit_plan)]
+    dark = f.dark_lights
+    entries.append(PlanEntry("cull_dark_lights", dark > 0, (
+        f"{dark} (frame, light) pairs of zero emission left out of the light tables"
+        if dark else "none: every light of every train frame emits")))
+    occ = f.occlusion
+    shadows = cfg.render.shadows
+    entries.append(PlanEntry("shadows", occ is not None, (
+        f"shadow rays ({occ.backend}): the mesh can shadow itself" if occ is not None else
+        "render.shadows is off" if shadows == "off" else
+        "the mesh cannot shadow itself (planar or convex): no shadow rays")))
+    entries.append(PlanEntry("mipmaps", fixed.mipmapped, (
+        f"texels minified up to {fixed.minification:.1f}x: prefiltered lookups"
+        if fixed.mipmapped else
+        f"nothing minified (at most {fixed.minification:.2f} texels per pixel): level 0 only")))
+    if spec.lobe_params:
+        names = ", ".join(p.name for p in spec.lobe_params)
+        entries.append(PlanEntry("lobe_maps", not f.lobe_reason,
+                                 f.lobe_reason or f"{names} fitted"))
+    entries.append(PlanEntry("height", not f.height_reason, f.height_reason or (
+        f"fitted at height_scale {f.height_scale:g}" + (
+            "" if f.dataset.height_scale > 0 else
+            " (nominal: the dataset declares none)"))))
+    entries.append(PlanEntry("relief", f.relief != "off", f"{f.relief}: {f.relief_reason}"))
+    entries.append(PlanEntry("rasterize_each_step", f.refine is not None, (
+        "the geometry or cameras are refined: the train cameras are rasterized every step"
+        if f.refine is not None else
+        f"fixed geometry: {f.train.cameras} train cameras rasterized once")))
+    entries.append(PlanEntry("compile", f.compile_plan == "compiled", f.compile_plan))
+    return entries
+
+
+def write_plan(path: Path, entries: list[PlanEntry]) -> list[str]:
+    """Write ``plan.json`` and return the plan as printable lines."""
+    write_json(path, {"plan": [asdict(e) for e in entries]})
+    return [f"[plan] {e.name}: {'used' if e.used else 'skipped'} - {e.why}" for e in entries]
