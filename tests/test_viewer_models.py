@@ -247,3 +247,30 @@ def test_a_model_registered_later_is_viewable(gl_ctx, tmp_path, toy_model):
     # the constant matters: k = 0 is another picture
     plain = model_package(tmp_path / "k0", TOY, k=0.0)
     assert psnr_peak(viewer_image(gl_ctx, plain), want) < psnr - 20
+
+
+@pytest.mark.gl
+@pytest.mark.parametrize("k_s", [0.0, 0.35])
+def test_constants_compiled_in_render_as_uniforms(gl_ctx, tmp_path, k_s):
+    """The material's constants are compiled into the programs (``const``, so the lobe's
+    branch folds away at k_s = 0): no ``u_c_k_s`` uniform left, and the same image as
+    the program that reads them as uniforms."""
+    assert "const float u_c_k_s = 0.0" in model_glsl("lambert_ggx", {"k_s": 0.0})
+    assert "uniform float u_c_k_s;" in model_glsl("lambert_ggx")
+    g = torch.Generator().manual_seed(5)
+    maps = {"albedo": torch.rand(RES, RES, 3, generator=g),
+            "roughness": 0.2 + 0.6 * torch.rand(RES, RES, 1, generator=g),
+            "height": torch.rand(RES, RES, 1, generator=g)}
+    maps["normal"] = quad_normal(maps["height"], 0.05)
+    out = tmp_path / "pkg"
+    export_package(out, make_quad(2.0), maps, Material("lambert_ggx", {"k_s": k_s}), 0.05)
+    pkg = load_package(out)
+    cam = oblique_camera(SIZE)
+    images = {}
+    for baked in (True, False):
+        with Viewer(pkg, SIZE, SIZE, SETTINGS, ctx=gl_ctx) as viewer:
+            viewer.bake_constants = baked
+            images[baked] = viewer.render(cam, LIGHTS, "pom")
+            assert ("u_c_k_s" in viewer.program("pom")) is not baked
+    assert images[True].max() > 0
+    np.testing.assert_allclose(images[True], images[False], rtol=1e-5, atol=1e-6)

@@ -99,10 +99,13 @@ def glsl_type(channels: int) -> str:
     raise ValueError(f"GLSL parameters have 1 or 3 channels, not {channels}")
 
 
-def _read_params_glsl(spec: ModelSpec) -> list[str]:
+def _read_params_glsl(spec: ModelSpec, constants: Mapping[str, float] | None) -> list[str]:
     lines = [f"uniform sampler2D u_map_{p.name};  // {p.channels} channel(s), "
              f"[{p.lo:g}, {p.hi:g}]" for p in spec.params]
-    lines += [f"uniform float u_c_{c};" for c in spec.constants]
+    if constants is None:
+        lines += [f"uniform float u_c_{c};" for c in spec.constants]
+    else:  # compiled in: branches on them (k_s != 0) fold away
+        lines += [f"const float u_c_{c} = {float(constants[c]):.9e};" for c in spec.constants]
     lines.append("struct Params {")
     lines += [f"    {glsl_type(p.channels)} {p.name};" for p in spec.params]
     lines.append("    vec3 tangent;  // T of the frame (dp/du orthogonal to the normal)")
@@ -116,15 +119,17 @@ def _read_params_glsl(spec: ModelSpec) -> list[str]:
     return lines
 
 
-def model_glsl(model: str) -> str:
+def model_glsl(model: str, constants: Mapping[str, float] | None = None) -> str:
     """The GLSL block generated from ``model``'s ``ModelSpec``: the parameter samplers
-    ``u_map_<param>``, the constants ``u_c_<constant>``, ``struct Params``,
-    ``Params read_params(vec2 uv, Frame f)``, ``vec3 brdf(n, l, v, Params)`` and
-    ``vec3 diffuse_reflectance(Params)`` (the ``diffuse_param`` map, 0 without one)."""
+    ``u_map_<param>``, the constants ``u_c_<constant>`` (uniforms, or with ``constants``
+    compile-time ``const`` values, so that the compiler removes what they switch off),
+    ``struct Params``, ``Params read_params(vec2 uv, Frame f)``,
+    ``vec3 brdf(n, l, v, Params)`` and ``vec3 diffuse_reflectance(Params)`` (the
+    ``diffuse_param`` map, 0 without one)."""
     spec = viewer_spec(model)
     assert spec.glsl is not None
     lines = [f"// generated from ModelSpec {model!r} (invrender.viewer.glsl.model_glsl)"]
-    lines += _read_params_glsl(spec)
+    lines += _read_params_glsl(spec, constants)
     args = ["n", "l", "v"] + [f"p.{prm.name}" for prm in spec.params]
     args += [f"u_c_{c}" for c in spec.constants]
     if spec.needs_tangent:
@@ -178,10 +183,12 @@ def shader_source(name: str) -> str:
 
 def assemble_shader(name: str, technique: Technique | None = None,
                     defines: Mapping[str, Any] | None = None, model: str | None = None,
-                    version: int = GL_REQUIRE) -> tuple[str, list[str]]:
+                    version: int = GL_REQUIRE,
+                    constants: Mapping[str, float] | None = None) -> tuple[str, list[str]]:
     """Resolve ``#include "file.glsl"`` (each file once) and the generated blocks:
     ``#include <technique>`` (``technique.shader``), ``<brdf>`` (the model's GLSL file
-    and source), ``<model>`` (:func:`model_glsl`) and ``<gauss_legendre>``.
+    and source), ``<model>`` (:func:`model_glsl`, with the model's ``constants``
+    compiled in when given) and ``<gauss_legendre>``.
 
     Returns:
         ``(source, files)``: the GLSL source (``#version <version> core``, default 330;
@@ -195,7 +202,7 @@ def assemble_shader(name: str, technique: Technique | None = None,
         blocks["technique"] = technique.shader
     if model is not None:
         blocks.update(brdf="<brdf>", model="<model>")
-        generated.update({"<brdf>": _brdf_glsl(model), "<model>": model_glsl(model)})
+        generated.update({"<brdf>": _brdf_glsl(model), "<model>": model_glsl(model, constants)})
     files: list[str] = []
 
     def expand(fname: str) -> str:

@@ -167,12 +167,13 @@ class Viewer:
 
     ``parallax_bias`` (the lecture notes' ``b`` in ``h_n = s·h − b``; starts at the
     package's ``height_bias``, 0 in most: the mesh is the ``height = 0`` surface) is a
-    uniform and may be set between frames;
-    :attr:`tessellation` picks displacement's path. ``last_info`` holds the timings of
-    the latest frame (``draw_ms``: the shadow pass, the draw and ``glFinish``;
-    ``frame_ms``: also readback and downsampling; ``shadow_ms``: the shadow pass alone,
-    a GL time query), its ``shadows`` (:attr:`shadow_description`), ``shadow_maps``
-    (lights with a map), ``drawn`` (the technique drawn, :meth:`drawn_technique`) and
+    uniform and may be set between frames; :attr:`tessellation` picks displacement's
+    path; ``bake_constants`` (True) compiles the material's constants into the programs,
+    so what they switch off (a lobe at ``k_s = 0``) is not in them (False: uniforms).
+    ``last_info`` holds the latest frame's timings (``draw_ms``: the shadow pass, the draw
+    and ``glFinish``; ``frame_ms``: also readback and downsampling; ``shadow_ms``: the
+    shadow pass alone, a GL time query), its ``shadows`` (:attr:`shadow_description`),
+    ``shadow_maps`` (lights with a map), ``drawn`` (:meth:`drawn_technique`) and
     ``displacement`` (``"tessellation"`` / ``"cpu subdivision"``; None for the others).
     """
 
@@ -197,7 +198,7 @@ class Viewer:
         self.width, self.height = int(width), int(height)
         self.max_lights = int(max_lights)
         self.parallax_bias = float(package.height_bias)
-        self.constants = dict(package.constants)
+        self.constants, self.bake_constants = dict(package.constants), True
         self._settings = self._check_settings(settings)
         # texture units: geometry, alpha, light map, then the model's parameters
         self._units = {name: k for k, name in enumerate(_GEOMETRY_SAMPLERS)}
@@ -283,9 +284,8 @@ class Viewer:
         ``bias``, default :attr:`parallax_bias`)."""
         if self._settings.shadows != "auto":
             return self._settings.shadows == "on"
-        drawn = self.drawn_technique(tech.name)
-        return self._geometry.can_shadow(drawn, self.parallax_bias if bias is None else bias,
-                                         self._settings)
+        return self._geometry.can_shadow(self.drawn_technique(tech.name), self.parallax_bias
+                                         if bias is None else bias, self._settings)
 
     @property
     def shadow_description(self) -> str:
@@ -343,7 +343,7 @@ class Viewer:
         first use; with the shadow lookups where :meth:`shadows_for`; displacement's
         with tessellation stages where :attr:`tessellation`)."""
         tech = get_technique(technique)
-        key = (tech.name, self.shadows_for(tech), self._geometry.path(tech))
+        key = (tech.name, self.shadows_for(tech), self._geometry.path(tech), self.bake_constants)
         if key in self._programs:
             return self._programs[key]
         defines = {"MAX_LIGHTS": self.max_lights, "ALPHA_MODE": ALPHA_CODES[self.alpha.mode],
@@ -354,9 +354,9 @@ class Viewer:
         tess = key[2] == "tessellation"
         stages = (tessellation_stages() if tess
                   else {"vertex_shader": assemble_shader("mesh.vert.glsl")})
-        stages["fragment_shader"] = assemble_shader("mesh.frag.glsl", tech, defines,
-                                                    self.spec.name,
-                                                    TESSELLATION_GL if tess else GL_REQUIRE)
+        stages["fragment_shader"] = assemble_shader(
+            "mesh.frag.glsl", tech, defines, self.spec.name,
+            TESSELLATION_GL if tess else GL_REQUIRE, self.constants if key[3] else None)
         try:
             prog = self.ctx.program(**{k: src for k, (src, _) in stages.items()})
         except Exception as e:
