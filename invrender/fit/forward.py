@@ -322,22 +322,17 @@ def render_fixed(texels_table: torch.Tensor, fixed: FixedShading, material: Mate
 def with_lit_entries(fixed: FixedShading, size: int | None = None) -> FixedShading:
     """``fixed`` with its lit entries listed (:class:`LitEntries`), padded with
     zero-weight entries to ``size`` (default: no padding; at least the lit count)."""
-    n, fk = fixed.light.weight.shape[:2]
-    k = fixed.light.per_frame
+    fk, k = int(fixed.light.weight.shape[1]), fixed.light.per_frame
     flat = torch.nonzero((fixed.light.weight != 0).any(-1).reshape(-1)).squeeze(1)
-    if size is not None and size > len(flat):
-        pad = flat.new_zeros(size - len(flat)) if len(flat) == 0 else flat[:1].expand(
-            size - len(flat))
-        zero = torch.zeros(len(flat), dtype=torch.bool, device=flat.device)
-        padding = torch.cat([zero, torch.ones(len(pad), dtype=torch.bool, device=flat.device)])
-        flat = torch.cat([flat, pad])
-    else:
-        padding = None
-    sample = flat // fk
-    out = fixed.sample_pixel[sample] * fixed.frames + (flat % fk) // k
+    lit = len(flat)
+    if size is not None and size > lit:  # copies of the first entry (or sample 0)
+        flat = torch.cat([flat, flat[:1].expand(size - lit) if lit else
+                          flat.new_zeros(size - lit)])
+    sample = torch.div(flat, fk, rounding_mode="floor")
+    out = fixed.sample_pixel[sample] * fixed.frames + torch.div(flat - sample * fk, k,
+                                                                rounding_mode="floor")
     weight = fixed.light.weight.reshape(-1, 3)[flat]
-    if padding is not None:
-        weight = torch.where(padding[:, None], torch.zeros_like(weight), weight)
+    weight[lit:] = 0.0  # the padding lights nothing
     light = LightSamples(fixed.light.direction.reshape(-1, 3)[flat][:, None], weight[:, None], 1)
     entries = LitEntries(sample, flat, out, fixed.frame.rows(sample), fixed.view_dir[sample],
                          light)

@@ -146,7 +146,7 @@ def lobe_sensitivity(batch: SampleBatch, fixed: FixedShading, texels: torch.Tens
     if not spec.lobe_params:
         return torch.zeros(size, dtype=batch.uv.dtype, device=batch.uv.device)
     n = len(texels)
-    stride = max(1, math.ceil(fixed.shaded_samples / SENSITIVITY_EVALUATIONS))
+    stride = max(1, math.ceil(fixed.table_entries / SENSITIVITY_EVALUATIONS))
     rows = torch.arange(0, n, stride, device=texels.device)
     args = (fixed.frame.rows(rows), fixed.view_dir[rows], fixed.light.rows(rows), material)
     with torch.no_grad():
