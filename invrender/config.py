@@ -129,6 +129,11 @@ class OptimConfig:
                            "held at their initial values (normals and albedo settle "
                            "first, so misplaced highlights do not push the lobe into a "
                            "saturated local minimum)", min=0.0, max=1.0)
+    lobe_delay_steps: int = _f(0, "at most this many steps of lobe_delay (0: no cap). On "
+                               "flash-lit data a lobe held wrong for long makes the normals "
+                               "absorb its highlights (atlas_obj at 300 s: 15 gives roughness "
+                               "0.146 against 0.292, normals 3.0 against 6.4 deg); on the "
+                               "demo it costs (albedo 0.0135 against 0.0080)", min=0)
     lobe_search: bool = _f(True, "at the end of lobe_delay, search the lobe parameters per "
                            "texel over their range, with the diffuse colour solved for each "
                            "candidate, and move the well-observed texels where the best "

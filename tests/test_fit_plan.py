@@ -189,3 +189,14 @@ def test_skipping_changes_no_result(datasets, tmp_path, monkeypatch):
         torch.testing.assert_close(v, off.params()[name], rtol=1e-4, atol=tol)
     printed = (tmp_path / "on" / "plan.json").read_text()
     assert all(k in printed for k in ("lit_entries", "shadows", "mipmaps", "compile"))
+
+
+def test_lobe_delay_steps_caps_the_hold(datasets, tmp_path):
+    """``fit.optim.lobe_delay_steps`` ends the lobe's hold (and runs the search) at that
+    step where ``lobe_delay`` would come later; 0 leaves the fraction alone."""
+    ds = read_dataset(datasets["plain"])
+    capped = Fitter(ds, fit_config(6, optim=OptimConfig(lobe_delay=0.9, lobe_delay_steps=2)),
+                    tmp_path / "capped")
+    assert capped.run(progress=False)["lobe_search_step"] == 2
+    plain = Fitter(ds, fit_config(6, optim=OptimConfig(lobe_delay=0.9)), tmp_path / "plain")
+    assert plain.run(progress=False)["lobe_search_step"] == 5  # progress 5/5 >= 0.9

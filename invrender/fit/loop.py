@@ -139,7 +139,7 @@ class Fitter:
         self.batches = self._pixel_batches()
         self.kernel: BackgroundKernel | None = None  # set by run() when fit.compile
         self.compile_plan = ""  # set by run(): "compiled" or why not
-        self.searched, self.search_step, self.search_changed = False, None, 0
+        self.searched, self.search_step, self.search_changed = 0, None, 0
         self.compiled_from_step: int | None = None
         self.step, self.planned_steps = 0, 0
         self.elapsed = 0.0
@@ -310,7 +310,7 @@ class Fitter:
             self.curve_rows, self.losses = list(state["curve"]), list(state["losses"])
             self.rasterizations = int(state["rasterizations"])
             self.compiled_from_step = state.get("compiled_from_step")
-            self.searched = bool(state.get("searched", False))
+            self.searched = int(state.get("searched", 0))
             self.search_step = state.get("search_step")
             self.search_changed = int(state.get("search_changed", 0))
         except Exception as e:
@@ -397,7 +397,7 @@ class Fitter:
         p = self._progress()
         self.params.unlock(p, o.coarse_to_fine)
         for group in self.opt.param_groups:
-            held = p < group.get("delay", 0.0)
+            held = p < group.get("delay", 0.0) and not self._lobe_cap_reached()
             group["lr"] = 0.0 if held else group["factor"] * _cosine(p, o.lr, o.lr_final_factor)
 
     def _plan(self, wall: float) -> None:
@@ -441,14 +441,20 @@ class Fitter:
                 return "converged"
         return ""
 
+    def _lobe_cap_reached(self) -> bool:
+        cap = self.cfg.optim.lobe_delay_steps
+        return cap > 0 and self.step >= cap
+
     def _maybe_search(self) -> None:
         """The lobe search (:func:`~invrender.fit.lobe_search.lobe_search`), once, at the
-        first step past ``fit.optim.lobe_delay`` (the normals have settled by then)."""
+        first step past ``fit.optim.lobe_delay`` (the normals have settled by then), or
+        past ``lobe_delay_steps`` where that is set and comes first."""
         o = self.cfg.optim
         if (self.searched or not o.lobe_search or o.lobe_delay <= 0 or self.refine is not None
-                or self.lobe_reason or self._progress() < o.lobe_delay):
+                or self.lobe_reason
+                or (self._progress() < o.lobe_delay and not self._lobe_cap_reached())):
             return
-        self.searched = True
+        self.searched = 1
         obs = self.observation
         trust = obs.confidence > 0.5
         if obs.lobe_confidence is not None:
@@ -463,7 +469,7 @@ class Fitter:
         values, changed = found
         self.params.move_to(values, changed)
         self.search_step = self.step
-        self.search_changed = int(changed.sum())
+        self.search_changed += int(changed.sum())
 
     def _one_step(self) -> float:
         self._maybe_search()
