@@ -227,7 +227,8 @@ class SkipConfig:
                      "surface or of zero intensity, frames padded to the camera with most")
     constant_lobe: bool = _f(True, "hold the lobe maps (roughness, shininess...) at their "
                              "initial values where nothing constrains them: a constant "
-                             "k_s = 0, or no texel whose highlight the frames show")
+                             "k_s = 0, or no texel at which the frames' radiance moves "
+                             "with them")
     flat_height: bool = _f(True, "fit no height (flat normals) where the dataset declares "
                            "height_scale 0")
 

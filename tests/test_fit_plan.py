@@ -110,8 +110,8 @@ def test_dark_lights_are_left_out_of_the_tables():
 
 def test_the_plan_rules():
     conf = torch.zeros(4, 4)
-    assert "0.5" in lobe_unconstrained(conf, SkipConfig())
-    conf[1, 2] = 0.9
+    assert "lobe" in lobe_unconstrained(conf, SkipConfig())
+    conf[1, 2] = 0.01  # weak, but the frames see it: fitted
     assert lobe_unconstrained(conf, SkipConfig()) == ""
     assert lobe_unconstrained(torch.zeros(4, 4), SkipConfig(constant_lobe=False)) == ""
     assert "k_s = 0" in lobe_held(Material.of(DEFAULT_MODEL, k_s=0.0), SkipConfig())

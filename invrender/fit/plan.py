@@ -49,11 +49,14 @@ def lobe_held(material: Material, skip: SkipConfig) -> str:
 
 def lobe_unconstrained(lobe_confidence: torch.Tensor | None, skip: SkipConfig) -> str:
     """Why the lobe maps are held constant after the observation statistics (``""``:
-    they are not): no texel's lobe confidence exceeds 0.5."""
-    if lobe_confidence is None or not skip.constant_lobe or bool((lobe_confidence > 0.5).any()):
+    they are not): no frame's radiance moves with them at any texel. A low confidence
+    everywhere is not enough: on a heavily minified quad (``quad_minified``, at most
+    0.02) the frames together still constrain a smooth roughness (RMSE 0.134 fitted,
+    0.178 held)."""
+    if lobe_confidence is None or not skip.constant_lobe or bool((lobe_confidence > 0).any()):
         return ""
-    return ("no train frame shows a texel's highlight (lobe confidence <= 0.5 everywhere): "
-            "the lobe maps stay at their initial values")
+    return ("no train frame's radiance moves with the lobe parameters at any texel: the "
+            "lobe maps stay at their initial values")
 
 
 def height_held(flat: bool, skip: SkipConfig) -> str:
