@@ -234,14 +234,13 @@ class FixedShading:
 def _light_tables(batch: SampleBatch, settings: RenderSettings,
                   occlusion: Occlusion | None) -> tuple[torch.Tensor, torch.Tensor, int]:
     """``[N, F, K, 3]`` light directions and weights of every camera's samples (lights
-    that emit nothing left out: :func:`dark_lights`)."""
+    that emit nothing have no slot: :func:`dark_lights`)."""
     per_camera = []
     for c, cam_lights in enumerate(batch.lights):
         sel = torch.nonzero(batch.sample_camera == c).squeeze(1)
         points = SurfacePoints(batch.position[sel], batch.view_dir[sel],
                                batch.frame.rows(sel), batch.face_normal[sel])
-        emitting = [[lt for lt in lights if not is_dark(lt)] for lights in cam_lights]
-        per_camera.append((sel, *frame_incident(emitting, points, settings, occlusion)))
+        per_camera.append((sel, *frame_incident(cam_lights, points, settings, occlusion)))
     k = max([d.shape[2] for _, d, _ in per_camera], default=1)
     n, f = batch.num_samples, batch.frames
     light_dir = batch.uv.new_zeros(n, f, k, 3)

@@ -139,7 +139,7 @@ class Fitter:
         self.batches = self._pixel_batches()
         self.kernel: BackgroundKernel | None = None  # set by run() when fit.compile
         self.compile_plan = ""  # set by run(): "compiled" or why not
-        self.searched, self.search_step, self.search_changed = 0, None, 0
+        self.searched, self.search_step, self.search_changed = False, None, 0
         self.compiled_from_step: int | None = None
         self.step, self.planned_steps = 0, 0
         self.elapsed = 0.0
@@ -222,12 +222,12 @@ class Fitter:
         samples (none: every step shades them all)."""
         limit = self.cfg.optim.samples_per_step
         fixed = self.train.fixed
-        shaded = fixed.table_entries  # lit entries or not, the same batches: the same steps
-        self.lit_plan = use_lit_entries(fixed, self.cfg.skip)
-        lit = self.lit_plan[0]
         if self.refining:
             self.lit_plan = (False, "the geometry is refined: the tables change every step")
             return []
+        shaded = fixed.table_entries  # lit entries or not, the same batches: the same steps
+        self.lit_plan = use_lit_entries(fixed, self.cfg.skip)
+        lit = self.lit_plan[0]
         if limit <= 0 or shaded <= limit:
             return [PixelBatch(with_lit_entries(fixed), self.train.batch.targets,
                                self.train.batch.frame_valid)] if lit else []
@@ -310,7 +310,7 @@ class Fitter:
             self.curve_rows, self.losses = list(state["curve"]), list(state["losses"])
             self.rasterizations = int(state["rasterizations"])
             self.compiled_from_step = state.get("compiled_from_step")
-            self.searched = int(state.get("searched", 0))
+            self.searched = bool(state.get("searched", False))
             self.search_step = state.get("search_step")
             self.search_changed = int(state.get("search_changed", 0))
         except Exception as e:
@@ -454,7 +454,7 @@ class Fitter:
                 or self.lobe_reason
                 or (self._progress() < o.lobe_delay and not self._lobe_cap_reached())):
             return
-        self.searched = 1
+        self.searched = True
         obs = self.observation
         trust = obs.confidence > 0.5
         if obs.lobe_confidence is not None:
@@ -469,7 +469,7 @@ class Fitter:
         values, changed = found
         self.params.move_to(values, changed)
         self.search_step = self.step
-        self.search_changed += int(changed.sum())
+        self.search_changed = int(changed.sum())
 
     def _one_step(self) -> float:
         self._maybe_search()

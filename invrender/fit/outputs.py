@@ -69,7 +69,7 @@ def camera_rows(dataset: Dataset, groups: list[list[int]], geometry: GeometryPar
 def run_info(f: Any) -> dict:
     """The run's facts for ``metrics.json``: steps, timings, sizes and the plan's decisions
     of a finished :class:`~invrender.fit.loop.Fitter`."""
-    fixed = f.train.fixed
+    fixed, step_fixed = f.train.fixed, f._batch_now().fixed
     return {
         "model": f.spec.name, "steps": f.step, "stop_reason": f.stop_reason,
         "planned_steps": f.planned_steps,
@@ -83,8 +83,8 @@ def run_info(f: Any) -> dict:
         "rasterizations": f.rasterizations,
         "refined": [k for k, on in (("cameras", f.cfg.geometry.refine_cameras),
                                     ("vertices", f.cfg.geometry.refine_vertices)) if on],
-        "shaded_samples_per_step": f._batch_now().fixed.shaded_samples,
-        "table_entries_per_step": f._batch_now().fixed.table_entries,
+        "shaded_samples_per_step": step_fixed.shaded_samples,
+        "table_entries_per_step": step_fixed.table_entries,
         "lit_entries": f.lit_plan[0], "lobe_held": bool(f.lobe_reason),
         "height_held": bool(f.height_reason), "dark_lights": f.dark_lights,
         "pixel_batches": max(len(f.batches), 1),

@@ -170,10 +170,6 @@ class AmbientLight:
     def to_json(self) -> dict:
         return {"type": "ambient", "radiance": _vec(self.radiance)}
 
-    @property
-    def is_zero(self) -> bool:
-        return all(float(x) == 0.0 for x in self.radiance)
-
 
 Light = (PointLight | DirectionalLight | RectangleLight | DiskLight | SphereLight
          | BoxVolumeLight | SphereVolumeLight | AmbientLight)

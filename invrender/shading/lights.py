@@ -49,6 +49,7 @@ from invrender.scene.lights import (
     RectangleLight,
     SphereLight,
     SphereVolumeLight,
+    is_dark,
 )
 from invrender.shading.brdf import safe_normalize
 from invrender.shading.settings import RenderSettings
@@ -310,7 +311,7 @@ def ambient_radiance(lights: Sequence[Light], like: torch.Tensor) -> torch.Tenso
     (so :func:`shade` skips the term)."""
     total = None
     for lt in lights:
-        if isinstance(lt, AmbientLight) and not lt.is_zero:
+        if isinstance(lt, AmbientLight) and not is_dark(lt):
             r = _t(lt.radiance, like)
             total = r if total is None else total + r
     return total
@@ -349,12 +350,15 @@ def gather_incident(lights: Sequence[Light], position: torch.Tensor, normal: tor
         face_normal: ``[N, 3]`` unit geometric normal (see :func:`horizon_mask`).
         occlusion: shadow test of the samples (None: nothing but the horizon occludes).
     Returns:
-        ``K = 0`` samples when no light contributes a sample set.
+        ``K = 0`` samples when no light contributes a sample set (lights that emit
+        nothing contribute none).
     """
     parts = []
     for light in lights:
+        if is_dark(light):
+            continue
         if isinstance(light, AmbientLight):
-            if settings.ambient == "classic" or light.is_zero:
+            if settings.ambient == "classic":
                 continue
             parts.append(ambient_incident(light, normal, settings.ambient_samples))
         else:
