@@ -134,6 +134,16 @@ class OptimConfig:
                                "absorb its highlights (atlas_obj at 300 s: 15 gives roughness "
                                "0.146 against 0.292, normals 3.0 against 6.4 deg); on the "
                                "demo it costs (albedo 0.0135 against 0.0080)", min=0)
+    lobe_plateau: float = _f(0.02, "the hold ends before lobe_delay once the fit with the "
+                             "lobe held stops improving: the mean loss of the last window "
+                             "(whole epochs of the pixel batches, at least 10 steps) is "
+                             "less than this fraction below the window before (0: hold for "
+                             "all of lobe_delay)", min=0.0, max=1.0)
+    lobe_early_search: bool = _f(True, "also search the lobe after the first window of "
+                                 "steps and keep that state: at the end of the hold the fit "
+                                 "returns to it where that search fitted clearly better "
+                                 "than the late one (a held lobe far off bends the normals "
+                                 "to absorb its highlights; invrender.fit.lobe_hold)")
     lobe_search: bool = _f(True, "at the end of lobe_delay, search the lobe parameters per "
                            "texel over their range, with the diffuse colour solved for each "
                            "candidate, and move the well-observed texels where the best "

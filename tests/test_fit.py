@@ -345,7 +345,7 @@ def test_lobe_search_recovers_the_lobe_with_the_diffuse_solved(dataset, tmp_path
     true = f.true
     start = {**true, "roughness": torch.full_like(true["roughness"], 0.9),
              "albedo": torch.full_like(true["albedo"], 0.5)}
-    values, changed = lobe_search(f.train.pixels, start, f.material, f.resolution,
+    values, changed, _ = lobe_search(f.train.pixels, start, f.material, f.resolution,
                                   ("log_l1", 0.1), margin=0.1)
     assert int(changed.sum()) > 0.3 * changed.numel()
     r_err = (values["roughness"] - true["roughness"]).abs()[changed].mean()

@@ -21,6 +21,7 @@ tints the specular) skip it.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 
@@ -30,10 +31,22 @@ from invrender.fit.observation import _splat
 from invrender.render.core import shade_texels, texel_table
 from invrender.shading.models import Material, ParamSpec
 
-__all__ = ["lobe_search", "CANDIDATES"]
+__all__ = ["lobe_search", "LobeFound", "CANDIDATES"]
 
 #: Values of the lobe tried per texel (spread over each lobe parameter's range).
 CANDIDATES = 12
+
+
+class LobeFound(NamedTuple):
+    """What :func:`lobe_search` found."""
+
+    values: dict[str, torch.Tensor]
+    """``{lobe param: [H, W, 1], diffuse param: [H, W, C]}`` the best candidate per texel."""
+    moved: torch.Tensor
+    """``[H, W]`` bool: the texels to move to it."""
+    cost: float
+    """The best candidates' image loss summed over the texels allowed to move (comparable
+    between two searches over the same pixels)."""
 
 
 def _value(p: ParamSpec, t: float) -> float:
@@ -119,7 +132,7 @@ class _Search:
 def lobe_search(pixels: PixelBatch, maps: dict[str, torch.Tensor], material: Material,
                 size: tuple[int, int], loss: tuple[str, float],
                 trust: torch.Tensor | None = None, *, margin: float = 0.25
-                ) -> tuple[dict[str, torch.Tensor], torch.Tensor] | None:
+                ) -> LobeFound | None:
     """The best lobe parameters and diffuse colour per texel (module docstring), over
     :data:`CANDIDATES` values of the lobe.
 
@@ -137,9 +150,8 @@ def lobe_search(pixels: PixelBatch, maps: dict[str, torch.Tensor], material: Mat
             differ by more than ``margin`` of the best (the lobe is informative there:
             elsewhere the winner would be arbitrary).
     Returns:
-        ``({lobe param: [H, W, 1], diffuse param: [H, W, C]}, moved [H, W] bool)``, or
-        None for a model without lobe parameters, without a diffuse parameter, or not
-        affine in it.
+        a :class:`LobeFound`, or None for a model without lobe parameters, without a
+        diffuse parameter, or not affine in it.
     """
     spec = material.spec
     if not spec.lobe_params or spec.diffuse_param is None:
@@ -163,14 +175,17 @@ def lobe_search(pixels: PixelBatch, maps: dict[str, torch.Tensor], material: Mat
             best_a = torch.where(better[..., None], a, best_a)
         # texels no frame sees keep their values, and so do those the search does not
         # improve by a clear margin (it escapes local minima; it does not add noise)
-        moved = ((seen_weight > 1e-9) & (best_cost < (1.0 - margin) * current)
+        seen = seen_weight > 1e-9
+        moved = (seen & (best_cost < (1.0 - margin) * current)
                  & (worst_cost - best_cost > margin * best_cost))
         if trust is not None:
             moved &= trust
+            seen &= trust
+        cost = float(best_cost[seen].sum())
     out = {spec.diffuse_param: best_a}
     for p in spec.lobe_params:
         lo, hi = (math.log(p.lo), math.log(p.hi)) if p.log else (p.lo, p.hi)
         v = lo + best_t * (hi - lo)
         out[p.name] = (torch.exp(v) if p.log else v)[..., None].expand(*best_t.shape,
                                                                        p.channels)
-    return out, moved
+    return LobeFound(out, moved, cost)

@@ -37,7 +37,7 @@ from invrender.fit.forward import (
 )
 from invrender.fit.frames import FrameSet, group_by_camera, masked_psnr, rasterize_frames
 from invrender.fit.geometry import GeometryParams
-from invrender.fit.lobe_search import lobe_search
+from invrender.fit.lobe_hold import LobeHold
 from invrender.fit.losses import image_loss
 from invrender.fit.metrics import constrained_texels, map_errors, resample_maps
 from invrender.fit.observation import (
@@ -139,7 +139,7 @@ class Fitter:
         self.batches = self._pixel_batches()
         self.kernel: BackgroundKernel | None = None  # set by run() when fit.compile
         self.compile_plan = ""  # set by run(): "compiled" or why not
-        self.searched, self.search_step, self.search_changed = False, None, 0
+        self.hold = LobeHold()
         self.compiled_from_step: int | None = None
         self.step, self.planned_steps = 0, 0
         self.elapsed = 0.0
@@ -288,8 +288,8 @@ class Fitter:
                  "elapsed": self.elapsed, "params": self.params.state_dict(),
                  "opt": self.opt.state_dict(), "curve": self.curve_rows,
                  "losses": self.losses, "rasterizations": self.rasterizations,
-                 "compiled_from_step": self.compiled_from_step, "searched": self.searched,
-                 "search_step": self.search_step, "search_changed": self.search_changed}
+                 "compiled_from_step": self.compiled_from_step,
+                 "hold": self.hold.state_dict()}
         if self.geometry is not None:
             state["geometry"] = self.geometry.state_dict()
         with atomic_path(self.checkpoint_path) as tmp:
@@ -310,9 +310,7 @@ class Fitter:
             self.curve_rows, self.losses = list(state["curve"]), list(state["losses"])
             self.rasterizations = int(state["rasterizations"])
             self.compiled_from_step = state.get("compiled_from_step")
-            self.searched = bool(state.get("searched", False))
-            self.search_step = state.get("search_step")
-            self.search_changed = int(state.get("search_changed", 0))
+            self.hold.load_state_dict(state.get("hold", {}))
         except Exception as e:
             why = first_line(e, 200)
             raise InvrenderError(f"cannot resume from {self.checkpoint_path}: it is damaged or "
@@ -396,8 +394,9 @@ class Fitter:
         o = self.cfg.optim
         p = self._progress()
         self.params.unlock(p, o.coarse_to_fine)
+        released = self.hold.released(self)
         for group in self.opt.param_groups:
-            held = p < group.get("delay", 0.0) and not self._lobe_cap_reached()
+            held = p < group.get("delay", 0.0) and not released
             group["lr"] = 0.0 if held else group["factor"] * _cosine(p, o.lr, o.lr_final_factor)
 
     def _plan(self, wall: float) -> None:
@@ -429,50 +428,21 @@ class Fitter:
         if stop.time_budget_s > 0 and wall > 1.05 * stop.time_budget_s and self.step >= 4:
             return "time_budget (hard limit)"
         n = stop.patience
-        settling = max(self.cfg.optim.coarse_to_fine, self.cfg.optim.lobe_delay)
         # the whole window must follow the settling phase: the loss is flat while the
         # lobe is held, and the lobe search runs at its end
-        total = self.planned_steps or stop.max_steps
-        window_start = (self.step - 2 * n) / max(total - 1, 1)
-        if stop.tolerance > 0 and len(self.losses) >= 2 * n and window_start > settling:
+        total = max((self.planned_steps or stop.max_steps) - 1, 1)
+        held = self.hold.release_step
+        held = self.cfg.optim.lobe_delay * total if held is None else held
+        settled = max(self.cfg.optim.coarse_to_fine * total, held)
+        if stop.tolerance > 0 and len(self.losses) >= 2 * n and self.step - 2 * n > settled:
             recent = sum(self.losses[-n:]) / n
             before = sum(self.losses[-2 * n:-n]) / n
             if before - recent < stop.tolerance * abs(before):
                 return "converged"
         return ""
 
-    def _lobe_cap_reached(self) -> bool:
-        cap = self.cfg.optim.lobe_delay_steps
-        return cap > 0 and self.step >= cap
-
-    def _maybe_search(self) -> None:
-        """The lobe search (:func:`~invrender.fit.lobe_search.lobe_search`), once, at the
-        first step past ``fit.optim.lobe_delay`` (the normals have settled by then), or
-        past ``lobe_delay_steps`` where that is set and comes first."""
-        o = self.cfg.optim
-        if (self.searched or not o.lobe_search or o.lobe_delay <= 0 or self.refine is not None
-                or self.lobe_reason
-                or (self._progress() < o.lobe_delay and not self._lobe_cap_reached())):
-            return
-        self.searched = True
-        obs = self.observation
-        trust = obs.confidence > 0.5
-        if obs.lobe_confidence is not None:
-            trust &= obs.lobe_confidence > 0.5
-        with torch.no_grad():
-            pixels = self.batches[0] if self.batches else self.train.pixels
-            found = lobe_search(pixels, self.params(),
-                                self.material, self.resolution,
-                                (self.cfg.loss.kind, self.cfg.loss.scale), trust=trust)
-        if found is None:
-            return
-        values, changed = found
-        self.params.move_to(values, changed)
-        self.search_step = self.step
-        self.search_changed = int(changed.sum())
-
     def _one_step(self) -> float:
-        self._maybe_search()
+        self.hold.before_step(self)
         self._set_lr()
         self.opt.zero_grad(set_to_none=True)
         maps = self.params()

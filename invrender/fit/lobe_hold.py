@@ -1,0 +1,151 @@
+"""The hold of the lobe parameters at the start of a fit, and when its search is made.
+
+The lobe (roughness, shininess, …) is held at its initial values while the normals and
+the diffuse colour settle, so misplaced highlights do not push it into a saturated local
+minimum; at the end of the hold the per-texel search
+(:func:`~invrender.fit.lobe_search.lobe_search`) sets it and it is released. The hold
+ends at the first of:
+
+- ``fit.optim.lobe_delay`` of the planned steps;
+- ``fit.optim.lobe_delay_steps`` steps, where set;
+- the held fit's plateau: the mean loss of the last window (whole epochs of the pixel
+  batches, at least 10 steps) less than ``fit.optim.lobe_plateau`` below the window
+  before. Waiting past it buys nothing.
+
+The longer the hold, the better the normals the search reads, as long as the held lobe
+is close enough for the normals to improve. Where it is far off (a flash beside the
+camera, a lobe much narrower than the initial one) the normals bend to absorb its
+highlights instead, and the searched fit gets worse as the hold goes on (``atlas_obj``:
+the best searched cost rises from step 8 on, the normals go from 3.5° to 7.9°). So the
+search is also made once early, after the first window, and that state is kept; at the
+end of the hold, where the early search fitted the same pixels clearly better than the
+one made now, the fit returns to the early state and takes the early search.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from typing import TYPE_CHECKING
+
+import torch
+
+from invrender.fit.lobe_search import LobeFound, lobe_search
+
+if TYPE_CHECKING:
+    from invrender.fit.loop import Fitter
+
+__all__ = ["LobeHold", "EARLY_BETTER"]
+
+#: The early search is taken where its cost is below this fraction of the late one's.
+EARLY_BETTER = 0.97
+
+
+class LobeHold:
+    """The hold's state: when it ended, the search made, the early snapshot."""
+
+    def __init__(self) -> None:
+        self.release_step: int | None = None  # ended before lobe_delay
+        self.search_step: int | None = None
+        self.search_changed = 0
+        self.searched = False
+        self.returned_to: int | None = None  # the step of the early state taken instead
+        self.early: dict | None = None  # {step, cost, found, params, opt}
+        self.costs: list[float] = []  # the searches' costs, early then late
+
+    # -- when -----------------------------------------------------------------------
+    @staticmethod
+    def window(f: Fitter) -> int:
+        """Steps per loss window: whole epochs of the pixel batches, at least 10."""
+        n = max(len(f.batches), 1)
+        return n * math.ceil(10 / n)
+
+    @staticmethod
+    def _plateau(f: Fitter) -> bool:
+        fraction, w = f.cfg.optim.lobe_plateau, LobeHold.window(f)
+        if fraction <= 0 or len(f.losses) < 2 * w:
+            return False
+        recent, before = sum(f.losses[-w:]) / w, sum(f.losses[-2 * w:-w]) / w
+        return recent > (1.0 - fraction) * before
+
+    def released(self, f: Fitter) -> bool:
+        """Whether the hold has ended before ``lobe_delay`` (at ``lobe_delay_steps``, or
+        at the held fit's plateau); records the step it did."""
+        if self.release_step is None and 0 < f.step and f._progress() < f.cfg.optim.lobe_delay:
+            cap = f.cfg.optim.lobe_delay_steps
+            if (cap > 0 and f.step >= cap) or self._plateau(f):
+                self.release_step = f.step
+        return self.release_step is not None
+
+    def _searchable(self, f: Fitter) -> bool:
+        o = f.cfg.optim
+        return not (not o.lobe_search or o.lobe_delay <= 0 or f.refine is not None
+                    or f.lobe_reason)
+
+    # -- the search -----------------------------------------------------------------
+    def _search(self, f: Fitter) -> LobeFound | None:
+        obs = f.observation
+        trust = obs.confidence > 0.5
+        if obs.lobe_confidence is not None:
+            trust &= obs.lobe_confidence > 0.5
+        pixels = f.batches[0] if f.batches else f.train.pixels
+        with torch.no_grad():
+            return lobe_search(pixels, f.params(), f.material, f.resolution,
+                               (f.cfg.loss.kind, f.cfg.loss.scale), trust=trust)
+
+    def before_step(self, f: Fitter) -> None:
+        """Make the early search after the first window; at the end of the hold, the
+        search (the early one, returning to its state, where it fitted clearly better)."""
+        if self.searched or not self._searchable(f):
+            return
+        ended = f._progress() >= f.cfg.optim.lobe_delay or self.released(f)
+        if (not ended and self.early is None and not self.costs
+                and f.cfg.optim.lobe_early_search and f.step >= self.window(f)):
+            found = self._search(f)
+            if found is None:  # not searchable (model not affine in its diffuse colour)
+                self.searched = True
+                return
+            self.costs.append(found.cost)
+            self.early = {"step": f.step, "cost": found.cost, "found": found,
+                          "params": copy.deepcopy(f.params.state_dict()),
+                          "opt": copy.deepcopy(f.opt.state_dict())}
+            return
+        if not ended:
+            return
+        self.searched = True
+        found = self._search(f)
+        if found is None:
+            return
+        self.costs.append(found.cost)
+        early = self.early
+        if early is not None and early["cost"] < EARLY_BETTER * found.cost:
+            f.params.load_state_dict(early["params"])
+            f.opt.load_state_dict(early["opt"])
+            found, self.returned_to = early["found"], early["step"]
+        self.early = None
+        f.params.move_to(found.values, found.moved)
+        self.search_step = f.step
+        self.search_changed = int(found.moved.sum())
+
+    # -- checkpoints ----------------------------------------------------------------
+    def state_dict(self) -> dict:
+        early = None
+        if self.early is not None:
+            e = self.early
+            early = {**e, "found": {"values": e["found"].values, "moved": e["found"].moved,
+                                    "cost": e["found"].cost}}
+        return {"release_step": self.release_step, "search_step": self.search_step,
+                "search_changed": self.search_changed, "searched": self.searched,
+                "returned_to": self.returned_to, "early": early, "costs": self.costs}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.release_step = state.get("release_step")
+        self.search_step = state.get("search_step")
+        self.search_changed = int(state.get("search_changed", 0))
+        self.searched = bool(state.get("searched", False))
+        self.returned_to = state.get("returned_to")
+        self.costs = list(state.get("costs", []))
+        early = state.get("early")
+        if early is not None:
+            early = {**early, "found": LobeFound(**early["found"])}
+        self.early = early

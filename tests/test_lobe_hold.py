@@ -1,0 +1,88 @@
+"""When the lobe's hold ends and which search the fit takes (``invrender.fit.lobe_hold``):
+the held fit's plateau ends it early; the early search's state is returned to only where
+it fitted clearly better; a resumed fit repeats an uninterrupted one across it."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import invrender.fit.lobe_hold as lobe_hold
+from invrender.config import FitConfig, OptimConfig, StopConfig
+from invrender.data.dataset import read_dataset
+from invrender.fit.lobe_search import LobeFound
+from invrender.fit.loop import Fitter
+from tests.synthetic import write_torch_dataset
+
+
+def fit_config(steps: int, **optim) -> FitConfig:
+    return FitConfig(compile=False, checkpoint_every=5,
+                     stop=StopConfig(max_steps=steps, time_budget_s=0.0, tolerance=0.0),
+                     optim=OptimConfig(**optim))
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return read_dataset(write_torch_dataset(tmp_path_factory.mktemp("hold") / "ds"))
+
+
+def test_the_plateau_ends_the_hold_and_off_keeps_lobe_delay(dataset, tmp_path):
+    """With a plateau fraction no window can beat, the hold ends at the first step where
+    two windows exist (2 × 10 steps without pixel batches); at 0 it lasts lobe_delay."""
+    cfg = fit_config(40, lobe_delay=0.9, lobe_plateau=0.99, lobe_early_search=False)
+    m = Fitter(dataset, cfg, tmp_path / "plateau").run(progress=False)
+    assert m["lobe_release_step"] == 20 and m["lobe_search_step"] == 20
+    cfg = fit_config(40, lobe_delay=0.9, lobe_plateau=0.0, lobe_early_search=False)
+    m = Fitter(dataset, cfg, tmp_path / "delay").run(progress=False)
+    assert m["lobe_release_step"] is None and m["lobe_search_step"] == 36  # 36/39 >= 0.9
+    assert len(m["lobe_search_costs"]) == 1
+
+
+@pytest.mark.parametrize("costs, returns", [((1.0, 2.0), True), ((1.0, 1.01), False)])
+def test_the_early_state_is_taken_only_where_its_search_fitted_clearly_better(
+        dataset, tmp_path, monkeypatch, costs, returns):
+    f = Fitter(dataset, fit_config(30, lobe_delay=0.8, lobe_plateau=0.0), tmp_path / "fit")
+    scripted, seen = list(costs), []
+
+    def search(pixels, maps, material, size, loss, trust=None):
+        seen.append({k: v.detach().clone() for k, v in maps.items()})
+        return LobeFound({}, torch.zeros(size, dtype=torch.bool), scripted.pop(0))
+
+    monkeypatch.setattr(lobe_hold, "lobe_search", search)
+    at_move = []
+    move = f.params.move_to
+    monkeypatch.setattr(f.params, "move_to", lambda values, where: (
+        at_move.append({k: v.detach().clone() for k, v in f.params().items()}),
+        move(values, where)))
+    m = f.run(progress=False)
+    assert len(seen) == 2 and not scripted and len(at_move) == 1
+    early, late = seen
+    assert m["lobe_search_costs"] == list(costs)
+    assert m["lobe_search_from_step"] == (10 if returns else None)
+    for name in ("albedo", "height"):
+        taken = early if returns else late
+        torch.testing.assert_close(at_move[0][name], taken[name], rtol=0, atol=0)
+    assert not torch.equal(early["albedo"], late["albedo"])  # the fit moved in between
+
+
+def test_resume_across_the_early_search_repeats_the_uninterrupted_fit(dataset, tmp_path,
+                                                                     monkeypatch):
+    """The early state is part of the checkpoint: interrupted between the early search
+    (step 10) and the end of the hold, the resumed fit ends as the whole one."""
+    cfg = fit_config(30, lobe_delay=0.8, lobe_plateau=0.0)
+    whole = Fitter(dataset, cfg, tmp_path / "whole").run(progress=False)
+    part = Fitter(dataset, cfg, tmp_path / "r")
+    step = part._one_step
+
+    def interrupted():
+        if part.step == 17:  # after the checkpoint of step 15
+            raise KeyboardInterrupt
+        return step()
+
+    monkeypatch.setattr(part, "_one_step", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        part.run(progress=False)
+    again = Fitter(dataset, cfg, tmp_path / "r").run(resume=True, progress=False)
+    for k in ("lobe_search_step", "lobe_search_from_step", "lobe_search_costs",
+              "albedo_rmse", "roughness_rmse", "psnr_train"):
+        assert again[k] == whole[k], k
