@@ -125,10 +125,11 @@ class OptimConfig:
                                 "decay)", min=0.0, max=1.0)
     lobe_lr_factor: float = _f(0.5, "learning rate of the lobe parameters (roughness, "
                                "shininess, sigma, ...) relative to lr", min=0.0, max=10.0)
-    lobe_delay: float = _f(0.2, "fraction of the fit during which the lobe parameters are "
+    lobe_delay: float = _f(0.2, "at most this fraction of the fit the lobe parameters are "
                            "held at their initial values (normals and albedo settle "
                            "first, so misplaced highlights do not push the lobe into a "
-                           "saturated local minimum)", min=0.0, max=1.0)
+                           "saturated local minimum; the hold ends earlier at its "
+                           "plateau, lobe_plateau)", min=0.0, max=1.0)
     lobe_delay_steps: int = _f(0, "at most this many steps of lobe_delay (0: no cap). On "
                                "flash-lit data a lobe held wrong for long makes the normals "
                                "absorb its highlights (atlas_obj at 300 s: 15 gives roughness "
@@ -144,7 +145,7 @@ class OptimConfig:
                                  "returns to it where that search fitted clearly better "
                                  "than the late one (a held lobe far off bends the normals "
                                  "to absorb its highlights; invrender.fit.lobe_hold)")
-    lobe_search: bool = _f(True, "at the end of lobe_delay, search the lobe parameters per "
+    lobe_search: bool = _f(True, "at the end of the hold, search the lobe parameters per "
                            "texel over their range, with the diffuse colour solved for each "
                            "candidate, and move the well-observed texels where the best "
                            "candidate clearly beats the current fit to it (escapes the "

@@ -4,6 +4,8 @@ it fitted clearly better; a resumed fit repeats an uninterrupted one across it."
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 import torch
 
@@ -41,7 +43,7 @@ def test_the_plateau_ends_the_hold_and_off_keeps_lobe_delay(dataset, tmp_path):
 @pytest.mark.parametrize("costs, returns", [((1.0, 2.0), True), ((1.0, 1.01), False)])
 def test_the_early_state_is_taken_only_where_its_search_fitted_clearly_better(
         dataset, tmp_path, monkeypatch, costs, returns):
-    f = Fitter(dataset, fit_config(30, lobe_delay=0.8, lobe_plateau=0.0), tmp_path / "fit")
+    f = Fitter(dataset, fit_config(40, lobe_delay=0.8, lobe_plateau=0.0), tmp_path / "fit")
     scripted, seen = list(costs), []
 
     def search(pixels, maps, material, size, loss, trust=None):
@@ -65,11 +67,25 @@ def test_the_early_state_is_taken_only_where_its_search_fitted_clearly_better(
     assert not torch.equal(early["albedo"], late["albedo"])  # the fit moved in between
 
 
+def test_no_early_search_for_a_short_hold_and_no_search_without_trusted_texels(
+        dataset, tmp_path):
+    """A hold planned shorter than three windows (0.8 × 30 < 30 steps) gets the late
+    search only; where no texel's lobe is well observed, no search at all."""
+    m = Fitter(dataset, fit_config(30, lobe_delay=0.8, lobe_plateau=0.0),
+               tmp_path / "short").run(progress=False)
+    assert len(m["lobe_search_costs"]) == 1 and m["lobe_search_step"] == 24
+    f = Fitter(dataset, fit_config(30, lobe_delay=0.8, lobe_plateau=0.0), tmp_path / "none")
+    f.observation = replace(f.observation,
+                            lobe_confidence=torch.zeros_like(f.observation.confidence))
+    m = f.run(progress=False)
+    assert m["lobe_search_step"] is None and m["lobe_search_costs"] == []
+
+
 def test_resume_across_the_early_search_repeats_the_uninterrupted_fit(dataset, tmp_path,
                                                                      monkeypatch):
     """The early state is part of the checkpoint: interrupted between the early search
     (step 10) and the end of the hold, the resumed fit ends as the whole one."""
-    cfg = fit_config(30, lobe_delay=0.8, lobe_plateau=0.0)
+    cfg = fit_config(40, lobe_delay=0.8, lobe_plateau=0.0)
     whole = Fitter(dataset, cfg, tmp_path / "whole").run(progress=False)
     part = Fitter(dataset, cfg, tmp_path / "r")
     step = part._one_step

@@ -17,9 +17,11 @@ is close enough for the normals to improve. Where it is far off (a flash beside 
 camera, a lobe much narrower than the initial one) the normals bend to absorb its
 highlights instead, and the searched fit gets worse as the hold goes on (``atlas_obj``:
 the best searched cost rises from step 8 on, the normals go from 3.5° to 7.9°). So the
-search is also made once early, after the first window, and that state is kept; at the
-end of the hold, where the early search fitted the same pixels clearly better than the
-one made now, the fit returns to the early state and takes the early search.
+search is also made once early, after the first window (where the hold is planned to
+last at least three), and that state is kept; at the end of the hold, where the early
+search fitted the same pixels clearly better than the one made now, the fit returns to
+the early state and takes the early search. No search is made where no texel is
+trusted to move (well observed, the lobe included).
 """
 
 from __future__ import annotations
@@ -80,14 +82,28 @@ class LobeHold:
     def _searchable(self, f: Fitter) -> bool:
         o = f.cfg.optim
         return not (not o.lobe_search or o.lobe_delay <= 0 or f.refine is not None
-                    or f.lobe_reason)
+                    or f.lobe_reason or not bool(self._trust(f).any()))
+
+    def _early_due(self, f: Fitter) -> bool:
+        """The early search is made after the first window, where the hold is planned to
+        last at least three (a shorter hold leaves the normals no time to bend)."""
+        w, o = self.window(f), f.cfg.optim
+        planned = f.planned_steps or f.cfg.stop.max_steps
+        return (self.early is None and not self.costs and o.lobe_early_search
+                and f.step >= w and o.lobe_delay * planned >= 3 * w)
 
     # -- the search -----------------------------------------------------------------
-    def _search(self, f: Fitter) -> LobeFound | None:
+    @staticmethod
+    def _trust(f: Fitter) -> torch.Tensor:
+        """``[H, W]`` bool: the texels a search may move (well observed, lobe included)."""
         obs = f.observation
         trust = obs.confidence > 0.5
         if obs.lobe_confidence is not None:
             trust &= obs.lobe_confidence > 0.5
+        return trust
+
+    def _search(self, f: Fitter) -> LobeFound | None:
+        trust = self._trust(f)
         pixels = f.batches[0] if f.batches else f.train.pixels
         with torch.no_grad():
             return lobe_search(pixels, f.params(), f.material, f.resolution,
@@ -99,8 +115,7 @@ class LobeHold:
         if self.searched or not self._searchable(f):
             return
         ended = f._progress() >= f.cfg.optim.lobe_delay or self.released(f)
-        if (not ended and self.early is None and not self.costs
-                and f.cfg.optim.lobe_early_search and f.step >= self.window(f)):
+        if not ended and self._early_due(f):
             found = self._search(f)
             if found is None:  # not searchable (model not affine in its diffuse colour)
                 self.searched = True
