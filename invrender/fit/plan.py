@@ -102,8 +102,11 @@ def fit_plan(fitter: Any) -> list[PlanEntry]:
         f"nothing minified (at most {fixed.minification:.2f} texels per pixel): level 0 only")))
     if spec.lobe_params:
         names = ", ".join(p.name for p in spec.lobe_params)
-        entries.append(PlanEntry("lobe_maps", not f.lobe_reason,
-                                 f.lobe_reason or f"{names} fitted"))
+        o = cfg.optim
+        hold = (f"{names} fitted: held until the held fit's plateau (at most "
+                f"{100 * o.lobe_delay:.0f} % of the fit), then searched per texel"
+                + (" (an early search kept to return to)" if o.lobe_early_search else ""))
+        entries.append(PlanEntry("lobe_maps", not f.lobe_reason, f.lobe_reason or hold))
     entries.append(PlanEntry("height", not f.height_reason, f.height_reason or (
         f"fitted at height_scale {f.height_scale:g}" + (
             "" if f.dataset.height_scale > 0 else
