@@ -36,7 +36,7 @@ def test_the_plateau_ends_the_hold_and_off_keeps_lobe_delay(dataset, tmp_path):
     assert m["lobe_release_step"] == 20 and m["lobe_search_step"] == 20
     cfg = fit_config(40, lobe_delay=0.9, lobe_plateau=0.0, lobe_early_search=False)
     m = Fitter(dataset, cfg, tmp_path / "delay").run(progress=False)
-    assert m["lobe_release_step"] is None and m["lobe_search_step"] == 36  # 36/39 >= 0.9
+    assert m["lobe_release_step"] == m["lobe_search_step"] == 36  # 36/39 >= 0.9
     assert len(m["lobe_search_costs"]) == 1
 
 
@@ -65,6 +65,21 @@ def test_the_early_state_is_taken_only_where_its_search_fitted_clearly_better(
         taken = early if returns else late
         torch.testing.assert_close(at_move[0][name], taken[name], rtol=0, atol=0)
     assert not torch.equal(early["albedo"], late["albedo"])  # the fit moved in between
+
+
+def test_the_hold_does_not_resume_when_the_plan_grows(dataset, tmp_path, monkeypatch):
+    """A time-budget plan revised upwards after the search (the compiled kernel taking
+    over) brings progress back under lobe_delay: the searched lobe keeps learning."""
+    f = Fitter(dataset, fit_config(40, lobe_delay=0.5, lobe_plateau=0.0,
+                                   lobe_early_search=False), tmp_path / "fit")
+    f.planned_steps = 10
+    while f.hold.search_step is None:
+        f._one_step()
+    assert f.hold.search_step == 5
+    f.planned_steps = 100  # progress 6/99 < 0.5 again
+    f._set_lr()
+    lobe = [g for g in f.opt.param_groups if "delay" in g]
+    assert lobe and all(g["lr"] > 0 for g in lobe)
 
 
 def test_no_early_search_for_a_short_hold_and_no_search_without_trusted_texels(

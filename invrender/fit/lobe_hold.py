@@ -47,7 +47,7 @@ class LobeHold:
     """The hold's state: when it ended, the search made, the early snapshot."""
 
     def __init__(self) -> None:
-        self.release_step: int | None = None  # ended before lobe_delay
+        self.release_step: int | None = None  # the step the hold ended
         self.search_step: int | None = None
         self.search_changed = 0
         self.searched = False
@@ -71,11 +71,14 @@ class LobeHold:
         return recent > (1.0 - fraction) * before
 
     def released(self, f: Fitter) -> bool:
-        """Whether the hold has ended before ``lobe_delay`` (at ``lobe_delay_steps``, or
-        at the held fit's plateau); records the step it did."""
-        if self.release_step is None and 0 < f.step and f._progress() < f.cfg.optim.lobe_delay:
+        """Whether the hold is over; records the step it ended: at ``lobe_delay`` of the
+        planned steps, at ``lobe_delay_steps`` or at the held fit's plateau. It never
+        resumes: a plan revised upwards (the compiled kernel taking over) does not hold
+        a searched lobe again."""
+        if self.release_step is None:
             cap = f.cfg.optim.lobe_delay_steps
-            if (cap > 0 and f.step >= cap) or self._plateau(f):
+            if (f._progress() >= f.cfg.optim.lobe_delay or (cap > 0 and f.step >= cap)
+                    or self._plateau(f)):
                 self.release_step = f.step
         return self.release_step is not None
 
@@ -114,7 +117,7 @@ class LobeHold:
         search (the early one, returning to its state, where it fitted clearly better)."""
         if self.searched or not self._searchable(f):
             return
-        ended = f._progress() >= f.cfg.optim.lobe_delay or self.released(f)
+        ended = self.released(f)
         if not ended and self._early_due(f):
             found = self._search(f)
             if found is None:  # not searchable (model not affine in its diffuse colour)

@@ -396,7 +396,7 @@ class Fitter:
         self.params.unlock(p, o.coarse_to_fine)
         released = self.hold.released(self)
         for group in self.opt.param_groups:
-            held = p < group.get("delay", 0.0) and not released
+            held = "delay" in group and group["delay"] > 0 and not released
             group["lr"] = 0.0 if held else group["factor"] * _cosine(p, o.lr, o.lr_final_factor)
 
     def _plan(self, wall: float) -> None:
