@@ -52,7 +52,7 @@ class LobeHold:
         self.search_changed = 0
         self.searched = False
         self.returned_to: int | None = None  # the step of the early state taken instead
-        self.early: dict | None = None  # {step, cost, found, params, opt}
+        self.early: dict | None = None  # {step, found, params, opt}
         self.costs: list[float] = []  # the searches' costs, early then late
 
     # -- when -----------------------------------------------------------------------
@@ -85,14 +85,14 @@ class LobeHold:
     def _searchable(self, f: Fitter) -> bool:
         o = f.cfg.optim
         return not (not o.lobe_search or o.lobe_delay <= 0 or f.refine is not None
-                    or f.lobe_reason or not bool(self._trust(f).any()))
+                    or f.lobe_reason)
 
     def _early_due(self, f: Fitter) -> bool:
         """The early search is made after the first window, where the hold is planned to
         last at least three (a shorter hold leaves the normals no time to bend)."""
         w, o = self.window(f), f.cfg.optim
         planned = f.planned_steps or f.cfg.stop.max_steps
-        return (self.early is None and not self.costs and o.lobe_early_search
+        return (not self.costs and o.lobe_early_search
                 and f.step >= w and o.lobe_delay * planned >= 3 * w)
 
     # -- the search -----------------------------------------------------------------
@@ -106,7 +106,11 @@ class LobeHold:
         return trust
 
     def _search(self, f: Fitter) -> LobeFound | None:
+        """The search over the step's first batch; None where it cannot move a texel (no
+        texel trusted) or the model is not searchable."""
         trust = self._trust(f)
+        if not bool(trust.any()):
+            return None
         pixels = f.batches[0] if f.batches else f.train.pixels
         with torch.no_grad():
             return lobe_search(pixels, f.params(), f.material, f.resolution,
@@ -120,11 +124,11 @@ class LobeHold:
         ended = self.released(f)
         if not ended and self._early_due(f):
             found = self._search(f)
-            if found is None:  # not searchable (model not affine in its diffuse colour)
+            if found is None:  # nothing to search: neither now nor at the end
                 self.searched = True
                 return
             self.costs.append(found.cost)
-            self.early = {"step": f.step, "cost": found.cost, "found": found,
+            self.early = {"step": f.step, "found": found,
                           "params": copy.deepcopy(f.params.state_dict()),
                           "opt": copy.deepcopy(f.opt.state_dict())}
             return
@@ -136,7 +140,7 @@ class LobeHold:
             return
         self.costs.append(found.cost)
         early = self.early
-        if early is not None and early["cost"] < EARLY_BETTER * found.cost:
+        if early is not None and early["found"].cost < EARLY_BETTER * found.cost:
             f.params.load_state_dict(early["params"])
             f.opt.load_state_dict(early["opt"])
             found, self.returned_to = early["found"], early["step"]
