@@ -151,6 +151,13 @@ class OptimConfig:
                            "candidate clearly beats the current fit to it (escapes the "
                            "local minima where the diffuse colour absorbed the lobe's "
                            "error)")
+    lobe_researches: int = _f(1, "after the search, search the lobe again this many times "
+                              "(at the released fit's plateaus, or splitting the rest of "
+                              "the plan into equal parts), moving every "
+                              "well-observed texel whose best candidate fits it better "
+                              "(the first search reads unsettled normals; the texels it "
+                              "sent into a broad lobe's basin cannot leave it by "
+                              "gradient; 0 = never)", min=0)
     samples_per_step: int = _f(1_000_000, "shaded samples (pixel samples x frames x light "
                                "samples) per step: the train pixels are dealt at random "
                                "into equal batches of at most about this many and each "

@@ -359,6 +359,68 @@ def test_lobe_search_recovers_the_lobe_with_the_diffuse_solved(dataset, tmp_path
     assert torch.equal(after["roughness"][~changed], before["roughness"][~changed])
 
 
+def test_lobe_search_moves_a_small_wrong_patch_back(_synthetic_datasets, tmp_path):
+    """From the true maps with a 2×2 patch sent into a broad lobe's basin (roughness
+    0.98, darker albedo), the search (default margin) moves the whole patch back and
+    hardly anything else: each texel is judged on its own cost (judged on the blurred
+    one, which mixes in the neighbours that fit, none of the patch moves)."""
+    from invrender.fit.lobe_search import lobe_search
+
+    f = Fitter(read_dataset(_synthetic_datasets(16)), fit_config(), tmp_path / "fit")
+    true = f.true
+    patch = torch.zeros(true["roughness"].shape[:2], dtype=torch.bool)  # of 16²
+    patch[6:8, 6:8] = True
+    start = {**true, "roughness": torch.where(patch[..., None], 0.98, true["roughness"]),
+             "albedo": torch.where(patch[..., None], 0.6 * true["albedo"], true["albedo"])}
+    found = lobe_search(f.train.pixels, start, f.material, f.resolution, ("log_l1", 0.1))
+    assert bool(found.moved[patch].all())
+    assert float(found.moved[~patch].float().mean()) < 0.1  # where the maps already fit
+    err = (found.values["roughness"] - true["roughness"]).abs()[patch]
+    assert float(err.mean()) < 0.2
+
+
+def test_lobe_candidates_are_finer_toward_the_narrow_lobes():
+    """Roughness candidates are uniform in its square root (from 0.02 to 1 in 12: the
+    first step 0.028 against a linear 0.089); shininess ones geometric."""
+    from invrender.fit.lobe_search import CANDIDATES, _value
+    from invrender.shading.models import ParamSpec
+
+    rough = ParamSpec("roughness", 1, 0.02, 1.0, 0.5, lobe=True)
+    ts = torch.linspace(0, 1, CANDIDATES)
+    v = torch.tensor([_value(rough, float(t)) for t in ts])
+    assert abs(float(v[0]) - 0.02) < 1e-9 and abs(float(v[-1]) - 1.0) < 1e-9
+    torch.testing.assert_close(v.sqrt().diff(), torch.full((CANDIDATES - 1,),
+                                                            (1 - 0.02 ** 0.5) / 11))
+    assert float(v[1] - v[0]) < 0.35 * (0.98 / 11)
+    shiny = ParamSpec("shininess", 1, 1.0, 1000.0, 30.0, lobe=True, log=True)
+    w = torch.tensor([_value(shiny, float(t)) for t in ts])
+    torch.testing.assert_close(w[1:] / w[:-1], torch.full((CANDIDATES - 1,), 1000 ** (1 / 11)))
+    torch.testing.assert_close(_value(rough, ts), v)  # per-texel t maps: the same values
+
+
+def test_move_to_keeps_the_texels_movable():
+    """A search result on a bound is set within 2–98 % of the range, where the
+    sigmoid's slope (≥ 0.0196) still lets Adam move it, not at its flat tail; the
+    texels not named keep their values."""
+    spec = Material.of(DEFAULT_MODEL).spec
+    p = MaterialParams(spec, (4, 4), 2, 0.02, affine_metric((2.0, 2.0), (4, 4)))
+    before = p()
+    where = torch.zeros(4, 4, dtype=torch.bool)
+    where[0, 0] = where[1, 1] = True
+    r_spec, a_spec = spec.param("roughness"), spec.param("albedo")
+    values = {"roughness": torch.full((4, 4, 1), r_spec.hi),
+              "albedo": torch.full((4, 4, 3), a_spec.lo)}
+    values["roughness"][1, 1] = r_spec.lo
+    p.move_to(values, where)
+    after = p()
+    span = r_spec.hi - r_spec.lo
+    torch.testing.assert_close(after["roughness"][0, 0, 0], torch.tensor(r_spec.lo + 0.98 * span))
+    torch.testing.assert_close(after["roughness"][1, 1, 0], torch.tensor(r_spec.lo + 0.02 * span))
+    torch.testing.assert_close(after["albedo"][0, 0],
+                               torch.full((3,), a_spec.lo + 0.02 * (a_spec.hi - a_spec.lo)))
+    assert torch.equal(after["albedo"][~where], before["albedo"][~where])
+
+
 def test_short_budgets_shade_eagerly_instead_of_compiling(dataset, tmp_path):
     """A cold compile stalls ~20 s of a 2-core machine: a fit with less than
     ``fit.compile_min_seconds`` of its budget left after the set-up does not start one

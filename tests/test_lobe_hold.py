@@ -46,7 +46,7 @@ def test_the_early_state_is_taken_only_where_its_search_fitted_clearly_better(
     f = Fitter(dataset, fit_config(40, lobe_delay=0.8, lobe_plateau=0.0), tmp_path / "fit")
     scripted, seen = list(costs), []
 
-    def search(pixels, maps, material, size, loss, trust=None):
+    def search(pixels, maps, material, size, loss, trust=None, **margins):
         seen.append({k: v.detach().clone() for k, v in maps.items()})
         return LobeFound({}, torch.zeros(size, dtype=torch.bool), scripted.pop(0))
 
@@ -116,4 +116,58 @@ def test_resume_across_the_early_search_repeats_the_uninterrupted_fit(dataset, t
     again = Fitter(dataset, cfg, tmp_path / "r").run(resume=True, progress=False)
     for k in ("lobe_search_step", "lobe_search_from_step", "lobe_search_costs",
               "albedo_rmse", "roughness_rmse", "psnr_train"):
+        assert again[k] == whole[k], k
+
+
+def test_the_lobe_is_searched_again_after_the_release(dataset, tmp_path, monkeypatch):
+    """``lobe_researches`` (2) more searches split the plan after the first (step 12 of
+    60) into equal parts (steps 28 and 44), each moving wherever a candidate fits better
+    (margin 0); none with ``lobe_researches=0``, none with less than a window left."""
+    calls = []
+
+    def search(pixels, maps, material, size, loss, trust=None, margin=0.25):
+        calls.append(margin)
+        return LobeFound({}, torch.ones(size, dtype=torch.bool), 1.0)
+
+    monkeypatch.setattr(lobe_hold, "lobe_search", search)
+    cfg = fit_config(60, lobe_delay=0.2, lobe_plateau=0.0, lobe_early_search=False,
+                     lobe_researches=2)
+    m = Fitter(dataset, cfg, tmp_path / "again").run(progress=False)
+    assert m["lobe_search_step"] == 12
+    assert m["lobe_researches"] == [[28, 256], [44, 256]]  # every texel of 16² moved
+    assert calls == [0.25, lobe_hold.RESEARCH_MARGIN, lobe_hold.RESEARCH_MARGIN]
+    calls.clear()
+    cfg = replace(cfg, optim=replace(cfg.optim, lobe_researches=0))
+    m = Fitter(dataset, cfg, tmp_path / "once").run(progress=False)
+    assert m["lobe_researches"] == [] and calls == [0.25]
+    calls.clear()
+    cfg = fit_config(20, lobe_delay=0.2, lobe_plateau=0.0, lobe_early_search=False,
+                     lobe_researches=2)
+    m = Fitter(dataset, cfg, tmp_path / "short").run(progress=False)
+    # searched at 4; the parts end at 9.3 and 14.7, with 10 and 5 steps left: one fits
+    assert m["lobe_researches"] == [[10, 256]] and len(calls) == 2
+
+
+def test_resume_across_a_research_repeats_the_uninterrupted_fit(dataset, tmp_path,
+                                                              monkeypatch):
+    """The re-searches made are part of the checkpoint: a fit interrupted after the
+    first (step 28) makes only the second when resumed, and ends as the whole one."""
+    cfg = fit_config(60, lobe_delay=0.2, lobe_plateau=0.0, lobe_early_search=False,
+                     lobe_researches=2)
+    whole = Fitter(dataset, cfg, tmp_path / "whole").run(progress=False)
+    assert [s for s, _ in whole["lobe_researches"]] == [28, 44]
+    part = Fitter(dataset, cfg, tmp_path / "r")
+    step = part._one_step
+
+    def interrupted():
+        if part.step == 32:  # after the checkpoint of step 30
+            raise KeyboardInterrupt
+        return step()
+
+    monkeypatch.setattr(part, "_one_step", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        part.run(progress=False)
+    again = Fitter(dataset, cfg, tmp_path / "r").run(resume=True, progress=False)
+    for k in ("lobe_search_step", "lobe_researches", "albedo_rmse", "roughness_rmse",
+              "psnr_train"):
         assert again[k] == whole[k], k

@@ -22,12 +22,23 @@ last at least three), and that state is kept; at the end of the hold, where the 
 search fitted the same pixels clearly better than the one made now, the fit returns to
 the early state and takes the early search. No search is made where no texel is
 trusted to move (well observed, the lobe included).
+
+The first search reads normals that are still settling, so some texels take a wrong
+basin: a broad lobe whose diffuse-like glow, with a darker diffuse colour, absorbs the
+misplaced highlights of a narrow one (``quad_flash``: 3–6 % of the texels at roughness
+≈ 1 where the truth is ≈ 0.14, growing to 6–10 % as their neighbours follow). The fit
+cannot leave it by gradient. So the search is made again (``fit.optim.lobe_researches``
+times, at the released fit's plateaus or, where it keeps improving, at equal parts of
+the rest of the plan), once the normals have settled, and moves
+every trusted texel whose best candidate fits its own pixels better than the current
+maps (:data:`RESEARCH_MARGIN`).
 """
 
 from __future__ import annotations
 
 import copy
 import math
+import time
 from typing import TYPE_CHECKING
 
 import torch
@@ -37,10 +48,19 @@ from invrender.fit.lobe_search import LobeFound, lobe_search
 if TYPE_CHECKING:
     from invrender.fit.loop import Fitter
 
-__all__ = ["LobeHold", "EARLY_BETTER"]
+__all__ = ["LobeHold", "EARLY_BETTER", "RESEARCH_MARGIN"]
 
 #: The early search is taken where its cost is below this fraction of the late one's.
 EARLY_BETTER = 0.97
+
+#: The margin of the searches made again after the first (``lobe_search``'s ``margin``):
+#: with the normals settled, a texel moves wherever a candidate fits it better (where
+#: the lobe is informative: the spread test stays).
+RESEARCH_MARGIN = 0.0
+
+#: A search is made again only where the plan has this many times the first search's
+#: duration left (a short budget spends its time on steps).
+RESEARCH_ROOM = 5.0
 
 
 class LobeHold:
@@ -54,6 +74,8 @@ class LobeHold:
         self.returned_to: int | None = None  # the step of the early state taken instead
         self.early: dict | None = None  # {step, found, params, opt}
         self.costs: list[float] = []  # the searches' costs, early then late
+        self.researches: list[tuple[int, int]] = []  # (step, texels moved) of each re-search
+        self.search_seconds = 0.0  # the first search's duration
 
     # -- when -----------------------------------------------------------------------
     @staticmethod
@@ -63,9 +85,11 @@ class LobeHold:
         return n * math.ceil(10 / n)
 
     @staticmethod
-    def _plateau(f: Fitter) -> bool:
+    def _plateau(f: Fitter, since: int = 0) -> bool:
+        """Whether the mean loss of the last window is less than ``lobe_plateau`` below
+        the window before, both after step ``since``."""
         fraction, w = f.cfg.optim.lobe_plateau, LobeHold.window(f)
-        if fraction <= 0 or len(f.losses) < 2 * w:
+        if fraction <= 0 or len(f.losses) - since < 2 * w:
             return False
         recent, before = sum(f.losses[-w:]) / w, sum(f.losses[-2 * w:-w]) / w
         return recent > (1.0 - fraction) * before
@@ -105,7 +129,7 @@ class LobeHold:
             trust &= obs.lobe_confidence > 0.5
         return trust
 
-    def _search(self, f: Fitter) -> LobeFound | None:
+    def _search(self, f: Fitter, **margin: float) -> LobeFound | None:
         """The search over the step's first batch; None where it cannot move a texel (no
         texel trusted) or the model is not searchable."""
         trust = self._trust(f)
@@ -114,12 +138,37 @@ class LobeHold:
         pixels = f.batches[0] if f.batches else f.train.pixels
         with torch.no_grad():
             return lobe_search(pixels, f.params(), f.material, f.resolution,
-                               (f.cfg.loss.kind, f.cfg.loss.scale), trust=trust)
+                               (f.cfg.loss.kind, f.cfg.loss.scale), trust=trust, **margin)
+
+    def _research_due(self, f: Fitter) -> bool:
+        """A search again, while re-searches remain and at least a window of the plan is
+        left to use it: at a plateau after the last search, or where the ``k`` of them
+        split the plan after the search into ``k + 1`` equal parts."""
+        k, done = f.cfg.optim.lobe_researches, len(self.researches)
+        if self.search_step is None or done >= k:
+            return False
+        planned = f.planned_steps or f.cfg.stop.max_steps
+        if planned - f.step < self.window(f):
+            return False
+        budget = f.cfg.stop.time_budget_s
+        if budget > 0 and budget - f.elapsed < RESEARCH_ROOM * self.search_seconds:
+            return False
+        last = self.researches[-1][0] if self.researches else self.search_step
+        due = self.search_step + (done + 1) * (planned - self.search_step) / (k + 1)
+        return f.step >= due or self._plateau(f, since=last)
 
     def before_step(self, f: Fitter) -> None:
         """Make the early search after the first window; at the end of the hold, the
-        search (the early one, returning to its state, where it fitted clearly better)."""
-        if self.searched or not self._searchable(f):
+        search (the early one, returning to its state, where it fitted clearly better);
+        then the re-searches, each at a plateau of the released fit."""
+        if not self._searchable(f):
+            return
+        if self.searched:
+            if self._research_due(f):
+                found = self._search(f, margin=RESEARCH_MARGIN)
+                assert found is not None  # the first search found trusted texels
+                f.params.move_to(found.values, found.moved)
+                self.researches.append((f.step, int(found.moved.sum())))
             return
         ended = self.released(f)
         if not ended and self._early_due(f):
@@ -135,7 +184,9 @@ class LobeHold:
         if not ended:
             return
         self.searched = True
+        t0 = time.perf_counter()
         found = self._search(f)
+        self.search_seconds = time.perf_counter() - t0
         if found is None:
             return
         self.costs.append(found.cost)
@@ -158,7 +209,9 @@ class LobeHold:
                                     "cost": e["found"].cost}}
         return {"release_step": self.release_step, "search_step": self.search_step,
                 "search_changed": self.search_changed, "searched": self.searched,
-                "returned_to": self.returned_to, "early": early, "costs": self.costs}
+                "returned_to": self.returned_to, "early": early, "costs": self.costs,
+                "researches": [list(r) for r in self.researches],
+                "search_seconds": self.search_seconds}
 
     def load_state_dict(self, state: dict) -> None:
         self.release_step = state.get("release_step")
@@ -167,6 +220,8 @@ class LobeHold:
         self.searched = bool(state.get("searched", False))
         self.returned_to = state.get("returned_to")
         self.costs = list(state.get("costs", []))
+        self.researches = [(int(s), int(m)) for s, m in state.get("researches", [])]
+        self.search_seconds = float(state.get("search_seconds", 0.0))
         early = state.get("early")
         if early is not None:
             early = {**early, "found": LobeFound(**early["found"])}

@@ -4,18 +4,21 @@ closed form for each candidate (variable projection).
 Gradient descent on the lobe (roughness, shininess, …) stalls in local minima: the
 diffuse colour absorbs whatever the lobe gets wrong early, and the two settle on a
 combination that fits the train pixels but not a new view. Once the normals have settled
-(at the end of ``fit.optim.lobe_delay``), the fit therefore searches the lobe directly:
-for each candidate value ``t`` of the lobe parameters (``G`` values spread over each
-lobe parameter's range, all lobe parameters moved together), the radiance of every
-sample is affine in the diffuse colour ``a`` (``L = a·D(t) + S(t)``, both terms from
-two evaluations of the shading core), so the least-squares colour of each texel is
+(at the end of the lobe's hold, :mod:`invrender.fit.lobe_hold`), the fit therefore
+searches the lobe directly: for each candidate value ``t`` of the lobe parameters
+(:data:`CANDIDATES` values over each lobe parameter's range, finer toward the narrow
+lobes, :func:`_value`; all lobe parameters moved together), the radiance of every sample
+is affine in the diffuse colour ``a`` (``L = a·D(t) + S(t)``, both terms from two
+evaluations of the shading core), so the least-squares colour of each texel is
 ``a_t = Σ w D (y − S) / Σ w D²`` over the pixel-frames that see it (sums spread over the
-texels through the adjoint of the map lookups); the candidate with the lowest image loss
-at each texel (costs blurred over a few texels, so neighbours choose coherently) wins,
-and the well-observed texels where it beats the current maps by a clear margin move to
-it (:meth:`~invrender.fit.params.MaterialParams.move_to`; the others keep their values). Models
-whose radiance is not affine in their diffuse parameter (``principled``: the base colour
-tints the specular) skip it.
+texels through the adjoint of the map lookups). The candidate with the lowest image
+loss at each texel (costs blurred over a few texels, so neighbours choose coherently)
+wins; then each texel's winner is refined by two more candidates half a spacing either
+side of it (:data:`REFINE`). The well-observed texels where the winner beats the current
+maps at that texel by a clear margin move to it
+(:meth:`~invrender.fit.params.MaterialParams.move_to`; the others keep their values).
+Models whose radiance is not affine in their diffuse parameter (``principled``: the base
+colour tints the specular) skip it.
 """
 
 from __future__ import annotations
@@ -36,6 +39,9 @@ __all__ = ["lobe_search", "LobeFound", "CANDIDATES"]
 #: Values of the lobe tried per texel (spread over each lobe parameter's range).
 CANDIDATES = 12
 
+#: Then, per texel, its best candidate offset by these fractions of the spacing.
+REFINE = (-0.5, 0.5)
+
 
 class LobeFound(NamedTuple):
     """What :func:`lobe_search` found."""
@@ -49,9 +55,33 @@ class LobeFound(NamedTuple):
     between two searches over the same pixels)."""
 
 
-def _value(p: ParamSpec, t: float) -> float:
+class _Best(NamedTuple):
+    """The best candidate so far per texel: blurred and own cost, ``t``, diffuse."""
+
+    cost: torch.Tensor
+    raw: torch.Tensor
+    t: torch.Tensor
+    diffuse: torch.Tensor
+
+    def merge(self, other: _Best) -> _Best:
+        """Per texel, whichever has the lower blurred cost."""
+        better = other.cost < self.cost
+        return _Best(torch.where(better, other.cost, self.cost),
+                     torch.where(better, other.raw, self.raw),
+                     torch.where(better, other.t, self.t),
+                     torch.where(better[..., None], other.diffuse, self.diffuse))
+
+
+def _value(p: ParamSpec, t: float | torch.Tensor) -> float | torch.Tensor:
+    """The candidate at ``t`` in ``[0, 1]`` of ``p``'s range: geometric for a ``log``
+    parameter; for a non-negative one uniform in its square root (roughness 0.02–1:
+    0.02, 0.048, 0.088, 0.14, …, 0.84, 1), so the narrow lobes, whose highlights change
+    fastest with it, are sampled finer than a linear spacing would, and the broad ones
+    coarser than a geometric one; else linear."""
     if p.log:
-        return math.exp(math.log(p.lo) + t * (math.log(p.hi) - math.log(p.lo)))
+        return p.lo * (p.hi / p.lo) ** t
+    if p.lo >= 0:
+        return (math.sqrt(p.lo) + t * (math.sqrt(p.hi) - math.sqrt(p.lo))) ** 2
     return p.lo + t * (p.hi - p.lo)
 
 
@@ -94,10 +124,16 @@ class _Search:
         self.targets = targets[fixed.sample_pixel].reshape(n, -1)  # [N, F·3]
         self.valid = valid[fixed.sample_pixel].repeat_interleave(3, 1)
 
-    def texels_with(self, lobe_t: float, a: float | torch.Tensor) -> torch.Tensor:
+    def texels_with(self, lobe_t: float | torch.Tensor, a: float | torch.Tensor
+                    ) -> torch.Tensor:
+        """The looked-up texels with the lobe at ``lobe_t`` (one value, or ``[H, W]`` per
+        texel) and the diffuse parameter at ``a``."""
         m = dict(self.maps)
         for p in self.spec.lobe_params:
-            m[p.name] = torch.full_like(self.maps[p.name], _value(p, lobe_t))
+            ref = self.maps[p.name]
+            v = _value(p, lobe_t)
+            m[p.name] = (torch.full_like(ref, v) if isinstance(v, float)
+                         else v[..., None].to(ref.dtype).expand_as(ref))
         ref = self.maps[self.d]
         m[self.d] = torch.as_tensor(a, dtype=ref.dtype, device=ref.device).expand_as(ref)
         return self.fixed.look_up(texel_table(m, self.spec))
@@ -107,12 +143,13 @@ class _Search:
         return shade_texels(texels, fx.frame, fx.view_dir, fx.light, self.material)
 
     def cost_of(self, lit: torch.Tensor) -> torch.Tensor:
-        """``[H, W]`` the image loss of radiance ``lit [N, F·3]`` per texel, blurred."""
+        """``[H, W]`` the image loss of radiance ``lit [N, F·3]`` per texel."""
         per = image_loss(lit, self.targets, *self.loss, reduce=False) * self.valid
         w = self.fixed.weight * per.sum(1, keepdim=True)
-        return _blur(_splat(None, self.size, w, self.fixed)[..., 0])
+        return _splat(None, self.size, w, self.fixed)[..., 0]
 
-    def candidate(self, t: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def candidate(self, t: float | torch.Tensor
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(cost [H, W], diffuse [H, W, C], observation weight [H, W])`` of the lobe at
         ``t`` with the least-squares diffuse colour of every texel."""
         fx = self.fixed
@@ -131,7 +168,8 @@ class _Search:
 
 def lobe_search(pixels: PixelBatch, maps: dict[str, torch.Tensor], material: Material,
                 size: tuple[int, int], loss: tuple[str, float],
-                trust: torch.Tensor | None = None, *, margin: float = 0.25
+                trust: torch.Tensor | None = None, *, margin: float = 0.25,
+                spread: float = 0.25
                 ) -> LobeFound | None:
     """The best lobe parameters and diffuse colour per texel (module docstring), over
     :data:`CANDIDATES` values of the lobe.
@@ -145,10 +183,11 @@ def lobe_search(pixels: PixelBatch, maps: dict[str, torch.Tensor], material: Mat
             candidate's cost per texel blurred over its neighbourhood, so neighbouring
             texels choose coherently).
         trust: ``[H, W]`` bool, the texels allowed to move (well observed).
-        margin: a texel moves only where the best candidate's cost is below
-            ``1 − margin`` times the current maps' cost, and where the candidates' costs
-            differ by more than ``margin`` of the best (the lobe is informative there:
-            elsewhere the winner would be arbitrary).
+        margin: a texel moves only where the best candidate's cost at that texel is
+            below ``1 − margin`` times the current maps' cost there;
+        spread: and where the candidates' blurred costs differ by more than ``spread``
+            of the best (the lobe is informative there: elsewhere the winner would be
+            arbitrary).
     Returns:
         a :class:`LobeFound`, or None for a model without lobe parameters, without a
         diffuse parameter, or not affine in it.
@@ -161,31 +200,34 @@ def lobe_search(pixels: PixelBatch, maps: dict[str, torch.Tensor], material: Mat
     with torch.no_grad():
         if not _affine(lambda a: search.texels_with(0.5, a), fixed, material):
             return None
-        current = search.cost_of(search.shade(fixed.look_up(texel_table(maps, spec))))
-        best_cost = best_t = best_a = worst_cost = seen_weight = None
+        raw_current = search.cost_of(search.shade(fixed.look_up(texel_table(maps, spec))))
+        best: _Best | None = None
+        worst_cost = seen_weight = None
         for t in torch.linspace(0.0, 1.0, CANDIDATES, device="cpu").tolist():
-            cost, a, seen_weight = search.candidate(t)
-            worst_cost = cost if worst_cost is None else torch.maximum(worst_cost, cost)
-            if best_cost is None:
-                best_cost, best_a, best_t = cost, a, torch.full_like(cost, t)
-                continue
-            better = cost < best_cost
-            best_cost = torch.where(better, cost, best_cost)
-            best_t = torch.where(better, torch.full_like(cost, t), best_t)
-            best_a = torch.where(better[..., None], a, best_a)
+            raw, a, seen_weight = search.candidate(t)
+            found = _Best(_blur(raw), raw, torch.full_like(raw, t), a)
+            worst_cost = found.cost if worst_cost is None else torch.maximum(worst_cost,
+                                                                            found.cost)
+            best = found if best is None else best.merge(found)
+        coarse_t, spacing = best.t, 1.0 / (CANDIDATES - 1)
+        for offset in REFINE:  # each texel's winner, offset
+            t = (coarse_t + offset * spacing).clamp(0.0, 1.0)
+            raw, a, _ = search.candidate(t)
+            best = best.merge(_Best(_blur(raw), raw, t, a))
+        best_cost, best_raw, best_t, best_a = best
         # texels no frame sees keep their values, and so do those the search does not
-        # improve by a clear margin (it escapes local minima; it does not add noise)
+        # improve by a clear margin (it escapes local minima; it does not add noise).
+        # The blur makes neighbours choose coherently, but a texel moves alone: whether
+        # it gains is its own cost against its own (a blurred current cost would mix in
+        # neighbours that already fit, and keep a small wrong patch where it is)
         seen = seen_weight > 1e-9
-        moved = (seen & (best_cost < (1.0 - margin) * current)
-                 & (worst_cost - best_cost > margin * best_cost))
+        moved = (seen & (best_raw < (1.0 - margin) * raw_current)
+                 & (worst_cost - best_cost > spread * best_cost))
         if trust is not None:
             moved &= trust
             seen &= trust
-        cost = float(best_cost[seen].sum())
+        cost = float(best_raw[seen].sum())
     out = {spec.diffuse_param: best_a}
     for p in spec.lobe_params:
-        lo, hi = (math.log(p.lo), math.log(p.hi)) if p.log else (p.lo, p.hi)
-        v = lo + best_t * (hi - lo)
-        out[p.name] = (torch.exp(v) if p.log else v)[..., None].expand(*best_t.shape,
-                                                                       p.channels)
+        out[p.name] = _value(p, best_t)[..., None].expand(*best_t.shape, p.channels)
     return LobeFound(out, moved, cost)

@@ -24,6 +24,13 @@ from invrender.shading.models import ModelSpec, ParamSpec
 __all__ = ["PyramidImage", "MaterialParams", "pyramid_shapes"]
 
 
+#: The part of each parameter's range a fit starts in or is moved to: a value on (or
+#: next to) a bound would sit deep in the sigmoid's flat tail (logit ±9.2 at 1e-4 of the
+#: range), further than Adam moves it in a whole fit; within [2 %, 98 %] the logit is
+#: at most ±3.9.
+MOVABLE = (0.02, 0.98)
+
+
 def _logit(p: float) -> float:
     p = min(max(p, 1e-4), 1 - 1e-4)
     return math.log(p / (1 - p))
@@ -151,10 +158,7 @@ class MaterialParams(torch.nn.Module):
             v = min(max(init.get(p.name, p.default), p.lo), p.hi)
             lo, hi, v = _scaled(p, p.lo), _scaled(p, p.hi), _scaled(p, v)
             t = (v - lo) / (hi - lo) if hi > lo else 0.5
-            # a start on (or next to) a bound would sit deep in the sigmoid's flat tail
-            # (logit ±9.2), further than Adam moves it in a whole fit: start within
-            # [2 %, 98 %] of the range (logit ±3.9)
-            t = min(max(t, 0.02), 0.98)
+            t = min(max(t, MOVABLE[0]), MOVABLE[1])
             self.maps[p.name] = PyramidImage(h, w, p.channels, levels, _logit(t), masks,
                                              device)
         self.height = PyramidImage(h, w, 1, levels, 0.5, masks, device)
@@ -177,23 +181,26 @@ class MaterialParams(torch.nn.Module):
         module = self.height if name == "height" else self.maps[name]
         return [t for t in module.parameters() if t.requires_grad]
 
-    def _logit_of(self, p: ParamSpec, value: torch.Tensor) -> torch.Tensor:
+    def _logit_of(self, p: ParamSpec, value: torch.Tensor, bound: float = 1e-4
+                  ) -> torch.Tensor:
         lo, hi = _scaled(p, p.lo), _scaled(p, p.hi)
         v = value.clamp(p.lo, p.hi)
         v = torch.log(v) if p.log else v
-        t = ((v - lo) / (hi - lo) if hi > lo else torch.full_like(v, 0.5)).clamp(1e-4, 1 - 1e-4)
+        t = ((v - lo) / (hi - lo) if hi > lo else torch.full_like(v, 0.5)).clamp(bound, 1 - bound)
         return torch.log(t / (1 - t))
 
     @torch.no_grad()
     def move_to(self, values: Mapping[str, torch.Tensor], where: torch.Tensor) -> None:
         """Set the named parameter maps to ``values`` (``{name: [H, W, C]}``, in the
-        parameters' own units) at the texels ``where [H, W]`` (bool), leaving every other
+        parameters' own units, brought within :data:`MOVABLE` of each range so the fit
+        can still move them) at the texels ``where [H, W]`` (bool), leaving every other
         texel, the pyramid levels and the optimiser state as they are."""
         current = self()
         for p in self.spec.params:
             if p.name not in values:
                 continue
-            delta = self._logit_of(p, values[p.name]) - self._logit_of(p, current[p.name])
+            target = self._logit_of(p, values[p.name], MOVABLE[0])
+            delta = target - self._logit_of(p, current[p.name])
             self.maps[p.name].shift(torch.where(where[..., None], delta,
                                                 torch.zeros_like(delta)))
 

@@ -105,7 +105,9 @@ def fit_plan(fitter: Any) -> list[PlanEntry]:
         o = cfg.optim
         hold = (f"{names} fitted: held until the held fit's plateau (at most "
                 f"{100 * o.lobe_delay:.0f} % of the fit), then searched per texel"
-                + (" (an early search kept to return to)" if o.lobe_early_search else ""))
+                + (" (an early search kept to return to)" if o.lobe_early_search else "")
+                + (f", searched again at up to {o.lobe_researches} later plateaus"
+                   if o.lobe_researches else ""))
         entries.append(PlanEntry("lobe_maps", not f.lobe_reason, f.lobe_reason or hold))
     entries.append(PlanEntry("height", not f.height_reason, f.height_reason or (
         f"fitted at height_scale {f.height_scale:g}" + (
