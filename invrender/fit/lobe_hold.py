@@ -29,9 +29,9 @@ misplaced highlights of a narrow one (``quad_flash``: 3–6 % of the texels at r
 ≈ 1 where the truth is ≈ 0.14, growing to 6–10 % as their neighbours follow). The fit
 cannot leave it by gradient. So the search is made again (``fit.optim.lobe_researches``
 times, at the released fit's plateaus or, where it keeps improving, at equal parts of
-the rest of the plan), once the normals have settled, and moves
-every trusted texel whose best candidate fits its own pixels better than the current
-maps (:data:`RESEARCH_MARGIN`).
+the rest of the plan), once the normals have settled, and moves every trusted texel
+whose best candidate fits its own pixels better than the current maps
+(:data:`RESEARCH_MARGIN`); not where the budget left is short (:data:`RESEARCH_ROOM`).
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ from invrender.fit.lobe_search import LobeFound, lobe_search
 if TYPE_CHECKING:
     from invrender.fit.loop import Fitter
 
-__all__ = ["LobeHold", "EARLY_BETTER", "RESEARCH_MARGIN"]
+__all__ = ["LobeHold", "EARLY_BETTER", "RESEARCH_MARGIN", "RESEARCH_ROOM"]
 
 #: The early search is taken where its cost is below this fraction of the late one's.
 EARLY_BETTER = 0.97
@@ -160,7 +160,7 @@ class LobeHold:
     def before_step(self, f: Fitter) -> None:
         """Make the early search after the first window; at the end of the hold, the
         search (the early one, returning to its state, where it fitted clearly better);
-        then the re-searches, each at a plateau of the released fit."""
+        then the re-searches (:meth:`_research_due`)."""
         if not self._searchable(f):
             return
         if self.searched:

@@ -106,7 +106,7 @@ def fit_plan(fitter: Any) -> list[PlanEntry]:
         hold = (f"{names} fitted: held until the held fit's plateau (at most "
                 f"{100 * o.lobe_delay:.0f} % of the fit), then searched per texel"
                 + (" (an early search kept to return to)" if o.lobe_early_search else "")
-                + (f", searched again at up to {o.lobe_researches} later plateaus"
+                + (f", searched again up to {o.lobe_researches}x after its release"
                    if o.lobe_researches else ""))
         entries.append(PlanEntry("lobe_maps", not f.lobe_reason, f.lobe_reason or hold))
     entries.append(PlanEntry("height", not f.height_reason, f.height_reason or (
