@@ -398,6 +398,33 @@ def test_lobe_candidates_are_finer_toward_the_narrow_lobes():
     torch.testing.assert_close(_value(rough, ts), v)  # per-texel t maps: the same values
 
 
+def test_lobe_search_shades_a_lobe_free_diffuse_term_once(dataset, tmp_path, monkeypatch):
+    """Lambert beside GGX: the diffuse term is shaded once for every candidate, and the
+    search finds what it finds shading it per candidate; Oren-Nayar's diffuse term
+    depends on its lobe (sigma), so it is shaded per candidate."""
+    import invrender.fit.lobe_search as search_module
+
+    f = Fitter(dataset, fit_config(), tmp_path / "fit")
+    maps = {**f.true, "roughness": torch.full_like(f.true["roughness"], 0.6)}
+    search = search_module._Search(f.train.pixels, maps, f.material, f.resolution,
+                                   ("log_l1", 0.1))
+    assert search.share_diffuse() and search.shared is not None
+    shared = search_module.lobe_search(f.train.pixels, maps, f.material, f.resolution,
+                                       ("log_l1", 0.1))
+    monkeypatch.setattr(search_module._Search, "share_diffuse", lambda self: False)
+    each = search_module.lobe_search(f.train.pixels, maps, f.material, f.resolution,
+                                     ("log_l1", 0.1))
+    assert torch.equal(shared.moved, each.moved) and int(shared.moved.sum()) > 0
+    torch.testing.assert_close(shared.values["albedo"], each.values["albedo"])
+    monkeypatch.undo()
+    oren = Material.of("oren_nayar")
+    on_maps = {"albedo": maps["albedo"], "sigma": torch.full_like(maps["roughness"], 0.3),
+               "normal": maps["normal"], "height": maps["height"]}
+    search = search_module._Search(f.train.pixels, on_maps, oren, f.resolution,
+                                   ("log_l1", 0.1))
+    assert not search.share_diffuse() and search.shared is None
+
+
 def test_move_to_keeps_the_texels_movable():
     """A search result on a bound is set within 2–98 % of the range, where the
     sigmoid's slope (≥ 0.0196) still lets Adam move it, not at its flat tail; the

@@ -123,6 +123,7 @@ class _Search:
             valid = torch.cat([valid, valid.new_zeros(1, valid.shape[1])])
         self.targets = targets[fixed.sample_pixel].reshape(n, -1)  # [N, F·3]
         self.valid = valid[fixed.sample_pixel].repeat_interleave(3, 1)
+        self.shared: tuple[torch.Tensor, torch.Tensor] | None = None  # share_diffuse
 
     def texels_with(self, lobe_t: float | torch.Tensor, a: float | torch.Tensor
                     ) -> torch.Tensor:
@@ -148,6 +149,34 @@ class _Search:
         w = self.fixed.weight * per.sum(1, keepdim=True)
         return _splat(None, self.size, w, self.fixed)[..., 0]
 
+    def _den(self, dd: torch.Tensor) -> torch.Tensor:
+        fx = self.fixed
+        n, frames = fx.sample_pixel.numel(), fx.frames
+        return _splat(None, self.size, (fx.weight * self.valid * dd * dd)
+                      .view(n, frames, 3).sum(1), fx)
+
+    def share_diffuse(self, probe: int = 4096) -> bool:
+        """Where the diffuse term does not depend on the lobe (checked on the first
+        ``probe`` samples at both ends of its range: Lambert beside GGX, not Oren-Nayar's
+        sigma), shade it once for every candidate; returns whether it does."""
+        fx, m = self.fixed, probe
+
+        def diffuse(t: float) -> tuple[torch.Tensor, float]:
+            lit = [shade_texels(self.texels_with(t, a)[:m], fx.frame.rows(slice(m)),
+                                fx.view_dir[:m], fx.light.rows(slice(m)), self.material)
+                   for a in (0.0, 1.0)]
+            return lit[1] - lit[0], float(lit[1].abs().max())
+
+        (lo, lo_max), (hi, hi_max) = diffuse(0.0), diffuse(1.0)
+        # the difference of two radiances carries their rounding: a narrow lobe's peak
+        # sets the tolerance
+        tol = 1e-5 * max(lo_max, hi_max, 1e-30)
+        if not torch.allclose(lo, hi, rtol=1e-4, atol=tol):
+            return False
+        dd = self.shade(self.texels_with(0.0, 1.0)) - self.shade(self.texels_with(0.0, 0.0))
+        self.shared = (dd, self._den(dd))
+        return True
+
     def candidate(self, t: float | torch.Tensor
                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(cost [H, W], diffuse [H, W, C], observation weight [H, W])`` of the lobe at
@@ -156,10 +185,13 @@ class _Search:
         n, frames, w = fx.sample_pixel.numel(), fx.frames, fx.weight
         dp = self.spec.param(self.d)
         s0 = self.shade(self.texels_with(t, 0.0))
-        dd = self.shade(self.texels_with(t, 1.0)) - s0
+        if self.shared is not None:
+            dd, den = self.shared
+        else:
+            dd = self.shade(self.texels_with(t, 1.0)) - s0
+            den = self._den(dd)
         num = _splat(None, self.size, (w * self.valid * dd * (self.targets - s0))
                      .view(n, frames, 3).sum(1), fx)
-        den = _splat(None, self.size, (w * self.valid * dd * dd).view(n, frames, 3).sum(1), fx)
         a = (num / den.clamp_min(1e-12)).clamp(dp.lo, dp.hi)[..., :dp.channels]
         a_s = fx.look_up(a.reshape(-1, dp.channels))
         a_s = a_s.repeat(1, frames) if dp.channels == 3 else a_s.expand(-1, frames * 3)
@@ -200,6 +232,7 @@ def lobe_search(pixels: PixelBatch, maps: dict[str, torch.Tensor], material: Mat
     with torch.no_grad():
         if not _affine(lambda a: search.texels_with(0.5, a), fixed, material):
             return None
+        search.share_diffuse()
         raw_current = search.cost_of(search.shade(fixed.look_up(texel_table(maps, spec))))
         best: _Best | None = None
         worst_cost = seen_weight = None
