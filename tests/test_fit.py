@@ -408,7 +408,9 @@ def test_lobe_search_shades_a_lobe_free_diffuse_term_once(dataset, tmp_path, mon
     maps = {**f.true, "roughness": torch.full_like(f.true["roughness"], 0.6)}
     search = search_module._Search(f.train.pixels, maps, f.material, f.resolution,
                                    ("log_l1", 0.1))
-    assert search.share_diffuse() and search.shared is not None
+    assert search.share_diffuse() and search.shared is None
+    search.candidate(0.0)
+    assert search.shared is not None  # the first candidate's, kept
     shared = search_module.lobe_search(f.train.pixels, maps, f.material, f.resolution,
                                        ("log_l1", 0.1))
     monkeypatch.setattr(search_module._Search, "share_diffuse", lambda self: False)

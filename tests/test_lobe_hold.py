@@ -23,6 +23,23 @@ def fit_config(steps: int, **optim) -> FitConfig:
                      optim=OptimConfig(**optim))
 
 
+def resumed_after(dataset, cfg: FitConfig, out, monkeypatch, stop_at: int) -> dict:
+    """The metrics of a fit interrupted before step ``stop_at`` and resumed from its
+    last checkpoint."""
+    part = Fitter(dataset, cfg, out)
+    step = part._one_step
+
+    def interrupted():
+        if part.step == stop_at:
+            raise KeyboardInterrupt
+        return step()
+
+    monkeypatch.setattr(part, "_one_step", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        part.run(progress=False)
+    return Fitter(dataset, cfg, out).run(resume=True, progress=False)
+
+
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     return read_dataset(write_torch_dataset(tmp_path_factory.mktemp("hold") / "ds"))
@@ -102,18 +119,7 @@ def test_resume_across_the_early_search_repeats_the_uninterrupted_fit(dataset, t
     (step 10) and the end of the hold, the resumed fit ends as the whole one."""
     cfg = fit_config(40, lobe_delay=0.8, lobe_plateau=0.0)
     whole = Fitter(dataset, cfg, tmp_path / "whole").run(progress=False)
-    part = Fitter(dataset, cfg, tmp_path / "r")
-    step = part._one_step
-
-    def interrupted():
-        if part.step == 17:  # after the checkpoint of step 15
-            raise KeyboardInterrupt
-        return step()
-
-    monkeypatch.setattr(part, "_one_step", interrupted)
-    with pytest.raises(KeyboardInterrupt):
-        part.run(progress=False)
-    again = Fitter(dataset, cfg, tmp_path / "r").run(resume=True, progress=False)
+    again = resumed_after(dataset, cfg, tmp_path / "r", monkeypatch, 17)  # checkpoint 15
     for k in ("lobe_search_step", "lobe_search_from_step", "lobe_search_costs",
               "albedo_rmse", "roughness_rmse", "psnr_train"):
         assert again[k] == whole[k], k
@@ -156,18 +162,7 @@ def test_resume_across_a_research_repeats_the_uninterrupted_fit(dataset, tmp_pat
                      lobe_researches=2)
     whole = Fitter(dataset, cfg, tmp_path / "whole").run(progress=False)
     assert [s for s, _ in whole["lobe_researches"]] == [28, 44]
-    part = Fitter(dataset, cfg, tmp_path / "r")
-    step = part._one_step
-
-    def interrupted():
-        if part.step == 32:  # after the checkpoint of step 30
-            raise KeyboardInterrupt
-        return step()
-
-    monkeypatch.setattr(part, "_one_step", interrupted)
-    with pytest.raises(KeyboardInterrupt):
-        part.run(progress=False)
-    again = Fitter(dataset, cfg, tmp_path / "r").run(resume=True, progress=False)
+    again = resumed_after(dataset, cfg, tmp_path / "r", monkeypatch, 32)  # checkpoint 30
     for k in ("lobe_search_step", "lobe_researches", "albedo_rmse", "roughness_rmse",
               "psnr_train"):
         assert again[k] == whole[k], k

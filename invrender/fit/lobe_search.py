@@ -28,7 +28,7 @@ from typing import NamedTuple
 
 import torch
 
-from invrender.fit.forward import FixedShading, PixelBatch
+from invrender.fit.forward import PixelBatch
 from invrender.fit.losses import image_loss
 from invrender.fit.observation import _splat
 from invrender.render.core import shade_texels, texel_table
@@ -95,17 +95,6 @@ def _blur(x: torch.Tensor, sigma: float = 1.5) -> torch.Tensor:
     return torch.nn.functional.conv2d(y, k[..., :, None])[0, 0]
 
 
-def _affine(texels_of, fixed: FixedShading, material: Material, probe: int = 4096) -> bool:
-    """Whether the radiance is affine in the diffuse parameter (checked at one point, on
-    the first ``probe`` samples)."""
-    m, fr, light = probe, fixed.frame, fixed.light
-    lit = [shade_texels(texels_of(a)[:m], fr.rows(slice(m)), fixed.view_dir[:m],
-                        light.rows(slice(m)), material)
-           for a in (0.0, 0.5, 1.0)]
-    mid = 0.5 * (lit[0] + lit[2])
-    return bool(torch.allclose(lit[1], mid, rtol=1e-4, atol=1e-6 * float(mid.abs().max())))
-
-
 class _Search:
     """The candidates' evaluation over one frame set (see :func:`lobe_search`)."""
 
@@ -123,7 +112,8 @@ class _Search:
             valid = torch.cat([valid, valid.new_zeros(1, valid.shape[1])])
         self.targets = targets[fixed.sample_pixel].reshape(n, -1)  # [N, F·3]
         self.valid = valid[fixed.sample_pixel].repeat_interleave(3, 1)
-        self.shared: tuple[torch.Tensor, torch.Tensor] | None = None  # share_diffuse
+        self.sharing = False  # share_diffuse
+        self.shared: tuple[torch.Tensor, torch.Tensor] | None = None  # the kept term
 
     def texels_with(self, lobe_t: float | torch.Tensor, a: float | torch.Tensor
                     ) -> torch.Tensor:
@@ -155,27 +145,33 @@ class _Search:
         return _splat(None, self.size, (fx.weight * self.valid * dd * dd)
                       .view(n, frames, 3).sum(1), fx)
 
-    def share_diffuse(self, probe: int = 4096) -> bool:
-        """Where the diffuse term does not depend on the lobe (checked on the first
-        ``probe`` samples at both ends of its range: Lambert beside GGX, not Oren-Nayar's
-        sigma), shade it once for every candidate; returns whether it does."""
+    def _probe(self, t: float, a: float, probe: int = 4096) -> torch.Tensor:
+        """The radiance of the first ``probe`` samples with the lobe at ``t`` and the
+        diffuse parameter at ``a``."""
         fx, m = self.fixed, probe
+        return shade_texels(self.texels_with(t, a)[:m], fx.frame.rows(slice(m)),
+                            fx.view_dir[:m], fx.light.rows(slice(m)), self.material)
 
-        def diffuse(t: float) -> tuple[torch.Tensor, float]:
-            lit = [shade_texels(self.texels_with(t, a)[:m], fx.frame.rows(slice(m)),
-                                fx.view_dir[:m], fx.light.rows(slice(m)), self.material)
-                   for a in (0.0, 1.0)]
-            return lit[1] - lit[0], float(lit[1].abs().max())
+    def affine(self) -> bool:
+        """Whether the radiance is affine in the diffuse parameter (checked at one
+        point, on the probe samples)."""
+        lit = [self._probe(0.5, a) for a in (0.0, 0.5, 1.0)]
+        mid = 0.5 * (lit[0] + lit[2])
+        return bool(torch.allclose(lit[1], mid, rtol=1e-4,
+                                   atol=1e-6 * float(mid.abs().max())))
 
-        (lo, lo_max), (hi, hi_max) = diffuse(0.0), diffuse(1.0)
+    def share_diffuse(self) -> bool:
+        """Where the diffuse term does not depend on the lobe (checked on the probe
+        samples at both ends of its range: Lambert beside GGX, not Oren-Nayar's sigma),
+        the first candidate's is kept for every later one; returns whether it is."""
+        lit = {(t, a): self._probe(t, a) for t in (0.0, 1.0) for a in (0.0, 1.0)}
+        lo, hi = lit[0.0, 1.0] - lit[0.0, 0.0], lit[1.0, 1.0] - lit[1.0, 0.0]
         # the difference of two radiances carries their rounding: a narrow lobe's peak
         # sets the tolerance
-        tol = 1e-5 * max(lo_max, hi_max, 1e-30)
-        if not torch.allclose(lo, hi, rtol=1e-4, atol=tol):
-            return False
-        dd = self.shade(self.texels_with(0.0, 1.0)) - self.shade(self.texels_with(0.0, 0.0))
-        self.shared = (dd, self._den(dd))
-        return True
+        tol = 1e-5 * max(float(lit[0.0, 1.0].abs().max()), float(lit[1.0, 1.0].abs().max()),
+                         1e-30)
+        self.sharing = bool(torch.allclose(lo, hi, rtol=1e-4, atol=tol))
+        return self.sharing
 
     def candidate(self, t: float | torch.Tensor
                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -190,6 +186,8 @@ class _Search:
         else:
             dd = self.shade(self.texels_with(t, 1.0)) - s0
             den = self._den(dd)
+            if self.sharing:
+                self.shared = (dd, den)
         num = _splat(None, self.size, (w * self.valid * dd * (self.targets - s0))
                      .view(n, frames, 3).sum(1), fx)
         a = (num / den.clamp_min(1e-12)).clamp(dp.lo, dp.hi)[..., :dp.channels]
@@ -230,7 +228,7 @@ def lobe_search(pixels: PixelBatch, maps: dict[str, torch.Tensor], material: Mat
     search = _Search(pixels, maps, material, size, loss)
     fixed = pixels.fixed
     with torch.no_grad():
-        if not _affine(lambda a: search.texels_with(0.5, a), fixed, material):
+        if not search.affine():
             return None
         search.share_diffuse()
         raw_current = search.cost_of(search.shade(fixed.look_up(texel_table(maps, spec))))
