@@ -28,6 +28,7 @@ from invrender.render.gbuffer import build_gbuffer
 from invrender.render.image import render
 from invrender.shading import DEFAULT_MODEL, Material, RenderSettings
 from invrender.shading.models import get_model
+from tests.fit_utils import interrupted_fit
 
 
 def fit_config(steps: int = 0, **kw) -> FitConfig:
@@ -118,25 +119,10 @@ def test_convergence_is_not_judged_before_the_lobe_search(dataset, tmp_path):
     assert m["steps"] >= m["lobe_search_step"] + 2 * 3
 
 
-def _interrupted_fit(dataset, cfg, out, at_step: int, monkeypatch) -> None:
-    """Run a fit into ``out`` and interrupt it before step ``at_step``."""
-    part = Fitter(dataset, cfg, out)
-    step = part._one_step
-
-    def interrupted():
-        if part.step == at_step:
-            raise KeyboardInterrupt
-        return step()
-
-    monkeypatch.setattr(part, "_one_step", interrupted)
-    with pytest.raises(KeyboardInterrupt):
-        part.run(progress=False)
-
-
 def test_resume_repeats_the_uninterrupted_fit(dataset, tmp_path, monkeypatch):
     cfg = fit_config(12, checkpoint_every=5)
     whole = Fitter(dataset, cfg, tmp_path / "whole").run(progress=False)
-    _interrupted_fit(dataset, cfg, tmp_path / "r", 7, monkeypatch)  # after step 5's checkpoint
+    interrupted_fit(dataset, cfg, tmp_path / "r", 7, monkeypatch)  # after step 5's checkpoint
     again = Fitter(dataset, cfg, tmp_path / "r").run(resume=True, progress=False)
     assert again["steps"] == 12
     for k in ("albedo_rmse", "normal_mae_deg", "psnr_train", "psnr_test"):
@@ -169,7 +155,7 @@ def test_resume_with_pixel_batches_repeats_the_uninterrupted_fit(dataset, tmp_pa
     cfg = fit_config(9, checkpoint_every=4, optim=OptimConfig(samples_per_step=3_000))
     whole = Fitter(dataset, cfg, tmp_path / "whole").run(progress=False)
     # interrupted mid-epoch, after the checkpoint of step 4
-    _interrupted_fit(dataset, cfg, tmp_path / "r", 6, monkeypatch)
+    interrupted_fit(dataset, cfg, tmp_path / "r", 6, monkeypatch)
     again = Fitter(dataset, cfg, tmp_path / "r").run(resume=True, progress=False)
     assert again["steps"] == 9 and again["pixel_batches"] >= 3
     for k in ("albedo_rmse", "normal_mae_deg", "psnr_train"):

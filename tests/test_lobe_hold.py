@@ -14,6 +14,7 @@ from invrender.config import FitConfig, OptimConfig, StopConfig
 from invrender.data.dataset import read_dataset
 from invrender.fit.lobe_search import LobeFound
 from invrender.fit.loop import Fitter
+from tests.fit_utils import interrupted_fit
 from tests.synthetic import write_torch_dataset
 
 
@@ -21,23 +22,6 @@ def fit_config(steps: int, **optim) -> FitConfig:
     return FitConfig(compile=False, checkpoint_every=5,
                      stop=StopConfig(max_steps=steps, time_budget_s=0.0, tolerance=0.0),
                      optim=OptimConfig(**optim))
-
-
-def resumed_after(dataset, cfg: FitConfig, out, monkeypatch, stop_at: int) -> dict:
-    """The metrics of a fit interrupted before step ``stop_at`` and resumed from its
-    last checkpoint."""
-    part = Fitter(dataset, cfg, out)
-    step = part._one_step
-
-    def interrupted():
-        if part.step == stop_at:
-            raise KeyboardInterrupt
-        return step()
-
-    monkeypatch.setattr(part, "_one_step", interrupted)
-    with pytest.raises(KeyboardInterrupt):
-        part.run(progress=False)
-    return Fitter(dataset, cfg, out).run(resume=True, progress=False)
 
 
 @pytest.fixture(scope="module")
@@ -119,7 +103,8 @@ def test_resume_across_the_early_search_repeats_the_uninterrupted_fit(dataset, t
     (step 10) and the end of the hold, the resumed fit ends as the whole one."""
     cfg = fit_config(40, lobe_delay=0.8, lobe_plateau=0.0)
     whole = Fitter(dataset, cfg, tmp_path / "whole").run(progress=False)
-    again = resumed_after(dataset, cfg, tmp_path / "r", monkeypatch, 17)  # checkpoint 15
+    interrupted_fit(dataset, cfg, tmp_path / "r", 17, monkeypatch)  # after checkpoint 15
+    again = Fitter(dataset, cfg, tmp_path / "r").run(resume=True, progress=False)
     for k in ("lobe_search_step", "lobe_search_from_step", "lobe_search_costs",
               "albedo_rmse", "roughness_rmse", "psnr_train"):
         assert again[k] == whole[k], k
@@ -162,7 +147,8 @@ def test_resume_across_a_research_repeats_the_uninterrupted_fit(dataset, tmp_pat
                      lobe_researches=2)
     whole = Fitter(dataset, cfg, tmp_path / "whole").run(progress=False)
     assert [s for s, _ in whole["lobe_researches"]] == [28, 44]
-    again = resumed_after(dataset, cfg, tmp_path / "r", monkeypatch, 32)  # checkpoint 30
+    interrupted_fit(dataset, cfg, tmp_path / "r", 32, monkeypatch)  # after checkpoint 30
+    again = Fitter(dataset, cfg, tmp_path / "r").run(resume=True, progress=False)
     for k in ("lobe_search_step", "lobe_researches", "albedo_rmse", "roughness_rmse",
               "psnr_train"):
         assert again[k] == whole[k], k
