@@ -17,7 +17,9 @@ stored in the checkpoint), so a resumed fit repeats an uninterrupted one exactly
 
 from __future__ import annotations
 
+import importlib
 import math
+import threading
 import time
 from dataclasses import replace
 from functools import cached_property
@@ -83,6 +85,14 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
+def _import_in_background(module: str) -> threading.Thread:
+    """Starts importing ``module`` on a daemon thread, to overlap its import with the
+    set-up's tensor work (which releases the interpreter lock); join it before use."""
+    thread = threading.Thread(target=importlib.import_module, args=(module,), daemon=True)
+    thread.start()
+    return thread
+
+
 def _cosine(progress: float, lr: float, final: float) -> float:
     return lr * (final + (1 - final) * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0))))
 
@@ -99,6 +109,8 @@ class Fitter:
     def __init__(self, dataset: Dataset, cfg: FitConfig, out_dir: Path,
                  resolution: tuple[int, int] | None = None):
         self.t_start = time.perf_counter()
+        # torch.optim's first call imports torch._dynamo (about 1.5 s of Python)
+        dynamo = _import_in_background("torch._dynamo")
         self.dataset, self.cfg, self.out_dir = dataset, cfg, Path(out_dir)
         self.device = resolve_device(cfg.device)
         self.material = dataset.material
@@ -135,6 +147,7 @@ class Fitter:
         self.train = self._with_relief(self.train)
         self.rasterizations = self.train.cameras + self.test_cameras
         self.refine = RefinePath(self, dataset) if self.refining else None
+        dynamo.join()
         self._init_optimizer()
         self.batches = self._pixel_batches()
         self.kernel: BackgroundKernel | None = None  # set by run() when fit.compile

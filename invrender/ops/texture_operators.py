@@ -39,18 +39,23 @@ class _SparseApply(torch.autograd.Function):
         return ctx.m_t @ g.contiguous(), None, None
 
 
-def _csr(rows: torch.Tensor, cols: torch.Tensor, values: torch.Tensor,
-         shape: tuple[int, int]) -> torch.Tensor:
-    """A CSR matrix from ``(row, col, value)`` entries, duplicates summed: one sort of
-    the linear keys (about 2.5x faster than coalescing a COO tensor)."""
+def _coalesce(rows: torch.Tensor, cols: torch.Tensor, values: torch.Tensor,
+              shape: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(rows, cols, values)`` with duplicate ``(row, col)`` entries summed, in row-major
+    order: one sort of the linear keys (about 2.5x faster than coalescing a COO tensor)."""
     key, order = torch.sort(rows.long() * shape[1] + cols.long())
     uniq, inv = torch.unique_consecutive(key, return_inverse=True)
     vals = torch.zeros(len(uniq), dtype=values.dtype, device=values.device).index_add_(
         0, inv, values[order])
-    r, c = uniq // shape[1], uniq % shape[1]
+    return uniq // shape[1], uniq % shape[1], vals
+
+
+def _csr_sorted(rows: torch.Tensor, cols: torch.Tensor, values: torch.Tensor,
+                shape: tuple[int, int]) -> torch.Tensor:
+    """A CSR matrix from entries in row-major order, free of duplicates."""
     crow = torch.zeros(shape[0] + 1, dtype=torch.long, device=values.device)
-    crow[1:] = torch.cumsum(torch.bincount(r, minlength=shape[0]), 0)
-    return torch.sparse_csr_tensor(crow, c, vals, shape)
+    crow[1:] = torch.cumsum(torch.bincount(rows, minlength=shape[0]), 0)
+    return torch.sparse_csr_tensor(crow, cols, values, shape)
 
 
 class LinearOperator:
@@ -61,10 +66,17 @@ class LinearOperator:
     def __init__(self, rows: torch.Tensor, cols: torch.Tensor, values: torch.Tensor,
                  shape: tuple[int, int], matrix: torch.Tensor | None = None):
         self.shape = shape
+        if matrix is None:
+            rows, cols, values = _coalesce(rows, cols, values, shape)
+        # the transpose's order from the coalesced entries: a stable sort by column
+        # keeps each column's rows ascending
+        by_col = torch.sort(cols, stable=True).indices
         with warnings.catch_warnings():  # "sparse CSR support is in beta"
             warnings.simplefilter("ignore", UserWarning)
-            self.matrix = _csr(rows, cols, values, shape) if matrix is None else matrix
-            self.matrix_t = _csr(cols, rows, values, (shape[1], shape[0]))
+            self.matrix = (_csr_sorted(rows, cols, values, shape) if matrix is None
+                           else matrix)
+            self.matrix_t = _csr_sorted(cols[by_col], rows[by_col], values[by_col],
+                                        (shape[1], shape[0]))
 
     def rows(self, index: torch.Tensor) -> LinearOperator:
         """The operator of the rows ``index`` ``[R]`` (long, repeats allowed), in that
@@ -229,10 +241,10 @@ def mip_operator(uv: torch.Tensor, uv_grad: torch.Tensor | None, size: tuple[int
                                        max_levels, len(mip_sizes((H, W), max_levels)))
         rows, cols, vals = [], [], []
         for _, idx, wgt, r in entries:
-            keep = wgt != 0
-            rows.append(r[keep])
-            cols.append(idx[keep])
-            vals.append(wgt[keep])
+            keep = torch.nonzero(wgt.reshape(-1)).squeeze(1)  # once for all three
+            rows.append(r.reshape(-1).index_select(0, keep))
+            cols.append(idx.reshape(-1).index_select(0, keep))
+            vals.append(wgt.reshape(-1).index_select(0, keep))
         return LinearOperator(torch.cat(rows).to(uv.device), torch.cat(cols).to(uv.device),
                               torch.cat(vals).to(out_dtype).to(uv.device), (S, pyr.count))
 

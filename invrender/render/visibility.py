@@ -74,22 +74,25 @@ class RayOccluder:
         self.rays_cast = 0
 
     def __call__(self, position: torch.Tensor, incident: IncidentLight) -> torch.Tensor:
-        d = incident.direction.detach().reshape(-1, 3)
-        o = position.detach()[..., None, :].expand(*incident.direction.shape).reshape(-1, 3)
-        t = incident.distance.detach().reshape(-1)
-        live = (incident.radiance.detach().abs().sum(-1).reshape(-1) > 0)
-        free = torch.ones(len(d), dtype=torch.bool)
-        idx = torch.nonzero(live.cpu()).squeeze(1)
+        shape = incident.direction.shape  # [N, S, 3]
+        live = (incident.radiance.detach().abs().sum(-1).reshape(-1) > 0).cpu()
+        idx = torch.nonzero(live).squeeze(1)
+        # Mitsuba traces in float32: gather the live rays straight in it
+        dtype = torch.float32 if self._scene is not None else torch.float64
+        d_ = incident.direction.detach().reshape(-1, 3).cpu()[idx].to(dtype)
+        t_ = incident.distance.detach().reshape(-1).cpu()[idx].to(dtype)
+        o_ = position.detach().reshape(-1, 3).cpu().to(dtype)[
+            torch.div(idx, shape[-2], rounding_mode="floor")]
         eps = 1e-5 * self.scale
-        o_, d_ = o.cpu().double()[idx], d.cpu().double()[idx]
-        tmax = (t.cpu().double()[idx] - 2 * eps).clamp_min(0.0)
+        tmax = (t_ - 2 * eps).clamp_min(0.0)
         o_ = o_ + eps * d_  # start off the surface, toward the light
         hit = (self._mitsuba_hits(o_, d_, tmax) if self._scene is not None
                else _torch_hits(self.mesh, o_, d_, tmax))
+        free = torch.ones(len(live), dtype=torch.bool)
         free[idx] = ~hit
         self.rays_cast += len(idx)
         out = free.to(incident.radiance.dtype).to(incident.radiance.device)
-        return out.view(*incident.direction.shape[:-1], 1)
+        return out.view(*shape[:-1], 1)
 
     def _mitsuba_hits(self, o: torch.Tensor, d: torch.Tensor, tmax: torch.Tensor
                       ) -> torch.Tensor:
@@ -98,11 +101,10 @@ class RayOccluder:
         mi = load_mitsuba()
         out = []
         for i in range(0, len(o), _RAY_CHUNK):
-            oo, dd, tt = (x[i:i + _RAY_CHUNK].numpy().astype(np.float32)
-                          for x in (o, d, tmax))
-            ray = mi.Ray3f(mi.Point3f(*(mi.Float(oo[:, k]) for k in range(3))),
-                           mi.Vector3f(*(mi.Float(dd[:, k]) for k in range(3))))
-            ray.maxt = mi.Float(tt)
+            oo, dd = (x[i:i + _RAY_CHUNK].T.contiguous().numpy() for x in (o, d))
+            ray = mi.Ray3f(mi.Point3f(*(mi.Float(oo[k]) for k in range(3))),
+                           mi.Vector3f(*(mi.Float(dd[k]) for k in range(3))))
+            ray.maxt = mi.Float(tmax[i:i + _RAY_CHUNK].contiguous().numpy())
             out.append(torch.from_numpy(np.asarray(self._scene.ray_test(ray)).astype(bool)))
         return torch.cat(out) if out else torch.zeros(0, dtype=torch.bool)
 
