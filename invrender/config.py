@@ -151,7 +151,7 @@ class OptimConfig:
                            "candidate clearly beats the current fit to it (escapes the "
                            "local minima where the diffuse colour absorbed the lobe's "
                            "error)")
-    lobe_researches: int = _f(1, "after the search, search the lobe again this many times "
+    lobe_researches: int = _f(3, "after the search, search the lobe again this many times "
                               "(at the released fit's plateaus, or splitting the rest of "
                               "the plan into equal parts), moving every "
                               "well-observed texel whose best candidate fits it better "
