@@ -278,10 +278,27 @@ def test_compiled_shading_matches_eager(dataset, tmp_path):
     bg = BackgroundKernel()
     first = f.render(f.train, maps, bg)
     torch.testing.assert_close(first, eager, rtol=1e-4, atol=1e-6)
-    bg._thread.join()
+    bg.close()
+    assert not bg._thread.is_alive()
     again = f.render(f.train, maps, bg)
     assert bg.compiled_from == 2
     torch.testing.assert_close(again, eager, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_a_fit_ending_mid_compilation_waits_for_it(dataset, tmp_path):
+    """A compiled fit of 2 steps ends long before its kernel compiles: run() waits for
+    the compilation, since a process exiting during it can abort (status 134)."""
+    from invrender.render.compile import compiled_kernel
+
+    if compiled_kernel() is None:
+        pytest.skip("torch.compile is unavailable here")
+    cfg = fit_config(steps=2)
+    cfg = replace(cfg, compile=True, stop=replace(cfg.stop, time_budget_s=0.0))
+    f = Fitter(dataset, cfg, tmp_path / "fit")
+    f.run(progress=False)
+    assert f.kernel is not None and f.kernel._thread is not None
+    assert not f.kernel._thread.is_alive()  # without the wait: still compiling
 
 
 @pytest.mark.parametrize("model", [DEFAULT_MODEL, "ward", "phong_normalized", "oren_nayar"])

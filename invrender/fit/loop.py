@@ -522,7 +522,10 @@ class Fitter:
         if bar is not None:
             bar.close()
         self.save_checkpoint()
-        return self.finish()
+        metrics = self.finish()
+        if self.kernel is not None:  # a short fit can end mid-compilation
+            self.kernel.close()
+        return metrics
 
     # -- outputs --------------------------------------------------------------------
     def save_geometry(self) -> None:

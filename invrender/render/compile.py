@@ -104,6 +104,13 @@ class BackgroundKernel:
         finally:
             self._ready.set()
 
+    def close(self) -> None:
+        """Wait for the background compilation to end. A process that exits while it
+        runs can abort in the compiler's native threads ("terminate called without an
+        active exception", exit status 134) after the fit's outputs are written."""
+        if self._thread is not None:
+            self._thread.join()
+
     def __call__(self, *args) -> torch.Tensor:
         self.calls += 1
         if self._failed:
