@@ -145,6 +145,11 @@ class OptimConfig:
                                  "returns to it where that search fitted clearly better "
                                  "than the late one (a held lobe far off bends the normals "
                                  "to absorb its highlights; invrender.fit.lobe_hold)")
+    lobe_early_hold: bool = _f(False, "hold the lobe at the early search's values for the "
+                               "rest of the hold instead of at the initial ones (better "
+                               "where the lobe is far from them, e.g. glossy surfaces under "
+                               "a flash: quad_flash +2.4 dB held-out; worse on the demo: "
+                               "-2.6 dB; README 'How the fit works')")
     lobe_search: bool = _f(True, "at the end of the hold, search the lobe parameters per "
                            "texel over their range, with the diffuse colour solved for each "
                            "candidate, and move the well-observed texels where the best "

@@ -41,10 +41,14 @@ def test_the_plateau_ends_the_hold_and_off_keeps_lobe_delay(dataset, tmp_path):
     assert len(m["lobe_search_costs"]) == 1
 
 
+@pytest.mark.parametrize("early_hold", [False, True])
 @pytest.mark.parametrize("costs, returns", [((1.0, 2.0), True), ((1.0, 1.01), False)])
 def test_the_early_state_is_taken_only_where_its_search_fitted_clearly_better(
-        dataset, tmp_path, monkeypatch, costs, returns):
-    f = Fitter(dataset, fit_config(40, lobe_delay=0.8, lobe_plateau=0.0), tmp_path / "fit")
+        dataset, tmp_path, monkeypatch, costs, returns, early_hold):
+    """The early search (step 10) keeps the state before it; with ``lobe_early_hold``
+    its lobe is also held for the rest of the hold (a second move, at step 10)."""
+    f = Fitter(dataset, fit_config(40, lobe_delay=0.8, lobe_plateau=0.0,
+                                   lobe_early_hold=early_hold), tmp_path / "fit")
     scripted, seen = list(costs), []
 
     def search(pixels, maps, material, size, loss, trust=None, **margins):
@@ -58,13 +62,15 @@ def test_the_early_state_is_taken_only_where_its_search_fitted_clearly_better(
         at_move.append({k: v.detach().clone() for k, v in f.params().items()}),
         move(values, where)))
     m = f.run(progress=False)
-    assert len(seen) == 2 and not scripted and len(at_move) == 1
+    assert len(seen) == 2 and not scripted and len(at_move) == 1 + early_hold
     early, late = seen
     assert m["lobe_search_costs"] == list(costs)
     assert m["lobe_search_from_step"] == (10 if returns else None)
     for name in ("albedo", "height"):
+        if early_hold:
+            torch.testing.assert_close(at_move[0][name], early[name], rtol=0, atol=0)
         taken = early if returns else late
-        torch.testing.assert_close(at_move[0][name], taken[name], rtol=0, atol=0)
+        torch.testing.assert_close(at_move[-1][name], taken[name], rtol=0, atol=0)
     assert not torch.equal(early["albedo"], late["albedo"])  # the fit moved in between
 
 

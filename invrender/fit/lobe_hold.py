@@ -20,8 +20,13 @@ the best searched cost rises from step 8 on, the normals go from 3.5° to 7.9°)
 search is also made once early, after the first window (where the hold is planned to
 last at least three), and that state is kept; at the end of the hold, where the early
 search fitted the same pixels clearly better than the one made now, the fit returns to
-the early state and takes the early search. No search is made where no texel is
-trusted to move (well observed, the lobe included).
+the early state and takes the early search. With ``fit.optim.lobe_early_hold`` the rest
+of the hold holds the lobe at what the early search found, so the normals settle under
+lobes near their own rather than under the initial one: better where the initial lobe
+is far off (``quad_flash``, 200 fixed steps: normals 2.77° → 2.36°, held-out 25.7 →
+28.1 dB), worse where it is close and the early normals are not yet settled (the demo:
+44.3 → 41.7 dB), so it is off by default. No search is made where no texel is trusted
+to move (well observed, the lobe included).
 
 The first search reads normals that are still settling, so some texels take a wrong
 basin: a broad lobe whose diffuse-like glow, with a darker diffuse colour, absorbs the
@@ -180,6 +185,8 @@ class LobeHold:
             self.early = {"step": f.step, "found": found,
                           "params": copy.deepcopy(f.params.state_dict()),
                           "opt": copy.deepcopy(f.opt.state_dict())}
+            if f.cfg.optim.lobe_early_hold:  # the rest of the hold holds its lobe
+                f.params.move_to(found.values, found.moved)
             return
         if not ended:
             return
