@@ -103,11 +103,12 @@ def fit_plan(fitter: Any) -> list[PlanEntry]:
     if spec.lobe_params:
         names = ", ".join(p.name for p in spec.lobe_params)
         o = cfg.optim
+        early = ""
+        if o.lobe_early_search:
+            early = (" (an early search held for the rest of the hold, kept to return to)"
+                     if o.lobe_early_hold else " (an early search kept to return to)")
         hold = (f"{names} fitted: held until the held fit's plateau (at most "
-                f"{100 * o.lobe_delay:.0f} % of the fit), then searched per texel"
-                + ((" (an early search held for the rest of the hold, kept to return to)"
-                    if o.lobe_early_hold else " (an early search kept to return to)")
-                   if o.lobe_early_search else "")
+                f"{100 * o.lobe_delay:.0f} % of the fit), then searched per texel{early}"
                 + (f", searched again up to {o.lobe_researches}x after its release"
                    if o.lobe_researches else ""))
         entries.append(PlanEntry("lobe_maps", not f.lobe_reason, f.lobe_reason or hold))

@@ -61,7 +61,13 @@ def _csr_sorted(rows: torch.Tensor, cols: torch.Tensor, values: torch.Tensor,
 class LinearOperator:
     """A fixed sparse linear map ``[rows, cols]`` (CSR) applied to ``[cols, C]`` tensors,
     differentiable with respect to its input (the transpose is stored, so the backward
-    is one sparse product too). Duplicate ``(row, col)`` entries are summed."""
+    is one sparse product too). Duplicate ``(row, col)`` entries are summed.
+
+    Args:
+        rows, cols, values: ``[E]`` entries, in any order.
+        matrix: the CSR of the entries where the caller has it (:meth:`rows`); the
+            entries must then be its own: row-major and free of duplicates.
+    """
 
     def __init__(self, rows: torch.Tensor, cols: torch.Tensor, values: torch.Tensor,
                  shape: tuple[int, int], matrix: torch.Tensor | None = None):
