@@ -109,8 +109,6 @@ class Fitter:
     def __init__(self, dataset: Dataset, cfg: FitConfig, out_dir: Path,
                  resolution: tuple[int, int] | None = None):
         self.t_start = time.perf_counter()
-        # torch.optim's first call imports torch._dynamo (about 1.5 s of Python)
-        dynamo = _import_in_background("torch._dynamo")
         self.dataset, self.cfg, self.out_dir = dataset, cfg, Path(out_dir)
         self.device = resolve_device(cfg.device)
         self.material = dataset.material
@@ -123,6 +121,11 @@ class Fitter:
         self.true = None if true is None else {k: v.to(self.device) for k, v in true.items()}
         settings = cfg.render
         self.occlusion = occluder_for(mesh_cpu, settings.shadows)
+        # torch.optim's first call imports torch._dynamo (about 1.5 s of Python): on a
+        # thread, beside the tensor work from here on (which releases the interpreter
+        # lock); not earlier, where the mesh reader's and the tracer's imports would
+        # contend for it
+        dynamo = _import_in_background("torch._dynamo")
         self.refining = cfg.geometry.refine_cameras or cfg.geometry.refine_vertices
         train = rasterize_frames(dataset, self.mesh, dataset.split["train"], settings.supersample)
         if train is None or train.batch.num_samples == 0:

@@ -5,7 +5,7 @@ fixed sparse linear operators, for the fit (whose geometry, and so whose ``uv`` 
 mode, wrap mode and anisotropy. Both return a :class:`LinearOperator`: one sparse
 product forward, one with the stored transpose backward, instead of the gathers and
 scatter-adds of ``sample``. The weights are those of the PyTorch lookups (:mod:`.texture_torch`),
-computed in float64.
+computed in the coordinates' dtype (float64 coordinates give float64 weights).
 """
 
 from __future__ import annotations
@@ -159,29 +159,29 @@ def bilinear_operator(uv: torch.Tensor, size: tuple[int, int], wrap: str = "repe
 def _lookup_entries(uv: torch.Tensor, uv_grad: torch.Tensor | None, size: tuple[int, int],
                     n_levels: int, filter: str, mip: str, wrap: str, max_anisotropy: int,
                     lod_bias, lod: str, max_levels: int | None, table_levels: int | None = None):
-    """Per mip lookup ``(level [P] or None, table index [P, K], weight [P, K] float64,
-    row [P, K])`` of the lookups at fixed ``uv`` / ``uv_grad`` (float64, on the CPU) into
-    the concatenated pyramid of a ``size`` texture; weights include probe and blend
-    weights, zero for border taps."""
+    """Per mip lookup ``(level [P] or None, table index [P, K], weight [P, K], row [P, K])``
+    of the lookups at fixed ``uv`` / ``uv_grad`` (in ``uv``'s floating dtype, float32
+    otherwise, on the CPU) into the concatenated pyramid of a ``size`` texture; weights
+    include probe and blend weights, zero for border taps."""
     H, W = size
     lead = uv.shape[:-1]
     S = math.prod(lead)
-    uvd = uv.detach().reshape(S, 2).double().cpu()
-    g = uv_grad.detach().reshape(S, 4).double().cpu() if uv_grad is not None else None
+    dt = uv.dtype if uv.dtype.is_floating_point else torch.float32
+    uvd = uv.detach().reshape(S, 2).to("cpu", dt)
+    g = uv_grad.detach().reshape(S, 4).to("cpu", dt) if uv_grad is not None else None
     bias = _bias_tensor(lod_bias.detach().cpu() if isinstance(lod_bias, torch.Tensor)
-                        else lod_bias, lead, S, torch.float64, "cpu")
+                        else lod_bias, lead, S, dt, "cpu")
     plan = _plan(uvd, g, None, (H, W), n_levels, mip, max_anisotropy, bias, lod)
     sizes = mip_sizes((H, W), max_levels)[:table_levels or n_levels]
     pyr = _Pyramid([torch.empty(1, h, w, 1) for h, w in sizes])
     P = plan.uv.shape[0]
     prow = plan.probe_sample if plan.probe_sample is not None else torch.arange(P)
-    pw = plan.probe_weight if plan.probe_weight is not None else torch.ones(
-        P, dtype=torch.float64)
+    pw = plan.probe_weight if plan.probe_weight is not None else torch.ones(P, dtype=dt)
     out = []
     for lv, lw in plan.lookups:
         idx, weight, mask = _taps(pyr, plan.uv, lv, None, filter, wrap)
         K = idx.shape[1]
-        wgt = torch.ones(P, K, dtype=torch.float64) if weight is None else weight
+        wgt = torch.ones(P, K, dtype=dt) if weight is None else weight
         wgt = wgt * pw[:, None]
         if lw is not None:
             wgt = wgt * lw[:, None]
@@ -225,8 +225,8 @@ def mip_operator(uv: torch.Tensor, uv_grad: torch.Tensor | None, size: tuple[int
     texture when it changes (one box filter per level); folding the box filter into the
     weights instead, for one map of the base texture, would take ``O(ρ²)`` entries per
     row at a minification ``ρ``. ``wrap="border"`` uses border colour 0 (a colour ``b``
-    adds ``b · (1 − row sum)``). Weights are computed in float64 and stored in ``uv``'s
-    floating dtype (float32 otherwise).
+    adds ``b · (1 − row sum)``). Weights are computed and stored in ``uv``'s floating
+    dtype (float32 otherwise), as ``sample`` computes them.
 
     Args:
         uv, uv_grad: as :func:`~invrender.ops.texture.sample`; ``uv_grad`` may be None
