@@ -33,6 +33,7 @@ from invrender.shading.models import Material
 from invrender.shading.settings import RenderSettings, TextureFilter
 from invrender.viewer import Viewer, view_package, viewer_models
 from tests.gl_utils import psnr_peak
+from tests.meshes import grid_mesh, sphere_point
 from tests.test_viewer import bumpy_maps, torch_maps, uv_sphere
 from tests.test_viewer_models import model_maps
 
@@ -240,6 +241,20 @@ def test_ambient_light_is_not_occluded_in_the_viewer(gl_ctx, torus):
     bare, _ = viewer_image(gl_ctx, torus, ambient, settings("off", samples=64))
     assert info["shadow_maps"] == 0 and info["shadows"] == "shadow maps (1024 px)"
     np.testing.assert_allclose(got, bare, rtol=0, atol=1e-6)
+
+
+def test_zero_area_pole_faces_do_not_make_a_sphere_shadow_itself():
+    """A UV sphere whose pole quads keep both pole corners (zero-area faces, as many
+    exporters write them) is still convex: their rounding-noise normals bound no plane.
+    A dent makes it non-convex."""
+    mesh = grid_mesh(sphere_point, 32, 16)
+    p, f = mesh.positions.double(), mesh.faces.long()
+    area = torch.linalg.cross(p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]], dim=-1)
+    assert int((area.norm(dim=-1) < 1e-12).sum()) == 2 * 32  # one per pole quad
+    assert not can_self_shadow(mesh)
+    dented = mesh.positions.clone()
+    dented[8 * 33 + 10] *= 0.8  # a vertex on the equator pushed inward
+    assert can_self_shadow(Mesh.from_arrays(dented, mesh.faces, mesh.uvs))
 
 
 @pytest.mark.gl

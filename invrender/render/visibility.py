@@ -41,6 +41,12 @@ def can_self_shadow(mesh: Mesh, rel_tol: float = 1e-5) -> bool:
         cand = p[torch.from_numpy(ConvexHull(p.numpy()).vertices)]
     except Exception:  # flat or degenerate point sets: test every vertex
         cand = p
+    # degenerate faces (a UV sphere's pole triangles have two corners at the pole) bound
+    # no plane and block nothing: their normalized cross products are rounding noise
+    e1, e2 = p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]]
+    f = f[torch.linalg.cross(e1, e2, dim=-1).norm(dim=-1) > 1e-12 * scale * scale]
+    if len(f) == 0:
+        return False
     n = face_normals(p, f, mesh.normals.double().cpu())
     base = p[f[:, 0]]
     step = max(1, (1 << 24) // max(1, len(cand)))
