@@ -119,14 +119,21 @@ def _gbuffer(mesh: Mesh, rast: Rasterization, camera: Camera, s: int, pos: torch
     dtype, device = pos.dtype, pos.device
     width = camera.width * s
     idx = torch.nonzero(rast.mask[0].view(-1)).squeeze(1)
-    face = rast.tri_id[0].view(-1)[idx]
-    b01 = rast.bary[0].reshape(-1, 2)[idx].to(dtype)
+    # the covered samples only, as a [1, 1, N] rasterization (interpolating the whole
+    # image and keeping its covered part does the same work on every background pixel)
+    grad = None if rast.bary_grad is None else rast.bary_grad[0].reshape(-1, 4)[idx]
+    covered = Rasterization(rast.tri_id[0].view(-1)[idx].view(1, 1, -1),
+                            rast.bary[0].reshape(-1, 2)[idx].view(1, 1, -1, 2),
+                            rast.depth[0].reshape(-1)[idx].view(1, 1, -1),
+                            None if grad is None else grad.view(1, 1, -1, 4))
+    face = covered.tri_id.view(-1)
+    b01 = covered.bary.view(-1, 2).to(dtype)
     bary = torch.cat([b01, 1.0 - b01.sum(-1, keepdim=True)], -1)
     attrs = torch.cat([mesh.uvs.to(dtype), pos, nrm, mesh.tangents.to(dtype)], dim=1)
-    a = interpolate(attrs, rast, mesh.faces)[0].view(-1, attrs.shape[1])[idx]
-    _, uv_grad = interpolate(mesh.uvs.to(device, torch.float64), rast, mesh.faces,
+    a = interpolate(attrs, covered, mesh.faces).view(-1, attrs.shape[1])
+    _, uv_grad = interpolate(mesh.uvs.to(device, torch.float64), covered, mesh.faces,
                              with_grad=True)
-    uv_grad = uv_grad[0].reshape(-1, 4)[idx].to(dtype)
+    uv_grad = uv_grad.reshape(-1, 4).to(dtype)
     p = a[:, 2:5]
     frame = surface_frame(a[:, 5:8], a[:, 8:12])
     eye = torch.linalg.inv(w2c)[:3, 3].to(dtype)
