@@ -10,6 +10,13 @@ empty compile cache, so the first step shades eagerly) and the step's time by op
 (self CPU time, the compiled kernel's calls grouped).
 
     .venv/bin/python benchmarks/fit_step.py [--dataset DIR ...] [--steps 12] [--threads 2]
+        [--cold] [--precision]
+
+``--precision`` also times the floor with the kernel's per-sample geometry (frame, view
+and light directions, light weights) stored in float16 and in bfloat16 and converted to
+float32 inside the compiled kernel (half the bytes read), with the radiance's error
+against the float32 floor (median and 99th percentile of ``|Δ log(1 + L/c)|``, the
+loss's units): whether mixed precision buys time where its error allows.
 
 The datasets default to the generalization suite's ``quad_flash`` and ``atlas_obj``
 (``experiments/generalization/make_datasets.py``). Writes
@@ -34,7 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SUITE = ROOT / "experiments" / "generalization" / "data"
 
 
-def profile_steps(dataset: Path, steps: int) -> dict:
+def profile_steps(dataset: Path, steps: int, precision: bool = False) -> dict:
     from torch.profiler import ProfilerActivity, profile
 
     from invrender.config import load_config
@@ -58,8 +65,9 @@ def profile_steps(dataset: Path, steps: int) -> dict:
                 f._one_step()
                 times.append(time.perf_counter() - t)
         batch = f._batch_now().fixed
-        floor = kernel_floor(f, batch, texel_table({k: v.detach() for k, v in f.params().items()},
-                                                   f.spec))
+        table = texel_table({k: v.detach() for k, v in f.params().items()}, f.spec)
+        floor, radiance = kernel_floor(f, batch, table)
+        mixed = precision_floors(f, batch, table, radiance) if precision else None
     ops: dict[str, float] = {}
     for evt in prof.key_averages():
         name = ("compiled shading kernel (fwd + bwd)" if evt.key.startswith("## Call Compiled")
@@ -69,15 +77,29 @@ def profile_steps(dataset: Path, steps: int) -> dict:
     step = statistics.median(times)
     return {"dataset": dataset.name, "step_s": step, "floor_s": floor, "ratio": step / floor,
             "shaded": batch.shaded_samples, "table_entries": batch.table_entries,
-            "ops_s": {k: round(v, 5) for k, v in top.items()}}
+            "ops_s": {k: round(v, 5) for k, v in top.items()},
+            **({"mixed_precision_floor": mixed} if mixed else {})}
 
 
-def kernel_floor(f, fixed, table) -> float:
-    """Compiled kernel forward + backward alone on the step's shading inputs."""
+def _upcast_kernel(texels, *args):
+    """The shading kernel with its six geometry inputs converted to the texels' dtype."""
+    from invrender.render.core import _shade_kernel
+
+    return _shade_kernel(texels, *(a.to(texels.dtype) for a in args[:6]), *args[6:])
+
+
+def kernel_floor(f, fixed, table, storage: torch.dtype | None = None
+                 ) -> tuple[float, torch.Tensor]:
+    """Compiled kernel forward + backward alone on the step's shading inputs: ``(best
+    seconds, radiance)``; with ``storage``, the geometry inputs are stored in that dtype
+    and converted inside the kernel."""
     from invrender.render.compile import compiled_kernel
     from invrender.render.core import _shade_kernel
 
-    kernel = compiled_kernel() or _shade_kernel
+    if storage is None:
+        kernel = compiled_kernel() or _shade_kernel
+    else:
+        kernel = torch.compile(_upcast_kernel, dynamic=False)
     texels = fixed.look_up(table).detach()
     if fixed.entries is not None:
         e = fixed.entries
@@ -85,15 +107,33 @@ def kernel_floor(f, fixed, table) -> float:
     else:
         frame, view, light = fixed.frame, fixed.view_dir, fixed.light
     texels.requires_grad_(True)
-    args = (frame.tangent, frame.bitangent, frame.normal, view, light.direction, light.weight,
-            light.frames, light.per_frame, f.material.model, dict(f.material.constants))
+    geometry = [frame.tangent, frame.bitangent, frame.normal, view, light.direction,
+                light.weight]
+    if storage is not None:
+        geometry = [g.to(storage) for g in geometry]
+    args = (*geometry, light.frames, light.per_frame, f.material.model,
+            dict(f.material.constants))
     times = []
     for _ in range(6):
         t = time.perf_counter()
         out = kernel(texels, *args)
         out.sum().backward()
         times.append(time.perf_counter() - t)
-    return min(times[2:])
+    return min(times[2:]), out.detach()
+
+
+def precision_floors(f, fixed, table, reference: torch.Tensor) -> dict:
+    """:func:`kernel_floor` with the geometry stored in float16 and bfloat16: seconds and
+    the radiance's error against ``reference`` in the log loss's units."""
+    c = f.cfg.loss.scale
+    out = {}
+    for name, dtype in (("float16", torch.float16), ("bfloat16", torch.bfloat16)):
+        seconds, rad = kernel_floor(f, fixed, table, dtype)
+        err = (torch.log1p(rad.double() / c) - torch.log1p(reference.double() / c)).abs()
+        err = err.flatten()[::max(1, err.numel() // 1_000_000)]  # quantile's size limit
+        out[name] = {"floor_s": seconds, "err_median": float(err.median()),
+                     "err_p99": float(torch.quantile(err, 0.99))}
+    return out
 
 
 def cold_first_step(dataset: Path) -> float:
@@ -117,11 +157,13 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=12)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--cold", action="store_true", help="also time a cold start")
+    ap.add_argument("--precision", action="store_true",
+                    help="also time the floor with the geometry in float16 / bfloat16")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     results = []
     for ds in args.dataset:
-        r = profile_steps(ds, args.steps)
+        r = profile_steps(ds, args.steps, args.precision)
         if args.cold:
             r["cold_first_step_s"] = cold_first_step(ds)
         results.append(r)
@@ -129,6 +171,10 @@ def main() -> int:
               f"ms, ratio {r['ratio']:.2f}; shaded {r['shaded']:,} of {r['table_entries']:,}"
               + (f"; cold start to the first step {r['cold_first_step_s']:.1f} s"
                  if "cold_first_step_s" in r else ""))
+        for name, m in r.get("mixed_precision_floor", {}).items():
+            print(f"    floor with the geometry in {name}: {1e3 * m['floor_s']:.0f} ms, error "
+                  f"(log units) median {m['err_median']:.1e}, 99th percentile "
+                  f"{m['err_p99']:.1e}")
         for name, s in r["ops_s"].items():
             print(f"    {1e3 * s:8.1f} ms  {name}")
     out = ROOT / "runs" / "fit_step"
