@@ -5,7 +5,7 @@ fixed sparse linear operators, for the fit (whose geometry, and so whose ``uv`` 
 mode, wrap mode and anisotropy. Both return a :class:`LinearOperator`: one sparse
 product forward, one with the stored transpose backward, instead of the gathers and
 scatter-adds of ``sample``. The weights are those of the PyTorch lookups (:mod:`.texture_torch`),
-computed in the coordinates' dtype (float64 coordinates give float64 weights).
+computed in the coordinates' dtype, at least float32 (:func:`bilinear_operator`'s in float64).
 """
 
 from __future__ import annotations
@@ -37,6 +37,11 @@ class _SparseApply(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g):
         return ctx.m_t @ g.contiguous(), None, None
+
+
+def _stored_dtype(uv: torch.Tensor) -> torch.dtype:
+    """The dtype an operator stores its weights in: ``uv``'s floating dtype, else float32."""
+    return uv.dtype if uv.dtype.is_floating_point else torch.float32
 
 
 def _coalesce(rows: torch.Tensor, cols: torch.Tensor, values: torch.Tensor,
@@ -131,7 +136,7 @@ def bilinear_operator(uv: torch.Tensor, size: tuple[int, int], wrap: str = "repe
     if wrap not in WRAPS:
         raise ValueError(f"wrap must be one of {WRAPS}, got {wrap!r}")
     H, W = size
-    dtype = uv.dtype if uv.dtype.is_floating_point else torch.float32
+    dtype = _stored_dtype(uv)
     uv = uv.reshape(-1, 2).double()
     x = uv[:, 0] * W - 0.5
     y = uv[:, 1] * H - 0.5
@@ -160,13 +165,13 @@ def _lookup_entries(uv: torch.Tensor, uv_grad: torch.Tensor | None, size: tuple[
                     n_levels: int, filter: str, mip: str, wrap: str, max_anisotropy: int,
                     lod_bias, lod: str, max_levels: int | None, table_levels: int | None = None):
     """Per mip lookup ``(level [P] or None, table index [P, K], weight [P, K], row [P, K])``
-    of the lookups at fixed ``uv`` / ``uv_grad`` (in ``uv``'s floating dtype, float32
-    otherwise, on the CPU) into the concatenated pyramid of a ``size`` texture; weights
+    of the lookups at fixed ``uv`` / ``uv_grad`` (in ``uv``'s floating dtype, at least
+    float32, on the CPU) into the concatenated pyramid of a ``size`` texture; weights
     include probe and blend weights, zero for border taps."""
     H, W = size
     lead = uv.shape[:-1]
     S = math.prod(lead)
-    dt = uv.dtype if uv.dtype.is_floating_point else torch.float32
+    dt = torch.promote_types(_stored_dtype(uv), torch.float32)  # half: in float32
     uvd = uv.detach().reshape(S, 2).to("cpu", dt)
     g = uv_grad.detach().reshape(S, 4).to("cpu", dt) if uv_grad is not None else None
     bias = _bias_tensor(lod_bias.detach().cpu() if isinstance(lod_bias, torch.Tensor)
@@ -225,8 +230,8 @@ def mip_operator(uv: torch.Tensor, uv_grad: torch.Tensor | None, size: tuple[int
     texture when it changes (one box filter per level); folding the box filter into the
     weights instead, for one map of the base texture, would take ``O(ρ²)`` entries per
     row at a minification ``ρ``. ``wrap="border"`` uses border colour 0 (a colour ``b``
-    adds ``b · (1 − row sum)``). Weights are computed and stored in ``uv``'s floating
-    dtype (float32 otherwise), as ``sample`` computes them.
+    adds ``b · (1 − row sum)``). Weights are computed in ``uv``'s floating dtype (at least
+    float32) and stored in it (float32 otherwise).
 
     Args:
         uv, uv_grad: as :func:`~invrender.ops.texture.sample`; ``uv_grad`` may be None
@@ -240,7 +245,7 @@ def mip_operator(uv: torch.Tensor, uv_grad: torch.Tensor | None, size: tuple[int
     lod, max_levels = "gl", None
     H, W, S, n_levels, need_grad = _check_operator_inputs(
         uv, uv_grad, size, filter, mip, wrap, max_anisotropy, lod, max_levels)
-    out_dtype = uv.dtype if uv.dtype.is_floating_point else torch.float32
+    out_dtype = _stored_dtype(uv)
     with torch.no_grad():
         entries, pyr = _lookup_entries(uv, uv_grad if need_grad else None, (H, W), n_levels,
                                        filter, mip, wrap, max_anisotropy, lod_bias, lod,
