@@ -9,6 +9,7 @@ key and what is allowed. The resolved config is saved as plain YAML.
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -384,6 +385,19 @@ def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", str(tp))
 
 
+def _yaml11_float(value: object) -> object:
+    """``value``, or the float it spells where it is a string in exponent notation
+    without a dot (``1e-3``): YAML 1.1 reads that as a string."""
+    if isinstance(value, str):
+        try:
+            number = float(value)
+        except ValueError:
+            return value
+        if math.isfinite(number) and "e" in value.lower():
+            return number
+    return value
+
+
 def _convert(value: Any, tp: Any, key: str, meta: dict) -> Any:
     """Check ``value`` against type ``tp`` and the metadata bounds; return it converted."""
     origin = typing.get_origin(tp)
@@ -426,9 +440,12 @@ def _convert(value: Any, tp: Any, key: str, meta: dict) -> Any:
         if isinstance(value, bool) or not isinstance(value, int):
             raise InvrenderError(f"config key '{key}' must be an integer, got {value!r}")
     elif tp is float:
+        value = _yaml11_float(value)
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise InvrenderError(f"config key '{key}' must be a number, got {value!r}")
         value = float(value)
+        if math.isnan(value):
+            raise InvrenderError(f"config key '{key}' must be a number, got NaN")
     elif tp is str:
         if isinstance(value, bool) and {"on", "off"} & set(meta.get("choices", ())):
             value = "on" if value else "off"  # YAML reads a bare off / on as a boolean

@@ -26,12 +26,24 @@ def test_override_values_are_yaml():
     assert d == {"a": {"b": 1.5, "c": [1, 2]}, "d": True, "e": "text"}
 
 
+def test_exponent_notation_reads_as_a_number(tmp_path):
+    # YAML 1.1 reads 1e-3 (no dot) as a string: on the command line and in a file
+    cfg = load_config("configs/demo.yaml", ["fit.priors.height_smoothness=1e-3",
+                                            "fit.optim.lr=2E-2"])
+    assert cfg.fit.priors.height_smoothness == 1e-3 and cfg.fit.optim.lr == 0.02
+    path = tmp_path / "c.yaml"
+    path.write_text("fit:\n  priors: {height_smoothness: 5e-4}\n")
+    assert load_config(path).fit.priors.height_smoothness == 5e-4
+
+
 @pytest.mark.parametrize("override, words", [
     ("fit.stepz=3", ["unknown config key 'fit.stepz'", "stop"]),
     ("fit.stop.max_steps=abc", ["'fit.stop.max_steps'", "integer"]),
     ("fit.stop.max_steps=1.5", ["'fit.stop.max_steps'", "integer"]),
     ("fit.stop.max_steps=-1", ["'fit.stop.max_steps'", ">= 0"]),
     ("fit.optim.lr=big", ["'fit.optim.lr'", "number"]),
+    ("fit.optim.lr=.nan", ["'fit.optim.lr'", "NaN"]),
+    ("fit.optim.lr=1e", ["'fit.optim.lr'", "number"]),
     ("fit.loss.kind=foo", ["'fit.loss.kind'", "one of"]),
     ("fit.render.texture.mip=cubic", ["'fit.render.texture.mip'", "one of"]),
     ("fit.render.background=[1, 2]", ["'fit.render.background'", "3 entries"]),
