@@ -20,6 +20,7 @@ import yaml
 
 from invrender.data.dataset import SURFACES
 from invrender.errors import InvrenderError
+from invrender.io import read_yaml, read_yaml_mapping
 from invrender.mapping.techniques import DEFAULT_TECHNIQUES
 from invrender.shading.models import DEFAULT_MODEL, Material
 from invrender.shading.settings import RenderSettings, setting
@@ -112,7 +113,9 @@ class StopConfig:
                               "the fit (set-up and compilation included); 0 = no limit",
                               min=0.0)
     tolerance: float = _f(2e-4, "converged when the smoothed loss improved by less than "
-                          "this fraction over the last `patience` steps (0 = never)",
+                          "this fraction over the last `patience` steps (0 = never); a "
+                          "plateau while the learning rate is still well above its final "
+                          "value first anneals the rate to it over 2 x patience steps",
                           min=0.0, max=1.0)
     patience: int = _f(60, "steps over which the improvement is measured", min=1)
 
@@ -385,19 +388,6 @@ def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", str(tp))
 
 
-def _yaml11_float(value: object) -> object:
-    """``value``, or the float it spells where it is a string in exponent notation
-    without a dot (``1e-3``): YAML 1.1 reads that as a string."""
-    if isinstance(value, str):
-        try:
-            number = float(value)
-        except ValueError:
-            return value
-        if math.isfinite(number) and "e" in value.lower():
-            return number
-    return value
-
-
 def _convert(value: Any, tp: Any, key: str, meta: dict) -> Any:
     """Check ``value`` against type ``tp`` and the metadata bounds; return it converted."""
     origin = typing.get_origin(tp)
@@ -440,7 +430,6 @@ def _convert(value: Any, tp: Any, key: str, meta: dict) -> Any:
         if isinstance(value, bool) or not isinstance(value, int):
             raise InvrenderError(f"config key '{key}' must be an integer, got {value!r}")
     elif tp is float:
-        value = _yaml11_float(value)
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise InvrenderError(f"config key '{key}' must be a number, got {value!r}")
         value = float(value)
@@ -504,7 +493,7 @@ def parse_overrides(items: list[str]) -> dict:
         if not key:
             raise InvrenderError(f"override {item!r} has an empty key")
         try:
-            value = yaml.safe_load(raw) if raw.strip() else ""
+            value = read_yaml(raw) if raw.strip() else ""
         except yaml.YAMLError:
             value = raw
         _set_dotted(out, key, value)
@@ -519,24 +508,6 @@ def _merge(base: dict, extra: dict) -> dict:
         else:
             out[k] = v
     return out
-
-
-def read_yaml_mapping(path: str | Path, what: str, hint: str) -> dict:
-    """The mapping in the YAML file ``path`` (an empty file: ``{}``); one-line errors
-    name a missing file (``<what> file not found``), the line of malformed YAML, and a
-    file that is not a mapping (``<path> <hint>``)."""
-    path = Path(path)
-    if not path.is_file():
-        raise InvrenderError(f"{what} file not found: {path}")
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        where = f" (line {mark.line + 1})" if mark else ""
-        raise InvrenderError(f"{path} is not valid YAML{where}") from None
-    if not isinstance(data, dict):
-        raise InvrenderError(f"{path} {hint}")
-    return data
 
 
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:

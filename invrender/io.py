@@ -13,6 +13,7 @@ import ctypes.util
 import errno
 import json
 import os
+import re
 import shutil
 import tempfile
 from collections.abc import Iterator
@@ -20,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 
 from invrender.errors import InvrenderError
 
@@ -230,6 +232,39 @@ def read_json(path: str | os.PathLike) -> Any:
 
 
 _CHANNELS = {1: "Y", 2: "RG", 3: "RGB", 4: "RGBA"}
+
+
+class _YamlLoader(yaml.SafeLoader):
+    """YAML as PyYAML's safe loader reads it, except that ``1e-3`` (an exponent without a
+    dot) is a number, as in YAML 1.2: YAML 1.1 reads it as a string."""
+
+
+_YamlLoader.add_implicit_resolver("tag:yaml.org,2002:float",
+                                  re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+$"),
+                                  list("-+.0123456789"))
+
+
+def read_yaml(text: str) -> Any:
+    """The plain data in YAML ``text`` (safe: no objects are built)."""
+    return yaml.load(text, Loader=_YamlLoader)
+
+
+def read_yaml_mapping(path: str | os.PathLike, what: str, hint: str) -> dict:
+    """The mapping in the YAML file ``path`` (an empty file: ``{}``); one-line errors
+    name a missing file (``<what> file not found``), the line of malformed YAML, and a
+    file that is not a mapping (``<path> <hint>``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InvrenderError(f"{what} file not found: {path}")
+    try:
+        data = read_yaml(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" (line {mark.line + 1})" if mark else ""
+        raise InvrenderError(f"{path} is not valid YAML{where}") from None
+    if not isinstance(data, dict):
+        raise InvrenderError(f"{path} {hint}")
+    return data
 
 
 def write_exr(path: str | os.PathLike, image: np.ndarray) -> None:

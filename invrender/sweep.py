@@ -72,7 +72,8 @@ class SweepSpec:
 def load_sweep(path: str | os.PathLike) -> SweepSpec:
     """Read and check a sweep file (one-line :class:`InvrenderError` on any fault; every
     combination of the grid is checked against the config's keys first)."""
-    from invrender.config import load_config, read_yaml_mapping
+    from invrender.config import load_config
+    from invrender.io import read_yaml_mapping
 
     path = Path(path)
     d = read_yaml_mapping(path, "sweep", "must hold a mapping with 'config', 'datasets' and "

@@ -20,6 +20,7 @@ from invrender.fit.loop import Fitter
 from invrender.fit.observation import choose_resolution, level_masks
 from invrender.fit.params import MaterialParams
 from invrender.fit.priors import laplacian_penalty
+from invrender.fit.schedule import ANNEAL_ABOVE, ANNEAL_WINDOWS, Anneal
 from invrender.mapping.height import height_slopes
 from invrender.mapping.metric import affine_metric
 from invrender.render.compile import compile_plan
@@ -106,6 +107,35 @@ def test_time_budget_and_convergence_stop_the_fit(dataset, tmp_path):
                                    patience=5))
     m = Fitter(dataset, conv, tmp_path / "b").run(progress=False)
     assert m["stop_reason"] == "converged" and m["steps"] >= 10
+
+
+def test_anneal_falls_from_its_rate_to_the_final_one():
+    a = Anneal(start=100, steps=20, lr=0.03, final=0.003)
+    rates = [a.rate(s) for s in range(95, 130)]
+    assert rates[0] == rates[5] == pytest.approx(0.03) and a.end == 120
+    assert all(x >= y for x, y in zip(rates, rates[1:], strict=False))
+    assert a.rate(120) == a.rate(500) == pytest.approx(0.003)
+    assert Anneal.from_state(a.state_dict()) == a and Anneal.from_state(None) is None
+
+
+def test_a_plateau_at_a_high_rate_anneals_before_the_fit_stops(dataset, tmp_path):
+    """A plateau while the cosine is still near its start anneals the rate to its final
+    value over two windows and then stops; a plateau at the final rate stops at once."""
+    stop = StopConfig(max_steps=100000, time_budget_s=0.0, tolerance=0.5, patience=5)
+    f = Fitter(dataset, replace(fit_config(optim=OptimConfig(lobe_delay=0.0)), stop=stop),
+               tmp_path / "a")
+    m = f.run(progress=False)
+    a = f.anneal
+    assert m["stop_reason"] == "converged" and a is not None
+    assert a.steps == ANNEAL_WINDOWS * 5 and m["steps"] == a.end
+    assert m["anneal_start_step"] == a.start and a.lr > ANNEAL_ABOVE * a.final
+    last = f.opt.param_groups[0]
+    assert last["lr"] <= 1.3 * last["factor"] * a.final  # the last step's rate
+    flat = OptimConfig(lobe_delay=0.0, lr_final_factor=1.0)  # the rate is its final one
+    g = Fitter(dataset, replace(fit_config(optim=flat), stop=stop), tmp_path / "b")
+    m = g.run(progress=False)
+    assert m["stop_reason"] == "converged" and g.anneal is None
+    assert m["anneal_start_step"] is None and m["steps"] < f.step
 
 
 def test_convergence_is_not_judged_before_the_lobe_search(dataset, tmp_path):

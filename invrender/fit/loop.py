@@ -62,6 +62,7 @@ from invrender.fit.plan import (
 from invrender.fit.priors import laplacian_penalty, weak_data_prior
 from invrender.fit.refine import RefinePath
 from invrender.fit.relief import relief_lookup, relief_plan
+from invrender.fit.schedule import ANNEAL_ABOVE, ANNEAL_WINDOWS, Anneal, cosine
 from invrender.io import atomic_path, write_json, write_png
 from invrender.mapping.metric import texel_metric
 from invrender.render.compile import BackgroundKernel, compile_plan
@@ -91,10 +92,6 @@ def _import_in_background(module: str) -> threading.Thread:
     thread = threading.Thread(target=importlib.import_module, args=(module,), daemon=True)
     thread.start()
     return thread
-
-
-def _cosine(progress: float, lr: float, final: float) -> float:
-    return lr * (final + (1 - final) * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0))))
 
 
 class Fitter:
@@ -158,6 +155,7 @@ class Fitter:
         self.hold = LobeHold()
         self.compiled_from_step: int | None = None
         self.step, self.planned_steps = 0, 0
+        self.anneal: Anneal | None = None  # started by a plateau at a high rate
         self.elapsed = 0.0
         self.setup_seconds = time.perf_counter() - self.t_start
         self.curve_rows: list[dict] = []
@@ -305,7 +303,8 @@ class Fitter:
                  "opt": self.opt.state_dict(), "curve": self.curve_rows,
                  "losses": self.losses, "rasterizations": self.rasterizations,
                  "compiled_from_step": self.compiled_from_step,
-                 "hold": self.hold.state_dict()}
+                 "hold": self.hold.state_dict(),
+                 "anneal": self.anneal.state_dict() if self.anneal else None}
         if self.geometry is not None:
             state["geometry"] = self.geometry.state_dict()
         with atomic_path(self.checkpoint_path) as tmp:
@@ -327,6 +326,7 @@ class Fitter:
             self.rasterizations = int(state["rasterizations"])
             self.compiled_from_step = state.get("compiled_from_step")
             self.hold.load_state_dict(state.get("hold", {}))
+            self.anneal = Anneal.from_state(state.get("anneal"))
         except Exception as e:
             why = first_line(e, 200)
             raise InvrenderError(f"cannot resume from {self.checkpoint_path}: it is damaged or "
@@ -406,14 +406,21 @@ class Fitter:
         total = self.planned_steps or self.cfg.stop.max_steps
         return self.step / max(total - 1, 1)
 
+    def _rate(self) -> float:
+        """The schedule's rate now: the cosine over the plan, or the anneal's."""
+        o = self.cfg.optim
+        if self.anneal is not None:
+            return self.anneal.rate(self.step)
+        return cosine(self._progress(), o.lr, o.lr_final_factor)
+
     def _set_lr(self) -> None:
         o = self.cfg.optim
-        p = self._progress()
-        self.params.unlock(p, o.coarse_to_fine)
+        self.params.unlock(self._progress(), o.coarse_to_fine)
         released = self.hold.released(self)
+        rate = self._rate()
         for group in self.opt.param_groups:
             held = "delay" in group and group["delay"] > 0 and not released
-            group["lr"] = 0.0 if held else group["factor"] * _cosine(p, o.lr, o.lr_final_factor)
+            group["lr"] = 0.0 if held else group["factor"] * rate
 
     def _plan(self, wall: float) -> None:
         """The step count the schedule runs over: ``max_steps`` without a time budget;
@@ -439,6 +446,8 @@ class Fitter:
         stop = self.cfg.stop
         if self.step >= stop.max_steps:
             return "max_steps"
+        if self.anneal is not None and self.step >= self.anneal.end:
+            return "converged"
         if self.planned_steps and self.step >= self.planned_steps:
             return "time_budget"
         if stop.time_budget_s > 0 and wall > 1.05 * stop.time_budget_s and self.step >= 4:
@@ -454,7 +463,21 @@ class Fitter:
             recent = sum(self.losses[-n:]) / n
             before = sum(self.losses[-2 * n:-n]) / n
             if before - recent < stop.tolerance * abs(before):
-                return "converged"
+                return self._on_plateau()
+        return ""
+
+    def _on_plateau(self) -> str:
+        """A plateau: "converged" where the rate is near its final value, or where the
+        plan ends within an anneal anyway; else an anneal starts
+        (:mod:`invrender.fit.schedule`) and the fit goes on."""
+        if self.anneal is not None:  # annealing: it ends at its own step
+            return ""
+        o, n = self.cfg.optim, ANNEAL_WINDOWS * self.cfg.stop.patience
+        rate, final = self._rate(), o.lr * o.lr_final_factor
+        left = (self.planned_steps or self.cfg.stop.max_steps) - self.step
+        if rate <= ANNEAL_ABOVE * final or left <= n:
+            return "converged"
+        self.anneal = Anneal(self.step, n, rate, final)
         return ""
 
     def _one_step(self) -> float:

@@ -1,0 +1,62 @@
+"""The learning rate over a fit: a cosine from ``lr`` to ``lr · lr_final_factor`` over
+the planned steps, and the anneal a plateau starts.
+
+A long budget plans a long, slow cosine, so the fit reaches its plateau while the rate
+is still high: Adam then jitters at a noise floor set by the rate, not by the data.
+Stopping there (``fit.stop.tolerance``) leaves the maps that floor's error: on
+``quad_flash`` a 300-s budget's loss was flat from step ~390 on, with the rate at 97 %
+of ``lr``, and the convergence test stopped it at step 606 (rate 93 %) with the normals
+at 3.3°, where a 60-s budget, whose cosine had ended, was at 2.3°. So a plateau found
+while the rate is well above its final value starts an anneal instead: the rate falls
+from where it is to the final one along a half cosine over :data:`ANNEAL_WINDOWS`
+convergence windows (``fit.stop.patience`` steps each), and the fit stops "converged"
+at its end. A plateau at a rate already near the final one stops the fit at once, as
+before.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+__all__ = ["cosine", "Anneal", "ANNEAL_WINDOWS", "ANNEAL_ABOVE"]
+
+#: The anneal lasts this many convergence windows.
+ANNEAL_WINDOWS = 2
+
+#: A plateau anneals where the rate is above this multiple of its final value.
+ANNEAL_ABOVE = 1.5
+
+
+def cosine(progress: float, lr: float, final: float) -> float:
+    """The rate at ``progress`` in ``[0, 1]`` of the plan: ``lr`` to ``lr · final``."""
+    return lr * (final + (1 - final) * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0))))
+
+
+@dataclass
+class Anneal:
+    """An anneal from step ``start``, over ``steps`` steps, from rate ``lr`` to
+    ``final``."""
+
+    start: int
+    steps: int
+    lr: float
+    final: float
+
+    @property
+    def end(self) -> int:
+        """The step it ends at (the fit stops there)."""
+        return self.start + self.steps
+
+    def rate(self, step: int) -> float:
+        """The rate at ``step``."""
+        p = min(max(step - self.start, 0) / max(self.steps, 1), 1.0)
+        return self.final + (self.lr - self.final) * 0.5 * (1 + math.cos(math.pi * p))
+
+    def state_dict(self) -> dict:
+        return {"start": self.start, "steps": self.steps, "lr": self.lr, "final": self.final}
+
+    @classmethod
+    def from_state(cls, state: dict | None) -> Anneal | None:
+        return None if not state else cls(int(state["start"]), int(state["steps"]),
+                                           float(state["lr"]), float(state["final"]))
