@@ -104,8 +104,9 @@ def test_dark_lights_are_left_out_of_the_tables():
     assert dark_lights(batch) == 1
     assert is_dark(PointLight([0, 1, 0], [0, 0, 0]))
     assert not is_dark(RectangleLight([0, 2, 1], [0.5, 0, 0], [0, -0.3, 0.3], [0, 0, 1e-3]))
-    # the rectangle's 4 samples alone: the dark point light added no slot
-    assert fixed.light.per_frame == 4
+    # the rectangle's 4 samples dealt out over the 2 x 2 sub-pixel samples, one each,
+    # alone: the dark point light added no slot
+    assert fixed.light.per_frame == 1
 
 
 def test_the_plan_rules():

@@ -30,6 +30,7 @@ from invrender.shading.lights import (
     ambient_radiance,
     box_chord,
     gather_incident,
+    grid,
     horizon_mask,
     incident,
     sphere_chord,
@@ -176,6 +177,39 @@ def _texels(material: Material, params: dict, n: int, dtype) -> torch.Tensor:
     parts = [torch.as_tensor(params[p.name], dtype=dtype).expand(n, p.channels)
              for p in material.spec.params]
     return torch.cat(parts + [torch.tensor([[0.0, 0.0, 1.0]], dtype=dtype).expand(n, 3)], 1)
+
+
+def test_interleaved_grid_deals_every_cell_once_over_the_strata():
+    s, t = grid(16)
+    full = sorted(zip(s.tolist(), t.tolist(), strict=True))
+    stratum = torch.arange(4)
+    si, ti = grid(16, stratum=stratum, strata=4)  # [4, 4]: each stratum a 2 x 2 share
+    assert si.shape == (4, 4)
+    dealt = sorted(zip(si.reshape(-1).tolist(), ti.reshape(-1).tolist(), strict=True))
+    assert dealt == full
+    for k in range(4):  # each share spans the square (one cell in every 2 x 2 block)
+        assert si[k].max() - si[k].min() == pytest.approx(0.5)
+    # a grid that does not split (3 x 3 over 2 x 2 strata) stays whole
+    assert grid(9, stratum=stratum, strata=4)[0].shape == (9,)
+
+
+@pytest.mark.parametrize("light", [a for a in ALL if isinstance(
+    a, L.RectangleLight | L.DiskLight | L.SphereLight | L.BoxVolumeLight
+    | L.SphereVolumeLight)], ids=lambda a: type(a).__name__)
+def test_interleaved_area_samples_keep_the_pixel_average(light):
+    """A pixel's four sub-pixel samples share the light's 16 samples, 4 each: each
+    point's irradiance is a coarser estimate, their mean the full one's; the image at
+    2 x 2 supersampling stays within 2 % of the one that shades all 16 at every point."""
+    quad, cam = make_quad(2.0), quad_camera()
+    mat = Material.of(DEFAULT_MODEL, k_s=0.3)
+    prm = {"albedo": torch.tensor([0.6, 0.5, 0.4]), "roughness": torch.tensor([0.4])}
+    full = render(quad, cam, [light], mat, prm, RenderSettings(interleaved_lights=False))
+    dealt = render(quad, cam, [light], mat, prm, RenderSettings())
+    lit = full[..., :3].sum(-1) > 1e-3 * float(full[..., :3].sum(-1).max())
+    rel = ((dealt - full)[..., :3].norm(dim=-1)[lit] / full[..., :3].norm(dim=-1)[lit])
+    assert torch.isfinite(dealt).all() and float(rel.mean()) < 0.02
+    x = torch.tensor([[0.1, 0.0, 0.2], [-0.3, 0.0, 0.1]])
+    assert incident(light, x, 16, torch.tensor([0, 3]), 4).direction.shape == (2, 4, 3)
 
 
 def test_gather_incident_horizon_and_skips():

@@ -126,11 +126,17 @@ def viewer_image(ctx, pkg: Package, lights, settings: RenderSettings | None = No
         return img, dict(viewer.last_info)
 
 
+def every_sample(settings: RenderSettings) -> RenderSettings:
+    """``settings`` as the viewer shades them: every area-light sample at every fragment
+    (the torch renderers deal them out over a pixel's sub-pixel samples)."""
+    return dataclasses.replace(settings, interleaved_lights=False)
+
+
 def torch_image(pkg: Package, lights, settings: RenderSettings | None = None,
                 camera=None) -> np.ndarray:
     with torch.no_grad():
         return torch_render(pkg.mesh, camera or oblique_camera(SIZE), lights, pkg.material,
-                            torch_maps(pkg), settings or sampling()).numpy()
+                            torch_maps(pkg), every_sample(settings or sampling())).numpy()
 
 
 def compare(ctx, pkg, lights, label, settings: RenderSettings | None = None, camera=None
@@ -313,7 +319,7 @@ def test_view_package_with_directional_and_rectangle_lights(gl_ctx, tmp_path):
     with torch.no_grad():
         want = torch_render(make_quad(2.0), cam, lights, material,
                             {"albedo": maps.albedo, "roughness": maps.roughness,
-                             "normal": maps.normal}, settings).numpy()[..., :3]
+                             "normal": maps.normal}, every_sample(settings)).numpy()[..., :3]
     written = view_package(tmp_path / "pkg", cam, lights, tmp_path / "view",
                            techniques=("normal",), settings=settings, timing_frames=1)
     info = read_json(written["info"])

@@ -110,9 +110,10 @@ def camera(size: int = SIZE) -> Camera:
 
 
 def settings(shadows: str = "on", supersample: int = 2, samples: int = 16) -> RenderSettings:
+    # the viewer shades every area-light sample at every fragment: so does the torch side
     return RenderSettings(supersample=supersample, light_samples=samples,
                           ambient_samples=samples, shadows=shadows,
-                          texture=TextureFilter(mip="none"))
+                          texture=TextureFilter(mip="none"), interleaved_lights=False)
 
 
 def export(tmp: Path, mesh: Mesh, name: str, model: str = "lambert_ggx") -> Package:

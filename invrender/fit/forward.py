@@ -55,7 +55,8 @@ class SampleBatch:
     Attributes:
         uv ``[N, 2]``; uv_grad ``[N, 4]``; position, view_dir, face_normal ``[N, 3]``;
         frame: the samples' surface frames; sample_camera, sample_pixel ``[N]`` (index
-        into the ``P`` covered pixels); lights: per camera, per frame, the lights that
+        into the ``P`` covered pixels); stratum ``[N]`` (place in the pixel, as
+        :attr:`GBuffer.stratum`); lights: per camera, per frame, the lights that
         were on; targets ``[P, F, 3]``; frame_valid ``[P, F]`` (1 where the pixel's
         camera has that frame); frame_ids ``[C][F]`` dataset frame indices (``-1`` for
         padding); pixel_camera, pixel_index ``[P]`` (camera and ``row·W + col``);
@@ -70,6 +71,7 @@ class SampleBatch:
     frame: SurfaceFrame
     sample_camera: torch.Tensor
     sample_pixel: torch.Tensor
+    stratum: torch.Tensor
     lights: list[list[list[Light]]]
     targets: torch.Tensor
     frame_valid: torch.Tensor
@@ -108,7 +110,7 @@ def make_batch(gbuffers: Sequence[GBuffer], frame_ids: Sequence[Sequence[int]],
     n_frames = max(len(f) for f in frame_ids)
     parts: dict[str, list[torch.Tensor]] = {k: [] for k in (
         *_GB_FIELDS, "normal", "tangent", "bitangent", "sample_camera", "sample_pixel",
-        "targets", "frame_valid", "pixel_camera", "pixel_index")}
+        "stratum", "targets", "frame_valid", "pixel_camera", "pixel_index")}
     offset = 0
     for c, gb in enumerate(gbuffers):
         pix = torch.nonzero(gb.coverage > 0).squeeze(1)
@@ -121,6 +123,7 @@ def make_batch(gbuffers: Sequence[GBuffer], frame_ids: Sequence[Sequence[int]],
         parts["sample_camera"].append(torch.full((gb.num_samples,), c, dtype=torch.long,
                                                  device=dev))
         parts["sample_pixel"].append(compact[gb.pixel])
+        parts["stratum"].append(gb.stratum)
         n_fr = len(frame_ids[c])
         tgt = torch.zeros(len(pix), n_frames, 3, dtype=dtype, device=dev)
         if targets is not None:
@@ -239,7 +242,8 @@ def _light_tables(batch: SampleBatch, settings: RenderSettings,
     for c, cam_lights in enumerate(batch.lights):
         sel = torch.nonzero(batch.sample_camera == c).squeeze(1)
         points = SurfacePoints(batch.position[sel], batch.view_dir[sel],
-                               batch.frame.rows(sel), batch.face_normal[sel])
+                               batch.frame.rows(sel), batch.face_normal[sel],
+                               batch.stratum[sel])
         per_camera.append((sel, *frame_incident(cam_lights, points, settings, occlusion)))
     k = max([d.shape[2] for _, d, _ in per_camera], default=1)
     n, f = batch.num_samples, batch.frames

@@ -75,9 +75,16 @@ class GBuffer:
         return self.frame.normal
 
     @property
+    def stratum(self) -> torch.Tensor:
+        """``[N]`` each sample's place in its pixel, ``(row mod s) · s + (col mod s)``."""
+        s, width = self.supersample, self.width * self.supersample
+        return (self.sample // width % s) * s + self.sample % width % s
+
+    @property
     def points(self) -> SurfacePoints:
         """The samples as :class:`~invrender.render.core.SurfacePoints`."""
-        return SurfacePoints(self.position, self.view_dir, self.frame, self.face_normal)
+        return SurfacePoints(self.position, self.view_dir, self.frame, self.face_normal,
+                             self.stratum)
 
     @staticmethod
     def merged(first: GBuffer, keep_first: torch.Tensor, second: GBuffer,

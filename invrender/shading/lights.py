@@ -90,10 +90,24 @@ def _infinity(x: torch.Tensor) -> torch.Tensor:
     return torch.full((*x.shape[:-1], 1, 1), math.inf, dtype=x.dtype, device=x.device)
 
 
-def grid(samples: int, dtype=torch.float32, device=None) -> tuple[torch.Tensor, torch.Tensor]:
+def grid(samples: int, dtype=torch.float32, device=None, stratum: torch.Tensor | None = None,
+         strata: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
     """Midpoints ``(s, t)`` ``[k²]`` of a ``k × k`` grid on the unit square,
-    ``k = max(1, round(√samples))``."""
+    ``k = max(1, round(√samples))``.
+
+    With ``stratum`` (``[...]`` int in ``[0, strata)``, ``strata = m²``) and ``k`` a
+    multiple of ``m``: each point's share ``[..., (k/m)²]`` of an interleaved split
+    (Keller & Heidrich 2001, "Interleaved sampling"), the cells ``(i, j)`` with
+    ``(i mod m, j mod m) = divmod(stratum, m)``: ``m²`` points with different strata (a
+    pixel's sub-pixel samples) hold every cell once between them, each spread over the
+    whole square."""
     k = max(1, int(round(math.sqrt(samples))))
+    m = math.isqrt(strata)
+    if stratum is not None and m > 1 and m * m == strata and k % m == 0:
+        c = torch.arange(0, k, m, dtype=dtype, device=device)
+        a, b = torch.meshgrid(c, c, indexing="ij")
+        row, col = (stratum // m).to(dtype)[..., None], (stratum % m).to(dtype)[..., None]
+        return ((a.reshape(-1) + row + 0.5) / k, (b.reshape(-1) + col + 0.5) / k)
     c = (torch.arange(k, dtype=dtype, device=device) + 0.5) / k
     s, t = torch.meshgrid(c, c, indexing="ij")
     return s.reshape(-1), t.reshape(-1)
@@ -132,19 +146,21 @@ def _directional(light: DirectionalLight, x: torch.Tensor) -> IncidentLight:
 
 def _area_points(x: torch.Tensor, y: torch.Tensor, normal: torch.Tensor, area: float,
                  radiance: torch.Tensor) -> IncidentLight:
-    """Area sampling: ``y`` ``[S, 3]`` points on a one-sided emitter with ``normal``."""
+    """Area sampling: ``y`` ``[S, 3]`` (or ``[..., S, 3]``) points on a one-sided
+    emitter with ``normal``."""
     d = y - x[..., None, :]
     d2 = (d * d).sum(-1, keepdim=True).clamp_min(1e-12)
     l = d * torch.rsqrt(d2)
     cos_y = (-(l * normal).sum(-1, keepdim=True)).clamp_min(0.0)
-    e = radiance * (cos_y * (area / y.shape[0]) / d2)
+    e = radiance * (cos_y * (area / y.shape[-2]) / d2)
     return IncidentLight(l, e, torch.sqrt(d2))
 
 
-def _rectangle(light: RectangleLight, x: torch.Tensor, samples: int) -> IncidentLight:
-    s, t = grid(samples, x.dtype, x.device)
+def _rectangle(light: RectangleLight, x: torch.Tensor, samples: int,
+               split: tuple[torch.Tensor | None, int]) -> IncidentLight:
+    s, t = grid(samples, x.dtype, x.device, *split)
     c, u, v = (_t(a, x) for a in (light.center, light.u_axis, light.v_axis))
-    y = c + (2.0 * s - 1.0)[:, None] * u + (2.0 * t - 1.0)[:, None] * v
+    y = c + (2.0 * s - 1.0)[..., None] * u + (2.0 * t - 1.0)[..., None] * v
     nrm = torch.linalg.cross(u, v, dim=-1)
     area = 4.0 * float(nrm.norm())
     return _area_points(x, y, nrm / nrm.norm(), area, _t(light.radiance, x))
@@ -162,21 +178,22 @@ def concentric_disk(s: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, tor
     return r * torch.cos(phi), r * torch.sin(phi)
 
 
-def _disk(light: DiskLight, x: torch.Tensor, samples: int) -> IncidentLight:
-    s, t = grid(samples, x.dtype, x.device)
+def _disk(light: DiskLight, x: torch.Tensor, samples: int,
+          split: tuple[torch.Tensor | None, int]) -> IncidentLight:
+    s, t = grid(samples, x.dtype, x.device, *split)
     dx, dy = concentric_disk(s, t)
     nrm = safe_normalize(_t(light.normal, x))
     a, b = orthonormal_basis(nrm)
-    y = _t(light.center, x) + light.radius * (dx[:, None] * a + dy[:, None] * b)
+    y = _t(light.center, x) + light.radius * (dx[..., None] * a + dy[..., None] * b)
     return _area_points(x, y, nrm, math.pi * light.radius ** 2, _t(light.radiance, x))
 
 
-def _cone(x: torch.Tensor, center: torch.Tensor, radius: float, samples: int
-          ) -> tuple[torch.Tensor, torch.Tensor]:
+def _cone(x: torch.Tensor, center: torch.Tensor, radius: float, samples: int,
+          split: tuple[torch.Tensor | None, int]) -> tuple[torch.Tensor, torch.Tensor]:
     """Stratified unit directions ``[..., S, 3]`` uniform in the cone from ``x`` around
     the sphere ``(center, radius)`` (the whole sphere of directions from inside it), and
     the cone's solid angle ``[..., 1, 1]``."""
-    s, t = grid(samples, x.dtype, x.device)
+    s, t = grid(samples, x.dtype, x.device, *split)
     oc = center - x
     d2 = (oc * oc).sum(-1, keepdim=True).clamp_min(1e-12)
     w = oc * torch.rsqrt(d2)
@@ -205,9 +222,10 @@ def _sphere_entry(x: torch.Tensor, l: torch.Tensor, center: torch.Tensor,
     return (b - torch.sqrt(disc.clamp_min(0.0))).clamp_min(0.0)
 
 
-def _sphere(light: SphereLight, x: torch.Tensor, samples: int) -> IncidentLight:
+def _sphere(light: SphereLight, x: torch.Tensor, samples: int,
+            split: tuple[torch.Tensor | None, int]) -> IncidentLight:
     c = _t(light.center, x)
-    l, omega = _cone(x, c, light.radius, samples)
+    l, omega = _cone(x, c, light.radius, samples, split)
     outside = ((c - x) ** 2).sum(-1, keepdim=True)[..., None] > light.radius ** 2
     e = _t(light.radiance, x) * (omega / l.shape[-2])
     e = torch.where(outside, e, torch.zeros_like(e)).expand(*l.shape[:-1], e.shape[-1])
@@ -241,28 +259,30 @@ def box_chord(x: torch.Tensor, l: torch.Tensor, center: torch.Tensor,
 
 
 def _volume(light: BoxVolumeLight | SphereVolumeLight, x: torch.Tensor,
-            samples: int) -> IncidentLight:
+            samples: int, split: tuple[torch.Tensor | None, int]) -> IncidentLight:
     c = _t(light.center, x)
     if isinstance(light, SphereVolumeLight):
         bound = float(light.radius)
-        l, omega = _cone(x, c, bound, samples)
+        l, omega = _cone(x, c, bound, samples, split)
         chord = sphere_chord(x, l, c, bound)
     else:
         half = _t(light.half_size, x)
         bound = float(half.norm())
-        l, omega = _cone(x, c, bound, samples)
+        l, omega = _cone(x, c, bound, samples, split)
         chord = box_chord(x, l, c, half)
     e = _t(light.emission, x) * (chord * (omega / l.shape[-2]))
     return IncidentLight(l, e, _sphere_entry(x, l, c, bound))
 
 
-def incident(light: Light, position: torch.Tensor,
-             samples: int = DEFAULT_SAMPLES) -> IncidentLight:
+def incident(light: Light, position: torch.Tensor, samples: int = DEFAULT_SAMPLES,
+             stratum: torch.Tensor | None = None, strata: int = 1) -> IncidentLight:
     """The fixed sample set of ``light`` at ``position`` ``[..., 3]``.
 
     Args:
         samples: samples per shading point for area and volume lights (rounded to a
             square ``k²``); point and directional lights use one.
+        stratum, strata: ``[...]`` each point's share of an interleaved split of the
+            area and volume lights' samples (:func:`grid`; None: all of them).
     Raises:
         TypeError: ambient lights (see :func:`ambient_radiance`) or unknown types.
     """
@@ -272,14 +292,15 @@ def incident(light: Light, position: torch.Tensor,
         return _point(light, position)
     if isinstance(light, DirectionalLight):
         return _directional(light, position)
+    split = (stratum, strata)
     if isinstance(light, RectangleLight):
-        return _rectangle(light, position, samples)
+        return _rectangle(light, position, samples, split)
     if isinstance(light, DiskLight):
-        return _disk(light, position, samples)
+        return _disk(light, position, samples, split)
     if isinstance(light, SphereLight):
-        return _sphere(light, position, samples)
+        return _sphere(light, position, samples, split)
     if isinstance(light, BoxVolumeLight | SphereVolumeLight):
-        return _volume(light, position, samples)
+        return _volume(light, position, samples, split)
     raise TypeError(f"no incident samples for {type(light).__name__}; ambient light is added "
                     "by shade()")
 
@@ -337,7 +358,8 @@ def horizon_mask(normal: torch.Tensor, direction: torch.Tensor,
 
 def gather_incident(lights: Sequence[Light], position: torch.Tensor, normal: torch.Tensor,
                     settings: RenderSettings, *, face_normal: torch.Tensor | None = None,
-                    occlusion: Occlusion | None = None) -> IncidentLight:
+                    occlusion: Occlusion | None = None,
+                    stratum: torch.Tensor | None = None) -> IncidentLight:
     """Every light's sample set at ``position [N, 3]``, concatenated ``[N, K, ·]``, with
     the horizon rule (:func:`horizon_mask`) and ``occlusion`` applied to the weights.
 
@@ -349,6 +371,9 @@ def gather_incident(lights: Sequence[Light], position: torch.Tensor, normal: tor
             :func:`ambient_radiance`).
         face_normal: ``[N, 3]`` unit geometric normal (see :func:`horizon_mask`).
         occlusion: shadow test of the samples (None: nothing but the horizon occludes).
+        stratum: ``[N]`` each point's sub-pixel sample in ``[0, s²)``: with
+            ``settings.interleaved_lights`` the area and volume lights' samples are split
+            over a pixel's ``s²`` sub-pixel samples (:func:`grid`).
     Returns:
         ``K = 0`` samples when no light contributes a sample set (lights that emit
         nothing contribute none).
@@ -362,7 +387,8 @@ def gather_incident(lights: Sequence[Light], position: torch.Tensor, normal: tor
                 continue
             parts.append(ambient_incident(light, normal, settings.ambient_samples))
         else:
-            parts.append(incident(light, position, settings.light_samples))
+            strata = settings.supersample ** 2 if settings.interleaved_lights else 1
+            parts.append(incident(light, position, settings.light_samples, stratum, strata))
     if not parts:
         z = position.new_zeros(*position.shape[:-1], 0, 3)
         return IncidentLight(z, z, z[..., :1])
