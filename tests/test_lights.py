@@ -27,6 +27,7 @@ from invrender.shading import (
     lambert_ggx,
 )
 from invrender.shading.lights import (
+    ambient_incident,
     ambient_radiance,
     box_chord,
     gather_incident,
@@ -195,7 +196,7 @@ def test_interleaved_grid_deals_every_cell_once_over_the_strata():
 
 @pytest.mark.parametrize("light", [a for a in ALL if isinstance(
     a, L.RectangleLight | L.DiskLight | L.SphereLight | L.BoxVolumeLight
-    | L.SphereVolumeLight)], ids=lambda a: type(a).__name__)
+    | L.SphereVolumeLight | L.AmbientLight)], ids=lambda a: type(a).__name__)
 def test_interleaved_area_samples_keep_the_pixel_average(light):
     """A pixel's four sub-pixel samples share the light's 16 samples, 4 each: each
     point's irradiance is a coarser estimate, their mean the full one's; the image at
@@ -208,8 +209,11 @@ def test_interleaved_area_samples_keep_the_pixel_average(light):
     lit = full[..., :3].sum(-1) > 1e-3 * float(full[..., :3].sum(-1).max())
     rel = ((dealt - full)[..., :3].norm(dim=-1)[lit] / full[..., :3].norm(dim=-1)[lit])
     assert torch.isfinite(dealt).all() and float(rel.mean()) < 0.02
-    x = torch.tensor([[0.1, 0.0, 0.2], [-0.3, 0.0, 0.1]])
-    assert incident(light, x, 16, torch.tensor([0, 3]), 4).direction.shape == (2, 4, 3)
+    x, up = torch.tensor([[0.1, 0.0, 0.2], [-0.3, 0.0, 0.1]]), torch.tensor([0.0, 1.0, 0.0])
+    split = (torch.tensor([0, 3]), 4)
+    share = (ambient_incident(light, up.expand(2, 3), 16, *split)
+             if isinstance(light, L.AmbientLight) else incident(light, x, 16, *split))
+    assert share.direction.shape == (2, 4, 3)
 
 
 def test_gather_incident_horizon_and_skips():

@@ -20,6 +20,7 @@ Measured figures are printed (``pytest -s``).
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -203,10 +204,14 @@ def test_fit_ambient_term_matches_mitsuba_constant_emitter_on_a_glossy_sphere(mi
     material = Material.of(DEFAULT_MODEL, k_s=0.5)
     maps = const_maps(params)
     maps["normal"] = torch.tensor([0.0, 0.0, 1.0]).expand(4, 4, 3).clone()
-    img = render(mesh, cam, [light], material, maps,
-                 RenderSettings(supersample=4, ambient_samples=4096))[..., :3].numpy()
+    every = RenderSettings(supersample=4, ambient_samples=4096, interleaved_lights=False)
+    img = render(mesh, cam, [light], material, maps, every)[..., :3].numpy()
+    # the same 4096 dealt out over the 16 sub-pixel samples: 256 per point, as the default
+    dealt = render(mesh, cam, [light], material, maps,
+                   replace(every, interleaved_lights=True))[..., :3].numpy()
     img_default = render(mesh, cam, [light], material, maps,
-                         RenderSettings(supersample=4))[..., :3].numpy()
+                         RenderSettings(supersample=4, interleaved_lights=False)
+                         )[..., :3].numpy()
     ref = mitsuba_image(mi, mesh, cam, material_bsdf(mi, const_maps(params), material), light,
                         512, {"type": "direct", "emitter_samples": 1, "bsdf_samples": 1})
     inside = (build_gbuffer(mesh, cam, 4).coverage >= 1.0).view(RES, RES).numpy()
@@ -214,7 +219,10 @@ def test_fit_ambient_term_matches_mitsuba_constant_emitter_on_a_glossy_sphere(mi
     p = psnr(img[inside], ref[inside])
     p_classic = psnr(np.broadcast_to(classic, ref[inside].shape), ref[inside])
     p_default = psnr(img_default[inside], ref[inside])
-    print(f"\n[fit ambient on sphere] PSNR {p:.2f} dB at 4096 samples, {p_default:.2f} dB at "
-          f"256 (classic rho*L_a: {p_classic:.2f} dB)")
+    p_dealt = psnr(dealt[inside], ref[inside])
+    print(f"\n[fit ambient on sphere] PSNR {p:.2f} dB at 4096 samples, {p_dealt:.2f} dB with "
+          f"them dealt out (256 per point), {p_default:.2f} dB at 256 (classic rho*L_a: "
+          f"{p_classic:.2f} dB)")
     assert p >= 40.0
     assert p > p_classic + 5.0
+    assert p_dealt > p_default + 3.0  # the same cost per point, a better pixel

@@ -306,7 +306,8 @@ def incident(light: Light, position: torch.Tensor, samples: int = DEFAULT_SAMPLE
 
 
 def ambient_incident(light: AmbientLight, normal: torch.Tensor,
-                     samples: int = DEFAULT_SAMPLES) -> IncidentLight:
+                     samples: int = DEFAULT_SAMPLES, stratum: torch.Tensor | None = None,
+                     strata: int = 1) -> IncidentLight:
     """A uniform environment of radiance ``L_a`` over the hemisphere of ``normal``
     ``[..., 3]`` (unit) as ``S`` stratified cosine-weighted samples (Malley's method on
     the concentric disk): ``l_j`` and ``E_j = π L_a / (S max(n·l_j, 10⁻⁴))``, so that
@@ -314,15 +315,16 @@ def ambient_incident(light: AmbientLight, normal: torch.Tensor,
 
     Args:
         samples: rounded to a square ``k²`` as :func:`grid` does.
+        stratum, strata: each point's share of an interleaved split (:func:`grid`).
     """
-    s, t = grid(samples, normal.dtype, normal.device)
+    s, t = grid(samples, normal.dtype, normal.device, stratum, strata)
     dx, dy = concentric_disk(s, t)
     dz = torch.sqrt((1.0 - dx * dx - dy * dy).clamp_min(1e-8))
     a, b = orthonormal_basis(normal)
-    l = (dx[:, None] * a[..., None, :] + dy[:, None] * b[..., None, :]
-         + dz[:, None] * normal[..., None, :])
-    weight = (math.pi / s.shape[0]) / dz.clamp_min(1e-4)
-    e = _t(light.radiance, normal) * weight[:, None]
+    l = (dx[..., None] * a[..., None, :] + dy[..., None] * b[..., None, :]
+         + dz[..., None] * normal[..., None, :])
+    weight = (math.pi / s.shape[-1]) / dz.clamp_min(1e-4)
+    e = _t(light.radiance, normal) * weight[..., None]
     return IncidentLight(l, e.expand(*l.shape[:-1], e.shape[-1]),
                          _infinity(normal).expand(*l.shape[:-1], 1))
 
@@ -372,22 +374,23 @@ def gather_incident(lights: Sequence[Light], position: torch.Tensor, normal: tor
         face_normal: ``[N, 3]`` unit geometric normal (see :func:`horizon_mask`).
         occlusion: shadow test of the samples (None: nothing but the horizon occludes).
         stratum: ``[N]`` each point's sub-pixel sample in ``[0, s²)``: with
-            ``settings.interleaved_lights`` the area and volume lights' samples are split
-            over a pixel's ``s²`` sub-pixel samples (:func:`grid`).
+            ``settings.interleaved_lights`` the area, volume and environment lights'
+            samples are split over a pixel's ``s²`` sub-pixel samples (:func:`grid`).
     Returns:
         ``K = 0`` samples when no light contributes a sample set (lights that emit
         nothing contribute none).
     """
     parts = []
+    strata = settings.supersample ** 2 if settings.interleaved_lights else 1
     for light in lights:
         if is_dark(light):
             continue
         if isinstance(light, AmbientLight):
             if settings.ambient == "classic":
                 continue
-            parts.append(ambient_incident(light, normal, settings.ambient_samples))
+            parts.append(ambient_incident(light, normal, settings.ambient_samples, stratum,
+                                          strata))
         else:
-            strata = settings.supersample ** 2 if settings.interleaved_lights else 1
             parts.append(incident(light, position, settings.light_samples, stratum, strata))
     if not parts:
         z = position.new_zeros(*position.shape[:-1], 0, 3)

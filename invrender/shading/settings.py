@@ -128,11 +128,12 @@ class RenderSettings:
     light_samples: int = setting(16, "stratified samples per shading point for each area "
                                  "and volume light (rounded to a square k x k; a fixed "
                                  "set, so the fit's loss is smooth)", min=1, max=1024)
-    interleaved_lights: bool = setting(True, "deal those samples out over each pixel's "
-                                       "s x s sub-pixel samples (where k is a multiple of "
-                                       "s): each shades k²/s² of them, the pixel all k², "
-                                       "at 1/s² of the cost (the CPU renderers: the fit "
-                                       "and `render`)")
+    interleaved_lights: bool = setting(True, "deal those samples (and the ambient "
+                                       "environment's) out over each pixel's s x s "
+                                       "sub-pixel samples (where k is a multiple of s): "
+                                       "each shades k²/s² of them, the pixel all k², at "
+                                       "1/s² of the cost (the CPU renderers: the fit and "
+                                       "`render`)")
     ambient_samples: int = setting(256, "cosine-weighted hemisphere samples per shading "
                                    "point for an ambient light with ambient='environment' "
                                    "(glossy lobes need many; rounded to a square)", min=1,
