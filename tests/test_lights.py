@@ -14,6 +14,7 @@ from invrender.errors import InvrenderError
 from invrender.mapping.frame import surface_frame
 from invrender.mapping.techniques import SurfaceMapping
 from invrender.render.core import SurfacePoints, shade_points
+from invrender.render.gbuffer import build_gbuffer
 from invrender.render.image import render
 from invrender.scene import lights as L
 from invrender.scene.camera import Camera, look_at
@@ -192,6 +193,12 @@ def test_interleaved_grid_deals_every_cell_once_over_the_strata():
         assert si[k].max() - si[k].min() == pytest.approx(0.5)
     # a grid that does not split (3 x 3 over 2 x 2 strata) stays whole
     assert grid(9, stratum=stratum, strata=4)[0].shape == (9,)
+    # the points carry their own G-buffer's strata, whatever the settings' supersample
+    points = build_gbuffer(make_quad(2.0), quad_camera(), 4).points
+    assert points.strata == 16 and set(points.stratum.tolist()) == set(range(16))
+    inc = gather_incident([ALL[3]], points.position, points.frame.normal, RenderSettings(),
+                          stratum=points.stratum, strata=points.strata)
+    assert inc.direction.shape[-2] == 1  # 16 samples over 16 sub-pixel samples
 
 
 @pytest.mark.parametrize("light", [a for a in ALL if isinstance(

@@ -20,6 +20,7 @@ from pathlib import Path
 import yaml
 
 from invrender.cli import main as cli
+from invrender.io import read_yaml
 from invrender.shading.models import get_model
 
 BASE_CONFIG = Path("configs/demo.yaml")
@@ -45,7 +46,7 @@ def model_config(model: str, out: Path) -> Path:
     """Write ``<out>/configs/<model>.yaml``: :data:`BASE_CONFIG` with ``material.model``
     set to ``model`` and those of the demo's material constants that the model has (the
     demo's ``k_s`` for the models with a ``k_s``; the model's defaults for the rest)."""
-    data = yaml.safe_load(BASE_CONFIG.read_text())
+    data = read_yaml(BASE_CONFIG.read_text())
     given = (data.get("material") or {}).get("constants") or {}
     known = get_model(model).constants
     data["material"] = {"model": model,

@@ -243,7 +243,7 @@ def _light_tables(batch: SampleBatch, settings: RenderSettings,
         sel = torch.nonzero(batch.sample_camera == c).squeeze(1)
         points = SurfacePoints(batch.position[sel], batch.view_dir[sel],
                                batch.frame.rows(sel), batch.face_normal[sel],
-                               batch.stratum[sel])
+                               batch.stratum[sel], round(1.0 / batch.weight))
         per_camera.append((sel, *frame_incident(cam_lights, points, settings, occlusion)))
     k = max([d.shape[2] for _, d, _ in per_camera], default=1)
     n, f = batch.num_samples, batch.frames

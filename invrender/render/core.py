@@ -82,14 +82,16 @@ class LightSamples:
 class SurfacePoints:
     """Where and how ``N`` points are seen: ``position``, ``view_dir`` ``[N, 3]``, the
     unit surface ``frame``, for the horizon rule the ``face_normal`` ``[N, 3]``, and
-    each point's sub-pixel sample ``stratum`` ``[N]`` (in ``[0, s²)``: how the area
-    lights' samples are dealt out, :func:`~invrender.shading.lights.gather_incident`)."""
+    each point's sub-pixel sample ``stratum`` ``[N]`` in ``[0, strata)`` (``strata =
+    s²`` of the G-buffer they came from: how the lights' samples are dealt out,
+    :func:`~invrender.shading.lights.gather_incident`)."""
 
     position: torch.Tensor
     view_dir: torch.Tensor
     frame: SurfaceFrame
     face_normal: torch.Tensor | None = None
     stratum: torch.Tensor | None = None
+    strata: int = 1
 
 
 def _shade_kernel(texels: torch.Tensor, tangent: torch.Tensor, bitangent: torch.Tensor,
@@ -152,7 +154,7 @@ def frame_incident(frame_lights: Sequence[Sequence[Light]], points: SurfacePoint
     """
     sets = [gather_incident(lights, points.position, points.frame.normal, settings,
                             face_normal=points.face_normal, occlusion=occlusion,
-                            stratum=points.stratum)
+                            stratum=points.stratum, strata=points.strata)
             for lights in frame_lights]
     k = max([s.direction.shape[-2] for s in sets] + [1])
     pad = torch.nn.functional.pad

@@ -84,7 +84,7 @@ class GBuffer:
     def points(self) -> SurfacePoints:
         """The samples as :class:`~invrender.render.core.SurfacePoints`."""
         return SurfacePoints(self.position, self.view_dir, self.frame, self.face_normal,
-                             self.stratum)
+                             self.stratum, self.supersample ** 2)
 
     @staticmethod
     def merged(first: GBuffer, keep_first: torch.Tensor, second: GBuffer,

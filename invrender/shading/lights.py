@@ -361,7 +361,7 @@ def horizon_mask(normal: torch.Tensor, direction: torch.Tensor,
 def gather_incident(lights: Sequence[Light], position: torch.Tensor, normal: torch.Tensor,
                     settings: RenderSettings, *, face_normal: torch.Tensor | None = None,
                     occlusion: Occlusion | None = None,
-                    stratum: torch.Tensor | None = None) -> IncidentLight:
+                    stratum: torch.Tensor | None = None, strata: int = 1) -> IncidentLight:
     """Every light's sample set at ``position [N, 3]``, concatenated ``[N, K, ·]``, with
     the horizon rule (:func:`horizon_mask`) and ``occlusion`` applied to the weights.
 
@@ -373,15 +373,16 @@ def gather_incident(lights: Sequence[Light], position: torch.Tensor, normal: tor
             :func:`ambient_radiance`).
         face_normal: ``[N, 3]`` unit geometric normal (see :func:`horizon_mask`).
         occlusion: shadow test of the samples (None: nothing but the horizon occludes).
-        stratum: ``[N]`` each point's sub-pixel sample in ``[0, s²)``: with
-            ``settings.interleaved_lights`` the area, volume and environment lights'
-            samples are split over a pixel's ``s²`` sub-pixel samples (:func:`grid`).
+        stratum, strata: ``[N]`` each point's sub-pixel sample in ``[0, strata)``
+            (``strata = s²`` of its G-buffer): with ``settings.interleaved_lights`` the
+            area, volume and environment lights' samples are split over a pixel's
+            sub-pixel samples (:func:`grid`).
     Returns:
         ``K = 0`` samples when no light contributes a sample set (lights that emit
         nothing contribute none).
     """
     parts = []
-    strata = settings.supersample ** 2 if settings.interleaved_lights else 1
+    strata = strata if settings.interleaved_lights else 1
     for light in lights:
         if is_dark(light):
             continue
