@@ -268,6 +268,9 @@ class FitConfig:
                      "torch has CUDA")
     threads: int = _f(0, "torch CPU threads (0 = torch's default)", min=0)
     seed: int = _f(0, "seed of the fit", min=0)
+    native: bool = _f(True, "shade the fit's steps with the fused native CPU kernel where it "
+                      "applies (lambert_ggx with a constant k_s, float32/64 on the CPU, "
+                      "fixed geometry, no relief): no compile wait; off: fit.compile's")
     compile: bool = _f(True, "fuse the per-sample shading with torch.compile where that is "
                        "faster end to end (falls back to eager when no compiler works)")
     compile_min_seconds: float = _f(40.0, "with a time budget, compile only when at least this "

@@ -324,7 +324,7 @@ def test_a_fit_ending_mid_compilation_waits_for_it(dataset, tmp_path):
     if compiled_kernel() is None:
         pytest.skip("torch.compile is unavailable here")
     cfg = fit_config(steps=2)
-    cfg = replace(cfg, compile=True, stop=replace(cfg.stop, time_budget_s=0.0))
+    cfg = replace(cfg, compile=True, native=False, stop=replace(cfg.stop, time_budget_s=0.0))
     f = Fitter(dataset, cfg, tmp_path / "fit")
     f.run(progress=False)
     assert f.kernel is not None and f.kernel._thread is not None
@@ -496,5 +496,5 @@ def test_short_budgets_shade_eagerly_instead_of_compiling(dataset, tmp_path):
     assert short.startswith("eager: ") and "fit.compile_min_seconds (40)" in short
     assert plan(max_steps=10, time_budget_s=600.0) == "compiled"
     assert plan(max_steps=10, time_budget_s=0.0) == "compiled"  # a step-count fit
-    f = Fitter(dataset, fit_config(steps=2), tmp_path / "eager")
+    f = Fitter(dataset, fit_config(steps=2, native=False), tmp_path / "eager")
     assert f.run(progress=False)["compile_plan"] == "eager: fit.compile is off"

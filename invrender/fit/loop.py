@@ -56,6 +56,7 @@ from invrender.fit.plan import (
     height_held,
     lobe_held,
     lobe_unconstrained,
+    native_planned,
     use_lit_entries,
     write_plan,
 )
@@ -66,7 +67,7 @@ from invrender.fit.schedule import ANNEAL_ABOVE, ANNEAL_WINDOWS, Anneal, cosine
 from invrender.io import atomic_path, write_json, write_png
 from invrender.mapping.metric import texel_metric
 from invrender.render.compile import BackgroundKernel, compile_plan
-from invrender.render.core import Kernel, texel_table
+from invrender.render.core import Kernel, eager_kernel, texel_table
 from invrender.render.visibility import occluder_for
 from invrender.scene.mesh import save_obj
 
@@ -89,9 +90,8 @@ def resolve_device(name: str) -> torch.device:
 def _import_in_background(module: str) -> threading.Thread:
     """Starts importing ``module`` on a daemon thread, to overlap its import with the
     set-up's tensor work (which releases the interpreter lock); join it before use."""
-    thread = threading.Thread(target=importlib.import_module, args=(module,), daemon=True)
-    thread.start()
-    return thread
+    (t := threading.Thread(target=importlib.import_module, args=(module,), daemon=True)).start()
+    return t
 
 
 class Fitter:
@@ -150,7 +150,8 @@ class Fitter:
         dynamo.join()
         self._init_optimizer()
         self.batches = self._pixel_batches()
-        self.kernel: BackgroundKernel | None = None  # set by run() when fit.compile
+        self.kernel: Kernel | None = None  # the steps' shading kernel (run()); None: native
+        self.native = native_planned(self)
         self.compile_plan = ""  # set by run(): "compiled" or why not
         self.hold = LobeHold()
         self.compiled_from_step: int | None = None
@@ -498,7 +499,8 @@ class Fitter:
         self.opt.step()
         self.step += 1
         k = self.kernel
-        if self.compiled_from_step is None and k is not None and k.compiled_from is not None:
+        if (self.compiled_from_step is None and isinstance(k, BackgroundKernel)
+                and k.compiled_from is not None):
             self.compiled_from_step = self.step
         return float(loss.detach())
 
@@ -511,13 +513,15 @@ class Fitter:
             print(f"[fit] resumed at step {self.step}/{self.planned_steps or cfg.stop.max_steps}")
         switched = self.compiled_from_step is not None
         self.compile_plan = compile_plan(cfg, self.setup_seconds, self.refine is not None,
-                                         switched)
+                                         switched, self.native)
         for line in write_plan(self.out_dir / "plan.json", fit_plan(self)):
             print(line)
         if self.compile_plan == "compiled":
             # compiles in the background while the first steps shade eagerly; a fit
             # resumed after the switch compiles first, to repeat the run's numerics
             self.kernel = BackgroundKernel(blocking=switched)
+        elif not self.native:
+            self.kernel = eager_kernel
         t_run = time.perf_counter() - self.elapsed  # elapsed counts the set-up once
         if not resume or self.step == 0:
             t_run = self.t_start
@@ -549,7 +553,7 @@ class Fitter:
             bar.close()
         self.save_checkpoint()
         metrics = self.finish()
-        if self.kernel is not None:  # a short fit can end mid-compilation
+        if isinstance(self.kernel, BackgroundKernel):  # a short fit can end mid-compilation
             self.kernel.close()
         return metrics
 

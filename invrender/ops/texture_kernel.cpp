@@ -525,7 +525,18 @@ std::vector<torch::Tensor> sample_backward(
   return res;
 }
 
+// The shading kernel of shade_kernel.cpp, built into the same extension.
+torch::Tensor shade_forward(torch::Tensor texels, torch::Tensor tangent, torch::Tensor bitangent,
+                            torch::Tensor normal, torch::Tensor view, torch::Tensor ldir,
+                            torch::Tensor lw, int64_t F, int64_t K, double ks);
+torch::Tensor shade_backward(torch::Tensor texels, torch::Tensor tangent,
+                             torch::Tensor bitangent, torch::Tensor normal, torch::Tensor view,
+                             torch::Tensor ldir, torch::Tensor lw, torch::Tensor grad_out,
+                             int64_t F, int64_t K, double ks);
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("shade_forward", torch::wrap_pybind_function(shade_forward), "shade_forward");
+  m.def("shade_backward", torch::wrap_pybind_function(shade_backward), "shade_backward");
   m.def("sample_forward", torch::wrap_pybind_function(sample_forward), "sample_forward");
   m.def("sample_backward", torch::wrap_pybind_function(sample_backward), "sample_backward");
   m.def("box2x2", torch::wrap_pybind_function(box2x2), "box2x2");

@@ -3,7 +3,9 @@ choice, every filter's taps on one or two mip levels, wrap modes and the blend i
 pass per lookup, forward and backward (the backward recomputes the taps instead of
 saving them, so it keeps no per-tap tensors).
 
-It is the C++ of ``texture_kernel.cpp`` (next to this file), compiled on first use with
+It is the C++ of ``texture_kernel.cpp`` (next to this file), built into one extension
+with the shading core's ``shade_kernel.cpp`` (:mod:`invrender.render.native`), compiled
+on first use with
 ``torch.utils.cpp_extension.load`` (OpenMP through ATen's ``parallel_for``;
 ``-march=native`` where the CPU's model and flags are known, else portable flags; the
 first build takes about a minute). Builds are cached in torch's extension cache
@@ -11,9 +13,9 @@ first build takes about a minute). Builds are cached in torch's extension cache
 folder named by a hash of what the binary depends on (source, flags, CPU where tuned,
 torch, Python), so that a later process imports the finished build directly. Where no
 compiler is available, the build fails or ``INVRENDER_TEXTURE_NATIVE=0`` is set,
-:func:`available` returns False (with one warning) and ``sample`` runs its pure-PyTorch
+:func:`available` returns False (with one warning), ``sample`` runs its pure-PyTorch
 lookups, which compute the same function (tests hold both to the reference sampler and
-to each other).
+to each other), and the shading runs its PyTorch kernel.
 
 Loading never waits on another process: a build runs in a private temporary folder
 (torch's build lock lives there, so nobody else waits on it) that is renamed into place
@@ -63,7 +65,9 @@ MIP_CODE = {"none": 0, "nearest": 1, "linear": 2}
 WRAP_CODE = {"repeat": 0, "mirror": 1, "clamp": 2, "border": 3}
 LOD_CODE = {"gl": 1, "area": 2, "given": 3}  # 0: no λ (level 0 only)
 
-_SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "texture_kernel.cpp")
+_HERE = os.path.dirname(os.path.abspath(__file__))
+# the texture sampler and the shading core (invrender.render.native): one extension
+_SOURCES = tuple(os.path.join(_HERE, f) for f in ("texture_kernel.cpp", "shade_kernel.cpp"))
 _PREFIX = "invrender_texture_kernel"
 _LIB_EXT = ".pyd" if os.name == "nt" else ".so"
 
@@ -101,8 +105,9 @@ def _build_name(flags: list[str], cpu: str | None) -> str:
     the CPU tag (for ``-march=native``), torch and Python, so that a change of any of
     them builds anew instead of loading a stale binary."""
     h = hashlib.sha1()
-    with open(_SOURCE, "rb") as f:
-        h.update(f.read())
+    for source in _SOURCES:
+        with open(source, "rb") as f:
+            h.update(f.read())
     for part in (*flags, cpu or "", torch.__version__, str(torch.version.git_version),
                  sys.version, sys.platform):
         h.update(b"\0" + part.encode())
@@ -150,13 +155,14 @@ def _import(path: str, name: str) -> Any:
 
 
 def _build(root: str, name: str, flags: list[str]) -> Any:
-    """Compile ``texture_kernel.cpp`` as ``name`` in a private folder, import it, then move
-    the folder to ``root/name`` (kept as it is where another process was first)."""
+    """Compile ``texture_kernel.cpp`` and ``shade_kernel.cpp`` as ``name`` in a private
+    folder, import it, then move the folder to ``root/name`` (kept as it is where another
+    process was first)."""
     from torch.utils.cpp_extension import load
 
     tmp = _private_build_dir(root, name)
     try:
-        module = load(name=name, sources=[_SOURCE], extra_cflags=flags,
+        module = load(name=name, sources=list(_SOURCES), extra_cflags=flags,
                       extra_ldflags=["-fopenmp"], build_directory=tmp, verbose=False)
         try:
             os.rename(tmp, os.path.join(root, name))
@@ -214,6 +220,13 @@ def _load() -> Any:
 def available() -> bool:
     """Whether the compiled kernel can be used (builds it on the first call)."""
     return _load() is not None
+
+
+def native_module() -> Any:
+    """The compiled extension (built on the first call), or None where it is unavailable:
+    the texture sampler's functions and the shading core's
+    (:mod:`invrender.render.native`)."""
+    return _load()
 
 
 def supports(levels: list[torch.Tensor], uv: torch.Tensor) -> bool:

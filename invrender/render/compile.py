@@ -48,12 +48,16 @@ def compiled_kernel() -> Kernel | None:
     return call
 
 
-def compile_plan(cfg, setup_seconds: float, refining: bool, switched: bool) -> str:
-    """``"compiled"``, or why a fit with ``FitConfig`` ``cfg`` shades eagerly
-    (``metrics.json`` ``compile_plan``): a cold compile stalls about 20 s of a 2-core
-    machine, so a budget with less than ``fit.compile_min_seconds`` left after the
-    set-up is better spent on eager steps. ``switched``: a resumed fit that had
-    switched (it compiles, to repeat the run's numerics)."""
+def compile_plan(cfg, setup_seconds: float, refining: bool, switched: bool,
+                 native: bool = False) -> str:
+    """``"compiled"``, or why a fit with ``FitConfig`` ``cfg`` does not compile
+    (``metrics.json`` ``compile_plan``): the native kernel shades it (``native``), or a
+    cold compile stalls about 20 s of a 2-core machine, so a budget with less than
+    ``fit.compile_min_seconds`` left after the set-up is better spent on eager steps.
+    ``switched``: a resumed fit that had switched (it compiles, to repeat the run's
+    numerics)."""
+    if native:
+        return "native: the fused CPU shading kernel, nothing to compile"
     if not cfg.compile:
         return "eager: fit.compile is off"
     if refining:

@@ -6,7 +6,9 @@ For each sample: the surface frame → the mapped normal (normal mapping,
 visibility term are already folded into their weights ``E``) → the model's BRDF → the
 sum ``L_o = Σ_j f_r(n, l_j, v) · E_j · max(n·l_j, 0)``. The fit's cached path, its
 re-rasterizing path and the direct renderer (:mod:`invrender.render.image`) all call
-:func:`shade_texels`; only how the texels are looked up differs.
+:func:`shade_texels`; only how the texels are looked up differs. It shades through the
+fused native kernel (:mod:`invrender.render.native`) where that applies, else through
+the PyTorch kernel below (the reference the native one is tested against).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import torch
 
 from invrender.mapping.frame import SurfaceFrame, perturb_normal
 from invrender.ops.texture import build_mips, max_minification, sample
+from invrender.render.native import native_shade
 from invrender.scene.lights import Light
 from invrender.shading.brdf import safe_normalize
 from invrender.shading.lights import Occlusion, ambient_radiance, gather_incident
@@ -25,7 +28,7 @@ from invrender.shading.models import Material, ModelSpec, get_model
 from invrender.shading.settings import RenderSettings, TextureFilter
 
 __all__ = ["texel_table", "split_texels", "LightSamples", "SurfacePoints", "shade_texels",
-           "shade_points", "frame_incident", "classic_ambient", "look_up"]
+           "eager_kernel", "shade_points", "frame_incident", "classic_ambient", "look_up"]
 
 
 def texel_table(values: Mapping[str, torch.Tensor], spec: ModelSpec) -> torch.Tensor:
@@ -117,6 +120,9 @@ def _shade_kernel(texels: torch.Tensor, tangent: torch.Tensor, bitangent: torch.
 
 Kernel = Callable[..., torch.Tensor]
 
+#: The PyTorch shading kernel (what :func:`shade_texels` runs where no other applies).
+eager_kernel: Kernel = _shade_kernel
+
 
 def shade_texels(texels: torch.Tensor, frame: SurfaceFrame, view_dir: torch.Tensor,
                  light: LightSamples, material: Material, kernel: Kernel | None = None
@@ -129,13 +135,17 @@ def shade_texels(texels: torch.Tensor, frame: SurfaceFrame, view_dir: torch.Tens
             (:func:`texel_table` order).
         frame: the unit surface frame; view_dir: ``[N, 3]`` unit direction to the eye.
         light: the frames' light samples at the points.
-        kernel: the elementwise kernel (default eager;
+        kernel: the elementwise kernel (default: the native one where it applies,
+            :mod:`invrender.render.native`, else :data:`eager_kernel`;
             :mod:`invrender.render.compile` has compiled ones).
     """
-    fn = _shade_kernel if kernel is None else kernel
-    return fn(texels, frame.tangent, frame.bitangent, frame.normal, view_dir, light.direction,
-              light.weight, light.frames, light.per_frame, material.model,
-              dict(material.constants))
+    if kernel is None:
+        out = native_shade(texels, frame, view_dir, light, material)
+        if out is not None:
+            return out
+    return (_shade_kernel if kernel is None else kernel)(
+        texels, frame.tangent, frame.bitangent, frame.normal, view_dir, light.direction,
+        light.weight, light.frames, light.per_frame, material.model, dict(material.constants))
 
 
 def frame_incident(frame_lights: Sequence[Sequence[Light]], points: SurfacePoints,
