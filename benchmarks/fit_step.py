@@ -1,13 +1,16 @@
 """Where a fit step's time goes, against its floor: the fused shading kernel alone.
 
-For each dataset, the default fit (``configs/demo.yaml``'s fit section) is set up, its
-shading kernel compiled before timing, and ``--steps`` steps run under the PyTorch
-profiler. The floor is the compiled kernel's forward + backward on that step's inputs
-(what shading the samples costs at the least, with nothing around it), timed alone in
-the same run. Printed per dataset: the median step, the floor, their ratio, the time to
-the first step from a cold start of the process (``--cold``: a fresh process with an
-empty compile cache, so the first step shades eagerly) and the step's time by operator
-(self CPU time, the compiled kernel's calls grouped).
+For each dataset, the default fit (``configs/demo.yaml``'s fit section) is set up with
+the kernel its plan picks (the native one, :mod:`invrender.render.native`, where it
+applies; else the compiled one, compiled before timing; ``--kernel compiled`` forces
+the latter), and ``--steps`` steps run under the PyTorch profiler. The floor is the
+step's kernel's forward + backward alone on that step's inputs (what shading the
+samples costs at the least, with nothing around it), timed in the same run, as is the
+other fused kernel's (native and compiled side by side). Printed per dataset: the
+median step, the floors, the ratio of the step to its kernel's floor, the time to the
+first step from a cold start of the process (``--cold``: a fresh process with an empty
+compile cache) and the step's time by operator (self CPU time, the compiled kernel's
+calls grouped).
 
     .venv/bin/python benchmarks/fit_step.py [--dataset DIR ...] [--steps 12] [--threads 2]
         [--cold] [--precision]
@@ -41,7 +44,8 @@ ROOT = Path(__file__).resolve().parents[1]
 SUITE = ROOT / "experiments" / "generalization" / "data"
 
 
-def profile_steps(dataset: Path, steps: int, precision: bool = False) -> dict:
+def profile_steps(dataset: Path, steps: int, precision: bool = False,
+                  kernel: str = "auto") -> dict:
     from torch.profiler import ProfilerActivity, profile
 
     from invrender.config import load_config
@@ -51,11 +55,12 @@ def profile_steps(dataset: Path, steps: int, precision: bool = False) -> dict:
     from invrender.render.core import texel_table
 
     cfg = load_config(ROOT / "configs" / "demo.yaml",
-                      ["fit.stop.time_budget_s=0", "fit.stop.max_steps=1000"])
+                      ["fit.stop.time_budget_s=0", "fit.stop.max_steps=1000",
+                       f"fit.native={str(kernel != 'compiled').lower()}"])
     with tempfile.TemporaryDirectory() as tmp:
         f = Fitter(read_dataset(dataset), cfg.fit, Path(tmp))
         f.planned_steps = cfg.fit.stop.max_steps
-        f.kernel = BackgroundKernel(blocking=True)
+        f.kernel = None if f.native else BackgroundKernel(blocking=True)
         for _ in range(3):  # compile, then warm
             f._one_step()
         times = []
@@ -66,7 +71,9 @@ def profile_steps(dataset: Path, steps: int, precision: bool = False) -> dict:
                 times.append(time.perf_counter() - t)
         batch = f._batch_now().fixed
         table = texel_table({k: v.detach() for k, v in f.params().items()}, f.spec)
-        floor, radiance = kernel_floor(f, batch, table)
+        compiled_floor, radiance = kernel_floor(f, batch, table)
+        native_floor = kernel_floor(f, batch, table, native=True)[0] if f.native else None
+        floor = native_floor if f.native else compiled_floor
         mixed = precision_floors(f, batch, table, radiance) if precision else None
     ops: dict[str, float] = {}
     for evt in prof.key_averages():
@@ -75,7 +82,9 @@ def profile_steps(dataset: Path, steps: int, precision: bool = False) -> dict:
         ops[name] = ops.get(name, 0.0) + evt.self_cpu_time_total / 1e6 / steps
     top = dict(sorted(ops.items(), key=lambda kv: -kv[1])[:14])
     step = statistics.median(times)
-    return {"dataset": dataset.name, "step_s": step, "floor_s": floor, "ratio": step / floor,
+    return {"dataset": dataset.name, "kernel": "native" if f.native else "compiled",
+            "step_s": step, "floor_s": floor, "ratio": step / floor,
+            "compiled_floor_s": compiled_floor, "native_floor_s": native_floor,
             "shaded": batch.shaded_samples, "table_entries": batch.table_entries,
             "ops_s": {k: round(v, 5) for k, v in top.items()},
             **({"mixed_precision_floor": mixed} if mixed else {})}
@@ -88,15 +97,22 @@ def _upcast_kernel(texels, *args):
     return _shade_kernel(texels, *(a.to(texels.dtype) for a in args[:6]), *args[6:])
 
 
-def kernel_floor(f, fixed, table, storage: torch.dtype | None = None
+def kernel_floor(f, fixed, table, storage: torch.dtype | None = None, native: bool = False
                  ) -> tuple[float, torch.Tensor]:
-    """Compiled kernel forward + backward alone on the step's shading inputs: ``(best
-    seconds, radiance)``; with ``storage``, the geometry inputs are stored in that dtype
-    and converted inside the kernel."""
+    """Compiled (or ``native``) kernel forward + backward alone on the step's shading
+    inputs: ``(best seconds, radiance)``; with ``storage``, the geometry inputs are stored
+    in that dtype and converted inside the compiled kernel."""
+    from invrender.mapping.frame import SurfaceFrame
     from invrender.render.compile import compiled_kernel
-    from invrender.render.core import _shade_kernel
+    from invrender.render.core import LightSamples, _shade_kernel
+    from invrender.render.native import native_shade
 
-    if storage is None:
+    if native:
+        def kernel(texels, tangent, bitangent, normal, view, direction, weight, frames,
+                   _lights, _model, _constants):
+            return native_shade(texels, SurfaceFrame(normal, tangent, bitangent), view,
+                                LightSamples(direction, weight, frames), f.material)
+    elif storage is None:
         kernel = compiled_kernel() or _shade_kernel
     else:
         kernel = torch.compile(_upcast_kernel, dynamic=False)
@@ -157,18 +173,24 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=12)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--cold", action="store_true", help="also time a cold start")
+    ap.add_argument("--kernel", choices=["auto", "compiled"], default="auto",
+                    help="the step's kernel: the fit's plan (auto) or the compiled one")
     ap.add_argument("--precision", action="store_true",
                     help="also time the floor with the geometry in float16 / bfloat16")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     results = []
     for ds in args.dataset:
-        r = profile_steps(ds, args.steps, args.precision)
+        r = profile_steps(ds, args.steps, args.precision, args.kernel)
         if args.cold:
             r["cold_first_step_s"] = cold_first_step(ds)
         results.append(r)
-        print(f"{r['dataset']}: step {1e3 * r['step_s']:.0f} ms, floor {1e3 * r['floor_s']:.0f} "
-              f"ms, ratio {r['ratio']:.2f}; shaded {r['shaded']:,} of {r['table_entries']:,}"
+        native = ("" if r["native_floor_s"] is None else
+                  f", native kernel's {1e3 * r['native_floor_s']:.0f} ms")
+        print(f"{r['dataset']}: step {1e3 * r['step_s']:.0f} ms ({r['kernel']} kernel), "
+              f"floor {1e3 * r['floor_s']:.0f} ms (compiled kernel's "
+              f"{1e3 * r['compiled_floor_s']:.0f} ms{native}), ratio {r['ratio']:.2f}; "
+              f"shaded {r['shaded']:,} of {r['table_entries']:,}"
               + (f"; cold start to the first step {r['cold_first_step_s']:.1f} s"
                  if "cold_first_step_s" in r else ""))
         for name, m in r.get("mixed_precision_floor", {}).items():
