@@ -33,8 +33,9 @@ def main() -> int:
                           load(run / "viewer" / "view.json"))
     extra = (f"\n\nTrain frames {metrics['train_frames']}, held-out frames "
              f"{metrics['test_frames']}, {metrics['shaded_samples_per_step']:,} shaded "
-             f"samples per step, {metrics['threads']} threads, compiled shading: "
-             f"{metrics['compiled']}. Height RMSE in world units: "
+             f"samples per step, {metrics['threads']} threads, shading kernel: "
+             f"{metrics.get('compile_plan', '').split(':')[0] or 'eager'}. Height RMSE in "
+             f"world units: "
              f"{metrics['height_rmse_world']:.3g} (height_scale {metrics['height_scale']}).")
     readme = ROOT / "README.md"
     text = readme.read_text()
