@@ -580,6 +580,28 @@ def test_operator_rows_select_rows_forward_and_backward():
     torch.testing.assert_close(ga, gb)
 
 
+def test_operator_transpose_is_the_same_with_and_without_the_kernel(monkeypatch):
+    """The backward's transpose (built at first use): the kernel's counting sort and the
+    sort by column give the same matrix, for a row-major operator with repeated entries
+    and for a subset of its rows."""
+    from invrender.ops.texture import mip_operator
+
+    g = torch.Generator().manual_seed(4)
+    uv = torch.rand(300, 2, generator=g, dtype=torch.float64)
+    grad = torch.rand(300, 4, generator=g, dtype=torch.float64) * 0.2
+
+    def transposes() -> list[torch.Tensor]:
+        op = mip_operator(uv, grad, (8, 8), wrap="repeat", max_anisotropy=4)
+        return [o.matrix_t.to_dense() for o in (op, op.rows(torch.tensor([3, 3, 0, 299])))]
+
+    with_kernel = transposes()
+    monkeypatch.setattr(texture_kernel, "native_module", lambda: None)
+    for got, want in zip(transposes(), with_kernel, strict=True):
+        torch.testing.assert_close(got, want, rtol=0, atol=0)
+    op = mip_operator(uv, grad, (8, 8), wrap="repeat", max_anisotropy=4)
+    torch.testing.assert_close(with_kernel[0], op.matrix.to_dense().T)
+
+
 def test_texture_operator_rows_sum_to_one_and_stay_local():
     """Box-filtered pyramid + partition-of-unity filters: each row sums to 1 (no border);
     a magnified lookup touches 4 texels, a level-2 trilinear one at most (2·4 + 2·2)²."""

@@ -525,6 +525,39 @@ std::vector<torch::Tensor> sample_backward(
   return res;
 }
 
+// The transpose of a sparse matrix's entries (rows, cols, values, each [E]) as CSR
+// entries of the transpose: (crow_t [n_cols + 1], their rows [E], values [E]), ordered by
+// column and, within a column, in the entries' order (a stable counting sort).
+std::vector<torch::Tensor> csr_transpose(torch::Tensor rows, torch::Tensor cols,
+                                         torch::Tensor values, int64_t n_cols) {
+  TORCH_CHECK(rows.dtype() == torch::kInt64 && cols.dtype() == torch::kInt64,
+              "csr_transpose: int64 rows and cols");
+  const int64_t E = cols.numel();
+  auto crow = torch::zeros({n_cols + 1}, rows.options());
+  auto out_rows = torch::empty({E}, rows.options());
+  auto out_values = torch::empty({E}, values.options());
+  const int64_t* r = rows.data_ptr<int64_t>();
+  const int64_t* c = cols.data_ptr<int64_t>();
+  int64_t* cr = crow.data_ptr<int64_t>();
+  int64_t* orow = out_rows.data_ptr<int64_t>();
+  for (int64_t e = 0; e < E; ++e) {
+    TORCH_CHECK(c[e] >= 0 && c[e] < n_cols, "csr_transpose: column out of range");
+    ++cr[c[e] + 1];
+  }
+  for (int64_t j = 0; j < n_cols; ++j) cr[j + 1] += cr[j];
+  std::vector<int64_t> next(cr, cr + n_cols);
+  AT_DISPATCH_FLOATING_TYPES(values.scalar_type(), "csr_transpose", [&] {
+    const scalar_t* v = values.data_ptr<scalar_t>();
+    scalar_t* ov = out_values.data_ptr<scalar_t>();
+    for (int64_t e = 0; e < E; ++e) {
+      const int64_t pos = next[c[e]]++;
+      orow[pos] = r[e];
+      ov[pos] = v[e];
+    }
+  });
+  return {crow, out_rows, out_values};
+}
+
 // The shading kernel of shade_kernel.cpp, built into the same extension.
 torch::Tensor shade_forward(torch::Tensor texels, torch::Tensor tangent, torch::Tensor bitangent,
                             torch::Tensor normal, torch::Tensor view, torch::Tensor ldir,
@@ -540,4 +573,5 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("sample_forward", torch::wrap_pybind_function(sample_forward), "sample_forward");
   m.def("sample_backward", torch::wrap_pybind_function(sample_backward), "sample_backward");
   m.def("box2x2", torch::wrap_pybind_function(box2x2), "box2x2");
+  m.def("csr_transpose", torch::wrap_pybind_function(csr_transpose), "csr_transpose");
 }

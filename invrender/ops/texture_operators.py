@@ -16,6 +16,7 @@ from collections.abc import Sequence
 
 import torch
 
+from invrender.ops import texture_kernel
 from invrender.ops.texture import (
     WRAPS,
     _bias_tensor,
@@ -27,16 +28,17 @@ from invrender.ops.texture_torch import _plan, _Pyramid, _taps, _wrap_index
 
 
 class _SparseApply(torch.autograd.Function):
-    """``y = M @ x`` with a fixed sparse ``M`` and its precomputed transpose."""
+    """``y = M @ x`` with a fixed sparse ``M`` (a :class:`LinearOperator`); the backward
+    multiplies by its stored transpose."""
 
     @staticmethod
-    def forward(ctx, x, m, m_t):
-        ctx.m_t = m_t
-        return m @ x
+    def forward(ctx, x, op):
+        ctx.op = op
+        return op.matrix @ x
 
     @staticmethod
     def backward(ctx, g):
-        return ctx.m_t @ g.contiguous(), None, None
+        return ctx.op.matrix_t @ g.contiguous(), None
 
 
 def _stored_dtype(uv: torch.Tensor) -> torch.dtype:
@@ -51,7 +53,7 @@ def _coalesce(rows: torch.Tensor, cols: torch.Tensor, values: torch.Tensor,
     key, order = torch.sort(rows.long() * shape[1] + cols.long())
     uniq, inv = torch.unique_consecutive(key, return_inverse=True)
     vals = torch.zeros(len(uniq), dtype=values.dtype, device=values.device).index_add_(
-        0, inv, values[order])
+        0, inv, values.index_select(0, order))
     return uniq // shape[1], uniq % shape[1], vals
 
 
@@ -65,29 +67,56 @@ def _csr_sorted(rows: torch.Tensor, cols: torch.Tensor, values: torch.Tensor,
 
 class LinearOperator:
     """A fixed sparse linear map ``[rows, cols]`` (CSR) applied to ``[cols, C]`` tensors,
-    differentiable with respect to its input (the transpose is stored, so the backward
-    is one sparse product too). Duplicate ``(row, col)`` entries are summed.
+    differentiable with respect to its input (the transpose is built at the first
+    backward and stored, so the backward is one sparse product too; an operator only
+    read forward never sorts its entries by column). Duplicate ``(row, col)`` entries
+    are summed: merged here, or by the products where the entries come row-major
+    (``row_major``).
 
     Args:
         rows, cols, values: ``[E]`` entries, in any order.
         matrix: the CSR of the entries where the caller has it (:meth:`rows`); the
-            entries must then be its own: row-major and free of duplicates.
+            entries must then be its own: row-major.
+        row_major: the entries are in row-major order already (rows nondecreasing, a
+            row's entries in any order, duplicates allowed): no merging sort.
     """
 
     def __init__(self, rows: torch.Tensor, cols: torch.Tensor, values: torch.Tensor,
-                 shape: tuple[int, int], matrix: torch.Tensor | None = None):
+                 shape: tuple[int, int], matrix: torch.Tensor | None = None,
+                 row_major: bool = False):
         self.shape = shape
-        if matrix is None:
+        if matrix is None and not row_major:
             rows, cols, values = _coalesce(rows, cols, values, shape)
-        # the transpose's order from the coalesced entries: a stable sort by column
-        # keeps each column's rows ascending
-        by_col = torch.sort(cols, stable=True).indices
         with warnings.catch_warnings():  # "sparse CSR support is in beta"
             warnings.simplefilter("ignore", UserWarning)
             self.matrix = (_csr_sorted(rows, cols, values, shape) if matrix is None
                            else matrix)
-            self.matrix_t = _csr_sorted(cols[by_col], rows[by_col], values[by_col],
-                                        (shape[1], shape[0]))
+        self._entries: tuple[torch.Tensor, ...] | None = (rows, cols, values)
+        self._matrix_t: torch.Tensor | None = None
+
+    @property
+    def matrix_t(self) -> torch.Tensor:
+        """The transpose (CSR), built on first use."""
+        if self._matrix_t is None:
+            rows, cols, values = self._entries
+            t_shape = (self.shape[1], self.shape[0])
+            native = texture_kernel.native_module() if (
+                cols.device.type == "cpu" and values.dtype in (torch.float32, torch.float64)
+            ) else None
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)
+                if native is not None:  # a counting sort, O(E)
+                    crow, t_cols, t_values = native.csr_transpose(
+                        rows.long().contiguous(), cols.long().contiguous(),
+                        values.contiguous(), self.shape[1])
+                    m_t = torch.sparse_csr_tensor(crow, t_cols, t_values, t_shape)
+                else:  # a stable sort by column keeps each column's rows in order
+                    cols_t, by_col = torch.sort(cols, stable=True)
+                    m_t = _csr_sorted(cols_t, rows.index_select(0, by_col),
+                                      values.index_select(0, by_col), t_shape)
+            self._matrix_t = m_t.to(dtype=self.matrix.dtype, device=self.matrix.device)
+            self._entries = None
+        return self._matrix_t
 
     def rows(self, index: torch.Tensor) -> LinearOperator:
         """The operator of the rows ``index`` ``[R]`` (long, repeats allowed), in that
@@ -105,7 +134,7 @@ class LinearOperator:
         entry = torch.arange(total, device=crow.device) + offset
         new_rows = torch.repeat_interleave(torch.arange(len(index), device=crow.device),
                                            counts, output_size=total)
-        cols, vals = col[entry], val[entry]
+        cols, vals = col.index_select(0, entry), val.index_select(0, entry)
         shape = (len(index), self.shape[1])
         with warnings.catch_warnings():  # rows stay sorted and free of duplicates
             warnings.simplefilter("ignore", UserWarning)
@@ -114,7 +143,7 @@ class LinearOperator:
 
     @property
     def nnz(self) -> int:
-        """Stored entries (after summing duplicates)."""
+        """Stored entries (a row-major operator's may repeat a ``(row, col)``)."""
         return int(self.matrix.values().numel())
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
@@ -122,8 +151,9 @@ class LinearOperator:
             raise ValueError(f"operator takes [{self.shape[1]}, C], got {tuple(x.shape)}")
         if x.dtype != self.matrix.dtype or x.device != self.matrix.device:
             self.matrix = self.matrix.to(dtype=x.dtype, device=x.device)
-            self.matrix_t = self.matrix_t.to(dtype=x.dtype, device=x.device)
-        return _SparseApply.apply(x.contiguous(), self.matrix, self.matrix_t)
+            if self._matrix_t is not None:
+                self._matrix_t = self._matrix_t.to(dtype=x.dtype, device=x.device)
+        return _SparseApply.apply(x.contiguous(), self)
 
 
 def bilinear_operator(uv: torch.Tensor, size: tuple[int, int], wrap: str = "repeat"
@@ -250,12 +280,15 @@ def mip_operator(uv: torch.Tensor, uv_grad: torch.Tensor | None, size: tuple[int
         entries, pyr = _lookup_entries(uv, uv_grad if need_grad else None, (H, W), n_levels,
                                        filter, mip, wrap, max_anisotropy, lod_bias, lod,
                                        max_levels, len(mip_sizes((H, W), max_levels)))
-        rows, cols, vals = [], [], []
-        for _, idx, wgt, r in entries:
-            keep = torch.nonzero(wgt.reshape(-1)).squeeze(1)  # once for all three
-            rows.append(r.reshape(-1).index_select(0, keep))
-            cols.append(idx.reshape(-1).index_select(0, keep))
-            vals.append(wgt.reshape(-1).index_select(0, keep))
-        return LinearOperator(torch.cat(rows).to(uv.device), torch.cat(cols).to(uv.device),
-                              torch.cat(vals).to(out_dtype).to(uv.device), (S, pyr.count))
+        # every lookup has the same probes, whose samples are nondecreasing: the
+        # lookups' taps side by side per probe are the entries in row-major order
+        idx = torch.cat([e[1] for e in entries], 1).reshape(-1)
+        wgt = torch.cat([e[2] for e in entries], 1).reshape(-1)
+        taps = sum(e[1].shape[1] for e in entries)
+        row = entries[0][3][:, :1].expand(-1, taps).reshape(-1)
+        keep = torch.nonzero(wgt).squeeze(1)  # once for all three
+        return LinearOperator(row.index_select(0, keep).to(uv.device),
+                              idx.index_select(0, keep).to(uv.device),
+                              wgt.index_select(0, keep).to(out_dtype).to(uv.device),
+                              (S, pyr.count), row_major=True)
 
