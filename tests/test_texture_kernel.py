@@ -247,3 +247,16 @@ def test_a_build_killed_mid_compile_is_redone_by_the_next_process(tmp_path):
     assert _available_within(root, 30) == "True"
     assert not _locks(root)
     assert [p.name for p in root.iterdir() if p.name.startswith(".")] == []
+
+
+def test_the_build_cache_is_torchs_extension_folder(monkeypatch):
+    """The builds live where ``torch.utils.cpp_extension`` puts extensions (found without
+    importing it), or in ``$TORCH_EXTENSIONS_DIR``."""
+    from torch.utils.cpp_extension import get_default_build_root
+
+    monkeypatch.delenv("TORCH_EXTENSIONS_DIR", raising=False)
+    root = texture_kernel._cache_root()
+    assert os.path.dirname(root) == get_default_build_root()
+    assert os.path.basename(root).startswith(f"py{sys.version_info.major}")
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", "/some/where")
+    assert texture_kernel._cache_root() == "/some/where"

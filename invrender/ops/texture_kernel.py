@@ -94,10 +94,13 @@ def _cache_root() -> str:
     root = os.environ.get("TORCH_EXTENSIONS_DIR")
     if root:
         return root
-    from torch.utils.cpp_extension import get_default_build_root
+    # torch.utils.cpp_extension.get_default_build_root()'s folder, without importing that
+    # module (it imports setuptools: half a second of every start)
+    from torch._appdirs import user_cache_dir
 
     py = f"py{sys.version_info.major}{sys.version_info.minor}{getattr(sys, 'abiflags', '')}"
-    return os.path.join(get_default_build_root(), f"{py}_cpu")
+    return os.path.join(os.path.realpath(user_cache_dir(appname="torch_extensions")),
+                        f"{py}_cpu")
 
 
 def _build_name(flags: list[str], cpu: str | None) -> str:
