@@ -581,9 +581,10 @@ def test_operator_rows_select_rows_forward_and_backward():
 
 
 def test_operator_transpose_is_the_same_with_and_without_the_kernel(monkeypatch):
-    """The backward's transpose (built at first use): the kernel's counting sort and the
-    sort by column give the same matrix, for a row-major operator with repeated entries
-    and for a subset of its rows."""
+    """The operator's entries merged row by row in the kernel or by one sort, and the
+    backward's transpose (built at first use) by the kernel's counting sort or a sort by
+    column: the same matrices (to the rounding of summing repeated taps in another
+    order), for the whole operator and for a subset of its rows."""
     from invrender.ops.texture import mip_operator
 
     g = torch.Generator().manual_seed(4)
@@ -597,7 +598,7 @@ def test_operator_transpose_is_the_same_with_and_without_the_kernel(monkeypatch)
     with_kernel = transposes()
     monkeypatch.setattr(texture_kernel, "native_module", lambda: None)
     for got, want in zip(transposes(), with_kernel, strict=True):
-        torch.testing.assert_close(got, want, rtol=0, atol=0)
+        torch.testing.assert_close(got, want, rtol=0, atol=1e-15)
     op = mip_operator(uv, grad, (8, 8), wrap="repeat", max_anisotropy=4)
     torch.testing.assert_close(with_kernel[0], op.matrix.to_dense().T)
 

@@ -57,6 +57,14 @@ def _coalesce(rows: torch.Tensor, cols: torch.Tensor, values: torch.Tensor,
     return uniq // shape[1], uniq % shape[1], vals
 
 
+def _native(cols: torch.Tensor, values: torch.Tensor):
+    """The native extension where it handles these entries (CPU, float32 / float64
+    values), else None."""
+    if cols.device.type != "cpu" or values.dtype not in (torch.float32, torch.float64):
+        return None
+    return texture_kernel.native_module()
+
+
 def _csr_sorted(rows: torch.Tensor, cols: torch.Tensor, values: torch.Tensor,
                 shape: tuple[int, int]) -> torch.Tensor:
     """A CSR matrix from entries in row-major order, free of duplicates."""
@@ -70,22 +78,32 @@ class LinearOperator:
     differentiable with respect to its input (the transpose is built at the first
     backward and stored, so the backward is one sparse product too; an operator only
     read forward never sorts its entries by column). Duplicate ``(row, col)`` entries
-    are summed: merged here, or by the products where the entries come row-major
-    (``row_major``).
+    are summed.
 
     Args:
         rows, cols, values: ``[E]`` entries, in any order.
         matrix: the CSR of the entries where the caller has it (:meth:`rows`); the
             entries must then be its own: row-major.
-        row_major: the entries are in row-major order already (rows nondecreasing, a
-            row's entries in any order, duplicates allowed): no merging sort.
+        row_major: the entries are in row order already (rows nondecreasing, a row's
+            entries in any order): merged row by row in the native kernel instead of
+            one sort of all of them.
     """
 
     def __init__(self, rows: torch.Tensor, cols: torch.Tensor, values: torch.Tensor,
                  shape: tuple[int, int], matrix: torch.Tensor | None = None,
                  row_major: bool = False):
         self.shape = shape
-        if matrix is None and not row_major:
+        native = _native(cols, values) if matrix is None and row_major else None
+        if native is not None:
+            crow, cols, values = native.csr_merge_rows(
+                rows.long().contiguous(), cols.long().contiguous(), values.contiguous(),
+                shape[0])
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)
+                matrix = torch.sparse_csr_tensor(crow, cols, values, shape)
+            rows = torch.repeat_interleave(torch.arange(shape[0], device=crow.device),
+                                           crow.diff(), output_size=len(cols))
+        elif matrix is None:
             rows, cols, values = _coalesce(rows, cols, values, shape)
         with warnings.catch_warnings():  # "sparse CSR support is in beta"
             warnings.simplefilter("ignore", UserWarning)
@@ -100,9 +118,7 @@ class LinearOperator:
         if self._matrix_t is None:
             rows, cols, values = self._entries
             t_shape = (self.shape[1], self.shape[0])
-            native = texture_kernel.native_module() if (
-                cols.device.type == "cpu" and values.dtype in (torch.float32, torch.float64)
-            ) else None
+            native = _native(cols, values)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", UserWarning)
                 if native is not None:  # a counting sort, O(E)
@@ -143,7 +159,7 @@ class LinearOperator:
 
     @property
     def nnz(self) -> int:
-        """Stored entries (a row-major operator's may repeat a ``(row, col)``)."""
+        """Stored entries (after summing duplicates)."""
         return int(self.matrix.values().numel())
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
@@ -281,7 +297,7 @@ def mip_operator(uv: torch.Tensor, uv_grad: torch.Tensor | None, size: tuple[int
                                        filter, mip, wrap, max_anisotropy, lod_bias, lod,
                                        max_levels, len(mip_sizes((H, W), max_levels)))
         # every lookup has the same probes, whose samples are nondecreasing: the
-        # lookups' taps side by side per probe are the entries in row-major order
+        # lookups' taps side by side per probe are the entries in row order
         idx = torch.cat([e[1] for e in entries], 1).reshape(-1)
         wgt = torch.cat([e[2] for e in entries], 1).reshape(-1)
         taps = sum(e[1].shape[1] for e in entries)
