@@ -483,6 +483,27 @@ def test_move_to_keeps_the_texels_movable():
     assert torch.equal(after["albedo"][~where], before["albedo"][~where])
 
 
+def test_the_native_kernel_shades_the_default_fit_as_the_pytorch_one_does(dataset,
+                                                                         tmp_path):
+    """The default model's fit plans the native kernel (nothing to compile) and takes
+    the PyTorch kernel's steps, to rounding; ``fit.native`` off plans without it and
+    says why."""
+    from invrender.fit.plan import _native_why
+    from invrender.ops import texture_kernel
+
+    if not texture_kernel.available():
+        pytest.skip(f"native kernel unavailable: {texture_kernel._failed}")
+    native = Fitter(dataset, fit_config(steps=3), tmp_path / "native")
+    eager = Fitter(dataset, fit_config(steps=3, native=False), tmp_path / "eager")
+    assert native.native and not eager.native
+    assert native.run(progress=False)["compile_plan"].startswith("native: ")
+    assert native.kernel is None
+    assert eager.run(progress=False)["compile_plan"] == "eager: fit.compile is off"
+    assert _native_why(eager) == "fit.native is off"
+    for name, got in native.params().items():
+        torch.testing.assert_close(got, eager.params()[name], rtol=1e-3, atol=1e-4)
+
+
 def test_short_budgets_shade_eagerly_instead_of_compiling(dataset, tmp_path):
     """A cold compile stalls ~20 s of a 2-core machine: a fit with less than
     ``fit.compile_min_seconds`` of its budget left after the set-up does not start one

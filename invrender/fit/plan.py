@@ -146,9 +146,12 @@ def _native_why(f) -> str:
         return "the geometry is refined: the gradients reach it, not only the maps"
     if f.relief != "off":
         return "the relief's lookups move the light weights with the height"
+    if not texture_kernel.available():
+        return ("the native kernels are unavailable (no C++ compiler, a failed build, or "
+                "INVRENDER_TEXTURE_NATIVE=0): the PyTorch kernel shades")
     return (f"it shades lambert_ggx with a constant k_s in float32/64 on the CPU "
-            f"(here {f.material.model} on {f.device.type}"
-            + ("" if texture_kernel.available() else ", the kernel did not build") + ")")
+            f"(here {f.material.model} on {f.device.type}, "
+            f"{f.train.fixed.view_dir.dtype})")
 
 
 def write_plan(path: Path, entries: list[PlanEntry]) -> list[str]:
