@@ -485,23 +485,40 @@ def test_move_to_keeps_the_texels_movable():
 
 def test_the_native_kernel_shades_the_default_fit_as_the_pytorch_one_does(dataset,
                                                                          tmp_path):
-    """The default model's fit plans the native kernel (nothing to compile) and takes
-    the PyTorch kernel's steps, to rounding; ``fit.native`` off plans without it and
-    says why."""
+    """The default model's fit plans the native kernel (nothing to compile), and its
+    loss and gradients equal the PyTorch kernel's to rounding; ``fit.native`` off plans
+    without it and says why."""
     from invrender.fit.plan import _native_why
     from invrender.ops import texture_kernel
+    from invrender.render.core import eager_kernel
 
     if not texture_kernel.available():
         pytest.skip(f"native kernel unavailable: {texture_kernel._failed}")
-    native = Fitter(dataset, fit_config(steps=3), tmp_path / "native")
-    eager = Fitter(dataset, fit_config(steps=3, native=False), tmp_path / "eager")
-    assert native.native and not eager.native
-    assert native.run(progress=False)["compile_plan"].startswith("native: ")
-    assert native.kernel is None
-    assert eager.run(progress=False)["compile_plan"] == "eager: fit.compile is off"
-    assert _native_why(eager) == "fit.native is off"
-    for name, got in native.params().items():
-        torch.testing.assert_close(got, eager.params()[name], rtol=1e-3, atol=1e-4)
+    f = Fitter(dataset, fit_config(steps=2), tmp_path / "native")
+    assert f.native
+    params = [p for g in f.opt.param_groups for p in g["params"]]
+
+    def loss_and_grads():
+        loss = f.loss(f.params())
+        return loss.detach(), torch.autograd.grad(loss, params, allow_unused=True)
+
+    native = loss_and_grads()
+    f.kernel = eager_kernel
+    eager = loss_and_grads()
+    f.kernel = None
+    torch.testing.assert_close(native[0], eager[0], rtol=1e-5, atol=0)
+    assert sum(g is not None and bool(g.abs().max() > 0) for g in eager[1]) >= 3
+    for got, want in zip(native[1], eager[1], strict=True):
+        if want is None:
+            assert got is None
+            continue
+        scale = want.abs().max().clamp_min(1e-30)
+        torch.testing.assert_close(got / scale, want / scale, rtol=0, atol=1e-4)
+    assert f.run(progress=False)["compile_plan"].startswith("native: ")
+    assert f.kernel is None
+    off = Fitter(dataset, fit_config(steps=2, native=False), tmp_path / "eager")
+    assert not off.native and _native_why(off) == "fit.native is off"
+    assert off.run(progress=False)["compile_plan"] == "eager: fit.compile is off"
 
 
 def test_short_budgets_shade_eagerly_instead_of_compiling(dataset, tmp_path):
