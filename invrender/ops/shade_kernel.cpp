@@ -72,7 +72,7 @@ inline void load_point(const T* tex, const T* tan, const T* bit, const T* nrm, c
 // the backward needs.
 template <typename T>
 struct Lobe {
-  T h[3], ch, d, g1l, dg1l_dc, dg1l_da2, clc, value;
+  T h[3], ch, den, d, g1l, dg1l_dc, dg1l_da2, clc, value;  // den: GGX D's denominator
 };
 
 template <typename T>
@@ -81,17 +81,45 @@ inline void lobe(const Point<T>& p, const T* l, T cl, Lobe<T>& o) {
   const T sh = T(1) / std::sqrt(dot3(hr, hr) + T(NORM_EPS));
   for (int c = 0; c < 3; ++c) o.h[c] = hr[c] * sh;
   o.ch = dot3(p.n, o.h);
-  if (o.ch > T(0)) {
-    const T c2 = o.ch * o.ch;
-    const T rest = T(1) - c2;
-    const T den = (rest > T(0) ? rest : T(0)) + p.a2 * c2;
-    o.d = p.a2 / (T(M_PI) * den * den);
-  } else {
-    o.d = T(0);
-  }
+  const T c2 = o.ch * o.ch;
+  const T rest = T(1) - c2;
+  o.den = (rest > T(0) ? rest : T(0)) + p.a2 * c2;
+  o.d = o.ch > T(0) ? p.a2 / (T(M_PI) * o.den * o.den) : T(0);
   smith_g1(cl, p.a2, o.g1l, o.dg1l_dc, o.dg1l_da2);
   o.clc = cl > T(COS_EPS) ? cl : T(COS_EPS);
   o.value = o.d * o.g1l * p.g1v / (T(4) * o.clc * p.cvc);
+}
+
+// Calls visit(i, p) for every point i with its terms p loaded, the points split over
+// the threads.
+template <typename T, typename Visit>
+void each_point(const T* tex, const T* tan, const T* bit, const T* nrm, const T* view,
+                int64_t N, int64_t C, bool spec, Visit&& visit) {
+  at::parallel_for(0, N, 256, [&](int64_t i0, int64_t i1) {
+    Point<T> p;
+    for (int64_t i = i0; i < i1; ++i) {
+      load_point(tex + i * C, tan + 3 * i, bit + 3 * i, nrm + 3 * i, view + 3 * i, spec, p);
+      visit(i, p);
+    }
+  });
+}
+
+// Calls visit(j, l, e, cl, o) for every light sample j of point i (of L) that lights it
+// (a non-zero weight and n.l > 0; the caller checks n.v > 0), with its specular terms
+// in o where spec.
+template <typename T, typename Visit>
+inline void each_lit_sample(const Point<T>& p, const T* ldir, const T* lw, int64_t i,
+                            int64_t L, bool spec, Visit&& visit) {
+  Lobe<T> o;
+  for (int64_t j = 0; j < L; ++j) {
+    const T* l = ldir + (i * L + j) * 3;
+    const T* e = lw + (i * L + j) * 3;
+    if (e[0] == T(0) && e[1] == T(0) && e[2] == T(0)) continue;
+    const T cl = dot3(p.n, l);
+    if (!(cl > T(0))) continue;
+    if (spec) lobe(p, l, cl, o);
+    visit(j, l, e, cl, o);
+  }
 }
 
 template <typename T>
@@ -100,30 +128,17 @@ void forward_impl(const T* tex, const T* tan, const T* bit, const T* nrm, const 
                   int64_t K, T ks) {
   const bool spec = ks != T(0);
   const T fd = (T(1) - ks) * T(INV_PI);
-  at::parallel_for(0, N, 256, [&](int64_t i0, int64_t i1) {
-    Point<T> p;
-    Lobe<T> o;
-    for (int64_t i = i0; i < i1; ++i) {
-      const T* t = tex + i * C;
-      load_point(t, tan + 3 * i, bit + 3 * i, nrm + 3 * i, view + 3 * i, spec, p);
-      T* y = out + i * F * 3;
-      for (int64_t q = 0; q < F * 3; ++q) y[q] = T(0);
-      if (!(p.cv > T(0))) continue;
-      for (int64_t j = 0; j < F * K; ++j) {
-        const T* l = ldir + (i * F * K + j) * 3;
-        const T* e = lw + (i * F * K + j) * 3;
-        if (e[0] == T(0) && e[1] == T(0) && e[2] == T(0)) continue;
-        const T cl = dot3(p.n, l);
-        if (!(cl > T(0))) continue;
-        T s = T(0);
-        if (spec) {
-          lobe(p, l, cl, o);
-          s = ks * o.value;
-        }
-        T* yf = y + (j / K) * 3;
-        for (int c = 0; c < 3; ++c) yf[c] += (t[c] * fd + s) * e[c] * cl;
-      }
-    }
+  each_point(tex, tan, bit, nrm, view, N, C, spec, [&](int64_t i, const Point<T>& p) {
+    const T* t = tex + i * C;
+    T* y = out + i * F * 3;
+    for (int64_t q = 0; q < F * 3; ++q) y[q] = T(0);
+    if (!(p.cv > T(0))) return;
+    each_lit_sample(p, ldir, lw, i, F * K, spec,
+                    [&](int64_t j, const T*, const T* e, T cl, const Lobe<T>& o) {
+      const T s = spec ? ks * o.value : T(0);
+      T* yf = y + (j / K) * 3;
+      for (int c = 0; c < 3; ++c) yf[c] += (t[c] * fd + s) * e[c] * cl;
+    });
   });
 }
 
@@ -133,80 +148,61 @@ void backward_impl(const T* tex, const T* tan, const T* bit, const T* nrm, const
                    int64_t F, int64_t K, T ks) {
   const bool spec = ks != T(0);
   const T fd = (T(1) - ks) * T(INV_PI);
-  at::parallel_for(0, N, 256, [&](int64_t i0, int64_t i1) {
-    Point<T> p;
-    Lobe<T> o;
-    for (int64_t i = i0; i < i1; ++i) {
-      const T* t = tex + i * C;
-      T* gt = gtex + i * C;
-      for (int64_t q = 0; q < C; ++q) gt[q] = T(0);
-      load_point(t, tan + 3 * i, bit + 3 * i, nrm + 3 * i, view + 3 * i, spec, p);
-      if (!(p.cv > T(0))) continue;
-      const T* g = gout + i * F * 3;
-      T ga[3] = {0, 0, 0}, gn[3] = {0, 0, 0};
-      T ga2 = 0, gcv = 0, gg1v = 0;
-      for (int64_t j = 0; j < F * K; ++j) {
-        const T* l = ldir + (i * F * K + j) * 3;
-        const T* e = lw + (i * F * K + j) * 3;
-        if (e[0] == T(0) && e[1] == T(0) && e[2] == T(0)) continue;
-        const T cl = dot3(p.n, l);
-        if (!(cl > T(0))) continue;
-        const T* gf = g + (j / K) * 3;
-        T s = T(0);
-        if (spec) {
-          lobe(p, l, cl, o);
-          s = ks * o.value;
-        }
-        T gcl = T(0), gspec = T(0);
-        for (int c = 0; c < 3; ++c) {
-          const T ge = gf[c] * e[c];
-          ga[c] += ge * cl * fd;
-          gcl += ge * (t[c] * fd + s);  // the cosine factor
-          gspec += ge * cl * ks;
-        }
-        if (spec && gspec != T(0)) {
-          const T inv4 = T(1) / (T(4) * o.clc * p.cvc);
-          const T value = o.value;
-          if (cl >= T(COS_EPS)) gcl -= gspec * value / o.clc;
-          if (p.cv >= T(COS_EPS)) gcv -= gspec * value / p.cvc;
-          const T gd = gspec * o.g1l * p.g1v * inv4;
-          const T gg1l = gspec * o.d * p.g1v * inv4;
-          gg1v += gspec * o.d * o.g1l * inv4;
-          gcl += gg1l * o.dg1l_dc;
-          ga2 += gg1l * o.dg1l_da2;
-          if (o.ch > T(0) && gd != T(0)) {
-            const T c2 = o.ch * o.ch;
-            const T rest = T(1) - c2;
-            const T den = (rest > T(0) ? rest : T(0)) + p.a2 * c2;
-            const T inv3 = T(1) / (T(M_PI) * den * den * den);
-            ga2 += gd * (den - T(2) * p.a2 * c2) * inv3;
-            const T dden_dc2 = (rest >= T(0) ? -T(1) : T(0)) + p.a2;
-            const T gch = gd * (-T(2) * p.a2 * inv3) * dden_dc2 * T(2) * o.ch;
-            for (int c = 0; c < 3; ++c) gn[c] += gch * o.h[c];
-          }
-        }
-        for (int c = 0; c < 3; ++c) gn[c] += gcl * l[c];
+  each_point(tex, tan, bit, nrm, view, N, C, spec, [&](int64_t i, const Point<T>& p) {
+    const T* t = tex + i * C;
+    T* gt = gtex + i * C;
+    for (int64_t q = 0; q < C; ++q) gt[q] = T(0);
+    if (!(p.cv > T(0))) return;
+    const T* g = gout + i * F * 3;
+    T ga[3] = {0, 0, 0}, gn[3] = {0, 0, 0};
+    T ga2 = 0, gcv = 0, gg1v = 0;
+    each_lit_sample(p, ldir, lw, i, F * K, spec,
+                    [&](int64_t j, const T* l, const T* e, T cl, const Lobe<T>& o) {
+      const T* gf = g + (j / K) * 3;
+      const T s = spec ? ks * o.value : T(0);
+      T gcl = T(0), gspec = T(0);
+      for (int c = 0; c < 3; ++c) {
+        const T ge = gf[c] * e[c];
+        ga[c] += ge * cl * fd;
+        gcl += ge * (t[c] * fd + s);  // the cosine factor
+        gspec += ge * cl * ks;
       }
-      if (spec) {
-        gcv += gg1v * p.dg1v_dc;
-        ga2 += gg1v * p.dg1v_da2;
+      if (spec && gspec != T(0)) {
+        const T inv4 = T(1) / (T(4) * o.clc * p.cvc);
+        const T value = o.value;
+        if (cl >= T(COS_EPS)) gcl -= gspec * value / o.clc;
+        if (p.cv >= T(COS_EPS)) gcv -= gspec * value / p.cvc;
+        const T gd = gspec * o.g1l * p.g1v * inv4;
+        const T gg1l = gspec * o.d * p.g1v * inv4;
+        gg1v += gspec * o.d * o.g1l * inv4;
+        gcl += gg1l * o.dg1l_dc;
+        ga2 += gg1l * o.dg1l_da2;
+        if (o.ch > T(0) && gd != T(0)) {
+          const T c2 = o.ch * o.ch;
+          const T inv3 = T(1) / (T(M_PI) * o.den * o.den * o.den);
+          ga2 += gd * (o.den - T(2) * p.a2 * c2) * inv3;
+          const T dden_dc2 = (T(1) - c2 >= T(0) ? -T(1) : T(0)) + p.a2;
+          const T gch = gd * (-T(2) * p.a2 * inv3) * dden_dc2 * T(2) * o.ch;
+          for (int c = 0; c < 3; ++c) gn[c] += gch * o.h[c];
+        }
       }
-      for (int c = 0; c < 3; ++c) gn[c] += gcv * p.v[c];
-      for (int c = 0; c < 3; ++c) gt[c] = ga[c];
-      // a2 = alpha^2, alpha = max(r^2, ALPHA_MIN)
-      if (spec && p.r * p.r >= T(ALPHA_MIN)) gt[3] = ga2 * T(2) * p.alpha * T(2) * p.r;
-      // n = w s2 (safe_normalize), w = u0 T + u1 B + u2 N, u = nt s1 (safe_normalize)
-      const T wg = dot3(p.w, gn);
-      T gw[3];
-      for (int c = 0; c < 3; ++c) gw[c] = p.s2 * gn[c] - p.w[c] * p.s2 * p.s2 * p.s2 * wg;
-      const T* tn = tan + 3 * i;
-      const T* bn = bit + 3 * i;
-      const T* nn = nrm + 3 * i;
-      T gu[3] = {dot3(gw, tn), dot3(gw, bn), dot3(gw, nn)};
-      const T ug = dot3(p.nt, gu);
-      for (int c = 0; c < 3; ++c)
-        gt[4 + c] = p.s1 * gu[c] - p.nt[c] * p.s1 * p.s1 * p.s1 * ug;
+      for (int c = 0; c < 3; ++c) gn[c] += gcl * l[c];
+    });
+    if (spec) {
+      gcv += gg1v * p.dg1v_dc;
+      ga2 += gg1v * p.dg1v_da2;
     }
+    for (int c = 0; c < 3; ++c) gn[c] += gcv * p.v[c];
+    for (int c = 0; c < 3; ++c) gt[c] = ga[c];
+    // a2 = alpha^2, alpha = max(r^2, ALPHA_MIN)
+    if (spec && p.r * p.r >= T(ALPHA_MIN)) gt[3] = ga2 * T(2) * p.alpha * T(2) * p.r;
+    // n = w s2 (safe_normalize), w = u0 T + u1 B + u2 N, u = nt s1 (safe_normalize)
+    const T wg = dot3(p.w, gn);
+    T gw[3];
+    for (int c = 0; c < 3; ++c) gw[c] = p.s2 * gn[c] - p.w[c] * p.s2 * p.s2 * p.s2 * wg;
+    T gu[3] = {dot3(gw, tan + 3 * i), dot3(gw, bit + 3 * i), dot3(gw, nrm + 3 * i)};
+    const T ug = dot3(p.nt, gu);
+    for (int c = 0; c < 3; ++c) gt[4 + c] = p.s1 * gu[c] - p.nt[c] * p.s1 * p.s1 * p.s1 * ug;
   });
 }
 
