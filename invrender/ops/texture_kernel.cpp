@@ -526,37 +526,39 @@ std::vector<torch::Tensor> sample_backward(
   return res;
 }
 
-// The transpose of a sparse matrix's entries (rows, cols, values, each [E]) as CSR
-// entries of the transpose: (crow_t [n_cols + 1], their rows [E], values [E]), ordered by
-// column and, within a column, in the entries' order (a stable counting sort).
-std::vector<torch::Tensor> csr_transpose(torch::Tensor rows, torch::Tensor cols,
+// The transpose of a CSR matrix (crow [n_rows + 1], cols [E], values [E]) as CSR:
+// (crow_t [n_cols + 1], its columns = the rows [E], values [E]), ordered by column and,
+// within a column, by row (a counting sort, O(E)).
+std::vector<torch::Tensor> csr_transpose(torch::Tensor crow, torch::Tensor cols,
                                          torch::Tensor values, int64_t n_cols) {
-  TORCH_CHECK(rows.dtype() == torch::kInt64 && cols.dtype() == torch::kInt64,
-              "csr_transpose: int64 rows and cols");
-  const int64_t E = cols.numel();
-  auto crow = torch::zeros({n_cols + 1}, rows.options());
-  auto out_rows = torch::empty({E}, rows.options());
+  TORCH_CHECK(crow.dtype() == torch::kInt64 && cols.dtype() == torch::kInt64,
+              "csr_transpose: int64 crow and cols");
+  const int64_t n_rows = crow.numel() - 1, E = cols.numel();
+  auto crow_t = torch::zeros({n_cols + 1}, crow.options());
+  auto out_rows = torch::empty({E}, crow.options());
   auto out_values = torch::empty({E}, values.options());
-  const int64_t* r = rows.data_ptr<int64_t>();
+  const int64_t* cr = crow.data_ptr<int64_t>();
   const int64_t* c = cols.data_ptr<int64_t>();
-  int64_t* cr = crow.data_ptr<int64_t>();
+  int64_t* ct = crow_t.data_ptr<int64_t>();
   int64_t* orow = out_rows.data_ptr<int64_t>();
+  TORCH_CHECK(cr[n_rows] == E, "csr_transpose: crow does not end at the entry count");
   for (int64_t e = 0; e < E; ++e) {
     TORCH_CHECK(c[e] >= 0 && c[e] < n_cols, "csr_transpose: column out of range");
-    ++cr[c[e] + 1];
+    ++ct[c[e] + 1];
   }
-  for (int64_t j = 0; j < n_cols; ++j) cr[j + 1] += cr[j];
-  std::vector<int64_t> next(cr, cr + n_cols);
+  for (int64_t j = 0; j < n_cols; ++j) ct[j + 1] += ct[j];
+  std::vector<int64_t> next(ct, ct + n_cols);
   AT_DISPATCH_FLOATING_TYPES(values.scalar_type(), "csr_transpose", [&] {
     const scalar_t* v = values.data_ptr<scalar_t>();
     scalar_t* ov = out_values.data_ptr<scalar_t>();
-    for (int64_t e = 0; e < E; ++e) {
-      const int64_t pos = next[c[e]]++;
-      orow[pos] = r[e];
-      ov[pos] = v[e];
-    }
+    for (int64_t r = 0; r < n_rows; ++r)
+      for (int64_t e = cr[r]; e < cr[r + 1]; ++e) {
+        const int64_t pos = next[c[e]]++;
+        orow[pos] = r;
+        ov[pos] = v[e];
+      }
   });
-  return {crow, out_rows, out_values};
+  return {crow_t, out_rows, out_values};
 }
 
 // Entries in row order (rows [E] nondecreasing in [0, n_rows), a row's entries in any

@@ -81,57 +81,58 @@ class LinearOperator:
     are summed.
 
     Args:
-        rows, cols, values: ``[E]`` entries, in any order.
-        matrix: the CSR of the entries where the caller has it (:meth:`rows`); the
-            entries must then be its own: row-major.
+        rows, cols, values: ``[E]`` entries, in any order (:meth:`from_csr` takes a CSR
+            matrix as it is).
         row_major: the entries are in row order already (rows nondecreasing, a row's
             entries in any order): merged row by row in the native kernel instead of
             one sort of all of them.
     """
 
     def __init__(self, rows: torch.Tensor, cols: torch.Tensor, values: torch.Tensor,
-                 shape: tuple[int, int], matrix: torch.Tensor | None = None,
-                 row_major: bool = False):
+                 shape: tuple[int, int], row_major: bool = False):
         self.shape = shape
-        native = _native(cols, values) if matrix is None and row_major else None
-        if native is not None:
-            crow, cols, values = native.csr_merge_rows(
-                rows.long().contiguous(), cols.long().contiguous(), values.contiguous(),
-                shape[0])
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", UserWarning)
-                matrix = torch.sparse_csr_tensor(crow, cols, values, shape)
-            rows = torch.repeat_interleave(torch.arange(shape[0], device=crow.device),
-                                           crow.diff(), output_size=len(cols))
-        elif matrix is None:
-            rows, cols, values = _coalesce(rows, cols, values, shape)
+        native = _native(cols, values) if row_major else None
         with warnings.catch_warnings():  # "sparse CSR support is in beta"
             warnings.simplefilter("ignore", UserWarning)
-            self.matrix = (_csr_sorted(rows, cols, values, shape) if matrix is None
-                           else matrix)
-        self._entries: tuple[torch.Tensor, ...] | None = (rows, cols, values)
+            if native is not None:
+                crow, cols, values = native.csr_merge_rows(
+                    rows.long().contiguous(), cols.long().contiguous(), values.contiguous(),
+                    shape[0])
+                self.matrix = torch.sparse_csr_tensor(crow, cols, values, shape)
+            else:
+                self.matrix = _csr_sorted(*_coalesce(rows, cols, values, shape), shape)
         self._matrix_t: torch.Tensor | None = None
+
+    @classmethod
+    def from_csr(cls, matrix: torch.Tensor) -> LinearOperator:
+        """The operator of a CSR ``matrix`` (rows in order, free of duplicates)."""
+        op = cls.__new__(cls)
+        op.shape, op.matrix, op._matrix_t = tuple(matrix.shape), matrix, None
+        return op
 
     @property
     def matrix_t(self) -> torch.Tensor:
-        """The transpose (CSR), built on first use."""
+        """The transpose (CSR), built from :attr:`matrix` on first use."""
         if self._matrix_t is None:
-            rows, cols, values = self._entries
+            m = self.matrix
+            crow, cols, values = m.crow_indices(), m.col_indices(), m.values()
             t_shape = (self.shape[1], self.shape[0])
             native = _native(cols, values)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", UserWarning)
                 if native is not None:  # a counting sort, O(E)
-                    crow, t_cols, t_values = native.csr_transpose(
-                        rows.long().contiguous(), cols.long().contiguous(),
+                    crow_t, t_cols, t_values = native.csr_transpose(
+                        crow.long().contiguous(), cols.long().contiguous(),
                         values.contiguous(), self.shape[1])
-                    m_t = torch.sparse_csr_tensor(crow, t_cols, t_values, t_shape)
+                    self._matrix_t = torch.sparse_csr_tensor(crow_t, t_cols, t_values,
+                                                             t_shape)
                 else:  # a stable sort by column keeps each column's rows in order
+                    rows = torch.repeat_interleave(
+                        torch.arange(self.shape[0], device=crow.device), crow.diff(),
+                        output_size=len(cols))
                     cols_t, by_col = torch.sort(cols, stable=True)
-                    m_t = _csr_sorted(cols_t, rows.index_select(0, by_col),
-                                      values.index_select(0, by_col), t_shape)
-            self._matrix_t = m_t.to(dtype=self.matrix.dtype, device=self.matrix.device)
-            self._entries = None
+                    self._matrix_t = _csr_sorted(cols_t, rows.index_select(0, by_col),
+                                                 values.index_select(0, by_col), t_shape)
         return self._matrix_t
 
     def rows(self, index: torch.Tensor) -> LinearOperator:
@@ -148,14 +149,12 @@ class LinearOperator:
         offset = torch.repeat_interleave(crow[index] - new_crow[:-1], counts,
                                          output_size=total)
         entry = torch.arange(total, device=crow.device) + offset
-        new_rows = torch.repeat_interleave(torch.arange(len(index), device=crow.device),
-                                           counts, output_size=total)
         cols, vals = col.index_select(0, entry), val.index_select(0, entry)
         shape = (len(index), self.shape[1])
         with warnings.catch_warnings():  # rows stay sorted and free of duplicates
             warnings.simplefilter("ignore", UserWarning)
-            matrix = torch.sparse_csr_tensor(new_crow, cols, vals, shape)
-        return LinearOperator(new_rows, cols, vals, shape, matrix)
+            return LinearOperator.from_csr(torch.sparse_csr_tensor(new_crow, cols, vals,
+                                                                   shape))
 
     @property
     def nnz(self) -> int:
