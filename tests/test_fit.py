@@ -488,7 +488,6 @@ def test_the_native_kernel_shades_the_default_fit_as_the_pytorch_one_does(datase
     """The default model's fit plans the native kernel (nothing to compile), and its
     loss and gradients equal the PyTorch kernel's to rounding; ``fit.native`` off plans
     without it and says why."""
-    from invrender.fit.plan import _native_why
     from invrender.ops import texture_kernel
     from invrender.render.core import eager_kernel
 
@@ -517,7 +516,7 @@ def test_the_native_kernel_shades_the_default_fit_as_the_pytorch_one_does(datase
     assert f.run(progress=False)["compile_plan"].startswith("native: ")
     assert f.kernel is None
     off = Fitter(dataset, fit_config(steps=2, native=False), tmp_path / "eager")
-    assert not off.native and _native_why(off) == "fit.native is off"
+    assert not off.native and off.native_why == "fit.native is off"
     assert off.run(progress=False)["compile_plan"] == "eager: fit.compile is off"
 
 

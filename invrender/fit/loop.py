@@ -56,7 +56,7 @@ from invrender.fit.plan import (
     height_held,
     lobe_held,
     lobe_unconstrained,
-    native_planned,
+    native_plan,
     use_lit_entries,
     write_plan,
 )
@@ -151,7 +151,7 @@ class Fitter:
         self._init_optimizer()
         self.batches = self._pixel_batches()
         self.kernel: Kernel | None = None  # the steps' shading kernel (run()); None: native
-        self.native = native_planned(self)
+        self.native, self.native_why = native_plan(self)
         self.compile_plan = ""  # set by run(): "compiled" or why not
         self.hold = LobeHold()
         self.compiled_from_step: int | None = None

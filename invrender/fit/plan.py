@@ -22,7 +22,7 @@ from invrender.render.native import native_applies
 from invrender.shading.models import Material
 
 __all__ = ["PlanEntry", "LIT_FRACTION", "lobe_held", "lobe_unconstrained", "height_held",
-           "use_lit_entries", "native_planned", "fit_plan", "write_plan"]
+           "use_lit_entries", "native_plan", "fit_plan", "write_plan"]
 
 #: Shade only the lit entries where at most this share of the light table is lit. A
 #: lit entry costs about 1.3–1.4× a dense one (its gathers, and the scatter into pixels
@@ -123,35 +123,29 @@ def fit_plan(fitter: Any) -> list[PlanEntry]:
         "the geometry or cameras are refined: the train cameras are rasterized every step"
         if f.refine is not None else
         f"fixed geometry: {f.train.cameras} train cameras rasterized once")))
-    entries.append(PlanEntry("native_kernel", f.native, _native_why(f)))
+    entries.append(PlanEntry("native_kernel", f.native, f.native_why))
     entries.append(PlanEntry("compile", f.compile_plan == "compiled", f.compile_plan))
     return entries
 
 
-def native_planned(f) -> bool:
-    """Whether the fused native kernel shades fitter ``f``'s steps: ``fit.native``, fixed
-    geometry, no relief, and a model, device and dtype it handles."""
-    return (f.cfg.native and f.refine is None and f.relief == "off"
-            and native_applies(f.material.model, dict(f.material.constants), f.device,
-                               f.train.fixed.view_dir.dtype))
-
-
-def _native_why(f) -> str:
-    """Why the fused native kernel shades fitter ``f``'s steps, or why not."""
-    if f.native:
-        return "the fused CPU kernel shades the steps (forward and analytic backward)"
+def native_plan(f) -> tuple[bool, str]:
+    """Whether the fused native kernel shades fitter ``f``'s steps, and why or why not:
+    ``fit.native``, fixed geometry, no relief, and a model, device and dtype it
+    handles."""
     if not f.cfg.native:
-        return "fit.native is off"
+        return False, "fit.native is off"
     if f.refine is not None:
-        return "the geometry is refined: the gradients reach it, not only the maps"
+        return False, "the geometry is refined: the gradients reach it, not only the maps"
     if f.relief != "off":
-        return "the relief's lookups move the light weights with the height"
+        return False, "the relief's lookups move the light weights with the height"
+    dtype = f.train.fixed.view_dir.dtype
+    if native_applies(f.material.model, dict(f.material.constants), f.device, dtype):
+        return True, "the fused CPU kernel shades the steps (forward and analytic backward)"
     if not texture_kernel.available():
-        return ("the native kernels are unavailable (no C++ compiler, a failed build, or "
-                "INVRENDER_TEXTURE_NATIVE=0): the PyTorch kernel shades")
-    return (f"it shades lambert_ggx with a constant k_s in float32/64 on the CPU "
-            f"(here {f.material.model} on {f.device.type}, "
-            f"{f.train.fixed.view_dir.dtype})")
+        return False, ("the native kernels are unavailable (no C++ compiler, a failed "
+                       "build, or INVRENDER_TEXTURE_NATIVE=0): the PyTorch kernel shades")
+    return False, (f"it shades lambert_ggx with a constant k_s in float32/64 on the CPU "
+                   f"(here {f.material.model} on {f.device.type}, {dtype})")
 
 
 def write_plan(path: Path, entries: list[PlanEntry]) -> list[str]:
