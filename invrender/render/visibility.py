@@ -24,6 +24,9 @@ __all__ = ["can_self_shadow", "RayOccluder", "occluder_for"]
 
 _RAY_CHUNK = 1 << 22
 _BRUTE_CHUNK = 1 << 24  # ray-triangle pairs per chunk of the PyTorch fallback
+# vertex-face pairs above which can_self_shadow tests the convex hull's vertices only
+# (below, testing them all is faster than importing scipy and building the hull)
+_HULL_ABOVE = 1 << 25
 
 
 def can_self_shadow(mesh: Mesh, rel_tol: float = 1e-5) -> bool:
@@ -35,12 +38,14 @@ def can_self_shadow(mesh: Mesh, rel_tol: float = 1e-5) -> bool:
     if len(f) == 0:
         return False
     scale = float((p.max(0).values - p.min(0).values).norm()) or 1.0
-    try:
-        from scipy.spatial import ConvexHull
+    cand = p
+    if len(p) * len(f) > _HULL_ABOVE:  # only the convex hull's vertices can lie in front
+        try:
+            from scipy.spatial import ConvexHull
 
-        cand = p[torch.from_numpy(ConvexHull(p.numpy()).vertices)]
-    except Exception:  # flat or degenerate point sets: test every vertex
-        cand = p
+            cand = p[torch.from_numpy(ConvexHull(p.numpy()).vertices)]
+        except Exception:  # flat or degenerate point sets: test every vertex
+            pass
     # degenerate faces (a UV sphere's pole triangles have two corners at the pole) bound
     # no plane and block nothing: their normalized cross products are rounding noise
     e1, e2 = p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]]
