@@ -9,6 +9,7 @@ import torch
 import trimesh
 from scipy.spatial import Delaunay
 
+from invrender.ops import raster
 from invrender.ops.raster import Rasterization, interpolate, rasterize
 from invrender.scene import Camera, look_at
 from invrender.scene.camera import pixel_rays
@@ -144,6 +145,46 @@ def test_depth_ties_go_to_the_lower_index():
     tris = torch.tensor([[3, 4, 5], [0, 1, 2]])
     rast, ref_id = assert_matches_reference(clip, tris, H, W)
     assert (ref_id[ref_id >= 0] == 0).all() and (ref_id >= 0).sum() > 10
+
+
+@pytest.mark.parametrize("scene", ["soup", "grid", "grid near-ties"])
+def test_native_coverage_equals_the_pytorch_spans(scene, monkeypatch):
+    """The native extension's coverage loop (``raster_kernel.cpp``) and the PyTorch spans
+    give the same buffers bit for bit, over several views at once."""
+    if raster._coverage_kernel() is None:
+        pytest.skip("the native extension is unavailable (no compiler)")
+    if scene == "soup":
+        H = W = 72
+        tris = random_soup(0, 300, H, W)[1]
+        clip = torch.stack([random_soup(seed, 300, H, W)[0] for seed in (7, 8, 9)])
+    else:
+        H = W = 64 if scene == "grid" else 61
+        parts = [grid_mesh(12, 5, seed, H) for seed in (1, 2)]
+        clip, tris = torch.stack([c for c, _ in parts]), parts[0][1]
+    native = rasterize(clip, tris, (H, W))
+    monkeypatch.setattr(raster, "_coverage_kernel", lambda: None)
+    spans = rasterize(clip, tris, (H, W))
+    assert int(native.mask.sum()) > H * W // 4
+    assert torch.equal(native.tri_id, spans.tri_id)
+    for name in ("bary", "depth", "bary_grad"):
+        assert torch.equal(getattr(native, name), getattr(spans, name)), name
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_native_barycentrics_equal_the_differentiable_ones(dtype):
+    """Without a gradient to the clip coordinates the barycentrics, depth and their
+    screen derivatives come from the native loop: the same values as the PyTorch
+    expressions that carry the gradient, bit for bit, in float32 and float64."""
+    if raster._coverage_kernel() is None:
+        pytest.skip("the native extension is unavailable (no compiler)")
+    H, W = 50, 70  # not powers of two: the pixel-to-NDC factors round
+    clip = torch.stack([random_soup(seed, 200, H, W)[0] for seed in (3, 4)]).to(dtype)
+    tris = random_soup(3, 200, H, W)[1]
+    native = rasterize(clip, tris, (H, W))
+    traced = rasterize(clip.clone().requires_grad_(True), tris, (H, W))
+    assert traced.bary.requires_grad and not native.bary.requires_grad
+    for name in ("bary", "depth", "bary_grad"):
+        assert torch.equal(getattr(native, name), getattr(traced, name).detach()), name
 
 
 def closed_mesh_clip(mesh: trimesh.Trimesh, eye, size: int):

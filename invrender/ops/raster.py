@@ -21,10 +21,10 @@ projection whose near plane is not in front of the eye produces one) is dropped.
 The search is binned per triangle and per row: every triangle is cut into the pixel
 rows its bounding box spans, each row's span of candidate pixels comes from the three
 edges' intersections with the row (one pixel of slack each side), and the candidates
-are tested exactly and depth-tested with scatter reductions. All of it runs on flat
-tensors over every view and triangle at once, in chunks whose size is bounded (faces,
-rows and candidate pixels), so memory stays bounded for any mesh and resolution; there
-is no Python loop over pixels or faces.
+are tested exactly and depth-tested with scatter reductions, on flat tensors over every
+view and triangle at once in bounded chunks (no Python loop over pixels or faces). On
+the CPU the native extension runs the same tests, and the barycentrics where no
+gradient is asked for, in C++ loops (``raster_kernel.cpp``): the same buffers, bit for bit.
 
 Barycentrics are perspective-correct, computed from homogeneous clip coordinates
 (valid for clipped triangles too), and differentiable with respect to ``clip_pos`` for
@@ -215,20 +215,40 @@ def _raster_prims(sx: torch.Tensor, sy: torch.Tensor, sz: torch.Tensor, base: to
     gy = (ex1 * ez2 - ex2 * ez1) / det
     z_at0 = sz[:, 0] - gx * sx[:, 0] - gy * sy[:, 0]  # z at the screen origin
     own_f = own.to(sx.dtype)
+    kernel = _coverage_kernel() if zbuf.device.type == "cpu" else None
+    if kernel is not None:  # the same tests in one loop (raster_kernel.cpp)
+        kernel.raster_coverage(torch.stack([y_lo, y_hi, x_lo, x_hi], 1).contiguous(),
+                               torch.stack([gx, gy, z_at0], 1).contiguous(),
+                               torch.stack([sdx, sdy, ox, oy, own_f], 2).contiguous(),
+                               torch.stack([base, face], 1).long().contiguous(), width,
+                               zbuf, tbuf)
+        return
+    _raster_buckets(y_lo, y_hi, (x_lo, x_hi, sdx, oy, sdy, ox, inv, own_f, gx, gy, z_at0,
+                                 base, face), width, _Pending(zbuf, tbuf))
+
+
+def _raster_buckets(y_lo: torch.Tensor, y_hi: torch.Tensor, per_prim: tuple, width: int,
+                    pending: _Pending) -> None:
+    """The PyTorch spans: :func:`_raster_rows` over the primitives bucketed by the power
+    of two above their row count (``per_prim``: its per-primitive arguments after
+    ``y_lo``), each bucket worked on as a dense ``[P_b, h_b]`` block."""
     height_of = (y_hi - y_lo + 1).long()
-    # Primitives bucketed by the power of two above their row count: each bucket is
-    # worked on as a dense [P_b, h_b] block, per-primitive values broadcast along rows.
     bucket = torch.ceil(torch.log2(height_of.to(torch.float64))).long()
-    pending = _Pending(zbuf, tbuf)
     for lb in torch.unique(bucket).tolist():
         hb = 1 << int(lb)
         members = torch.nonzero(bucket == lb).squeeze(1)
         per_chunk = max(1, _ROW_BUDGET // hb)
         for m0 in range(0, members.numel(), per_chunk):
-            ids = members[m0:m0 + per_chunk]
-            _raster_rows(ids, hb, height_of, y_lo, x_lo, x_hi, sdx, oy, sdy, ox, inv, own_f,
-                         gx, gy, z_at0, base, face, width, pending)
+            _raster_rows(members[m0:m0 + per_chunk], hb, height_of, y_lo, *per_prim, width,
+                         pending)
     pending.flush()
+
+
+def _coverage_kernel():
+    """The native loops of ``raster_kernel.cpp`` (texture_kernel's extension) or None."""
+    from invrender.ops import texture_kernel
+
+    return texture_kernel.native_module()
 
 
 class _Pending:
@@ -425,6 +445,14 @@ def _bary_with_grad(clip: torch.Tensor, tris: torch.Tensor, tri_id: torch.Tensor
     cy = (w[:, i1] * x[:, i2] - x[:, i1] * w[:, i2]).t().contiguous()
     cz = (x[:, i1] * y[:, i2] - y[:, i1] * x[:, i2]).t().contiguous()
     wt = w.t().contiguous()
+    kernel = (_coverage_kernel() if clip.device.type == "cpu"
+              and clip.dtype in (torch.float32, torch.float64)
+              and not (clip.requires_grad and torch.is_grad_enabled()) else None)
+    if kernel is not None:  # forward only: the same expressions in one loop
+        out = clip.new_zeros(n, 2), clip.new_zeros(n), clip.new_zeros(n, 4)
+        kernel.raster_barycentrics(covered, inv.contiguous(), cx, cy, cz, wt, height, width,
+                                   *out)
+        return out
     parts = []
     for c0 in range(0, covered.numel(), _INTERP_CHUNK):
         sl = slice(c0, c0 + _INTERP_CHUNK)

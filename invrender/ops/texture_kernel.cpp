@@ -635,6 +635,14 @@ torch::Tensor shade_backward(torch::Tensor texels, torch::Tensor tangent,
                              torch::Tensor bitangent, torch::Tensor normal, torch::Tensor view,
                              torch::Tensor ldir, torch::Tensor lw, torch::Tensor grad_out,
                              int64_t F, int64_t K, double ks);
+// The rasterizer's coverage, depth test and barycentrics of raster_kernel.cpp.
+void raster_coverage(torch::Tensor box, torch::Tensor depth, torch::Tensor edges,
+                     torch::Tensor ids, int64_t width, torch::Tensor zbuf,
+                     torch::Tensor tbuf);
+void raster_barycentrics(torch::Tensor covered, torch::Tensor inv, torch::Tensor cx,
+                         torch::Tensor cy, torch::Tensor cz, torch::Tensor wt,
+                         int64_t height, int64_t width, torch::Tensor b,
+                         torch::Tensor depth, torch::Tensor grad);
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("shade_forward", torch::wrap_pybind_function(shade_forward), "shade_forward");
@@ -644,4 +652,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("box2x2", torch::wrap_pybind_function(box2x2), "box2x2");
   m.def("csr_transpose", torch::wrap_pybind_function(csr_transpose), "csr_transpose");
   m.def("csr_merge_rows", torch::wrap_pybind_function(csr_merge_rows), "csr_merge_rows");
+  m.def("raster_coverage", torch::wrap_pybind_function(raster_coverage), "raster_coverage");
+  m.def("raster_barycentrics", torch::wrap_pybind_function(raster_barycentrics),
+        "raster_barycentrics");
 }

@@ -66,8 +66,10 @@ WRAP_CODE = {"repeat": 0, "mirror": 1, "clamp": 2, "border": 3}
 LOD_CODE = {"gl": 1, "area": 2, "given": 3}  # 0: no λ (level 0 only)
 
 _HERE = os.path.dirname(os.path.abspath(__file__))
-# the texture sampler and the shading core (invrender.render.native): one extension
-_SOURCES = tuple(os.path.join(_HERE, f) for f in ("texture_kernel.cpp", "shade_kernel.cpp"))
+# the texture sampler, the shading core (invrender.render.native) and the rasterizer's
+# coverage (invrender.ops.raster): one extension
+_SOURCES = tuple(os.path.join(_HERE, f)
+                 for f in ("texture_kernel.cpp", "shade_kernel.cpp", "raster_kernel.cpp"))
 _PREFIX = "invrender_texture_kernel"
 _LIB_EXT = ".pyd" if os.name == "nt" else ".so"
 

@@ -158,16 +158,23 @@ def make_quad(size: float = 2.0) -> Mesh:
 
 
 def load_mesh(path: str | Path) -> Mesh:
-    """Load an OBJ/PLY/GLB/GLTF/OFF mesh with UVs through trimesh.
+    """Load an OBJ (:func:`invrender.scene.obj.read_obj`, numpy only) or a
+    PLY/GLB/GLTF/OFF mesh (through trimesh) with UVs.
 
     Raises:
         InvrenderError: missing file, unreadable file, or a mesh without UVs.
     """
-    import trimesh
-
     path = Path(path)
     if not path.is_file():
         raise InvrenderError(f"mesh not found: {path}")
+    if path.suffix.lower() == ".obj":
+        from invrender.scene.obj import read_obj
+
+        return read_obj(path)
+    import trimesh
+
+    from invrender.scene.obj import no_uv_message
+
     try:
         # Not force="mesh": that path drops the file's vertex normals.
         loaded = trimesh.load(str(path), process=False)
@@ -184,9 +191,7 @@ def load_mesh(path: str | Path) -> Mesh:
         raise InvrenderError(f"{path} is not a triangle mesh ({type(loaded).__name__})")
     uv = getattr(getattr(loaded, "visual", None), "uv", None)
     if uv is None or len(uv) != len(loaded.vertices):
-        raise InvrenderError(
-            f"mesh {path} has no texture coordinates; unwrap it (e.g. in Blender: "
-            "UV > Smart UV Project) and export with UVs")
+        raise InvrenderError(no_uv_message(path))
     if len(loaded.faces) == 0:
         raise InvrenderError(f"mesh {path} has no faces")
     uv = np.asarray(uv, dtype=np.float64).copy()
