@@ -451,29 +451,14 @@ def _read_map(root: Path, file: str, channels: int) -> torch.Tensor:
 
 
 def _load_obj(root: Path, file: str) -> Mesh:
-    """``mesh.obj`` through :func:`load_mesh`, keeping the file's vertex normals.
-
-    ``load_mesh`` loads with ``force="mesh"``, which in trimesh 5 drops the ``vn`` of
-    the file and recomputes normals from the faces; a plain ``trimesh.load`` of the
-    same file keeps them, so they are taken from there when the vertices agree.
-    """
-    import trimesh
-
+    """``mesh.obj`` through :func:`load_mesh` (the file's vertex normals kept)."""
     path = root / file
     if not path.is_file():
         raise InvrenderError(f"package {root} is missing {file}; {_REEXPORT}")
     try:
-        mesh = load_mesh(path)
-        plain = trimesh.load(str(path), process=False)
+        return load_mesh(path)
     except InvrenderError as e:
         raise InvrenderError(f"{e}; {_REEXPORT}") from None
-    except Exception as e:  # trimesh raises assorted errors on bad files
-        raise InvrenderError(f"cannot read mesh {path}: {e}; {_REEXPORT}") from None
-    if isinstance(plain, trimesh.Trimesh) and plain.vertices.shape == tuple(mesh.positions.shape) \
-            and np.allclose(plain.vertices, mesh.positions.numpy(), atol=1e-6):
-        normals = np.array(plain.vertex_normals, dtype=np.float64)
-        mesh = Mesh.from_arrays(mesh.positions, mesh.faces, mesh.uvs, normals)
-    return mesh
 
 
 def _check_magic(path: Path, magic: bytes, what: str) -> None:
