@@ -603,6 +603,38 @@ def test_operator_transpose_is_the_same_with_and_without_the_kernel(monkeypatch)
     torch.testing.assert_close(with_kernel[0], op.matrix.to_dense().T)
 
 
+@pytest.mark.parametrize("filter", ["nearest", "linear", "cubic", "bspline"])
+@pytest.mark.parametrize("wrap", ["repeat", "mirror", "clamp", "border"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_lookup_taps_are_the_same_with_and_without_the_kernel(filter, wrap, dtype,
+                                                              monkeypatch):
+    """The operator's taps (table index and weight per probe and mip lookup) from the
+    kernel's loop and from the PyTorch expressions: equal bit for bit, anisotropic and
+    trilinear lookups with coordinates outside [0, 1] included."""
+    from invrender.ops.texture_operators import _lookup_entries
+
+    if not texture_kernel.available():
+        pytest.skip("the native extension is unavailable (no compiler)")
+    uv = random_uv(400, 97).to(dtype)
+    grad = random_uv_grad(400, (24, 40), 98, -4.0, 2.0).to(dtype)
+
+    def entries():
+        out, _ = _lookup_entries(uv, grad, (24, 40), 6, filter, "linear", wrap, 8, 0.0,
+                                 "gl", None)
+        return out
+
+    native = entries()
+    monkeypatch.setattr(texture_kernel, "native_module", lambda: None)
+    reference = entries()
+    assert len(native) == len(reference) == 2
+    for (lv, idx, wgt, row), (lv_r, idx_r, wgt_r, row_r) in zip(native, reference,
+                                                                strict=True):
+        assert torch.equal(lv, lv_r) and torch.equal(row, row_r)
+        assert torch.equal(idx, idx_r), f"{int((idx != idx_r).sum())} indices differ"
+        assert wgt.dtype == wgt_r.dtype == dtype
+        assert torch.equal(wgt, wgt_r), f"max |dw| {float((wgt - wgt_r).abs().max())}"
+
+
 def test_texture_operator_rows_sum_to_one_and_stay_local():
     """Box-filtered pyramid + partition-of-unity filters: each row sums to 1 (no border);
     a magnified lookup touches 4 texels, a level-2 trilinear one at most (2·4 + 2·2)²."""

@@ -627,6 +627,74 @@ std::vector<torch::Tensor> csr_merge_rows(torch::Tensor rows, torch::Tensor cols
   return {crow, out_cols, out_values};
 }
 
+// The taps of the lookups at fixed coordinates (texture_operators._lookup_entries, which
+// documents them): per probe p and one mip lookup, the flat indices [P, K] of its
+// filter's taps into the concatenated pyramid and their weights [P, K] (the filter's
+// separable weights times the probe weight, times the lookup's blend weight, times 0
+// for border taps, which carry the clamped texel's index), in the PyTorch path's order
+// of operations (texture_torch._taps), so the values are its own to the last bit.
+// level [P] int64 (empty: level 0); h, w, base [L] int64: each level's size and first
+// table index; probe_weight [P] (every probe's) and blend [P] (empty: none).
+std::vector<torch::Tensor> lookup_taps(torch::Tensor uv, torch::Tensor level, torch::Tensor h,
+                                       torch::Tensor w, torch::Tensor base, int64_t filter,
+                                       int64_t wrap, torch::Tensor probe_weight,
+                                       torch::Tensor blend) {
+  TORCH_CHECK(uv.device().is_cpu() && uv.dim() == 2 && uv.size(1) == 2 && uv.is_contiguous(),
+              "uv must be a contiguous CPU [P, 2] tensor");
+  const int64_t P = uv.size(0), L = h.numel();
+  const int64_t K1 = filter == NEAREST ? 1 : (filter == LINEAR ? 2 : 4), K = K1 * K1;
+  for (const auto* t : {&h, &w, &base})
+    TORCH_CHECK(t->scalar_type() == torch::kInt64 && t->is_contiguous() && t->numel() == L,
+                "the level tables must be contiguous int64 [L]");
+  TORCH_CHECK(level.numel() == 0 || (level.scalar_type() == torch::kInt64 &&
+              level.is_contiguous() && level.numel() == P), "level must be int64 [P] or empty");
+  TORCH_CHECK(probe_weight.scalar_type() == uv.scalar_type() && probe_weight.is_contiguous() &&
+              probe_weight.numel() == P, "probe_weight must be [P] of uv's dtype");
+  TORCH_CHECK(blend.numel() == 0 || (blend.scalar_type() == uv.scalar_type() &&
+              blend.is_contiguous() && blend.numel() == P), "blend must be [P] or empty");
+  auto idx = torch::empty({P, K}, uv.options().dtype(torch::kInt64));
+  auto wgt = torch::empty({P, K}, uv.options());
+  const bool border = wrap != REPEAT && wrap != MIRROR && wrap != CLAMP;
+  const int fi = static_cast<int>(filter), wr = static_cast<int>(wrap);
+  AT_DISPATCH_FLOATING_TYPES(uv.scalar_type(), "lookup_taps", [&] {
+    using T = scalar_t;
+    const T* UV = uv.data_ptr<T>();
+    const int64_t* LV = level.numel() ? level.data_ptr<int64_t>() : nullptr;
+    const int64_t *H = h.data_ptr<int64_t>(), *W = w.data_ptr<int64_t>(),
+                  *BASE = base.data_ptr<int64_t>();
+    const T* PW = probe_weight.data_ptr<T>();
+    const T* BL = blend.numel() ? blend.data_ptr<T>() : nullptr;
+    int64_t* I = idx.data_ptr<int64_t>();
+    T* G = wgt.data_ptr<T>();
+    at::parallel_for(0, P, 2048, [&](int64_t lo, int64_t hi) {
+      int64_t iy[4], ix[4], by[4], bx[4];
+      T wy[4], wx[4], dw[4];
+      for (int64_t p = lo; p < hi; ++p) {
+        const int64_t l = LV ? LV[p] : 0;
+        TORCH_CHECK(l >= 0 && l < L, "level out of range");
+        const int64_t nh = H[l], nw = W[l];
+        // border: the clamped texels' indices, and which taps fall outside (-1)
+        axis_taps(UV[2 * p + 1], nh, fi, border ? CLAMP : wr, iy, wy, dw);
+        axis_taps(UV[2 * p], nw, fi, border ? CLAMP : wr, ix, wx, dw);
+        if (border) {
+          axis_taps(UV[2 * p + 1], nh, fi, wr, by, wy, dw);
+          axis_taps(UV[2 * p], nw, fi, wr, bx, wx, dw);
+        }
+        for (int64_t a = 0; a < K1; ++a)
+          for (int64_t b = 0; b < K1; ++b) {
+            const int64_t k = p * K + a * K1 + b;
+            T v = wy[a] * wx[b] * PW[p];
+            if (BL) v = v * BL[p];
+            if (border) v = v * T(by[a] >= 0 && bx[b] >= 0 ? 1 : 0);
+            I[k] = iy[a] * nw + ix[b] + BASE[l];
+            G[k] = v;
+          }
+      }
+    });
+  });
+  return {idx, wgt};
+}
+
 // The shading kernel of shade_kernel.cpp, built into the same extension.
 torch::Tensor shade_forward(torch::Tensor texels, torch::Tensor tangent, torch::Tensor bitangent,
                             torch::Tensor normal, torch::Tensor view, torch::Tensor ldir,
@@ -652,6 +720,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("box2x2", torch::wrap_pybind_function(box2x2), "box2x2");
   m.def("csr_transpose", torch::wrap_pybind_function(csr_transpose), "csr_transpose");
   m.def("csr_merge_rows", torch::wrap_pybind_function(csr_merge_rows), "csr_merge_rows");
+  m.def("lookup_taps", torch::wrap_pybind_function(lookup_taps), "lookup_taps");
   m.def("raster_coverage", torch::wrap_pybind_function(raster_coverage), "raster_coverage");
   m.def("raster_barycentrics", torch::wrap_pybind_function(raster_barycentrics),
         "raster_barycentrics");

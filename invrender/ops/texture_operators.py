@@ -228,16 +228,24 @@ def _lookup_entries(uv: torch.Tensor, uv_grad: torch.Tensor | None, size: tuple[
     prow = plan.probe_sample if plan.probe_sample is not None else torch.arange(P)
     pw = plan.probe_weight if plan.probe_weight is not None else torch.ones(P, dtype=dt)
     out = []
+    native = _native(plan.uv, plan.uv)
     for lv, lw in plan.lookups:
-        idx, weight, mask = _taps(pyr, plan.uv, lv, None, filter, wrap)
-        K = idx.shape[1]
-        wgt = torch.ones(P, K, dtype=dt) if weight is None else weight
-        wgt = wgt * pw[:, None]
-        if lw is not None:
-            wgt = wgt * lw[:, None]
-        if mask is not None:
-            wgt = wgt * mask
-        out.append((lv, idx, wgt, prow[:, None].expand(P, K)))
+        if native is not None:  # the same taps in one loop
+            none = torch.empty(0, dtype=torch.long)
+            idx, wgt = native.lookup_taps(
+                plan.uv.contiguous(), none if lv is None else lv.contiguous(), pyr.h_i,
+                pyr.w_i, pyr.base, texture_kernel.FILTER_CODE[filter],
+                texture_kernel.WRAP_CODE[wrap], pw.contiguous(),
+                none.to(dt) if lw is None else lw.contiguous())
+        else:
+            idx, weight, mask = _taps(pyr, plan.uv, lv, None, filter, wrap)
+            wgt = torch.ones(idx.shape, dtype=dt) if weight is None else weight
+            wgt = wgt * pw[:, None]
+            if lw is not None:
+                wgt = wgt * lw[:, None]
+            if mask is not None:
+                wgt = wgt * mask
+        out.append((lv, idx, wgt, prow[:, None].expand(P, idx.shape[1])))
     return out, pyr
 
 
