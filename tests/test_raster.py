@@ -516,6 +516,32 @@ def test_uv_grad_matches_neighbour_differences(scene, record_property):
     assert err < 0.1 * curv  # a third-order residue, not a first- or second-order one
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("per_view", [False, True], ids=["shared", "per view"])
+def test_native_interpolation_equals_the_differentiable_one(dtype, per_view):
+    """Without a gradient to the attributes or the barycentrics, interpolate runs the
+    native loop: the same values and screen derivatives as the PyTorch expressions,
+    over several views, with one attribute set for all or one per view."""
+    if raster._coverage_kernel() is None:
+        pytest.skip("the native extension is unavailable (no compiler)")
+    H, W = 30, 44
+    clip = torch.stack([random_soup(seed, 40, H, W)[0] for seed in (5, 6, 7)])
+    tris = random_soup(5, 40, H, W)[1]
+    rast = rasterize(clip, tris, (H, W))
+    g = torch.Generator().manual_seed(0)
+    shape = (3, clip.shape[1], 5) if per_view else (clip.shape[1], 5)
+    attr = torch.randn(*shape, generator=g, dtype=torch.float64).to(dtype)
+    out, grad = interpolate(attr, rast, tris, with_grad=True)
+    plain = interpolate(attr, rast, tris)
+    traced, traced_grad = interpolate(attr.clone().requires_grad_(True), rast, tris,
+                                      with_grad=True)
+    assert traced.requires_grad and not out.requires_grad
+    torch.testing.assert_close(out, traced.detach(), rtol=0, atol=0)
+    torch.testing.assert_close(plain, out, rtol=0, atol=0)
+    torch.testing.assert_close(grad, traced_grad.detach(), rtol=0, atol=0)
+    assert bool(rast.mask.any()) and not bool(out[~rast.mask].any())
+
+
 def test_interpolate_with_grad_returns_value_and_derivatives():
     H, W = 16, 20
     clip, tris = random_soup(4, 15, H, W)

@@ -38,6 +38,8 @@ from dataclasses import dataclass
 
 import torch
 
+from invrender.ops.raster_clip import _clip_triangles
+
 _PRIM_CHUNK = 1 << 18  # (view, triangle) primitives set up at once
 _ROW_BUDGET = 1 << 20  # (primitive, row) spans per inner chunk
 _PIXEL_BUDGET = 1 << 21  # (pixel, primitive) candidates tested per inner chunk
@@ -75,78 +77,6 @@ class Rasterization:
 def _edge(ax, ay, bx, by, px, py):
     """Edge function of the directed edge a→b at p (positive on its right in y-down)."""
     return (bx - ax) * (py - ay) - (by - ay) * (px - ax)
-
-
-# --------------------------------------------------------------------------- clipping
-
-
-def _plane_distance(v: torch.Tensor, plane: int) -> torch.Tensor:
-    """Signed distance (inside ≥ 0) of clip-space points ``[..., 4]`` to the near
-    (``plane = 1``: ``z + w``) or far (``plane = −1``: ``w − z``) plane."""
-    return v[..., 3] + plane * v[..., 2]
-
-
-def _lerp_in_out(v_in: torch.Tensor, v_out: torch.Tensor, plane: int) -> torch.Tensor:
-    """Where the clip-space segment from an inside to an outside vertex meets the plane.
-    Computed from the (inside, outside) pair alone, so the two triangles that share an
-    edge get bit-identical points (watertight after clipping)."""
-    d_in = _plane_distance(v_in, plane)
-    d_out = _plane_distance(v_out, plane)
-    t = d_in / (d_in - d_out)
-    return v_in + t[:, None] * (v_out - v_in)
-
-
-def _clip_plane(v: torch.Tensor, plane: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Clip triangles ``v [N, 3, 4 + A]`` (clip space, then any attributes that are
-    interpolated along with it, e.g. parent barycentrics) against the near or far plane.
-
-    Returns ``(tris [M, 3, 4], parent [M])``: the triangles entirely inside unchanged,
-    those that cross the plane as one or two sub-triangles with the parent's winding (a
-    Sutherland–Hodgman polygon, fanned), those entirely outside dropped.
-    """
-    dev = v.device
-    inside = _plane_distance(v, plane) >= 0
-    n_in = inside.sum(1)
-    full = torch.nonzero(n_in == 3).squeeze(1)
-    out_v, out_p = [v[full]], [full]
-    k3 = torch.arange(3, device=dev)
-    for count in (1, 2):
-        idx = torch.nonzero(n_in == count).squeeze(1)
-        if idx.numel() == 0:
-            continue
-        ins = inside[idx]
-        # Rotate (winding kept) so that the odd vertex out comes first.
-        first = (ins if count == 1 else ~ins).long().argmax(1)
-        perm = (first[:, None] + k3) % 3
-        va, vb, vc = v[idx].gather(1, perm[..., None].expand(-1, -1, v.shape[-1])).unbind(1)
-        if count == 1:  # a inside: polygon (a, I_ab, I_ac)
-            out_v.append(torch.stack([va, _lerp_in_out(va, vb, plane),
-                                      _lerp_in_out(va, vc, plane)], 1))
-            out_p.append(idx)
-        else:  # a outside: polygon (I_ba, b, c, I_ca) → two triangles
-            i_b = _lerp_in_out(vb, va, plane)
-            i_c = _lerp_in_out(vc, va, plane)
-            out_v += [torch.stack([i_b, vb, vc], 1), torch.stack([i_b, vc, i_c], 1)]
-            out_p += [idx, idx]
-    return torch.cat(out_v), torch.cat(out_p)
-
-
-def _clip_triangles(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Clip ``v [N, 3, 4]`` to the part that can be seen: against the near plane, then,
-    for the (rare) pieces that still have a vertex at ``w ≤ 0`` (which lies beyond the
-    far plane), against the far plane too. Returns ``(tris [M, 3, 4], parent [M])``, all
-    with ``w > 0``; the far plane of the others is left to the per-pixel depth test."""
-    if not bool(((v[..., 2] + v[..., 3] < 0) | (v[..., 3] <= 0)).any()):
-        return v, torch.arange(v.shape[0], device=v.device)
-    v, parent = _clip_plane(v, 1)
-    bad = (v[..., 3] <= 0).any(1)
-    if bool(bad.any()):
-        fv, fp = _clip_plane(v[bad], -1)
-        v = torch.cat([v[~bad], fv])
-        parent = torch.cat([parent[~bad], parent[bad][fp]])
-        good = (v[..., 3] > 0).all(1)
-        v, parent = v[good], parent[good]
-    return v, parent
 
 
 # --------------------------------------------------------------------------- coverage
@@ -242,6 +172,14 @@ def _raster_buckets(y_lo: torch.Tensor, y_hi: torch.Tensor, per_prim: tuple, wid
             _raster_rows(members[m0:m0 + per_chunk], hb, height_of, y_lo, *per_prim, width,
                          pending)
     pending.flush()
+
+
+def _forward_only(attr: torch.Tensor, rast: Rasterization, with_grad: bool) -> bool:
+    """Whether :func:`interpolate` may use the native loop: CPU, float32 / float64 and
+    no gradient asked of its inputs."""
+    inputs = [attr, rast.bary] + ([rast.bary_grad] if with_grad else [])
+    return (attr.device.type == "cpu" and attr.dtype in (torch.float32, torch.float64)
+            and not (torch.is_grad_enabled() and any(t.requires_grad for t in inputs)))
 
 
 def _coverage_kernel():
@@ -580,6 +518,17 @@ def interpolate(attr: torch.Tensor, rast: Rasterization, tris: torch.Tensor,
         raise ValueError(f"with_grad needs rast.bary_grad [B={B}, H={H}, W={W}, 4], got {got}")
     tris = tris.long().to(attr.device)
     C = attr.shape[-1]
+    kernel = _coverage_kernel() if _forward_only(attr, rast, with_grad) else None
+    if kernel is not None:  # the same sums in one loop
+        shared = attr.stride(0) == 0  # one attribute set for every view
+        out, grad = kernel.raster_interpolate(
+            (attr[:1] if shared else attr).contiguous(), tris.contiguous(),
+            rast.tri_id.reshape(-1).long().contiguous(),
+            rast.bary.to(attr.dtype).reshape(-1, 2).contiguous(),
+            rast.bary_grad.to(attr.dtype).reshape(-1, 4).contiguous() if with_grad
+            else attr.new_empty(0), B * H * W if shared else H * W)
+        out = out.view(B, H, W, C)
+        return (out, grad.view(B, H, W, 2 * C)) if with_grad else out
     tid = rast.tri_id.clamp_min(0).view(B, -1)
     f = tris[tid]  # [B, HW, 3]
     vals = torch.gather(attr, 1, f.view(B, -1, 1).expand(-1, -1, C)).view(B, H * W, 3, C)

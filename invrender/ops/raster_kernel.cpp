@@ -12,6 +12,7 @@
 #include <cstdint>
 #include <ATen/Parallel.h>
 #include <limits>
+#include <vector>
 
 namespace {
 
@@ -147,4 +148,60 @@ void raster_barycentrics(torch::Tensor covered, torch::Tensor inv, torch::Tensor
       }
     });
   });
+}
+
+// Attribute interpolation of raster.py's interpolate, forward only: per pixel n of B
+// views (n = b*HW + i), out[n] = b0*a0 + b1*a1 + (1 - b0 - b1)*a2 over the corners of
+// face tri_id[n] (attr [B, V, C]), zero where tri_id < 0; with with_grad also the screen
+// derivatives grad[n] = (g0*(a0 - a2) + g1*(a1 - a2), g2*(a0 - a2) + g3*(a1 - a2)) from
+// bary_grad [N, 4]. Returns out [N, C] and grad [N, 2C] (empty without with_grad).
+std::vector<torch::Tensor> raster_interpolate(torch::Tensor attr, torch::Tensor faces,
+                                              torch::Tensor tri_id, torch::Tensor bary,
+                                              torch::Tensor bary_grad, int64_t per_view) {
+  const int64_t B = attr.size(0), V = attr.size(1), C = attr.size(2), N = tri_id.numel();
+  const int64_t F = faces.size(0);
+  TORCH_CHECK(attr.dim() == 3 && attr.is_contiguous() && attr.device().is_cpu(),
+              "attr must be a contiguous CPU [B, V, C] tensor");
+  check(faces, "faces", torch::kInt64, F * 3);
+  check(tri_id, "tri_id", torch::kInt64, N);
+  check(bary, "bary", attr.scalar_type(), N * 2);
+  const bool with_grad = bary_grad.numel() > 0;
+  if (with_grad) check(bary_grad, "bary_grad", attr.scalar_type(), N * 4);
+  TORCH_CHECK(per_view > 0 && N == B * per_view, "tri_id must hold B * per_view pixels");
+  auto out = torch::zeros({N, C}, attr.options());
+  auto grad = torch::zeros({with_grad ? N : 0, 2 * C}, attr.options());
+  AT_DISPATCH_FLOATING_TYPES(attr.scalar_type(), "raster_interpolate", [&] {
+    using T = scalar_t;
+    const T* A = attr.data_ptr<T>();
+    const T* BA = bary.data_ptr<T>();
+    const T* BG = with_grad ? bary_grad.data_ptr<T>() : nullptr;
+    const int64_t* FC = faces.data_ptr<int64_t>();
+    const int64_t* TI = tri_id.data_ptr<int64_t>();
+    T* O = out.data_ptr<T>();
+    T* G = with_grad ? grad.data_ptr<T>() : nullptr;
+    at::parallel_for(0, N, 2048, [&](int64_t lo, int64_t hi) {
+      for (int64_t n = lo; n < hi; ++n) {
+        const int64_t f = TI[n];
+        if (f < 0) continue;
+        TORCH_CHECK(f < F, "tri_id out of range");
+        const int64_t b = n / per_view;
+        const T* a[3];
+        for (int k = 0; k < 3; ++k) {
+          const int64_t v = FC[3 * f + k];
+          TORCH_CHECK(v >= 0 && v < V, "face vertex out of range");
+          a[k] = A + (b * V + v) * C;
+        }
+        const T b0 = BA[2 * n], b1 = BA[2 * n + 1], b2 = T(1) - b0 - b1;
+        for (int64_t c = 0; c < C; ++c) O[n * C + c] = a[0][c] * b0 + a[1][c] * b1 + a[2][c] * b2;
+        if (!G) continue;
+        const T* g = BG + 4 * n;
+        for (int64_t c = 0; c < C; ++c) {
+          const T d0 = a[0][c] - a[2][c], d1 = a[1][c] - a[2][c];
+          G[n * 2 * C + c] = g[0] * d0 + g[1] * d1;
+          G[n * 2 * C + C + c] = g[2] * d0 + g[3] * d1;
+        }
+      }
+    });
+  });
+  return {out, grad};
 }

@@ -35,7 +35,8 @@ import math
 import torch
 import torch.utils.checkpoint
 
-from invrender.ops.raster import _check_clip_tris, _clip_plane
+from invrender.ops.raster import _check_clip_tris
+from invrender.ops.raster_clip import _clip_plane
 
 _CANDIDATE_BUDGET = 1 << 19  # (pixel, triangle) pairs evaluated per block
 _PRIM_CHUNK = 1 << 18  # (view, triangle) primitives set up at once

@@ -703,7 +703,8 @@ torch::Tensor shade_backward(torch::Tensor texels, torch::Tensor tangent,
                              torch::Tensor bitangent, torch::Tensor normal, torch::Tensor view,
                              torch::Tensor ldir, torch::Tensor lw, torch::Tensor grad_out,
                              int64_t F, int64_t K, double ks);
-// The rasterizer's coverage, depth test and barycentrics of raster_kernel.cpp.
+// The rasterizer's coverage, depth test, barycentrics and interpolation of
+// raster_kernel.cpp.
 void raster_coverage(torch::Tensor box, torch::Tensor depth, torch::Tensor edges,
                      torch::Tensor ids, int64_t width, torch::Tensor zbuf,
                      torch::Tensor tbuf);
@@ -711,6 +712,9 @@ void raster_barycentrics(torch::Tensor covered, torch::Tensor inv, torch::Tensor
                          torch::Tensor cy, torch::Tensor cz, torch::Tensor wt,
                          int64_t height, int64_t width, torch::Tensor b,
                          torch::Tensor depth, torch::Tensor grad);
+std::vector<torch::Tensor> raster_interpolate(torch::Tensor attr, torch::Tensor faces,
+                                              torch::Tensor tri_id, torch::Tensor bary,
+                                              torch::Tensor bary_grad, int64_t per_view);
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("shade_forward", torch::wrap_pybind_function(shade_forward), "shade_forward");
@@ -724,4 +728,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("raster_coverage", torch::wrap_pybind_function(raster_coverage), "raster_coverage");
   m.def("raster_barycentrics", torch::wrap_pybind_function(raster_barycentrics),
         "raster_barycentrics");
+  m.def("raster_interpolate", torch::wrap_pybind_function(raster_interpolate),
+        "raster_interpolate");
 }
