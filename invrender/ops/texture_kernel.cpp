@@ -716,18 +716,20 @@ std::vector<torch::Tensor> raster_interpolate(torch::Tensor attr, torch::Tensor 
                                               torch::Tensor tri_id, torch::Tensor bary,
                                               torch::Tensor bary_grad, int64_t per_view);
 
+// Every function runs without the interpreter lock (none touches Python objects), so a
+// thread of the same process (an import, a data loader) runs beside it.
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("shade_forward", torch::wrap_pybind_function(shade_forward), "shade_forward");
-  m.def("shade_backward", torch::wrap_pybind_function(shade_backward), "shade_backward");
-  m.def("sample_forward", torch::wrap_pybind_function(sample_forward), "sample_forward");
-  m.def("sample_backward", torch::wrap_pybind_function(sample_backward), "sample_backward");
-  m.def("box2x2", torch::wrap_pybind_function(box2x2), "box2x2");
-  m.def("csr_transpose", torch::wrap_pybind_function(csr_transpose), "csr_transpose");
-  m.def("csr_merge_rows", torch::wrap_pybind_function(csr_merge_rows), "csr_merge_rows");
-  m.def("lookup_taps", torch::wrap_pybind_function(lookup_taps), "lookup_taps");
-  m.def("raster_coverage", torch::wrap_pybind_function(raster_coverage), "raster_coverage");
-  m.def("raster_barycentrics", torch::wrap_pybind_function(raster_barycentrics),
+  m.def("shade_forward", torch::wrap_pybind_function_no_gil(shade_forward), "shade_forward");
+  m.def("shade_backward", torch::wrap_pybind_function_no_gil(shade_backward), "shade_backward");
+  m.def("sample_forward", torch::wrap_pybind_function_no_gil(sample_forward), "sample_forward");
+  m.def("sample_backward", torch::wrap_pybind_function_no_gil(sample_backward), "sample_backward");
+  m.def("box2x2", torch::wrap_pybind_function_no_gil(box2x2), "box2x2");
+  m.def("csr_transpose", torch::wrap_pybind_function_no_gil(csr_transpose), "csr_transpose");
+  m.def("csr_merge_rows", torch::wrap_pybind_function_no_gil(csr_merge_rows), "csr_merge_rows");
+  m.def("lookup_taps", torch::wrap_pybind_function_no_gil(lookup_taps), "lookup_taps");
+  m.def("raster_coverage", torch::wrap_pybind_function_no_gil(raster_coverage), "raster_coverage");
+  m.def("raster_barycentrics", torch::wrap_pybind_function_no_gil(raster_barycentrics),
         "raster_barycentrics");
-  m.def("raster_interpolate", torch::wrap_pybind_function(raster_interpolate),
+  m.def("raster_interpolate", torch::wrap_pybind_function_no_gil(raster_interpolate),
         "raster_interpolate");
 }

@@ -3,9 +3,11 @@ choice, every filter's taps on one or two mip levels, wrap modes and the blend i
 pass per lookup, forward and backward (the backward recomputes the taps instead of
 saving them, so it keeps no per-tap tensors).
 
-It is the C++ of ``texture_kernel.cpp`` (next to this file), built into one extension
-with the shading core's ``shade_kernel.cpp`` (:mod:`invrender.render.native`), compiled
-on first use with
+It is the C++ of ``texture_kernel.cpp`` (next to this file; also the taps of the fixed
+lookups' operator, :func:`invrender.ops.texture.mip_operator`), built into one
+extension with the shading core's ``shade_kernel.cpp`` (:mod:`invrender.render.native`)
+and the rasterizer's ``raster_kernel.cpp`` (:mod:`invrender.ops.raster`), compiled on
+first use with
 ``torch.utils.cpp_extension.load`` (OpenMP through ATen's ``parallel_for``;
 ``-march=native`` where the CPU's model and flags are known, else portable flags; the
 first build takes about a minute). Builds are cached in torch's extension cache
@@ -15,7 +17,7 @@ torch, Python), so that a later process imports the finished build directly. Whe
 compiler is available, the build fails or ``INVRENDER_TEXTURE_NATIVE=0`` is set,
 :func:`available` returns False (with one warning), ``sample`` runs its pure-PyTorch
 lookups, which compute the same function (tests hold both to the reference sampler and
-to each other), and the shading runs its PyTorch kernel.
+to each other), and the shading and the rasterizer run their PyTorch paths.
 
 Loading never waits on another process: a build runs in a private temporary folder
 (torch's build lock lives there, so nobody else waits on it) that is renamed into place
@@ -160,7 +162,7 @@ def _import(path: str, name: str) -> Any:
 
 
 def _build(root: str, name: str, flags: list[str]) -> Any:
-    """Compile ``texture_kernel.cpp`` and ``shade_kernel.cpp`` as ``name`` in a private
+    """Compile the extension's sources (``_SOURCES``) as ``name`` in a private
     folder, import it, then move the folder to ``root/name`` (kept as it is where another
     process was first)."""
     from torch.utils.cpp_extension import load
