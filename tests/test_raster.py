@@ -540,6 +540,11 @@ def test_native_interpolation_equals_the_differentiable_one(dtype, per_view):
     torch.testing.assert_close(plain, out, rtol=0, atol=0)
     torch.testing.assert_close(grad, traced_grad.detach(), rtol=0, atol=0)
     assert bool(rast.mask.any()) and not bool(out[~rast.mask].any())
+    # no pixels (a G-buffer of a view that sees nothing): empty results on both paths
+    empty = Rasterization(rast.tri_id[:, :0], rast.bary[:, :0], rast.depth[:, :0],
+                          rast.bary_grad[:, :0])
+    none, none_grad = interpolate(attr, empty, tris, with_grad=True)
+    assert none.shape == (3, 0, W, 5) and none_grad.shape == (3, 0, W, 10)
 
 
 def test_interpolate_with_grad_returns_value_and_derivatives():

@@ -518,7 +518,7 @@ def interpolate(attr: torch.Tensor, rast: Rasterization, tris: torch.Tensor,
         raise ValueError(f"with_grad needs rast.bary_grad [B={B}, H={H}, W={W}, 4], got {got}")
     tris = tris.long().to(attr.device)
     C = attr.shape[-1]
-    kernel = _coverage_kernel() if _forward_only(attr, rast, with_grad) else None
+    kernel = _coverage_kernel() if B * H * W and _forward_only(attr, rast, with_grad) else None
     if kernel is not None:  # the same sums in one loop
         shared = attr.stride(0) == 0  # one attribute set for every view
         out, grad = kernel.raster_interpolate(
