@@ -145,7 +145,7 @@ def _raster_prims(sx: torch.Tensor, sy: torch.Tensor, sz: torch.Tensor, base: to
     gy = (ex1 * ez2 - ex2 * ez1) / det
     z_at0 = sz[:, 0] - gx * sx[:, 0] - gy * sy[:, 0]  # z at the screen origin
     own_f = own.to(sx.dtype)
-    kernel = _coverage_kernel() if zbuf.device.type == "cpu" else None
+    kernel = _native_loops(zbuf)
     if kernel is not None:  # the same tests in one loop (raster_kernel.cpp)
         kernel.raster_coverage(torch.stack([y_lo, y_hi, x_lo, x_hi], 1).contiguous(),
                                torch.stack([gx, gy, z_at0], 1).contiguous(),
@@ -174,16 +174,19 @@ def _raster_buckets(y_lo: torch.Tensor, y_hi: torch.Tensor, per_prim: tuple, wid
     pending.flush()
 
 
-def _forward_only(attr: torch.Tensor, rast: Rasterization, with_grad: bool) -> bool:
-    """Whether :func:`interpolate` may use the native loop: CPU, float32 / float64 and
-    no gradient asked of its inputs."""
-    inputs = [attr, rast.bary] + ([rast.bary_grad] if with_grad else [])
-    return (attr.device.type == "cpu" and attr.dtype in (torch.float32, torch.float64)
-            and not (torch.is_grad_enabled() and any(t.requires_grad for t in inputs)))
+def _native_loops(like: torch.Tensor, *inputs: torch.Tensor):
+    """The native loops of ``raster_kernel.cpp`` (texture_kernel's extension) where they
+    apply: ``like`` a float32 / float64 CPU tensor and no gradient asked of ``inputs``;
+    else None (the PyTorch path)."""
+    if like.device.type != "cpu" or like.dtype not in (torch.float32, torch.float64):
+        return None
+    if torch.is_grad_enabled() and any(t.requires_grad for t in inputs):
+        return None
+    return _coverage_kernel()
 
 
 def _coverage_kernel():
-    """The native loops of ``raster_kernel.cpp`` (texture_kernel's extension) or None."""
+    """The native extension, or None where it is unavailable."""
     from invrender.ops import texture_kernel
 
     return texture_kernel.native_module()
@@ -383,9 +386,7 @@ def _bary_with_grad(clip: torch.Tensor, tris: torch.Tensor, tri_id: torch.Tensor
     cy = (w[:, i1] * x[:, i2] - x[:, i1] * w[:, i2]).t().contiguous()
     cz = (x[:, i1] * y[:, i2] - y[:, i1] * x[:, i2]).t().contiguous()
     wt = w.t().contiguous()
-    kernel = (_coverage_kernel() if clip.device.type == "cpu"
-              and clip.dtype in (torch.float32, torch.float64)
-              and not (clip.requires_grad and torch.is_grad_enabled()) else None)
+    kernel = _native_loops(clip, clip)
     if kernel is not None:  # forward only: the same expressions in one loop
         out = clip.new_zeros(n, 2), clip.new_zeros(n), clip.new_zeros(n, 4)
         kernel.raster_barycentrics(covered, inv.contiguous(), cx, cy, cz, wt, height, width,
@@ -518,7 +519,8 @@ def interpolate(attr: torch.Tensor, rast: Rasterization, tris: torch.Tensor,
         raise ValueError(f"with_grad needs rast.bary_grad [B={B}, H={H}, W={W}, 4], got {got}")
     tris = tris.long().to(attr.device)
     C = attr.shape[-1]
-    kernel = _coverage_kernel() if B * H * W and _forward_only(attr, rast, with_grad) else None
+    inputs = (attr, rast.bary) + ((rast.bary_grad,) if with_grad else ())
+    kernel = _native_loops(attr, *inputs) if B * H * W else None
     if kernel is not None:  # the same sums in one loop
         shared = attr.stride(0) == 0  # one attribute set for every view
         out, grad = kernel.raster_interpolate(

@@ -173,8 +173,6 @@ def load_mesh(path: str | Path) -> Mesh:
         return read_obj(path)
     import trimesh
 
-    from invrender.scene.obj import no_uv_message
-
     try:
         # Not force="mesh": that path drops the file's vertex normals.
         loaded = trimesh.load(str(path), process=False)
@@ -198,6 +196,12 @@ def load_mesh(path: str | Path) -> Mesh:
     uv[:, 1] = 1.0 - uv[:, 1]  # trimesh keeps v up; ours is v down
     normals = np.array(loaded.vertex_normals)  # the file's, else trimesh's own
     return Mesh.from_arrays(np.asarray(loaded.vertices), np.asarray(loaded.faces), uv, normals)
+
+
+def no_uv_message(path: Path) -> str:
+    """The error for a mesh without texture coordinates, with the fix."""
+    return (f"mesh {path} has no texture coordinates; unwrap it (e.g. in Blender: "
+            "UV > Smart UV Project) and export with UVs")
 
 
 def save_obj(mesh: Mesh, path: str | Path) -> None:

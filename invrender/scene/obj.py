@@ -11,15 +11,9 @@ from typing import NoReturn
 import numpy as np
 
 from invrender.errors import InvrenderError
-from invrender.scene.mesh import Mesh
+from invrender.scene.mesh import Mesh, no_uv_message
 
-__all__ = ["read_obj", "no_uv_message"]
-
-
-def no_uv_message(path: Path) -> str:
-    """The error for a mesh without texture coordinates, with the fix."""
-    return (f"mesh {path} has no texture coordinates; unwrap it (e.g. in Blender: "
-            "UV > Smart UV Project) and export with UVs")
+__all__ = ["read_obj"]
 
 
 #: The lines read_obj reads (it skips all others) and what each holds, for errors.
