@@ -3,7 +3,9 @@
 For each dataset, the default fit (``configs/demo.yaml``'s fit section) is set up with
 the kernel its plan picks (the native one, :mod:`invrender.render.native`, where it
 applies; else the compiled one, compiled before timing; ``--kernel compiled`` forces
-the latter), and ``--steps`` steps run under the PyTorch profiler. The floor is the
+the latter); ``--steps`` steps are timed, then as many run under the PyTorch profiler
+(for the table by operator only: the profiler's own cost per operator would inflate
+the step). The floor is the
 step's kernel's forward + backward alone on that step's inputs (what shading the
 samples costs at the least, with nothing around it), timed in the same run, as is the
 other fused kernel's (native and compiled side by side). Printed per dataset: the
@@ -63,12 +65,14 @@ def profile_steps(dataset: Path, steps: int, precision: bool = False,
         f.kernel = None if f.native else BackgroundKernel(blocking=True)
         for _ in range(3):  # compile, then warm
             f._one_step()
-        times = []
+        times = []  # timed without the profiler, which adds its own cost to every op
+        for _ in range(steps):
+            t = time.perf_counter()
+            f._one_step()
+            times.append(time.perf_counter() - t)
         with profile(activities=[ProfilerActivity.CPU]) as prof:
             for _ in range(steps):
-                t = time.perf_counter()
                 f._one_step()
-                times.append(time.perf_counter() - t)
         batch = f._batch_now().fixed
         table = texel_table({k: v.detach() for k, v in f.params().items()}, f.spec)
         compiled_floor, radiance = kernel_floor(f, batch, table)

@@ -19,6 +19,7 @@ from invrender.ops.texture import (
     FILTERS,
     MIPS,
     WRAPS,
+    LinearOperator,
     bilinear_operator,
     build_mips,
     max_minification,
@@ -601,6 +602,72 @@ def test_operator_transpose_is_the_same_with_and_without_the_kernel(monkeypatch)
         torch.testing.assert_close(got, want, rtol=0, atol=1e-15)
     op = mip_operator(uv, grad, (8, 8), wrap="repeat", max_anisotropy=4)
     torch.testing.assert_close(with_kernel[0], op.matrix.to_dense().T)
+
+
+@pytest.mark.parametrize("channels", [1, 3, 5, 7, 9])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_operator_products_are_the_same_with_and_without_the_kernel(channels, dtype,
+                                                                     monkeypatch):
+    """The operator's forward and backward products (the kernel's row-parallel loop, with
+    the channel count fixed at compile time or not) against torch's sparse product: equal
+    bit for bit (each row summed in stored order), rows without entries included."""
+    if not texture_kernel.available():
+        pytest.skip("the native extension is unavailable (no compiler)")
+    g = torch.Generator().manual_seed(5)
+    uv = torch.rand(700, 2, generator=g, dtype=dtype)
+    grad = torch.rand(700, 4, generator=g, dtype=dtype) * 0.1
+    op = mip_operator(uv, grad, (16, 24), wrap="mirror", max_anisotropy=4)
+    op = op.rows(torch.tensor([3, 699, 3, 0, 250, 251]))  # a repeated row
+    gaps = LinearOperator(torch.tensor([0, 0, 4]), torch.tensor([1, 2, 0]),
+                          torch.tensor([0.5, 0.25, 2.0], dtype=dtype), (6, op.shape[1]))
+    x = torch.rand(op.shape[1], channels, generator=g, dtype=dtype)
+    cot = torch.rand(6, channels, generator=g, dtype=dtype)
+
+    def products():
+        out = []
+        for o in (op, gaps):
+            xr = x.clone().requires_grad_(True)
+            y = o(xr)
+            (gx,) = torch.autograd.grad(y, xr, cot)
+            out += [y.detach(), gx]
+        return out
+
+    native = products()
+    monkeypatch.setattr(texture_kernel, "native_module", lambda: None)
+    for got, want in zip(native, products(), strict=True):
+        assert got.dtype == dtype and torch.equal(got, want)
+    assert torch.equal(native[2][1:4], torch.zeros(3, channels, dtype=dtype))
+
+
+def test_operator_product_gradcheck():
+    g = torch.Generator().manual_seed(6)
+    uv = torch.rand(40, 2, generator=g, dtype=torch.float64)
+    grad = torch.rand(40, 4, generator=g, dtype=torch.float64) * 0.2
+    op = mip_operator(uv, grad, (8, 8), max_anisotropy=2)
+    x = torch.rand(op.shape[1], 3, generator=g, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(op, (x,))
+
+
+@pytest.mark.parametrize("weight", [0.25, "per_row"])
+def test_scatter_operator_equals_index_add(weight):
+    """``scatter_operator`` sums rows as ``index_add`` does, bit for bit, and its backward
+    is the weighted gather."""
+    from invrender.ops.texture import scatter_operator
+
+    g = torch.Generator().manual_seed(7)
+    index = torch.randint(0, 50, (400,), generator=g)
+    index[:3] = 49  # the last row, repeated
+    w = torch.rand(400, generator=g) if weight == "per_row" else weight
+    op = scatter_operator(index, w, 53)  # rows 50-52 receive nothing
+    x = torch.rand(400, 6, generator=g, requires_grad=True)
+    y = op(x)
+    wcol = w[:, None] if isinstance(w, torch.Tensor) else w
+    assert torch.equal(y, x.new_zeros(53, 6).index_add(0, index, x * wcol))
+    cot = torch.rand(53, 6, generator=g)
+    (gx,) = torch.autograd.grad(y, x, cot)
+    torch.testing.assert_close(gx, cot[index] * wcol, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="index out of"):
+        scatter_operator(torch.tensor([0, 53]), 1.0, 53)
 
 
 @pytest.mark.parametrize("filter", ["nearest", "linear", "cubic", "bspline"])

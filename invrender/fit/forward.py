@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 import torch
 
@@ -27,6 +28,7 @@ from invrender.ops.texture import (
     max_minification,
     mip_operator,
     mip_table,
+    scatter_operator,
 )
 from invrender.render.core import (
     Kernel,
@@ -35,7 +37,7 @@ from invrender.render.core import (
     frame_incident,
     shade_texels,
 )
-from invrender.render.gbuffer import GBuffer, resolve
+from invrender.render.gbuffer import GBuffer
 from invrender.scene.lights import Light, is_dark
 from invrender.shading.lights import Occlusion
 from invrender.shading.models import Material
@@ -153,7 +155,10 @@ class LitEntries:
         (``pixel·F + frame``, into ``[P + padded, F]``); frame, view_dir: the sample's,
         ``[E, 3]`` each; light: the entry's direction and weight (``[E, 1, 3]``, one
         frame of one sample). Padding entries (equal shapes across pixel batches) have
-        zero weight.
+        zero weight. lookup: the map lookups of the entries' samples (the rows
+        ``sample`` of the samples' operator: one product instead of a product and a
+        gather); pixel_filter: the box filter from the entries into ``[P + padded, F]``
+        (:func:`~invrender.ops.texture.scatter_operator`).
     """
 
     sample: torch.Tensor
@@ -162,6 +167,8 @@ class LitEntries:
     frame: SurfaceFrame
     view_dir: torch.Tensor
     light: LightSamples
+    lookup: LinearOperator
+    pixel_filter: LinearOperator
 
     @property
     def count(self) -> int:
@@ -225,13 +232,21 @@ class FixedShading:
         """The light table's non-zero entries."""
         return int((self.light.weight != 0).any(-1).sum())
 
-    def look_up(self, texels_table: torch.Tensor) -> torch.Tensor:
+    @cached_property
+    def pixel_filter(self) -> LinearOperator:
+        """The box filter from the samples into ``[P + padded]`` pixels
+        (:func:`~invrender.ops.texture.scatter_operator`, built on first use)."""
+        return scatter_operator(self.sample_pixel, self.weight, self.num_pixels + self.padded)
+
+    def look_up(self, texels_table: torch.Tensor, lookup: LinearOperator | None = None
+                ) -> torch.Tensor:
         """``[N, C]`` map values at the samples from the ``[R·R, C]`` texel table
-        (through the pyramid when mipmapped)."""
+        (through the pyramid when mipmapped); ``lookup``: another operator on the same
+        table (default :attr:`lookup`)."""
         if self.map_size is not None:
             h, w = self.map_size
             texels_table = mip_table(build_mips(texels_table.reshape(h, w, -1)))
-        return self.lookup(texels_table)
+        return (self.lookup if lookup is None else lookup)(texels_table)
 
 
 def _light_tables(batch: SampleBatch, settings: RenderSettings,
@@ -301,25 +316,26 @@ def render_fixed(texels_table: torch.Tensor, fixed: FixedShading, material: Mate
             ``fixed.relief`` is set (None: the maps are read at the fixed uv).
     """
     fx = fixed
-    if fx.relief is not None and height is not None:
-        texels, light = fx.relief.surface(texels_table, height, fx.frame, fx.view_dir, fx.light)
-    else:
-        texels, light = fx.look_up(texels_table), fx.light
-    rows = fx.num_pixels + fx.padded
     ent = fx.entries
+    relief = fx.relief is not None and height is not None
+    if relief:
+        texels, light = fx.relief.surface(texels_table, height, fx.frame, fx.view_dir, fx.light)
+    elif ent is None:
+        texels, light = fx.look_up(texels_table), fx.light
     if ent is None:
         rad = shade_texels(texels, fx.frame, fx.view_dir, light, material, kernel)
-        pixels = resolve(rad, fx.sample_pixel, fx.weight, rows)
-        return pixels[:fx.num_pixels].view(-1, fx.frames, 3)
-    if light is not fx.light:  # the relief's self-shadow changed the weights
-        flat = (light.direction.reshape(-1, 3)[ent.flat], light.weight.reshape(-1, 3)[ent.flat])
-        entry_light = LightSamples(flat[0][:, None], flat[1][:, None], 1)
+        return fx.pixel_filter(rad)[:fx.num_pixels].view(-1, fx.frames, 3)
+    if not relief:  # the entries' own lookups: no gather
+        texels, entry_light = fx.look_up(texels_table, ent.lookup), ent.light
     else:
-        entry_light = ent.light
-    rad = shade_texels(texels.index_select(0, ent.sample), ent.frame, ent.view_dir,
-                       entry_light, material, kernel)
-    pixels = resolve(rad, ent.out, fx.weight, rows * fx.frames)
-    return pixels.view(rows, fx.frames, 3)[:fx.num_pixels]
+        texels, entry_light = texels.index_select(0, ent.sample), ent.light
+        if light is not fx.light:  # the relief's self-shadow changed the weights
+            flat = (light.direction.reshape(-1, 3)[ent.flat],
+                    light.weight.reshape(-1, 3)[ent.flat])
+            entry_light = LightSamples(flat[0][:, None], flat[1][:, None], 1)
+    rad = shade_texels(texels, ent.frame, ent.view_dir, entry_light, material, kernel)
+    rows = fx.num_pixels + fx.padded
+    return ent.pixel_filter(rad).view(rows, fx.frames, 3)[:fx.num_pixels]
 
 
 def with_lit_entries(fixed: FixedShading, size: int | None = None) -> FixedShading:
@@ -337,8 +353,10 @@ def with_lit_entries(fixed: FixedShading, size: int | None = None) -> FixedShadi
     weight = fixed.light.weight.reshape(-1, 3)[flat]
     weight[lit:] = 0.0  # the padding lights nothing
     light = LightSamples(fixed.light.direction.reshape(-1, 3)[flat][:, None], weight[:, None], 1)
+    rows = (fixed.num_pixels + fixed.padded) * fixed.frames
     entries = LitEntries(sample, flat, out, fixed.frame.rows(sample), fixed.view_dir[sample],
-                         light)
+                         light, fixed.lookup.rows(sample),
+                         scatter_operator(out, fixed.weight, rows))
     return replace(fixed, entries=entries)
 
 

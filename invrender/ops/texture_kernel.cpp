@@ -526,107 +526,6 @@ std::vector<torch::Tensor> sample_backward(
   return res;
 }
 
-// The transpose of a CSR matrix (crow [n_rows + 1], cols [E], values [E]) as CSR:
-// (crow_t [n_cols + 1], its columns = the rows [E], values [E]), ordered by column and,
-// within a column, by row (a counting sort, O(E)).
-std::vector<torch::Tensor> csr_transpose(torch::Tensor crow, torch::Tensor cols,
-                                         torch::Tensor values, int64_t n_cols) {
-  TORCH_CHECK(crow.dtype() == torch::kInt64 && cols.dtype() == torch::kInt64,
-              "csr_transpose: int64 crow and cols");
-  const int64_t n_rows = crow.numel() - 1, E = cols.numel();
-  auto crow_t = torch::zeros({n_cols + 1}, crow.options());
-  auto out_rows = torch::empty({E}, crow.options());
-  auto out_values = torch::empty({E}, values.options());
-  const int64_t* cr = crow.data_ptr<int64_t>();
-  const int64_t* c = cols.data_ptr<int64_t>();
-  int64_t* ct = crow_t.data_ptr<int64_t>();
-  int64_t* orow = out_rows.data_ptr<int64_t>();
-  TORCH_CHECK(cr[n_rows] == E, "csr_transpose: crow does not end at the entry count");
-  for (int64_t e = 0; e < E; ++e) {
-    TORCH_CHECK(c[e] >= 0 && c[e] < n_cols, "csr_transpose: column out of range");
-    ++ct[c[e] + 1];
-  }
-  for (int64_t j = 0; j < n_cols; ++j) ct[j + 1] += ct[j];
-  std::vector<int64_t> next(ct, ct + n_cols);
-  AT_DISPATCH_FLOATING_TYPES(values.scalar_type(), "csr_transpose", [&] {
-    const scalar_t* v = values.data_ptr<scalar_t>();
-    scalar_t* ov = out_values.data_ptr<scalar_t>();
-    for (int64_t r = 0; r < n_rows; ++r)
-      for (int64_t e = cr[r]; e < cr[r + 1]; ++e) {
-        const int64_t pos = next[c[e]]++;
-        orow[pos] = r;
-        ov[pos] = v[e];
-      }
-  });
-  return {crow_t, out_rows, out_values};
-}
-
-// Entries in row order (rows [E] nondecreasing in [0, n_rows), a row's entries in any
-// order, repeats allowed) merged: each row's columns sorted and a repeated (row, col)
-// summed, in the entries' order. Returns (crow [n_rows + 1], cols [E'], values [E']).
-std::vector<torch::Tensor> csr_merge_rows(torch::Tensor rows, torch::Tensor cols,
-                                          torch::Tensor values, int64_t n_rows) {
-  TORCH_CHECK(rows.dtype() == torch::kInt64 && cols.dtype() == torch::kInt64,
-              "csr_merge_rows: int64 rows and cols");
-  const int64_t E = cols.numel();
-  const int64_t* r = rows.data_ptr<int64_t>();
-  const int64_t* c = cols.data_ptr<int64_t>();
-  std::vector<int64_t> start(n_rows + 1, 0);
-  for (int64_t e = 0; e < E; ++e) {
-    TORCH_CHECK(r[e] >= 0 && r[e] < n_rows && (e == 0 || r[e] >= r[e - 1]),
-                "csr_merge_rows: rows must be nondecreasing and in range");
-    ++start[r[e] + 1];
-  }
-  for (int64_t i = 0; i < n_rows; ++i) start[i + 1] += start[i];
-  auto tmp_cols = torch::empty({E}, cols.options());
-  auto tmp_values = torch::empty({E}, values.options());
-  std::vector<int64_t> kept(n_rows, 0);
-  auto crow = torch::zeros({n_rows + 1}, rows.options());
-  auto out_cols = torch::empty({0}, cols.options());
-  auto out_values = torch::empty({0}, values.options());
-  AT_DISPATCH_FLOATING_TYPES(values.scalar_type(), "csr_merge_rows", [&] {
-    const scalar_t* v = values.data_ptr<scalar_t>();
-    int64_t* tc = tmp_cols.data_ptr<int64_t>();
-    scalar_t* tv = tmp_values.data_ptr<scalar_t>();
-    at::parallel_for(0, n_rows, 1024, [&](int64_t i0, int64_t i1) {
-      std::vector<int64_t> order;
-      for (int64_t i = i0; i < i1; ++i) {
-        const int64_t s = start[i], n = start[i + 1] - s;
-        order.resize(n);
-        for (int64_t k = 0; k < n; ++k) order[k] = s + k;
-        std::stable_sort(order.begin(), order.end(),
-                         [&](int64_t a, int64_t b) { return c[a] < c[b]; });
-        int64_t m = 0;
-        for (int64_t k = 0; k < n; ++k) {
-          const int64_t e = order[k];
-          if (m > 0 && tc[s + m - 1] == c[e]) {
-            tv[s + m - 1] += v[e];
-          } else {
-            tc[s + m] = c[e];
-            tv[s + m] = v[e];
-            ++m;
-          }
-        }
-        kept[i] = m;
-      }
-    });
-    int64_t* cr = crow.data_ptr<int64_t>();
-    for (int64_t i = 0; i < n_rows; ++i) cr[i + 1] = cr[i] + kept[i];
-    out_cols = torch::empty({cr[n_rows]}, cols.options());
-    out_values = torch::empty({cr[n_rows]}, values.options());
-    int64_t* oc = out_cols.data_ptr<int64_t>();
-    scalar_t* ov = out_values.data_ptr<scalar_t>();
-    at::parallel_for(0, n_rows, 1024, [&](int64_t i0, int64_t i1) {
-      for (int64_t i = i0; i < i1; ++i)
-        for (int64_t k = 0; k < kept[i]; ++k) {
-          oc[cr[i] + k] = tc[start[i] + k];
-          ov[cr[i] + k] = tv[start[i] + k];
-        }
-    });
-  });
-  return {crow, out_cols, out_values};
-}
-
 // The taps of the lookups at fixed coordinates (texture_operators._lookup_entries, which
 // documents them): per probe p and one mip lookup, the flat indices [P, K] of its
 // filter's taps into the concatenated pyramid and their weights [P, K] (the filter's
@@ -695,6 +594,13 @@ std::vector<torch::Tensor> lookup_taps(torch::Tensor uv, torch::Tensor level, to
   return {idx, wgt};
 }
 
+// The sparse products and CSR construction of sparse_kernel.cpp.
+std::vector<torch::Tensor> csr_transpose(torch::Tensor crow, torch::Tensor cols,
+                                         torch::Tensor values, int64_t n_cols);
+std::vector<torch::Tensor> csr_merge_rows(torch::Tensor rows, torch::Tensor cols,
+                                          torch::Tensor values, int64_t n_rows);
+torch::Tensor csr_matmul(torch::Tensor crow, torch::Tensor cols, torch::Tensor values,
+                         torch::Tensor x);
 // The shading kernel of shade_kernel.cpp, built into the same extension.
 torch::Tensor shade_forward(torch::Tensor texels, torch::Tensor tangent, torch::Tensor bitangent,
                             torch::Tensor normal, torch::Tensor view, torch::Tensor ldir,
@@ -726,6 +632,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("box2x2", torch::wrap_pybind_function_no_gil(box2x2), "box2x2");
   m.def("csr_transpose", torch::wrap_pybind_function_no_gil(csr_transpose), "csr_transpose");
   m.def("csr_merge_rows", torch::wrap_pybind_function_no_gil(csr_merge_rows), "csr_merge_rows");
+  m.def("csr_matmul", torch::wrap_pybind_function_no_gil(csr_matmul), "csr_matmul");
   m.def("lookup_taps", torch::wrap_pybind_function_no_gil(lookup_taps), "lookup_taps");
   m.def("raster_coverage", torch::wrap_pybind_function_no_gil(raster_coverage), "raster_coverage");
   m.def("raster_barycentrics", torch::wrap_pybind_function_no_gil(raster_barycentrics),

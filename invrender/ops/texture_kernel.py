@@ -6,8 +6,9 @@ saving them, so it keeps no per-tap tensors).
 It is the C++ of ``texture_kernel.cpp`` (next to this file; also the taps of the fixed
 lookups' operator, :func:`invrender.ops.texture.mip_operator`), built into one
 extension with the shading core's ``shade_kernel.cpp`` (:mod:`invrender.render.native`)
-and the rasterizer's ``raster_kernel.cpp`` (:mod:`invrender.ops.raster`), compiled on
-first use with
+the rasterizer's ``raster_kernel.cpp`` (:mod:`invrender.ops.raster`) and the fixed
+sparse operators' ``sparse_kernel.cpp`` (:mod:`invrender.ops.texture_operators`),
+compiled on first use with
 ``torch.utils.cpp_extension.load`` (OpenMP through ATen's ``parallel_for``;
 ``-march=native`` where the CPU's model and flags are known, else portable flags; the
 first build takes about a minute). Builds are cached in torch's extension cache
@@ -68,10 +69,11 @@ WRAP_CODE = {"repeat": 0, "mirror": 1, "clamp": 2, "border": 3}
 LOD_CODE = {"gl": 1, "area": 2, "given": 3}  # 0: no λ (level 0 only)
 
 _HERE = os.path.dirname(os.path.abspath(__file__))
-# the texture sampler, the shading core (invrender.render.native) and the rasterizer's
-# coverage (invrender.ops.raster): one extension
+# the texture sampler, the shading core (invrender.render.native), the rasterizer's
+# coverage (invrender.ops.raster) and the fixed sparse operators: one extension
 _SOURCES = tuple(os.path.join(_HERE, f)
-                 for f in ("texture_kernel.cpp", "shade_kernel.cpp", "raster_kernel.cpp"))
+                 for f in ("texture_kernel.cpp", "shade_kernel.cpp", "raster_kernel.cpp",
+                           "sparse_kernel.cpp"))
 _PREFIX = "invrender_texture_kernel"
 _LIB_EXT = ".pyd" if os.name == "nt" else ".so"
 
