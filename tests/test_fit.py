@@ -84,6 +84,36 @@ def test_fit_converges_and_improves_every_map(dataset, tmp_path):
     assert all(b >= a for a, b in zip(secs[:-1], secs[1:], strict=True))
 
 
+def test_pyramid_image_is_the_sum_of_its_upsampled_levels():
+    """A map is its finest level plus the base plus every coarser level upsampled by
+    ``F.interpolate``, each scaled by its coarse-to-fine factor and detail mask."""
+    from invrender.fit.params import PyramidImage
+
+    g = torch.Generator().manual_seed(0)
+    masks = [torch.rand(h, w, generator=g) for h, w in ((20, 12), (10, 6), (5, 3))]
+    img = PyramidImage(20, 12, 2, 4, 0.3, masks)
+    with torch.no_grad():
+        for lv in img.levels:
+            lv.copy_(torch.randn(lv.shape, generator=g))
+        img.shift(torch.randn(20, 12, 2, generator=g))
+    img.unlock(0.4, 0.6)
+    assert 0 < min(img.factors) < 1  # a level part way through the schedule
+    want = (img.levels[0] * img.factors[0] * img.masks[0] + img.base)[0].permute(1, 2, 0)
+    for k in range(1, 4):
+        lv = img.levels[k] * img.factors[k]
+        lv = lv if img.masks[k] is None else lv * img.masks[k]
+        up = torch.nn.functional.interpolate(lv, size=(20, 12), mode="bilinear",
+                                             align_corners=False)
+        want = want + up[0].permute(1, 2, 0)
+    got = img()
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-5)
+    cot = torch.rand(20, 12, 2, generator=g)
+    ga = torch.autograd.grad(got, list(img.levels), cot)
+    gb = torch.autograd.grad(want, list(img.levels), cot)
+    for a, b in zip(ga, gb, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-4)
+
+
 def test_every_parameter_level_gets_a_gradient(dataset, tmp_path):
     f = Fitter(dataset, fit_config(priors=PriorConfig(adaptive_resolution=False)),
                tmp_path / "fit")

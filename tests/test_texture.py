@@ -648,6 +648,31 @@ def test_operator_product_gradcheck():
     assert torch.autograd.gradcheck(op, (x,))
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_upsample_operator_equals_interpolate(dtype):
+    """The sum of the levels' ``F.interpolate`` (bilinear, half-pixel centres; odd,
+    non-square and 1-texel levels included), forward and backward with a random
+    cotangent."""
+    from invrender.ops.texture import upsample_operator
+
+    sizes = [(24, 40), (12, 20), (6, 10), (3, 5), (7, 3), (1, 1)]
+    op = upsample_operator(sizes, (48, 80), dtype)
+    g = torch.Generator().manual_seed(8)
+    levels = [torch.rand(1, 3, h, w, generator=g, dtype=dtype, requires_grad=True)
+              for h, w in sizes]
+    want = sum(F.interpolate(lv, size=(48, 80), mode="bilinear", align_corners=False)
+               for lv in levels)[0].permute(1, 2, 0)
+    got = op(torch.cat([lv[0].permute(1, 2, 0).reshape(-1, 3) for lv in levels]))
+    got = got.view(48, 80, 3)
+    tol = 1e-6 if dtype == torch.float32 else 1e-13
+    torch.testing.assert_close(got, want, rtol=0, atol=tol)
+    cot = torch.rand(48, 80, 3, generator=g, dtype=dtype)
+    ga = torch.autograd.grad(got, levels, cot)
+    gb = torch.autograd.grad(want, levels, cot)
+    for a, b in zip(ga, gb, strict=True):
+        torch.testing.assert_close(a, b, rtol=10 * tol, atol=100 * tol)  # long sums
+
+
 @pytest.mark.parametrize("weight", [0.25, "per_row"])
 def test_scatter_operator_equals_index_add(weight):
     """``scatter_operator`` sums rows as ``index_add`` does, bit for bit, and its backward

@@ -1,9 +1,10 @@
 """Map parameterisations: unconstrained tensors → maps in their valid ranges.
 
 Each map is the sum of a multi-resolution pyramid of parameter images (level ``k`` at
-``R/2^k``, bilinearly upsampled), so that Adam moves low frequencies as fast as high
-ones — a plain per-texel height converges like a diffusion through central
-differences, i.e. very slowly at low frequencies. A level may carry a mask
+``R/2^k``, bilinearly upsampled as ``F.interpolate`` does, by one fixed sparse
+product: :func:`~invrender.ops.texture.upsample_operator`), so that Adam moves low
+frequencies as fast as high ones — a plain per-texel height converges like a diffusion
+through central differences, i.e. very slowly at low frequencies. A level may carry a mask
 ``[h_k, w_k]`` in ``[0, 1]``: the detail it adds is scaled by the mask, so where the
 pixels that see a texel cannot resolve level ``k`` (:mod:`invrender.fit.observation`)
 the map keeps only the coarser levels' detail there.
@@ -15,10 +16,10 @@ import math
 from collections.abc import Iterable, Mapping, Sequence
 
 import torch
-import torch.nn.functional as F
 
 from invrender.mapping.height import normal_from_height
 from invrender.mapping.metric import SurfaceMetric
+from invrender.ops.texture import upsample_operator
 from invrender.shading.models import ModelSpec, ParamSpec
 
 __all__ = ["PyramidImage", "MaterialParams", "pyramid_shapes"]
@@ -72,6 +73,8 @@ class PyramidImage(torch.nn.Module):
              for h, w in shapes])
         with torch.no_grad():
             self.levels[-1].fill_(init)
+        # the coarser levels' upsampling and sum: one sparse product, forward and backward
+        self._upsample = upsample_operator(shapes[1:], self.size) if len(shapes) > 1 else None
         self.masks: list[torch.Tensor | None] = [None] * len(shapes)
         self.factors: list[float] = [1.0] * len(shapes)  # the coarse-to-fine schedule
         # a fixed full-resolution image added to the levels (a starting point found by a
@@ -106,11 +109,13 @@ class PyramidImage(torch.nn.Module):
                 x = x * self.factors[k]
             return x if self.masks[k] is None else x * self.masks[k]
 
-        out = level(0) + self.base
-        for k in range(1, len(self.levels)):
-            out = out + F.interpolate(level(k), size=self.size, mode="bilinear",
-                                      align_corners=False)
-        return out[0].permute(1, 2, 0)
+        out = (level(0) + self.base)[0].permute(1, 2, 0)
+        if self._upsample is None:
+            return out
+        c = out.shape[-1]
+        coarse = torch.cat([level(k)[0].permute(1, 2, 0).reshape(-1, c)
+                            for k in range(1, len(self.levels))])
+        return self._upsample(coarse).view(*self.size, c) + out
 
     @torch.no_grad()
     def shift(self, delta: torch.Tensor) -> None:

@@ -90,11 +90,13 @@ if TYPE_CHECKING:  # re-exported lazily (module __getattr__ below)
         mip_operator,
         mip_table,
         scatter_operator,
+        upsample_operator,
     )
 
 __all__ = ["FILTERS", "MIPS", "WRAPS", "LODS", "MAX_ANISOTROPY", "CUBIC_BC", "sample",
            "build_mips", "max_minification", "mip_sizes", "LinearOperator",
-           "bilinear_operator", "mip_operator", "mip_table", "scatter_operator"]
+           "bilinear_operator", "mip_operator", "mip_table", "scatter_operator",
+           "upsample_operator"]
 
 FILTERS = ("nearest", "linear", "cubic", "bspline")
 MIPS = ("none", "nearest", "linear")
@@ -367,12 +369,12 @@ def _check_uv_grad(uv: torch.Tensor, uv_grad: torch.Tensor | None, need_grad: bo
 # The fit's fixed sparse operators build on this module's options and mip_sizes, so
 # their module imports this one; they are re-exported here on first access.
 _OPERATORS = frozenset({"LinearOperator", "bilinear_operator", "mip_operator", "mip_table",
-                        "scatter_operator"})
+                        "scatter_operator", "upsample_operator"})
 
 
 def __getattr__(name: str) -> Any:
-    """``LinearOperator``, ``bilinear_operator``, ``mip_operator``, ``mip_table`` and
-    ``scatter_operator`` from
+    """``LinearOperator``, ``bilinear_operator``, ``mip_operator``, ``mip_table``,
+    ``scatter_operator`` and ``upsample_operator`` from
     :mod:`invrender.ops.texture_operators` (PEP 562)."""
     if name in _OPERATORS:
         from invrender.ops import texture_operators

@@ -209,6 +209,45 @@ def scatter_operator(index: torch.Tensor, weight: float | torch.Tensor, size: in
     return LinearOperator.from_csr(gather).transposed()
 
 
+def _upsample_axis(n_in: int, n_out: int, dtype: torch.dtype
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per output index of one axis: the two input indices and their weights of
+    ``F.interpolate(mode="bilinear", align_corners=False)``, in its arithmetic for
+    ``dtype``."""
+    scale = torch.tensor(n_in, dtype=dtype) / n_out
+    src = ((torch.arange(n_out, dtype=dtype) + 0.5) * scale - 0.5).clamp_min(0.0)
+    i0 = torch.floor(src).long().clamp_max(n_in - 1)
+    lam = (src - i0.to(dtype)).clamp(0.0, 1.0)
+    i1 = torch.where(i0 < n_in - 1, i0 + 1, i0)
+    return i0, i1, 1.0 - lam, lam
+
+
+def upsample_operator(sizes: Sequence[tuple[int, int]], size: tuple[int, int],
+                      dtype: torch.dtype = torch.float32) -> LinearOperator:
+    """The ``[H·W, Σ h_k·w_k]`` operator that bilinearly upsamples images of ``sizes``
+    to ``size = (H, W)`` and sums them: applied to the images' texels ``[h_k·w_k, C]``
+    (row-major, level after level, as :func:`mip_table` concatenates them) it equals the
+    sum of ``F.interpolate(level, size, mode="bilinear", align_corners=False)`` on
+    ``dtype`` images (to ``dtype``'s rounding: the weights, computed in ``dtype`` as
+    there, are the products of its per-axis weights)."""
+    H, W = size
+    rows, cols, vals = [], [], []
+    base = 0
+    out = torch.arange(H * W).reshape(H, W)
+    for h, w in sizes:
+        y0, y1, wy0, wy1 = _upsample_axis(h, H, dtype)
+        x0, x1, wx0, wx1 = _upsample_axis(w, W, dtype)
+        for yi, wy in ((y0, wy0), (y1, wy1)):
+            for xi, wx in ((x0, wx0), (x1, wx1)):
+                rows.append(out.reshape(-1))
+                cols.append((base + yi[:, None] * w + xi[None, :]).reshape(-1))
+                vals.append((wy[:, None] * wx[None, :]).reshape(-1))
+        base += h * w
+    r, c, v = torch.cat(rows), torch.cat(cols), torch.cat(vals)
+    order = torch.argsort(r, stable=True)  # row order: merged row by row
+    return LinearOperator(r[order], c[order], v[order], (H * W, base), row_major=True)
+
+
 def bilinear_operator(uv: torch.Tensor, size: tuple[int, int], wrap: str = "repeat"
                       ) -> LinearOperator:
     """Precompute bilinear lookups at fixed ``uv`` ``[N, 2]`` into a ``size = (H, W)``
