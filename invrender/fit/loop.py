@@ -17,9 +17,7 @@ stored in the checkpoint), so a resumed fit repeats an uninterrupted one exactly
 
 from __future__ import annotations
 
-import importlib
 import math
-import threading
 import time
 from dataclasses import replace
 from functools import cached_property
@@ -30,6 +28,7 @@ import torch
 from invrender.config import FitConfig
 from invrender.data.dataset import Dataset
 from invrender.errors import InvrenderError, first_line
+from invrender.fit.adam import Adam
 from invrender.fit.forward import (
     PixelBatch,
     dark_lights,
@@ -87,13 +86,6 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def _import_in_background(module: str) -> threading.Thread:
-    """Starts importing ``module`` on a daemon thread, to overlap its import with the
-    set-up's tensor work (which releases the interpreter lock); join it before use."""
-    (t := threading.Thread(target=importlib.import_module, args=(module,), daemon=True)).start()
-    return t
-
-
 class Fitter:
     """Fits maps to a dataset; writes ``maps/``, ``metrics.json``, ``curve.csv`` and
     ``checkpoints/`` under ``out_dir``.
@@ -118,11 +110,6 @@ class Fitter:
         self.true = None if true is None else {k: v.to(self.device) for k, v in true.items()}
         settings = cfg.render
         self.occlusion = occluder_for(mesh_cpu, settings.shadows)
-        # torch.optim's first call imports torch._dynamo (about 1.5 s of Python): on a
-        # thread, beside the tensor work from here on (which releases the interpreter
-        # lock); not earlier, where the mesh reader's and the tracer's imports would
-        # contend for it
-        dynamo = _import_in_background("torch._dynamo")
         self.refining = cfg.geometry.refine_cameras or cfg.geometry.refine_vertices
         train = rasterize_frames(dataset, self.mesh, dataset.split["train"], settings.supersample)
         if train is None or train.batch.num_samples == 0:
@@ -147,7 +134,6 @@ class Fitter:
         self.train = self._with_relief(self.train)
         self.rasterizations = self.train.cameras + self.test_cameras
         self.refine = RefinePath(self, dataset) if self.refining else None
-        dynamo.join()
         self._init_optimizer()
         self.batches = self._pixel_batches()
         self.kernel: Kernel | None = None  # the steps' shading kernel (run()); None: native
@@ -230,7 +216,7 @@ class Fitter:
         if self.refine is not None:
             geo = [t for t in self.refine.geometry.parameters() if t.requires_grad]
             groups.append({"params": geo, "factor": cfg.geometry.lr / max(cfg.optim.lr, 1e-12)})
-        self.opt = torch.optim.Adam(groups, lr=cfg.optim.lr)
+        self.opt = Adam(groups, lr=cfg.optim.lr)
 
     def _pixel_batches(self) -> list[PixelBatch]:
         """The train pixels in batches of about ``fit.optim.samples_per_step`` shaded

@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING
 import torch
 
 from invrender.data.dataset import Dataset
+from invrender.fit.adam import Adam
 from invrender.fit.frames import build_views
 from invrender.fit.geometry import (
     GeometryParams,
@@ -107,7 +108,7 @@ class RefinePath:
         rows = torch.tensor([v.index for v in self.test_views], device=geo.rotation.device)
         rot = geo.rotation.detach()[rows].clone().requires_grad_(True)
         tr = geo.translation.detach()[rows].clone().requires_grad_(True)
-        opt = torch.optim.Adam([rot, tr], lr=cfg.lr)
+        opt = Adam([{"params": [rot, tr]}], lr=cfg.lr)
         frozen = {k: m.detach() for k, m in maps.items()}
         for _ in range(cfg.test_pose_steps):
             opt.zero_grad(set_to_none=True)
