@@ -604,6 +604,37 @@ def test_operator_transpose_is_the_same_with_and_without_the_kernel(monkeypatch)
     torch.testing.assert_close(with_kernel[0], op.matrix.to_dense().T)
 
 
+def test_operator_rows_and_taps_are_the_same_with_and_without_the_kernel(monkeypatch):
+    """The kernel's row selection (one copying pass) and its list of non-zero taps (one
+    pass over the lookups) against the PyTorch expressions: equal bit for bit."""
+    from invrender.ops import texture_operators
+    from invrender.ops.texture_operators import _lookup_entries
+
+    if not texture_kernel.available():
+        pytest.skip("the native extension is unavailable (no compiler)")
+    g = torch.Generator().manual_seed(11)
+    uv = torch.rand(600, 2, generator=g) * 1.4 - 0.2
+    grad = torch.rand(600, 4, generator=g) * 0.2
+    entries, _ = _lookup_entries(uv, grad, (16, 16), 5, "linear", "linear", "border", 4,
+                                 0.0, "gl", None)
+    native = texture_kernel.native_module().taps_entries(
+        entries[0][3][:, 0].contiguous(), [e[1] for e in entries], [e[2] for e in entries])
+    idx = torch.cat([e[1] for e in entries], 1).reshape(-1)
+    wgt = torch.cat([e[2] for e in entries], 1).reshape(-1)
+    row = entries[0][3][:, :1].expand(-1, idx.numel() // len(entries[0][3])).reshape(-1)
+    keep = torch.nonzero(wgt).squeeze(1)
+    assert len(keep) < len(wgt)  # border taps have zero weight
+    for got, want in zip(native, (row[keep], idx[keep], wgt[keep]), strict=True):
+        assert torch.equal(got, want)
+    op = mip_operator(uv, grad, (16, 16), wrap="border", max_anisotropy=4)
+    index = torch.tensor([599, 0, 0, 17, 300])
+    with_kernel = op.rows(index).matrix
+    monkeypatch.setattr(texture_operators, "_native", lambda *a: None)
+    reference = op.rows(index).matrix
+    for part in ("crow_indices", "col_indices", "values"):
+        assert torch.equal(getattr(with_kernel, part)(), getattr(reference, part)())
+
+
 @pytest.mark.parametrize("channels", [1, 3, 5, 7, 9])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_operator_products_are_the_same_with_and_without_the_kernel(channels, dtype,

@@ -197,3 +197,86 @@ torch::Tensor csr_matmul(torch::Tensor crow, torch::Tensor cols, torch::Tensor v
   });
   return out;
 }
+
+// The rows index [R'] (int64, repeats allowed) of a CSR matrix (crow [R + 1], cols [E],
+// values [E]), in that order: (crow' [R' + 1], cols' [E'], values' [E']), each row's
+// entries as stored.
+std::vector<torch::Tensor> csr_select_rows(torch::Tensor crow, torch::Tensor cols,
+                                           torch::Tensor values, torch::Tensor index) {
+  TORCH_CHECK(crow.dtype() == torch::kInt64 && cols.dtype() == torch::kInt64 &&
+                  index.dtype() == torch::kInt64 && crow.is_contiguous() &&
+                  cols.is_contiguous() && values.is_contiguous() && index.is_contiguous(),
+              "csr_select_rows: contiguous int64 crow, cols and index");
+  const int64_t R = crow.numel() - 1, n = index.numel();
+  const int64_t* cr = crow.data_ptr<int64_t>();
+  const int64_t* ix = index.data_ptr<int64_t>();
+  auto new_crow = torch::empty({n + 1}, crow.options());
+  int64_t* nc = new_crow.data_ptr<int64_t>();
+  nc[0] = 0;
+  for (int64_t i = 0; i < n; ++i) {
+    TORCH_CHECK(ix[i] >= 0 && ix[i] < R, "csr_select_rows: row ", ix[i], " out of range");
+    nc[i + 1] = nc[i] + (cr[ix[i] + 1] - cr[ix[i]]);
+  }
+  auto out_cols = torch::empty({nc[n]}, cols.options());
+  auto out_values = torch::empty({nc[n]}, values.options());
+  const int64_t* c = cols.data_ptr<int64_t>();
+  int64_t* oc = out_cols.data_ptr<int64_t>();
+  AT_DISPATCH_FLOATING_TYPES(values.scalar_type(), "csr_select_rows", [&] {
+    const scalar_t* v = values.data_ptr<scalar_t>();
+    scalar_t* ov = out_values.data_ptr<scalar_t>();
+    at::parallel_for(0, n, 4096, [&](int64_t i0, int64_t i1) {
+      for (int64_t i = i0; i < i1; ++i) {
+        const int64_t s = cr[ix[i]], len = cr[ix[i] + 1] - s;
+        std::copy(c + s, c + s + len, oc + nc[i]);
+        std::copy(v + s, v + s + len, ov + nc[i]);
+      }
+    });
+  });
+  return {new_crow, out_cols, out_values};
+}
+
+// The non-zero taps of lookups at fixed coordinates as entries in row order: per probe
+// p (prow [P] its row, nondecreasing), lookup after lookup (idx[i], wgt[i] [P, K_i]),
+// tap after tap, the entries (prow[p], idx[i][p, k], wgt[i][p, k]) whose weight is not
+// zero. Returns (rows [E], cols [E], values [E]), the input of csr_merge_rows.
+std::vector<torch::Tensor> taps_entries(torch::Tensor prow, std::vector<torch::Tensor> idx,
+                                        std::vector<torch::Tensor> wgt) {
+  TORCH_CHECK(prow.dtype() == torch::kInt64 && prow.is_contiguous() &&
+                  idx.size() == wgt.size() && !wgt.empty(),
+              "taps_entries: int64 prow and as many index as weight tensors");
+  const int64_t P = prow.numel();
+  const auto dtype = wgt[0].scalar_type();
+  for (size_t i = 0; i < idx.size(); ++i)
+    TORCH_CHECK(idx[i].dtype() == torch::kInt64 && idx[i].is_contiguous() &&
+                    wgt[i].is_contiguous() && wgt[i].scalar_type() == dtype &&
+                    idx[i].dim() == 2 && idx[i].size(0) == P &&
+                    wgt[i].sizes() == idx[i].sizes(),
+                "taps_entries: contiguous [P, K] int64 indices and weights of one dtype");
+  auto rows = torch::empty({0}, prow.options());
+  auto cols = torch::empty({0}, prow.options());
+  auto values = torch::empty({0}, wgt[0].options());
+  AT_DISPATCH_FLOATING_TYPES(dtype, "taps_entries", [&] {
+    int64_t E = 0;
+    for (size_t i = 0; i < wgt.size(); ++i) {
+      const scalar_t* w = wgt[i].data_ptr<scalar_t>();
+      for (int64_t e = 0; e < wgt[i].numel(); ++e) E += w[e] != scalar_t(0);
+    }
+    rows = torch::empty({E}, prow.options());
+    cols = torch::empty({E}, prow.options());
+    values = torch::empty({E}, wgt[0].options());
+    int64_t* r = rows.data_ptr<int64_t>();
+    int64_t* c = cols.data_ptr<int64_t>();
+    scalar_t* v = values.data_ptr<scalar_t>();
+    const int64_t* pr = prow.data_ptr<int64_t>();
+    int64_t n = 0;
+    for (int64_t p = 0; p < P; ++p)
+      for (size_t i = 0; i < wgt.size(); ++i) {
+        const int64_t K = wgt[i].size(1);
+        const scalar_t* w = wgt[i].data_ptr<scalar_t>() + p * K;
+        const int64_t* x = idx[i].data_ptr<int64_t>() + p * K;
+        for (int64_t k = 0; k < K; ++k)
+          if (w[k] != scalar_t(0)) { r[n] = pr[p]; c[n] = x[k]; v[n] = w[k]; ++n; }
+      }
+  });
+  return {rows, cols, values};
+}

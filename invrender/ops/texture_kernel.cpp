@@ -601,6 +601,10 @@ std::vector<torch::Tensor> csr_merge_rows(torch::Tensor rows, torch::Tensor cols
                                           torch::Tensor values, int64_t n_rows);
 torch::Tensor csr_matmul(torch::Tensor crow, torch::Tensor cols, torch::Tensor values,
                          torch::Tensor x);
+std::vector<torch::Tensor> csr_select_rows(torch::Tensor crow, torch::Tensor cols,
+                                           torch::Tensor values, torch::Tensor index);
+std::vector<torch::Tensor> taps_entries(torch::Tensor prow, std::vector<torch::Tensor> idx,
+                                        std::vector<torch::Tensor> wgt);
 // The shading kernel of shade_kernel.cpp, built into the same extension.
 torch::Tensor shade_forward(torch::Tensor texels, torch::Tensor tangent, torch::Tensor bitangent,
                             torch::Tensor normal, torch::Tensor view, torch::Tensor ldir,
@@ -633,6 +637,9 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("csr_transpose", torch::wrap_pybind_function_no_gil(csr_transpose), "csr_transpose");
   m.def("csr_merge_rows", torch::wrap_pybind_function_no_gil(csr_merge_rows), "csr_merge_rows");
   m.def("csr_matmul", torch::wrap_pybind_function_no_gil(csr_matmul), "csr_matmul");
+  m.def("csr_select_rows", torch::wrap_pybind_function_no_gil(csr_select_rows),
+        "csr_select_rows");
+  m.def("taps_entries", torch::wrap_pybind_function_no_gil(taps_entries), "taps_entries");
   m.def("lookup_taps", torch::wrap_pybind_function_no_gil(lookup_taps), "lookup_taps");
   m.def("raster_coverage", torch::wrap_pybind_function_no_gil(raster_coverage), "raster_coverage");
   m.def("raster_barycentrics", torch::wrap_pybind_function_no_gil(raster_barycentrics),

@@ -151,6 +151,14 @@ class LinearOperator:
         m = self.matrix
         crow, col, val = m.crow_indices(), m.col_indices(), m.values()
         index = index.to(crow.device, torch.long)
+        shape = (len(index), self.shape[1])
+        native = _native(col, val)
+        if native is not None:  # one pass, rows copied in parallel
+            parts = native.csr_select_rows(crow.contiguous(), col.contiguous(),
+                                           val.contiguous(), index.contiguous())
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)
+                return LinearOperator.from_csr(torch.sparse_csr_tensor(*parts, shape))
         counts = crow[index + 1] - crow[index]
         total = int(counts.sum())
         new_crow = torch.zeros(len(index) + 1, dtype=torch.long, device=crow.device)
@@ -160,7 +168,6 @@ class LinearOperator:
                                          output_size=total)
         entry = torch.arange(total, device=crow.device) + offset
         cols, vals = col.index_select(0, entry), val.index_select(0, entry)
-        shape = (len(index), self.shape[1])
         with warnings.catch_warnings():  # rows stay sorted and free of duplicates
             warnings.simplefilter("ignore", UserWarning)
             return LinearOperator.from_csr(torch.sparse_csr_tensor(new_crow, cols, vals,
@@ -382,13 +389,19 @@ def mip_operator(uv: torch.Tensor, uv_grad: torch.Tensor | None, size: tuple[int
                                        max_levels, len(mip_sizes((H, W), max_levels)))
         # every lookup has the same probes, whose samples are nondecreasing: the
         # lookups' taps side by side per probe are the entries in row order
-        idx = torch.cat([e[1] for e in entries], 1).reshape(-1)
-        wgt = torch.cat([e[2] for e in entries], 1).reshape(-1)
-        taps = sum(e[1].shape[1] for e in entries)
-        row = entries[0][3][:, :1].expand(-1, taps).reshape(-1)
-        keep = torch.nonzero(wgt).squeeze(1)  # once for all three
-        return LinearOperator(row.index_select(0, keep).to(uv.device),
-                              idx.index_select(0, keep).to(uv.device),
-                              wgt.index_select(0, keep).to(out_dtype).to(uv.device),
-                              (S, pyr.count), row_major=True)
+        native = _native(entries[0][1], entries[0][2])
+        if native is not None:  # the non-zero taps in one pass
+            row, idx, wgt = native.taps_entries(
+                entries[0][3][:, 0].contiguous(), [e[1].contiguous() for e in entries],
+                [e[2].contiguous() for e in entries])
+        else:
+            idx = torch.cat([e[1] for e in entries], 1).reshape(-1)
+            wgt = torch.cat([e[2] for e in entries], 1).reshape(-1)
+            taps = sum(e[1].shape[1] for e in entries)
+            row = entries[0][3][:, :1].expand(-1, taps).reshape(-1)
+            keep = torch.nonzero(wgt).squeeze(1)  # once for all three
+            row, idx, wgt = (t.index_select(0, keep) for t in (row, idx, wgt))
+        return LinearOperator(row.to(uv.device), idx.to(uv.device),
+                              wgt.to(out_dtype).to(uv.device), (S, pyr.count),
+                              row_major=True)
 
