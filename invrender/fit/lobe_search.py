@@ -29,7 +29,7 @@ from typing import NamedTuple
 import torch
 
 from invrender.fit.forward import PixelBatch
-from invrender.fit.losses import image_loss
+from invrender.fit.losses import TargetLoss
 from invrender.fit.observation import _splat
 from invrender.render.core import shade_texels, texel_table
 from invrender.shading.models import Material, ParamSpec
@@ -112,6 +112,7 @@ class _Search:
             valid = torch.cat([valid, valid.new_zeros(1, valid.shape[1])])
         self.targets = targets[fixed.sample_pixel].reshape(n, -1)  # [N, F·3]
         self.valid = valid[fixed.sample_pixel].repeat_interleave(3, 1)
+        self.target_loss = TargetLoss(self.targets, *loss)
         self.sharing = False  # share_diffuse
         self.shared: tuple[torch.Tensor, torch.Tensor] | None = None  # the kept term
 
@@ -135,7 +136,7 @@ class _Search:
 
     def cost_of(self, lit: torch.Tensor) -> torch.Tensor:
         """``[H, W]`` the image loss of radiance ``lit [N, F·3]`` per texel."""
-        per = image_loss(lit, self.targets, *self.loss, reduce=False) * self.valid
+        per = self.target_loss(lit) * self.valid
         w = self.fixed.weight * per.sum(1, keepdim=True)
         return _splat(None, self.size, w, self.fixed)[..., 0]
 

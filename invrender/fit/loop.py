@@ -39,7 +39,7 @@ from invrender.fit.forward import (
 from invrender.fit.frames import FrameSet, group_by_camera, masked_psnr, rasterize_frames
 from invrender.fit.geometry import GeometryParams
 from invrender.fit.lobe_hold import LobeHold
-from invrender.fit.losses import image_loss
+from invrender.fit.losses import TargetLoss
 from invrender.fit.metrics import constrained_texels, map_errors, resample_maps
 from invrender.fit.observation import (
     Observation,
@@ -135,6 +135,7 @@ class Fitter:
         self.rasterizations = self.train.cameras + self.test_cameras
         self.refine = RefinePath(self, dataset) if self.refining else None
         self._init_optimizer()
+        self._loss_cache: dict[int, tuple] = {}
         self.batches = self._pixel_batches()
         self.kernel: Kernel | None = None  # the steps' shading kernel (run()); None: native
         self.native, self.native_why = native_plan(self)
@@ -234,6 +235,17 @@ class Fitter:
                                self.train.batch.frame_valid)] if lit else []
         count = min(math.ceil(shaded / limit), self.train.batch.num_pixels)
         return pixel_batches(self.train.batch, fixed, count, self.cfg.seed, lit)
+
+    def _loss_terms(self, batch: PixelBatch) -> tuple[TargetLoss, torch.Tensor, float]:
+        """The data term's parts for ``batch``, made at its first step: the loss against
+        its targets, the ``[P, F, 1]`` valid mask and the normaliser (valid × 3)."""
+        cached = self._loss_cache.get(id(batch))
+        if cached is None or cached[0] is not batch:
+            valid = batch.frame_valid[..., None]
+            cached = (batch, TargetLoss(batch.targets, self.cfg.loss.kind, self.cfg.loss.scale),
+                      valid, float(valid.sum()) * 3)
+            self._loss_cache[id(batch)] = cached
+        return cached[1:]
 
     def _batch_now(self) -> PixelBatch:
         """This step's pixel batch: every batch once per epoch, in an order drawn from
@@ -337,10 +349,8 @@ class Fitter:
             batch = self._batch_now()
             pred = render_fixed(texel_table(maps, self.spec), batch.fixed, self.material,
                                 self.kernel, maps["height"])
-            valid = batch.frame_valid[..., None]
-            per = image_loss(pred, batch.targets, cfg.loss.kind, cfg.loss.scale,
-                             reduce=False)
-            loss = (per * valid).sum() / (valid.sum() * 3)
+            target, valid, count = self._loss_terms(batch)
+            loss = (target(pred) * valid).sum() / count
         if cfg.priors.height_smoothness > 0:
             loss = loss + cfg.priors.height_smoothness * laplacian_penalty(maps["height"])
         if cfg.priors.weak_weight > 0:

@@ -1,0 +1,34 @@
+"""``invrender.fit.losses``: each kind against its formula, the fixed-target form
+equal to the plain one bit for bit, gradients finite at zero radiance, bad kinds."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from invrender.fit.losses import TargetLoss, image_loss
+
+
+@pytest.mark.parametrize("kind", ["log_l1", "l1", "l2"])
+def test_losses_match_their_formulas_and_the_fixed_target_form(kind):
+    g = torch.Generator().manual_seed(0)
+    pred = torch.rand(50, 2, 3, generator=g, dtype=torch.float64) * 5
+    target = torch.rand(50, 2, 3, generator=g, dtype=torch.float64) * 5
+    c = 0.3
+    want = {"log_l1": (torch.log1p(pred / c) - torch.log1p(target / c)).abs(),
+            "l1": (pred - target).abs(), "l2": (pred - target) ** 2}[kind]
+    per = image_loss(pred, target, kind, c, reduce=False)
+    torch.testing.assert_close(per, want, rtol=0, atol=0)
+    assert torch.equal(TargetLoss(target, kind, c)(pred), per)
+    torch.testing.assert_close(image_loss(pred, target, kind, c), want.mean())
+    p = pred.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda x: TargetLoss(target, kind, c)(x).sum(), (p,))
+
+
+def test_log_loss_is_finite_at_zero_and_bad_kinds_are_refused():
+    pred = torch.zeros(4, 3, requires_grad=True)
+    loss = image_loss(pred, torch.rand(4, 3), "log_l1", 0.1)
+    loss.backward()
+    assert torch.isfinite(loss) and torch.isfinite(pred.grad).all()
+    with pytest.raises(ValueError, match="unknown loss 'l3'"):
+        TargetLoss(torch.zeros(1), "l3", 1.0)
