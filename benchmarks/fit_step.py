@@ -9,7 +9,8 @@ the step). The floor is the
 step's kernel's forward + backward alone on that step's inputs (what shading the
 samples costs at the least, with nothing around it), timed in the same run, as is the
 other fused kernel's (native and compiled side by side). Printed per dataset: the
-median step, the floors, the ratio of the step to its kernel's floor, the time to the
+median step, the floors, the ratio of the step to its kernel's floor (the floor is the
+best of four runs; the ratio of the fastest step to it too), the time to the
 first step from a cold start of the process (``--cold``: a fresh process with an empty
 compile cache) and the step's time by operator (self CPU time, the compiled kernel's
 calls grouped).
@@ -88,6 +89,7 @@ def profile_steps(dataset: Path, steps: int, precision: bool = False,
     step = statistics.median(times)
     return {"dataset": dataset.name, "kernel": "native" if f.native else "compiled",
             "step_s": step, "floor_s": floor, "ratio": step / floor,
+            "step_best_s": min(times), "ratio_best": min(times) / floor,
             "compiled_floor_s": compiled_floor, "native_floor_s": native_floor,
             "shaded": batch.shaded_samples, "table_entries": batch.table_entries,
             "ops_s": {k: round(v, 5) for k, v in top.items()},
@@ -193,7 +195,8 @@ def main() -> int:
                   f", native kernel's {1e3 * r['native_floor_s']:.0f} ms")
         print(f"{r['dataset']}: step {1e3 * r['step_s']:.0f} ms ({r['kernel']} kernel), "
               f"floor {1e3 * r['floor_s']:.0f} ms (compiled kernel's "
-              f"{1e3 * r['compiled_floor_s']:.0f} ms{native}), ratio {r['ratio']:.2f}; "
+              f"{1e3 * r['compiled_floor_s']:.0f} ms{native}), ratio {r['ratio']:.2f} "
+              f"(fastest step {1e3 * r['step_best_s']:.0f} ms: {r['ratio_best']:.2f}); "
               f"shaded {r['shaded']:,} of {r['table_entries']:,}"
               + (f"; cold start to the first step {r['cold_first_step_s']:.1f} s"
                  if "cold_first_step_s" in r else ""))
