@@ -73,7 +73,7 @@ class Adam:
                 state = self.state.get(p)
                 if state is None:
                     state = self.state[p] = {
-                        "step": torch.tensor(0.0, dtype=torch.float32),
+                        "step": torch.tensor(0.0, dtype=torch.float32, device="cpu"),
                         "exp_avg": torch.zeros_like(p, memory_format=torch.preserve_format),
                         "exp_avg_sq": torch.zeros_like(p, memory_format=torch.preserve_format)}
                 grad, exp_avg, exp_avg_sq = p.grad, state["exp_avg"], state["exp_avg_sq"]

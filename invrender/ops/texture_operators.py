@@ -6,6 +6,10 @@ mode, wrap mode and anisotropy. Both return a :class:`LinearOperator`: one spars
 product forward, one with the stored transpose backward, instead of the gathers and
 scatter-adds of ``sample``. The weights are those of the PyTorch lookups (:mod:`.texture_torch`),
 computed in the coordinates' dtype, at least float32 (:func:`bilinear_operator`'s in float64).
+:func:`scatter_operator` (the fit's box filter) and :func:`upsample_operator` (its
+parameter pyramid) are fixed operators of the same kind. On the CPU the products run in
+the native extension (``sparse_kernel.cpp``: rows in parallel, each summed in stored
+order, so the values are torch's CSR product's), elsewhere in torch.
 """
 
 from __future__ import annotations
