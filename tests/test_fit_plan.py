@@ -23,7 +23,7 @@ from invrender.fit.forward import (
 )
 from invrender.fit.loop import Fitter
 from invrender.fit.plan import lobe_held, lobe_unconstrained, use_lit_entries
-from invrender.render.core import texel_table
+from invrender.render.core import LightSamples, texel_table
 from invrender.render.gbuffer import build_gbuffer
 from invrender.scene import make_quad, orbit_cameras
 from invrender.scene.lights import DirectionalLight, PointLight, RectangleLight, is_dark
@@ -122,6 +122,15 @@ def test_the_plan_rules():
     used, why = use_lit_entries(fixed, SkipConfig())
     assert used and "lit" in why
     assert not use_lit_entries(fixed, SkipConfig(unlit=False))[0]
+    assert use_lit_entries(fixed, SkipConfig(), native=True)[0]  # one sample per frame
+    light = fixed.light  # two samples per frame, the second unlit: the native kernel
+    two = LightSamples(light.direction.repeat_interleave(2, 1),  # reads the maps once
+                       torch.stack([light.weight, torch.zeros_like(light.weight)], 2)
+                       .flatten(1, 2), light.frames)
+    several = replace(fixed, light=two)
+    assert use_lit_entries(several, SkipConfig())[0]
+    used, why = use_lit_entries(several, SkipConfig(), native=True)
+    assert not used and "native kernel and 2 light samples" in why
 
 
 @pytest.fixture(scope="module")

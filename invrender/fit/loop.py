@@ -136,9 +136,9 @@ class Fitter:
         self.refine = RefinePath(self, dataset) if self.refining else None
         self._init_optimizer()
         self._loss_cache: dict[int, tuple] = {}
+        self.native, self.native_why = native_plan(self)
         self.batches = self._pixel_batches()
         self.kernel: Kernel | None = None  # the steps' shading kernel (run()); None: native
-        self.native, self.native_why = native_plan(self)
         self.compile_plan = ""  # set by run(): "compiled" or why not
         self.hold = LobeHold()
         self.compiled_from_step: int | None = None
@@ -228,7 +228,7 @@ class Fitter:
             self.lit_plan = (False, "the geometry is refined: the tables change every step")
             return []
         shaded = fixed.table_entries  # lit entries or not, the same batches: the same steps
-        self.lit_plan = use_lit_entries(fixed, self.cfg.skip)
+        self.lit_plan = use_lit_entries(fixed, self.cfg.skip, self.native)
         lit = self.lit_plan[0]
         if limit <= 0 or shaded <= limit:
             return [PixelBatch(with_lit_entries(fixed), self.train.batch.targets,

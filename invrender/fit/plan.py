@@ -68,13 +68,22 @@ def height_held(flat: bool, skip: SkipConfig) -> str:
     return "the dataset declares height_scale 0 (no relief): flat normals, no height"
 
 
-def use_lit_entries(fixed: FixedShading, skip: SkipConfig) -> tuple[bool, str]:
-    """Whether the step shades only the lit entries of ``fixed``'s light table, and why."""
+def use_lit_entries(fixed: FixedShading, skip: SkipConfig, native: bool = False
+                    ) -> tuple[bool, str]:
+    """Whether the step shades only the lit entries of ``fixed``'s light table, and why
+    (``native``: the native kernel shades the steps)."""
     total, lit = fixed.table_entries, fixed.lit_count()
     share = lit / max(total, 1)
     what = f"{lit:,} of {total:,} light-table entries lit ({100 * share:.1f} %)"
     if not skip.unlit:
         return False, f"{what}; fit.skip.unlit is off"
+    k = fixed.light.per_frame
+    if native and k > 1:
+        # the native kernel reads a sample's maps once for all its light samples and
+        # skips the unlit ones itself; an entry per light sample repeats the lookup
+        # (blob_area, 5 samples: 35 ms dense against 59 ms lit)
+        return False, (f"{what}: with the native kernel and {k} light samples per frame "
+                       "the dense table is faster")
     if share > LIT_FRACTION:
         return False, (f"{what}: above {100 * LIT_FRACTION:.0f} %, the dense table is "
                        "faster")
