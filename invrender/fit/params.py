@@ -19,7 +19,7 @@ import torch
 
 from invrender.mapping.height import normal_from_height
 from invrender.mapping.metric import SurfaceMetric
-from invrender.ops.texture import upsample_operator
+from invrender.ops.texture import LinearOperator, upsample_operator
 from invrender.shading.models import ModelSpec, ParamSpec
 
 __all__ = ["PyramidImage", "MaterialParams", "pyramid_shapes"]
@@ -61,10 +61,13 @@ class PyramidImage(torch.nn.Module):
     Args:
         masks: per level ``[h_k, w_k]`` detail masks (None: every level free); the
             coarsest level is never masked.
+        upsample: the coarser levels' :func:`~invrender.ops.texture.upsample_operator`
+            (built here where None; images of one size can share it).
     """
 
     def __init__(self, height: int, width: int, channels: int, levels: int, init: float,
-                 masks: Sequence[torch.Tensor] | None = None, device=None):
+                 masks: Sequence[torch.Tensor] | None = None, device=None,
+                 upsample: LinearOperator | None = None):
         super().__init__()
         self.size = (height, width)
         shapes = pyramid_shapes(height, width, levels)
@@ -74,7 +77,9 @@ class PyramidImage(torch.nn.Module):
         with torch.no_grad():
             self.levels[-1].fill_(init)
         # the coarser levels' upsampling and sum: one sparse product, forward and backward
-        self._upsample = upsample_operator(shapes[1:], self.size) if len(shapes) > 1 else None
+        if upsample is None and len(shapes) > 1:
+            upsample = upsample_operator(shapes[1:], self.size)
+        self._upsample = upsample
         self.masks: list[torch.Tensor | None] = [None] * len(shapes)
         self.factors: list[float] = [1.0] * len(shapes)  # the coarse-to-fine schedule
         # a fixed full-resolution image added to the levels (a starting point found by a
@@ -158,6 +163,8 @@ class MaterialParams(torch.nn.Module):
         if unknown:
             raise ValueError(f"initial values for {unknown}, which model {spec.name!r} does "
                              f"not have; its parameters: {[p.name for p in spec.params]}")
+        shapes = pyramid_shapes(h, w, levels)  # every map's: one upsampling operator
+        up = upsample_operator(shapes[1:], (h, w)) if len(shapes) > 1 else None
         self.maps = torch.nn.ModuleDict()
         for p in spec.params:
             v = min(max(init.get(p.name, p.default), p.lo), p.hi)
@@ -165,8 +172,8 @@ class MaterialParams(torch.nn.Module):
             t = (v - lo) / (hi - lo) if hi > lo else 0.5
             t = min(max(t, MOVABLE[0]), MOVABLE[1])
             self.maps[p.name] = PyramidImage(h, w, p.channels, levels, _logit(t), masks,
-                                             device)
-        self.height = PyramidImage(h, w, 1, levels, 0.5, masks, device)
+                                             device, up)
+        self.height = PyramidImage(h, w, 1, levels, 0.5, masks, device, up)
         self.frozen: set[str] = set()
         self._held_height: tuple[torch.Tensor, torch.Tensor] | None = None
 

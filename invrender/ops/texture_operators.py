@@ -242,21 +242,21 @@ def upsample_operator(sizes: Sequence[tuple[int, int]], size: tuple[int, int],
     ``dtype`` images (to ``dtype``'s rounding: the weights, computed in ``dtype`` as
     there, are the products of its per-axis weights)."""
     H, W = size
-    rows, cols, vals = [], [], []
+    cols, vals = [], []  # per tap, [H·W] each
     base = 0
-    out = torch.arange(H * W).reshape(H, W)
     for h, w in sizes:
         y0, y1, wy0, wy1 = _upsample_axis(h, H, dtype)
         x0, x1, wx0, wx1 = _upsample_axis(w, W, dtype)
         for yi, wy in ((y0, wy0), (y1, wy1)):
             for xi, wx in ((x0, wx0), (x1, wx1)):
-                rows.append(out.reshape(-1))
                 cols.append((base + yi[:, None] * w + xi[None, :]).reshape(-1))
                 vals.append((wy[:, None] * wx[None, :]).reshape(-1))
         base += h * w
-    r, c, v = torch.cat(rows), torch.cat(cols), torch.cat(vals)
-    order = torch.argsort(r, stable=True)  # row order: merged row by row
-    return LinearOperator(r[order], c[order], v[order], (H * W, base), row_major=True)
+    # the taps side by side per output texel: the entries in row order, no sort
+    taps = len(cols)
+    rows = torch.arange(H * W).repeat_interleave(taps)
+    return LinearOperator(rows, torch.stack(cols, 1).reshape(-1),
+                          torch.stack(vals, 1).reshape(-1), (H * W, base), row_major=True)
 
 
 def bilinear_operator(uv: torch.Tensor, size: tuple[int, int], wrap: str = "repeat"
