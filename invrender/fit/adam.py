@@ -89,18 +89,17 @@ class Adam:
         """``{"state": {index: {"step", "exp_avg", "exp_avg_sq"}}, "param_groups": [...]}``
         with the parameters numbered across the groups in order, as ``torch.optim``
         writes it (the tensors are the live state: copy it to keep a snapshot)."""
-        index: dict[int, int] = {}
-        groups = []
+        groups: list[dict[str, Any]] = []
+        state: dict[int, dict[str, torch.Tensor]] = {}
+        n = 0  # a parameter is in one group only (__init__)
         for group in self.param_groups:
-            ids = []
-            for p in group["params"]:
-                index.setdefault(id(p), len(index))
-                ids.append(index[id(p)])
+            ids = list(range(n, n + len(group["params"])))
+            n += len(ids)
+            state.update((i, self.state[p]) for i, p in zip(ids, group["params"], strict=True)
+                         if p in self.state)
             groups.append({**_TORCH_GROUP_KEYS,
                            **{k: v for k, v in group.items() if k != "params"},
                            "params": ids})
-        by_id = {id(p): p for g in self.param_groups for p in g["params"]}
-        state = {index[i]: self.state[p] for i, p in by_id.items() if p in self.state}
         return {"state": state, "param_groups": groups}
 
     def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
