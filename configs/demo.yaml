@@ -21,5 +21,5 @@ render:
   spp: 256
 fit:
   render: {supersample: 2}
-  # stopping: the defaults (convergence, or 120 s from the start of the fit, or 2000
+  # stopping: the defaults (convergence, or 120 s from the start of the fit, or 1000
   # steps); `fit.stop.max_steps=300 fit.stop.time_budget_s=0` fixes the step count

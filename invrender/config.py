@@ -108,7 +108,10 @@ class StopConfig:
     whichever comes first. The learning rate decays over the budget (steps or seconds,
     whichever runs out first)."""
 
-    max_steps: int = _f(2000, "upper bound on the Adam steps", min=0, max=10_000_000)
+    max_steps: int = _f(1000, "upper bound on the Adam steps, and so on the learning-rate "
+                        "schedule's length: a longer budget does not stretch the cosine "
+                        "past it, since a slow cosine holds the rate high past the "
+                        "fit's plateau (invrender.fit.schedule)", min=0, max=10_000_000)
     time_budget_s: float = _f(120.0, "wall seconds of fitting, counted from the start of "
                               "the fit (set-up and compilation included); 0 = no limit",
                               min=0.0)

@@ -7,10 +7,10 @@ AD baseline (``invrender.bench.mitsuba_fit``) at equal wall time, on every scene
 For every scene (``scenes.py``; datasets made by ``make_datasets.py`` when missing) and
 every budget ``T``, one run at a time (never two fits in parallel):
 
-(a) ``invrender fit configs/demo.yaml --dataset DIR --out OUT fit.stop.time_budget_s=T
-    fit.stop.max_steps=1000000`` (demo.yaml caps the fit at 300 steps; the cap is lifted
-    so the budget, or the fit's own convergence test, stops it); in-process
-    ``Fitter(...).run()`` when the command fails;
+(a) ``invrender fit configs/demo.yaml --dataset DIR --out OUT fit.stop.time_budget_s=T``
+    (the default stopping otherwise: the budget, the fit's own convergence test or the
+    default step limit, whichever comes first); in-process ``Fitter(...).run()`` when
+    the command fails;
 (b) ``python -m invrender.bench.mitsuba_fit DIR --out OUT --seconds T --well-mask
     <(a)>/maps/confidence.png`` (the baseline's ``_well`` scores use invrender's
     well-observed texels, so both are scored on the same texels);
@@ -42,7 +42,7 @@ from make_datasets import DATA, make_dataset, parse_scenes  # noqa: E402
 from scenes import SCENES  # noqa: E402
 
 BUDGETS = (30, 60, 300)
-INVRENDER_OVERRIDES = ["fit.stop.max_steps=1000000"]
+INVRENDER_OVERRIDES: list[str] = []
 EVAL_SPP = 64
 EVAL_SEED = 7
 BEGIN, END = "<!-- table:begin -->", "<!-- table:end -->"

@@ -75,7 +75,7 @@ def _run(cmd: list[str], log: Path, timeout: float) -> int:
 def _fit_invrender(dataset: Path, out: Path, budget: float) -> None:
     cmd = [str(Path(sys.executable).parent / "invrender"), "fit", "configs/demo.yaml",
            "--dataset", str(dataset), "--out", str(out), "--overwrite",
-           f"fit.stop.time_budget_s={budget:g}", "fit.stop.max_steps=1000000"]
+           f"fit.stop.time_budget_s={budget:g}"]
     _run(cmd, out.with_suffix(".log"), 3 * budget + 600)
 
 

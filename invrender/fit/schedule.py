@@ -12,6 +12,12 @@ from where it is to the final one along a half cosine over :data:`ANNEAL_WINDOWS
 convergence windows (``fit.stop.patience`` steps each), and the fit stops "converged"
 at its end. A plateau at a rate already near the final one stops the fit at once, as
 before.
+
+The anneal does not undo the steps taken at the high rate, so the plan is also never
+longer than ``fit.stop.max_steps`` (1000 by default) whatever the budget: on the
+generalization suite's 300-s budget, ~4000 planned steps (the limit lifted) stopped
+``quad_flash`` at ~700 steps with its normals at 2.6–2.8°, and a 1000-step plan reached
+1.6°, with every other scene as good or better (README, "The step limit").
 """
 
 from __future__ import annotations
