@@ -208,7 +208,8 @@ class PriorConfig:
                             "(1 - confidence)", min=0.0)
     adaptive_resolution: bool = _f(True, "hold each texel's detail to the finest pyramid "
                                    "level the pixels that see it can resolve (no texel is "
-                                   "fitted from less than about one pixel)")
+                                   "fitted from less than about one pixel; for the lobe maps, "
+                                   "pixels counted by how much they show the lobe)")
 
 
 @dataclass

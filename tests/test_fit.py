@@ -248,6 +248,30 @@ def test_level_masks_hold_detail_to_what_pixels_resolve():
     assert (masks[3] == 1).all()
 
 
+def test_lobe_maps_hold_their_detail_to_the_pixels_that_show_the_lobe(dataset, tmp_path):
+    """The lobe maps' detail masks come from the pixels weighted by how much they show
+    the lobe (never above the other maps' masks, lower where the lobe is barely seen);
+    the other maps keep the masks of the plain pixel count."""
+    from invrender.fit.params import PyramidImage
+
+    f = Fitter(dataset, fit_config(map_resolution=64), tmp_path / "fit")
+    plain = level_masks(f.observation.pixels, f.cfg.pyramid_levels)
+    lobe = f.params.maps["roughness"].masks
+    lower = False
+    for k, (m, want) in enumerate(zip(f.params.maps["albedo"].masks, plain, strict=True)):
+        if k == len(plain) - 1:
+            break
+        full = torch.ones_like(want)[None, None]
+        torch.testing.assert_close(full if m is None else m, want[None, None])
+        r = full if lobe[k] is None else lobe[k]
+        assert bool((r <= want[None, None] + 1e-6).all()), k
+        lower |= bool((r < want[None, None] - 1e-3).any())
+    assert lower
+    img = PyramidImage(8, 8, 1, 3, 0.0)
+    with pytest.raises(ValueError, match="mask of level 1"):
+        img.set_masks([torch.ones(8, 8), torch.ones(3, 3), torch.ones(2, 2)])
+
+
 def test_laplacian_penalty_sees_the_checkerboard_central_differences_miss():
     i, j = torch.meshgrid(torch.arange(8), torch.arange(8), indexing="ij")
     checker = ((i + j) % 2).float()[..., None]

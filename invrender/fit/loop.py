@@ -188,8 +188,12 @@ class Fitter:
                     start = self.train.fixed.look_up(texel_table(self.params(), self.spec))
                 s = lobe_sensitivity(self.train.batch, self.train.fixed, start, self.material,
                                      self.resolution, cfg.loss.scale)
-                conf = (1.0 - torch.exp(-s / kappa)) * obs.confidence
+                informative = 1.0 - torch.exp(-s / kappa)
+                conf = informative * obs.confidence
                 self.lobe_reason = lobe_unconstrained(conf, cfg.skip)
+                if cfg.priors.adaptive_resolution:  # the lobe resolved where seen
+                    masks = level_masks(obs.pixels * informative, cfg.pyramid_levels)
+                    self.params.set_masks([p.name for p in self.spec.lobe_params], masks)
             self.observation = replace(obs, lobe_confidence=conf)
             self.lobe_weakness = kappa * (1.0 - conf)
         held = [p.name for p in self.spec.lobe_params] if self.lobe_reason else []

@@ -86,13 +86,21 @@ class PyramidImage(torch.nn.Module):
         # search, :meth:`restart_from`); zero until then
         self.register_buffer("base", torch.zeros(1, channels, height, width, device=device))
         if masks is not None:
-            for k in range(len(shapes) - 1):
-                m = masks[k]
-                if tuple(m.shape) != shapes[k]:
-                    raise ValueError(f"mask of level {k} is {tuple(m.shape)}, the level is "
-                                     f"{shapes[k]}")
-                if bool((m < 1).any()):
-                    self.masks[k] = m.to(device=device, dtype=torch.float32)[None, None]
+            self.set_masks(masks)
+
+    def set_masks(self, masks: Sequence[torch.Tensor]) -> None:
+        """Replace the detail masks (one ``[h_k, w_k]`` per level; the coarsest's is
+        ignored)."""
+        shapes = [tuple(x.shape[-2:]) for x in self.levels]
+        device = self.levels[0].device
+        self.masks = [None] * len(shapes)
+        for k in range(len(shapes) - 1):
+            m = masks[k]
+            if tuple(m.shape) != shapes[k]:
+                raise ValueError(f"mask of level {k} is {tuple(m.shape)}, the level is "
+                                 f"{shapes[k]}")
+            if bool((m < 1).any()):
+                self.masks[k] = m.to(device=device, dtype=torch.float32)[None, None]
 
     def unlock(self, progress: float, span: float) -> None:
         """The coarse-to-fine schedule: at ``progress`` in ``[0, 1]`` of the fit, level
@@ -176,6 +184,12 @@ class MaterialParams(torch.nn.Module):
         self.height = PyramidImage(h, w, 1, levels, 0.5, masks, device, up)
         self.frozen: set[str] = set()
         self._held_height: tuple[torch.Tensor, torch.Tensor] | None = None
+
+    def set_masks(self, names: Iterable[str], masks: Sequence[torch.Tensor]) -> None:
+        """Give the named maps (parameter names, or ``"height"``) their own per-level
+        detail masks (:meth:`PyramidImage.set_masks`)."""
+        for name in names:
+            (self.height if name == "height" else self.maps[name]).set_masks(masks)
 
     def freeze(self, names: Iterable[str]) -> None:
         """Hold the named maps (parameter names, or ``"height"``, which holds the normal
