@@ -20,8 +20,8 @@ The fit uses them three ways:
   one pixel — minified or grazing regions keep only the detail their pixels resolve.
   The lobe maps (roughness, shininess, …) count each pixel by how much it shows the
   lobe, ``1 − exp(−s / κ)`` with ``s`` the :func:`lobe_sensitivity`: a pixel that never
-  sees the texel's highlight resolves none of its lobe (held-out suite scenes:
-  ``quad_minified``'s roughness RMSE 0.136 → 0.121, ``blob_area``'s 0.157 → 0.144 on
+  sees the texel's highlight resolves none of its lobe (generalization suite, 30/60-s
+  A/B: ``quad_minified``'s roughness RMSE 0.136 → 0.121, ``blob_area``'s 0.157 → 0.144 on
   the well-observed texels).
 - **Map resolution** (:func:`choose_resolution`) when the dataset does not fix one: the
   largest power of two at which the median observed texel is still seen by a pixel.

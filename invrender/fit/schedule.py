@@ -17,7 +17,8 @@ The anneal does not undo the steps taken at the high rate, so the plan is also n
 longer than ``fit.stop.max_steps`` (1000 by default) whatever the budget: on the
 generalization suite's 300-s budget, ~4000 planned steps (the limit lifted) stopped
 ``quad_flash`` at ~700 steps with its normals at 2.6–2.8°, and a 1000-step plan reached
-1.6°, with every other scene as good or better (README, "The step limit").
+1.6°; of the other five scenes three were better and two within 4 % (README, "The
+step limit").
 """
 
 from __future__ import annotations
