@@ -189,6 +189,17 @@ def test_resume_repeats_the_uninterrupted_fit(dataset, tmp_path, monkeypatch):
         assert again[k] == whole[k], k
 
 
+@pytest.mark.parametrize("samples", [0, 3_000])
+def test_the_loss_terms_are_made_once_per_pixel_batch(dataset, tmp_path, samples):
+    """Without pixel batches every step shades the same whole-split batch, so its loss
+    terms are made once, as each batch's are with them."""
+    f = Fitter(dataset, fit_config(6, optim=OptimConfig(samples_per_step=samples)),
+               tmp_path / "fit")
+    f.run(progress=False)
+    assert f.train.pixels is f.train.pixels
+    assert len(f._loss_cache) == max(len(f.batches), 1)
+
+
 def test_pixel_batches_partition_the_pixels_and_render_as_the_whole(dataset, tmp_path):
     """Each pixel batch renders its pixels as the full batch does (padding included);
     together the batches hold every covered pixel once."""

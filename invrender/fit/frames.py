@@ -5,6 +5,7 @@ with its precomputed :class:`~invrender.fit.forward.FixedShading`."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import torch
@@ -57,9 +58,10 @@ class FrameSet:
     def frames(self) -> int:
         return sum(len(g) for g in self.groups)
 
-    @property
+    @cached_property
     def pixels(self) -> PixelBatch:
-        """Every covered pixel as one :class:`PixelBatch`."""
+        """Every covered pixel as one :class:`PixelBatch` (one object per frame set, so
+        what is cached per batch, such as the fit's loss terms, is made once)."""
         return PixelBatch(self.fixed, self.batch.targets, self.batch.frame_valid)
 
 
