@@ -158,20 +158,18 @@ class LinearOperator:
         shape = (len(index), self.shape[1])
         native = _native(col, val)
         if native is not None:  # one pass, rows copied in parallel
-            parts = native.csr_select_rows(crow.contiguous(), col.contiguous(),
-                                           val.contiguous(), index.contiguous())
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", UserWarning)
-                return LinearOperator.from_csr(torch.sparse_csr_tensor(*parts, shape))
-        counts = crow[index + 1] - crow[index]
-        total = int(counts.sum())
-        new_crow = torch.zeros(len(index) + 1, dtype=torch.long, device=crow.device)
-        new_crow[1:] = torch.cumsum(counts, 0)
-        # entry k of new row r is old entry crow[index[r]] + (k − new_crow[r])
-        offset = torch.repeat_interleave(crow[index] - new_crow[:-1], counts,
-                                         output_size=total)
-        entry = torch.arange(total, device=crow.device) + offset
-        cols, vals = col.index_select(0, entry), val.index_select(0, entry)
+            new_crow, cols, vals = native.csr_select_rows(
+                crow.contiguous(), col.contiguous(), val.contiguous(), index.contiguous())
+        else:
+            counts = crow[index + 1] - crow[index]
+            total = int(counts.sum())
+            new_crow = torch.zeros(len(index) + 1, dtype=torch.long, device=crow.device)
+            new_crow[1:] = torch.cumsum(counts, 0)
+            # entry k of new row r is old entry crow[index[r]] + (k − new_crow[r])
+            offset = torch.repeat_interleave(crow[index] - new_crow[:-1], counts,
+                                             output_size=total)
+            entry = torch.arange(total, device=crow.device) + offset
+            cols, vals = col.index_select(0, entry), val.index_select(0, entry)
         with warnings.catch_warnings():  # rows stay sorted and free of duplicates
             warnings.simplefilter("ignore", UserWarning)
             return LinearOperator.from_csr(torch.sparse_csr_tensor(new_crow, cols, vals,
