@@ -42,7 +42,6 @@ from make_datasets import DATA, make_dataset, parse_scenes  # noqa: E402
 from scenes import SCENES  # noqa: E402
 
 BUDGETS = (30, 60, 300)
-INVRENDER_OVERRIDES: list[str] = []
 EVAL_SPP = 64
 EVAL_SEED = 7
 BEGIN, END = "<!-- table:begin -->", "<!-- table:end -->"
@@ -86,7 +85,7 @@ def _relative(p: Path) -> str:
 
 def run_invrender(dataset: Path, out: Path, budget: float) -> dict:
     """Fit ``dataset`` with ``configs/demo.yaml`` and ``budget`` seconds; metrics.json."""
-    overrides = [f"fit.stop.time_budget_s={budget:g}", *INVRENDER_OVERRIDES]
+    overrides = [f"fit.stop.time_budget_s={budget:g}"]
     cmd = [*_cli(), "fit", "configs/demo.yaml", "--dataset", _relative(dataset), "--out",
            _relative(out), *overrides, "--overwrite"]
     t0 = time.perf_counter()
