@@ -37,6 +37,13 @@ times, at the released fit's plateaus or, where it keeps improving, at equal par
 the rest of the plan), once the normals have settled, and moves every trusted texel
 whose best candidate fits its own pixels better than the current maps
 (:data:`RESEARCH_MARGIN`); not where the budget left is short (:data:`RESEARCH_ROOM`).
+Where the lobe says little (a broad area light on rough, weakly specular texels), the
+texels a re-search moves fit its one batch of pixels better but the whole set worse
+(``blob_area``: train PSNR 48.5 dB without re-searches, 47.3 with, roughness 0.124
+against 0.148), so each re-search is judged :data:`RESEARCH_JUDGED` windows later: where
+the mean loss of the last window is not below that of the window before it, the fit
+returns to its state before it and searches no more (one the fit stops before judging
+is kept).
 """
 
 from __future__ import annotations
@@ -53,7 +60,8 @@ from invrender.fit.lobe_search import LobeFound, lobe_search
 if TYPE_CHECKING:
     from invrender.fit.loop import Fitter
 
-__all__ = ["LobeHold", "EARLY_BETTER", "RESEARCH_MARGIN", "RESEARCH_ROOM"]
+__all__ = ["LobeHold", "EARLY_BETTER", "RESEARCH_MARGIN", "RESEARCH_ROOM",
+           "RESEARCH_JUDGED"]
 
 #: The early search is taken where its cost is below this fraction of the late one's.
 EARLY_BETTER = 0.97
@@ -66,6 +74,10 @@ RESEARCH_MARGIN = 0.0
 #: A search is made again only where the plan has this many times the first search's
 #: duration left (a short budget spends its time on steps).
 RESEARCH_ROOM = 5.0
+
+#: A re-search is judged this many loss windows after it (the first lets the fit settle
+#: from the moved texels' jump, the second is compared with the window before it).
+RESEARCH_JUDGED = 2
 
 
 class LobeHold:
@@ -81,6 +93,8 @@ class LobeHold:
         self.costs: list[float] = []  # the searches' costs, early then late
         self.researches: list[tuple[int, int]] = []  # (step, texels moved) of each re-search
         self.search_seconds = 0.0  # the first search's duration
+        self.trial: dict | None = None  # {step, before, params, opt} of the last re-search
+        self.undone: int | None = None  # the step of the re-search undone, if one was
 
     # -- when -----------------------------------------------------------------------
     @staticmethod
@@ -150,7 +164,7 @@ class LobeHold:
         left to use it: at a plateau after the last search, or where the ``k`` of them
         split the plan after the search into ``k + 1`` equal parts."""
         k, done = f.cfg.optim.lobe_researches, len(self.researches)
-        if self.search_step is None or done >= k:
+        if self.search_step is None or done >= k or self.undone is not None:
             return False
         planned = f.planned_steps or f.cfg.stop.max_steps
         if planned - f.step < self.window(f):
@@ -169,7 +183,14 @@ class LobeHold:
         if not self._searchable(f):
             return
         if self.searched:
-            if self._research_due(f):
+            if self.trial is not None:
+                self._judge(f)
+            elif self._research_due(f):
+                w = self.window(f)
+                recent = f.losses[-w:]
+                self.trial = {"step": f.step, "before": sum(recent) / max(len(recent), 1),
+                              "params": copy.deepcopy(f.params.state_dict()),
+                              "opt": copy.deepcopy(f.opt.state_dict())}
                 found = self._search(f, margin=RESEARCH_MARGIN)
                 assert found is not None  # the first search found trusted texels
                 f.params.move_to(found.values, found.moved)
@@ -207,6 +228,20 @@ class LobeHold:
         self.search_step = f.step
         self.search_changed = int(found.moved.sum())
 
+    def _judge(self, f: Fitter) -> None:
+        """:data:`RESEARCH_JUDGED` windows after a re-search: keep it where the last
+        window's mean loss is below the window's before it, else return to the state
+        before it (and search no more)."""
+        trial, w = self.trial, self.window(f)
+        assert trial is not None
+        if f.step < trial["step"] + RESEARCH_JUDGED * w:
+            return
+        if sum(f.losses[-w:]) / w >= trial["before"]:
+            f.params.load_state_dict(trial["params"])
+            f.opt.load_state_dict(trial["opt"])
+            self.undone = trial["step"]
+        self.trial = None
+
     # -- checkpoints ----------------------------------------------------------------
     def state_dict(self) -> dict:
         early = None
@@ -218,7 +253,8 @@ class LobeHold:
                 "search_changed": self.search_changed, "searched": self.searched,
                 "returned_to": self.returned_to, "early": early, "costs": self.costs,
                 "researches": [list(r) for r in self.researches],
-                "search_seconds": self.search_seconds}
+                "search_seconds": self.search_seconds, "trial": self.trial,
+                "undone": self.undone}
 
     def load_state_dict(self, state: dict) -> None:
         self.release_step = state.get("release_step")
@@ -229,6 +265,8 @@ class LobeHold:
         self.costs = list(state.get("costs", []))
         self.researches = [(int(s), int(m)) for s, m in state.get("researches", [])]
         self.search_seconds = float(state.get("search_seconds", 0.0))
+        self.trial = state.get("trial")
+        self.undone = state.get("undone")
         early = state.get("early")
         if early is not None:
             early = {**early, "found": LobeFound(**early["found"])}
