@@ -134,7 +134,7 @@ def test_the_lobe_is_searched_again_after_the_release(dataset, tmp_path, monkeyp
     m = Fitter(dataset, cfg, tmp_path / "again").run(progress=False)
     assert m["lobe_search_step"] == 12
     assert m["lobe_researches"] == [[28, 256], [49, 256]]  # every texel of 16² moved
-    assert m["lobe_research_undone"] is None  # moving nothing, the fit kept improving
+    assert m["lobe_researches_undone"] == []  # moving nothing, the fit kept improving
     assert calls == [0.25, lobe_hold.RESEARCH_MARGIN, lobe_hold.RESEARCH_MARGIN]
     calls.clear()
     cfg = replace(cfg, optim=replace(cfg.optim, lobe_researches=0))
@@ -167,8 +167,8 @@ def test_resume_across_a_research_repeats_the_uninterrupted_fit(dataset, tmp_pat
 def test_a_research_that_leaves_the_fit_worse_is_undone(dataset, tmp_path, monkeypatch):
     """A re-search (step 28) that sends every texel's albedo to the bottom of its range:
     two windows later (step 48) the loss is still above the window's before it, so the
-    fit returns to its state before the re-search (maps and optimiser) and searches no
-    more (the second re-search, due at 44, is never made)."""
+    fit returns to its state before the re-search (maps and optimiser); the next one,
+    due at 44, is made after the judgement (step 49)."""
     calls = []
 
     def search(pixels, maps, material, size, loss, trust=None, margin=0.25):
@@ -184,14 +184,15 @@ def test_a_research_that_leaves_the_fit_worse_is_undone(dataset, tmp_path, monke
     monkeypatch.setattr(f.hold, "_judge", lambda fitter: (
         judge(fitter), judged.append({k: v.detach().clone() for k, v in f.params().items()})))
     before = None
-    while f.step < 60 and f.hold.undone is None:
+    while f.step < 60 and not f.hold.undone:
         if f.step == 28:
             before = {k: v.detach().clone() for k, v in f.params().items()}
         f.losses.append(f._one_step())
-    assert f.step == 49 and f.hold.undone == 28 and f.hold.trial is None
+    assert f.step == 49 and f.hold.undone == [28] and f.hold.trial is None
     assert len(judged) == 48 - 28  # from the step after the re-search to the judgement
     for k, v in judged[-1].items():  # back to the maps before the re-search
         torch.testing.assert_close(v, before[k], rtol=0, atol=0)
     m = f.run(progress=False)
-    assert m["lobe_researches"] == [[28, 256]] and m["lobe_research_undone"] == 28
-    assert calls == [0.25, lobe_hold.RESEARCH_MARGIN]
+    assert m["lobe_researches"] == [[28, 256], [49, 256]]
+    assert m["lobe_researches_undone"] == [28]  # the second is not judged by step 60
+    assert calls == [0.25, lobe_hold.RESEARCH_MARGIN, lobe_hold.RESEARCH_MARGIN]

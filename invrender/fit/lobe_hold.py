@@ -42,8 +42,8 @@ texels a re-search moves fit its one batch of pixels better but the whole set wo
 (``blob_area``: train PSNR 48.5 dB without re-searches, 47.3 with, roughness 0.124
 against 0.148), so each re-search is judged :data:`RESEARCH_JUDGED` windows later: where
 the mean loss of the last window is not below that of the window before it, the fit
-returns to its state before it and searches no more (one the fit stops before judging
-is kept).
+returns to its state before it (the next re-search is still made: one undone by the
+loss's noise does not cost the others; one the fit stops before judging is kept).
 """
 
 from __future__ import annotations
@@ -94,7 +94,7 @@ class LobeHold:
         self.researches: list[tuple[int, int]] = []  # (step, texels moved) of each re-search
         self.search_seconds = 0.0  # the first search's duration
         self.trial: dict | None = None  # {step, before, params, opt} of the last re-search
-        self.undone: int | None = None  # the step of the re-search undone, if one was
+        self.undone: list[int] = []  # the steps of the re-searches undone
 
     # -- when -----------------------------------------------------------------------
     @staticmethod
@@ -164,7 +164,7 @@ class LobeHold:
         left to use it: at a plateau after the last search, or where the ``k`` of them
         split the plan after the search into ``k + 1`` equal parts."""
         k, done = f.cfg.optim.lobe_researches, len(self.researches)
-        if self.search_step is None or done >= k or self.undone is not None:
+        if self.search_step is None or done >= k:
             return False
         planned = f.planned_steps or f.cfg.stop.max_steps
         if planned - f.step < self.window(f):
@@ -231,7 +231,7 @@ class LobeHold:
     def _judge(self, f: Fitter) -> None:
         """:data:`RESEARCH_JUDGED` windows after a re-search: keep it where the last
         window's mean loss is below the window's before it, else return to the state
-        before it (and search no more)."""
+        before it."""
         trial, w = self.trial, self.window(f)
         assert trial is not None
         if f.step < trial["step"] + RESEARCH_JUDGED * w:
@@ -239,7 +239,7 @@ class LobeHold:
         if sum(f.losses[-w:]) / w >= trial["before"]:
             f.params.load_state_dict(trial["params"])
             f.opt.load_state_dict(trial["opt"])
-            self.undone = trial["step"]
+            self.undone.append(trial["step"])
         self.trial = None
 
     # -- checkpoints ----------------------------------------------------------------
@@ -266,7 +266,7 @@ class LobeHold:
         self.researches = [(int(s), int(m)) for s, m in state.get("researches", [])]
         self.search_seconds = float(state.get("search_seconds", 0.0))
         self.trial = state.get("trial")
-        self.undone = state.get("undone")
+        self.undone = [int(s) for s in state.get("undone", [])]
         early = state.get("early")
         if early is not None:
             early = {**early, "found": LobeFound(**early["found"])}
