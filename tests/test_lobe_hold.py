@@ -5,6 +5,7 @@ it fitted clearly better; a resumed fit repeats an uninterrupted one across it."
 from __future__ import annotations
 
 from dataclasses import replace
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -12,8 +13,10 @@ import torch
 import invrender.fit.lobe_hold as lobe_hold
 from invrender.config import FitConfig, OptimConfig, StopConfig
 from invrender.data.dataset import read_dataset
+from invrender.fit.lobe_hold import LobeHold
 from invrender.fit.lobe_search import LobeFound
 from invrender.fit.loop import Fitter
+from invrender.fit.observation import Observation
 from tests.fit_utils import interrupted_fit
 from tests.synthetic import write_torch_dataset
 
@@ -124,7 +127,7 @@ def test_the_lobe_is_searched_again_after_the_release(dataset, tmp_path, monkeyp
     than a window left."""
     calls = []
 
-    def search(pixels, maps, material, size, loss, trust=None, margin=0.25):
+    def search(pixels, maps, material, size, loss, trust=None, margin=0.25, **_):
         calls.append(margin)
         return LobeFound({}, torch.ones(size, dtype=torch.bool), 1.0)
 
@@ -171,7 +174,7 @@ def test_a_research_that_leaves_the_fit_worse_is_undone(dataset, tmp_path, monke
     due at 44, is made after the judgement (step 49)."""
     calls = []
 
-    def search(pixels, maps, material, size, loss, trust=None, margin=0.25):
+    def search(pixels, maps, material, size, loss, trust=None, margin=0.25, **_):
         calls.append(margin)
         values = {} if len(calls) == 1 else {"albedo": torch.zeros_like(maps["albedo"])}
         return LobeFound(values, torch.ones(size, dtype=torch.bool), 1.0)
@@ -196,3 +199,45 @@ def test_a_research_that_leaves_the_fit_worse_is_undone(dataset, tmp_path, monke
     assert m["lobe_researches"] == [[28, 256], [49, 256]]
     assert m["lobe_researches_undone"] == [28]  # the second is not judged by step 60
     assert calls == [0.25, lobe_hold.RESEARCH_MARGIN, lobe_hold.RESEARCH_MARGIN]
+
+
+def _observation(pixels: torch.Tensor, frames: float = 3.0, informative: float = 0.5
+                 ) -> Observation:
+    """Observation statistics of texels each seen by ``pixels`` in ``frames`` lit
+    frames, their lobe shown by ``informative`` of it (κ = 1)."""
+    pf = pixels * frames
+    conf = (1.0 - torch.exp(-pf)) * pixels.clamp(0.0, 1.0)
+    zeros = torch.zeros_like(pixels)
+    return Observation(pixels, pf, zeros, zeros, zeros, conf, informative * conf)
+
+
+@pytest.mark.parametrize("per_texel, level", [(2.0, 0), (1.0, 0), (0.3, 1), (0.064, 2),
+                                              (0.0, 0)])
+def test_the_search_level_is_the_least_block_a_pixel_sees(per_texel, level):
+    obs = _observation(torch.full((16, 16), per_texel))
+    assert lobe_hold.search_level(obs) == level
+
+
+def test_minified_texels_are_trusted_by_their_blocks(monkeypatch):
+    """At 0.064 pixels per texel none is well observed alone; at level 2 each 4 × 4
+    block is (1.02 pixels, 3 lit frames), the lobe too (1 − 0.5¹⁶ of it); a block no
+    frame sees stays untrusted, and so does one whose lobe nothing shows."""
+    pixels = torch.full((16, 16), 0.064)
+    pixels[:4, :4] = 0.0
+    obs = _observation(pixels)
+    lobe = obs.lobe_confidence.clone()
+    lobe[4:8, :4] = 0.0
+    obs = replace(obs, lobe_confidence=lobe)
+    fitter = SimpleNamespace(observation=obs, cfg=SimpleNamespace(
+        priors=SimpleNamespace(confidence_pixels=1.0)))
+    assert not bool((obs.confidence > 0.5).any())
+    trust = LobeHold._trust(fitter)
+    assert not trust[:8, :4].any() and trust[8:, :].all() and trust[:, 4:].all()
+    seen = []
+    monkeypatch.setattr(lobe_hold, "lobe_search",
+                        lambda *a, blur, **k: seen.append(blur))
+    fitter.batches, fitter.params = [SimpleNamespace()], dict
+    fitter.material, fitter.resolution = None, (16, 16)
+    fitter.cfg.loss = SimpleNamespace(kind="log_l1", scale=0.1)
+    LobeHold()._search(fitter)
+    assert seen == [lobe_hold.SEARCH_BLUR * 4]

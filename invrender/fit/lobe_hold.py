@@ -26,7 +26,8 @@ lobes near their own rather than under the initial one: better where the initial
 is far off (``quad_flash``, 200 fixed steps: normals 2.77° → 2.36°, held-out 25.7 →
 28.1 dB), worse where it is close and the early normals are not yet settled (the demo:
 44.3 → 41.7 dB), so it is off by default. No search is made where no texel is trusted
-to move (well observed, the lobe included).
+to move (well observed, the lobe included, at the search's scale: where the maps are
+minified, blocks of texels a pixel sees, :func:`search_level`).
 
 The first search reads normals that are still settling, so some texels take a wrong
 basin: a broad lobe whose diffuse-like glow, with a darker diffuse colour, absorbs the
@@ -54,14 +55,16 @@ import time
 from typing import TYPE_CHECKING
 
 import torch
+import torch.nn.functional as F
 
 from invrender.fit.lobe_search import LobeFound, lobe_search
+from invrender.fit.observation import Observation
 
 if TYPE_CHECKING:
     from invrender.fit.loop import Fitter
 
 __all__ = ["LobeHold", "EARLY_BETTER", "RESEARCH_MARGIN", "RESEARCH_ROOM",
-           "RESEARCH_JUDGED"]
+           "RESEARCH_JUDGED", "SEARCH_BLUR", "search_level"]
 
 #: The early search is taken where its cost is below this fraction of the late one's.
 EARLY_BETTER = 0.97
@@ -78,6 +81,37 @@ RESEARCH_ROOM = 5.0
 #: A re-search is judged this many loss windows after it (the first lets the fit settle
 #: from the moved texels' jump, the second is compared with the window before it).
 RESEARCH_JUDGED = 2
+
+
+#: The search's cost blur, in texels, where the median observed texel is seen by a pixel
+#: or more; ``2^k`` times it at :func:`search_level` ``k``.
+SEARCH_BLUR = 1.5
+
+
+def search_level(obs: Observation) -> int:
+    """The scale ``k`` the search ranks its candidates at: the least ``k ≥ 0`` at which
+    the median observed texel's block of ``2^k × 2^k`` texels is seen by a pixel. 0
+    unless the maps are minified; where they are (``quad_minified``: 0.064 pixels per
+    texel, ``k = 2``) no texel is well observed alone, but a block of them is, and the
+    lobe is searched over such blocks (a blur ``2^k`` times wider; the trust summed
+    over them) instead of not at all."""
+    seen = obs.observed
+    if not bool(seen.any()):
+        return 0
+    median = float(obs.pixels[seen].median())
+    if median >= 1.0:
+        return 0
+    return min(int(math.ceil(-math.log2(max(median, 1e-6)) / 2)), 8)
+
+
+def _block_sum(x: torch.Tensor, k: int) -> torch.Tensor:
+    """``[H, W]`` each texel's block of ``2^k × 2^k`` texels' sum (``x`` at ``k = 0``)."""
+    if k == 0:
+        return x
+    b = 2 ** k
+    pooled = F.avg_pool2d(x[None, None], b, ceil_mode=True) * (b * b)
+    return F.interpolate(pooled, scale_factor=b, mode="nearest")[0, 0, :x.shape[0],
+                                                                   :x.shape[1]]
 
 
 class LobeHold:
@@ -141,11 +175,28 @@ class LobeHold:
     # -- the search -----------------------------------------------------------------
     @staticmethod
     def _trust(f: Fitter) -> torch.Tensor:
-        """``[H, W]`` bool: the texels a search may move (well observed, lobe included)."""
-        obs = f.observation
-        trust = obs.confidence > 0.5
+        """``[H, W]`` bool: the texels a search may move: well observed, lobe included,
+        at the search's scale (:func:`search_level`: each texel's confidences summed
+        over its block of ``2^k × 2^k`` texels)."""
+        obs, k = f.observation, search_level(f.observation)
+        if k == 0:
+            trust = obs.confidence > 0.5
+            if obs.lobe_confidence is not None:
+                trust &= obs.lobe_confidence > 0.5
+            return trust
+        # the confidences of the blocks (Observation's, from the blocks' sums): the lit
+        # frames' factor 1 − exp(−Σ pixel_frames / κ), the pixels' min(1, Σ pixels), and
+        # the lobe's 1 − exp(−Σ s / κ) = 1 − Π (1 − informative)
+        kappa = f.cfg.priors.confidence_pixels
+        pixels = _block_sum(obs.pixels, k).clamp(0.0, 1.0)
+        conf = (1.0 - torch.exp(-_block_sum(obs.pixel_frames, k) / kappa)) * pixels
+        trust = conf > 0.5
         if obs.lobe_confidence is not None:
-            trust &= obs.lobe_confidence > 0.5
+            informative = torch.where(obs.confidence > 0, obs.lobe_confidence
+                                      / obs.confidence.clamp_min(1e-12),
+                                      torch.zeros_like(obs.confidence)).clamp(0.0, 1.0)
+            log_miss = torch.log1p(-informative.clamp(max=1.0 - 1e-6))
+            trust &= (1.0 - torch.exp(_block_sum(log_miss, k))) * conf > 0.5
         return trust
 
     def _search(self, f: Fitter, **margin: float) -> LobeFound | None:
@@ -155,9 +206,11 @@ class LobeHold:
         if not bool(trust.any()):
             return None
         pixels = f.batches[0] if f.batches else f.train.pixels
+        blur = SEARCH_BLUR * 2 ** search_level(f.observation)
         with torch.no_grad():
             return lobe_search(pixels, f.params(), f.material, f.resolution,
-                               (f.cfg.loss.kind, f.cfg.loss.scale), trust=trust, **margin)
+                               (f.cfg.loss.kind, f.cfg.loss.scale), trust=trust,
+                               blur=blur, **margin)
 
     def _research_due(self, f: Fitter) -> bool:
         """A search again, while re-searches remain and at least a window of the plan is

@@ -200,7 +200,7 @@ class _Search:
 def lobe_search(pixels: PixelBatch, maps: dict[str, torch.Tensor], material: Material,
                 size: tuple[int, int], loss: tuple[str, float],
                 trust: torch.Tensor | None = None, *, margin: float = 0.25,
-                spread: float = 0.25
+                spread: float = 0.25, blur: float = 1.5
                 ) -> LobeFound | None:
     """The best lobe parameters and diffuse colour per texel (module docstring), over
     :data:`CANDIDATES` values of the lobe.
@@ -219,6 +219,7 @@ def lobe_search(pixels: PixelBatch, maps: dict[str, torch.Tensor], material: Mat
         spread: and where the candidates' blurred costs differ by more than ``spread``
             of the best (the lobe is informative there: elsewhere the winner would be
             arbitrary).
+        blur: the standard deviation, in texels, of the blur of the costs.
     Returns:
         a :class:`LobeFound`, or None for a model without lobe parameters, without a
         diffuse parameter, or not affine in it.
@@ -237,7 +238,7 @@ def lobe_search(pixels: PixelBatch, maps: dict[str, torch.Tensor], material: Mat
         worst_cost = seen_weight = None
         for t in torch.linspace(0.0, 1.0, CANDIDATES, device="cpu").tolist():
             raw, a, seen_weight = search.candidate(t)
-            found = _Best(_blur(raw), raw, torch.full_like(raw, t), a)
+            found = _Best(_blur(raw, blur), raw, torch.full_like(raw, t), a)
             worst_cost = found.cost if worst_cost is None else torch.maximum(worst_cost,
                                                                             found.cost)
             best = found if best is None else best.merge(found)
@@ -245,7 +246,7 @@ def lobe_search(pixels: PixelBatch, maps: dict[str, torch.Tensor], material: Mat
         for offset in REFINE:  # each texel's winner, offset
             t = (coarse_t + offset * spacing).clamp(0.0, 1.0)
             raw, a, _ = search.candidate(t)
-            best = best.merge(_Best(_blur(raw), raw, t, a))
+            best = best.merge(_Best(_blur(raw, blur), raw, t, a))
         best_cost, best_raw, best_t, best_a = best
         # texels no frame sees keep their values, and so do those the search does not
         # improve by a clear margin (it escapes local minima; it does not add noise).
