@@ -34,13 +34,17 @@ from invrender.fit.observation import _splat
 from invrender.render.core import shade_texels, texel_table
 from invrender.shading.models import Material, ParamSpec
 
-__all__ = ["lobe_search", "LobeFound", "CANDIDATES"]
+__all__ = ["lobe_search", "LobeFound", "CANDIDATES", "SPREAD"]
 
 #: Values of the lobe tried per texel (spread over each lobe parameter's range).
 CANDIDATES = 12
 
 #: Then, per texel, its best candidate offset by these fractions of the spacing.
 REFINE = (-0.5, 0.5)
+
+#: A texel moves only where the worst candidate's blurred cost exceeds the best's by
+#: more than this fraction of it.
+SPREAD = 0.25
 
 
 class LobeFound(NamedTuple):
@@ -200,8 +204,7 @@ class _Search:
 def lobe_search(pixels: PixelBatch, maps: dict[str, torch.Tensor], material: Material,
                 size: tuple[int, int], loss: tuple[str, float],
                 trust: torch.Tensor | None = None, *, margin: float = 0.25,
-                spread: float = 0.25, blur: float = 1.5
-                ) -> LobeFound | None:
+                blur: float = 1.5) -> LobeFound | None:
     """The best lobe parameters and diffuse colour per texel (module docstring), over
     :data:`CANDIDATES` values of the lobe.
 
@@ -216,9 +219,9 @@ def lobe_search(pixels: PixelBatch, maps: dict[str, torch.Tensor], material: Mat
         trust: ``[H, W]`` bool, the texels allowed to move (well observed).
         margin: a texel moves only where the best candidate's cost at that texel is
             below ``1 − margin`` times the current maps' cost there;
-        spread: and where the candidates' blurred costs differ by more than ``spread``
-            of the best (the lobe is informative there: elsewhere the winner would be
-            arbitrary).
+            It moves only where the candidates' blurred costs differ by more than
+            :data:`SPREAD` of the best, too (the lobe is informative there: elsewhere
+            the winner would be arbitrary).
         blur: the standard deviation, in texels, of the blur of the costs.
     Returns:
         a :class:`LobeFound`, or None for a model without lobe parameters, without a
@@ -255,7 +258,7 @@ def lobe_search(pixels: PixelBatch, maps: dict[str, torch.Tensor], material: Mat
         # neighbours that already fit, and keep a small wrong patch where it is)
         seen = seen_weight > 1e-9
         moved = (seen & (best_raw < (1.0 - margin) * raw_current)
-                 & (worst_cost - best_cost > spread * best_cost))
+                 & (worst_cost - best_cost > SPREAD * best_cost))
         if trust is not None:
             moved &= trust
             seen &= trust
