@@ -231,7 +231,7 @@ def test_minified_texels_are_trusted_by_their_blocks(monkeypatch):
     fitter = SimpleNamespace(observation=obs, cfg=SimpleNamespace(
         priors=SimpleNamespace(confidence_pixels=1.0)))
     assert not bool((obs.confidence > 0.5).any())
-    trust = LobeHold._trust(fitter)
+    trust = LobeHold._trust(fitter, lobe_hold.search_level(obs))
     assert not trust[:8, :4].any() and trust[8:, :].all() and trust[:, 4:].all()
     seen = []
     monkeypatch.setattr(lobe_hold, "lobe_search",

@@ -55,10 +55,9 @@ import time
 from typing import TYPE_CHECKING
 
 import torch
-import torch.nn.functional as F
 
 from invrender.fit.lobe_search import LobeFound, lobe_search
-from invrender.fit.observation import Observation
+from invrender.fit.observation import Observation, block_confidences
 
 if TYPE_CHECKING:
     from invrender.fit.loop import Fitter
@@ -104,14 +103,16 @@ def search_level(obs: Observation) -> int:
     return min(int(math.ceil(-math.log2(max(median, 1e-6)) / 2)), 8)
 
 
-def _block_sum(x: torch.Tensor, k: int) -> torch.Tensor:
-    """``[H, W]`` each texel's block of ``2^k × 2^k`` texels' sum (``x`` at ``k = 0``)."""
-    if k == 0:
-        return x
-    b = 2 ** k
-    pooled = F.avg_pool2d(x[None, None], b, ceil_mode=True) * (b * b)
-    return F.interpolate(pooled, scale_factor=b, mode="nearest")[0, 0, :x.shape[0],
-                                                                   :x.shape[1]]
+def _snapshot(f: Fitter) -> dict:
+    """``{params, opt}``: copies of the fit's maps and optimiser state to return to."""
+    return {"params": copy.deepcopy(f.params.state_dict()),
+            "opt": copy.deepcopy(f.opt.state_dict())}
+
+
+def _restore(f: Fitter, snapshot: dict) -> None:
+    """Return the fit to a :func:`_snapshot` (its maps and optimiser state)."""
+    f.params.load_state_dict(snapshot["params"])
+    f.opt.load_state_dict(snapshot["opt"])
 
 
 class LobeHold:
@@ -174,39 +175,25 @@ class LobeHold:
 
     # -- the search -----------------------------------------------------------------
     @staticmethod
-    def _trust(f: Fitter) -> torch.Tensor:
+    def _trust(f: Fitter, k: int) -> torch.Tensor:
         """``[H, W]`` bool: the texels a search may move: well observed, lobe included,
-        at the search's scale (:func:`search_level`: each texel's confidences summed
-        over its block of ``2^k × 2^k`` texels)."""
-        obs, k = f.observation, search_level(f.observation)
-        if k == 0:
-            trust = obs.confidence > 0.5
-            if obs.lobe_confidence is not None:
-                trust &= obs.lobe_confidence > 0.5
-            return trust
-        # the confidences of the blocks (Observation's, from the blocks' sums): the lit
-        # frames' factor 1 − exp(−Σ pixel_frames / κ), the pixels' min(1, Σ pixels), and
-        # the lobe's 1 − exp(−Σ s / κ) = 1 − Π (1 − informative)
-        kappa = f.cfg.priors.confidence_pixels
-        pixels = _block_sum(obs.pixels, k).clamp(0.0, 1.0)
-        conf = (1.0 - torch.exp(-_block_sum(obs.pixel_frames, k) / kappa)) * pixels
+        at the search's scale ``k`` (:func:`search_level`; the confidences of each
+        texel's block of ``2^k × 2^k`` texels, :func:`block_confidences`)."""
+        conf, lobe = block_confidences(f.observation, k, f.cfg.priors.confidence_pixels)
         trust = conf > 0.5
-        if obs.lobe_confidence is not None:
-            informative = torch.where(obs.confidence > 0, obs.lobe_confidence
-                                      / obs.confidence.clamp_min(1e-12),
-                                      torch.zeros_like(obs.confidence)).clamp(0.0, 1.0)
-            log_miss = torch.log1p(-informative.clamp(max=1.0 - 1e-6))
-            trust &= (1.0 - torch.exp(_block_sum(log_miss, k))) * conf > 0.5
+        if lobe is not None:
+            trust &= lobe > 0.5
         return trust
 
     def _search(self, f: Fitter, **margin: float) -> LobeFound | None:
         """The search over the step's first batch; None where it cannot move a texel (no
         texel trusted) or the model is not searchable."""
-        trust = self._trust(f)
+        k = search_level(f.observation)
+        trust = self._trust(f, k)
         if not bool(trust.any()):
             return None
         pixels = f.batches[0] if f.batches else f.train.pixels
-        blur = SEARCH_BLUR * 2 ** search_level(f.observation)
+        blur = SEARCH_BLUR * 2 ** k
         with torch.no_grad():
             return lobe_search(pixels, f.params(), f.material, f.resolution,
                                (f.cfg.loss.kind, f.cfg.loss.scale), trust=trust,
@@ -242,8 +229,7 @@ class LobeHold:
                 w = self.window(f)
                 recent = f.losses[-w:]
                 self.trial = {"step": f.step, "before": sum(recent) / max(len(recent), 1),
-                              "params": copy.deepcopy(f.params.state_dict()),
-                              "opt": copy.deepcopy(f.opt.state_dict())}
+                              **_snapshot(f)}
                 found = self._search(f, margin=RESEARCH_MARGIN)
                 assert found is not None  # the first search found trusted texels
                 f.params.move_to(found.values, found.moved)
@@ -256,9 +242,7 @@ class LobeHold:
                 self.searched = True
                 return
             self.costs.append(found.cost)
-            self.early = {"step": f.step, "found": found,
-                          "params": copy.deepcopy(f.params.state_dict()),
-                          "opt": copy.deepcopy(f.opt.state_dict())}
+            self.early = {"step": f.step, "found": found, **_snapshot(f)}
             if f.cfg.optim.lobe_early_hold:  # the rest of the hold holds its lobe
                 f.params.move_to(found.values, found.moved)
             return
@@ -273,8 +257,7 @@ class LobeHold:
         self.costs.append(found.cost)
         early = self.early
         if early is not None and early["found"].cost < EARLY_BETTER * found.cost:
-            f.params.load_state_dict(early["params"])
-            f.opt.load_state_dict(early["opt"])
+            _restore(f, early)
             found, self.returned_to = early["found"], early["step"]
         self.early = None
         f.params.move_to(found.values, found.moved)
@@ -290,8 +273,7 @@ class LobeHold:
         if f.step < trial["step"] + RESEARCH_JUDGED * w:
             return
         if sum(f.losses[-w:]) / w >= trial["before"]:
-            f.params.load_state_dict(trial["params"])
-            f.opt.load_state_dict(trial["opt"])
+            _restore(f, trial)
             self.undone.append(trial["step"])
         self.trial = None
 

@@ -41,7 +41,8 @@ from invrender.ops.texture import bilinear_operator
 from invrender.render.core import shade_texels
 from invrender.shading.models import Material
 
-__all__ = ["Observation", "observe", "lobe_sensitivity", "level_masks", "choose_resolution"]
+__all__ = ["Observation", "observe", "lobe_sensitivity", "level_masks", "choose_resolution",
+           "block_confidences"]
 
 
 @dataclass(frozen=True)
@@ -127,8 +128,42 @@ def observe(batch: SampleBatch, fixed: FixedShading, size: tuple[int, int],
     rank = torch.exp(-(p * torch.log(p.clamp_min(1e-30))).sum(-1)).to(w.dtype)
     rank = torch.where(pf > 0, rank, torch.zeros_like(rank))
     cameras = (stats[..., 12:] > 0.05).sum(-1).to(w.dtype)
-    conf = (1.0 - torch.exp(-pf / kappa)) * pixels.clamp(0.0, 1.0)
-    return Observation(pixels, pf, cameras, fore, rank, conf)
+    return Observation(pixels, pf, cameras, fore, rank, _confidence(pf, pixels, kappa))
+
+
+def _confidence(pixel_frames: torch.Tensor, pixels: torch.Tensor, kappa: float
+                ) -> torch.Tensor:
+    """:attr:`Observation.confidence` from its pixel frames and pixels."""
+    return (1.0 - torch.exp(-pixel_frames / kappa)) * pixels.clamp(0.0, 1.0)
+
+
+def _block_sum(x: torch.Tensor, k: int) -> torch.Tensor:
+    """``[H, W]`` each texel's block of ``2^k × 2^k`` texels' sum (``x`` at ``k = 0``)."""
+    if k == 0:
+        return x
+    b = 2 ** k
+    pooled = F.avg_pool2d(x[None, None], b, ceil_mode=True) * (b * b)
+    return F.interpolate(pooled, scale_factor=b, mode="nearest")[0, 0, :x.shape[0],
+                                                                   :x.shape[1]]
+
+
+def block_confidences(obs: Observation, k: int, kappa: float
+                      ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """``([H, W], [H, W] or None)``: the confidence and lobe confidence of each texel's
+    block of ``2^k × 2^k`` texels (``obs``'s own at ``k = 0``), made from the blocks'
+    sums as ``obs``'s are from a texel's: the block's pixel frames and pixels, and for
+    the lobe ``1 − exp(−Σ s / κ) = 1 − Π (1 − informative)``, each texel's
+    ``informative`` being its lobe confidence over its confidence."""
+    if k == 0:
+        return obs.confidence, obs.lobe_confidence
+    conf = _confidence(_block_sum(obs.pixel_frames, k), _block_sum(obs.pixels, k), kappa)
+    if obs.lobe_confidence is None:
+        return conf, None
+    informative = torch.where(obs.confidence > 0, obs.lobe_confidence
+                              / obs.confidence.clamp_min(1e-12),
+                              torch.zeros_like(obs.confidence)).clamp(0.0, 1.0)
+    log_miss = torch.log1p(-informative.clamp(max=1.0 - 1e-6))
+    return conf, (1.0 - torch.exp(_block_sum(log_miss, k))) * conf
 
 
 #: The most shading evaluations (samples × light samples) :func:`lobe_sensitivity`
