@@ -169,9 +169,9 @@ class OptimConfig:
                               "well-observed texel whose best candidate fits it better "
                               "(the first search reads unsettled normals; the texels it "
                               "sent into a broad lobe's basin cannot leave it by "
-                              "gradient; 0 = never); each is undone where two loss "
-                              "windows later the fit's loss is not below its loss "
-                              "before it", min=0)
+                              "gradient; 0 = never); each reads enough pixel batches "
+                              "for the median observed texel to be seen 4 times "
+                              "(invrender.fit.lobe_hold)", min=0)
     samples_per_step: int = _f(1_000_000, "shaded samples (pixel samples x frames x light "
                                "samples) per step: the train pixels are dealt at random "
                                "into equal batches of at most about this many and each "

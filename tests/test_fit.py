@@ -14,7 +14,7 @@ import torch
 from invrender.config import FitConfig, OptimConfig, PriorConfig, StopConfig
 from invrender.data.dataset import read_dataset
 from invrender.errors import InvrenderError
-from invrender.fit.forward import make_batch, prepare_fixed, render_fixed
+from invrender.fit.forward import make_batch, pixel_union, prepare_fixed, render_fixed
 from invrender.fit.frames import masked_psnr
 from invrender.fit.loop import Fitter
 from invrender.fit.observation import choose_resolution, level_masks
@@ -219,6 +219,15 @@ def test_pixel_batches_partition_the_pixels_and_render_as_the_whole(dataset, tmp
         torch.testing.assert_close(part, whole[idx], rtol=1e-5, atol=1e-6)
         seen[idx] += 1
     assert bool((seen == 1).all())
+    union = pixel_union(f.train.batch, f.train.fixed, f.batches[:2])  # unpadded, sorted
+    idx = torch.sort(torch.cat([b.pixels for b in f.batches[:2]])).values
+    assert torch.equal(union.pixels, idx)
+    torch.testing.assert_close(union.targets, f.train.batch.targets[idx])
+    torch.testing.assert_close(union.frame_valid, f.train.batch.frame_valid[idx])
+    torch.testing.assert_close(render_fixed(table, union.fixed, f.material), whole[idx],
+                               rtol=1e-5, atol=1e-6)
+    per_pixel = torch.bincount(f.train.fixed.sample_pixel, minlength=whole.shape[0])
+    assert union.fixed.sample_pixel.numel() == int(per_pixel[idx].sum())
 
 
 def test_resume_with_pixel_batches_repeats_the_uninterrupted_fit(dataset, tmp_path,

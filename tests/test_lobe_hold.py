@@ -121,10 +121,9 @@ def test_resume_across_the_early_search_repeats_the_uninterrupted_fit(dataset, t
 
 def test_the_lobe_is_searched_again_after_the_release(dataset, tmp_path, monkeypatch):
     """``lobe_researches`` (2) more searches split the plan after the first (step 12 of
-    60) into equal parts (steps 28 and 44; the second waits for the first's judgement,
-    two windows of 10 steps after it: step 48, made at 49), each moving wherever a
-    candidate fits better (margin 0); none with ``lobe_researches=0``, none with less
-    than a window left."""
+    60) into equal parts (steps 28 and 44), each moving wherever a candidate fits better
+    (margin 0) and kept; none with ``lobe_researches=0``, none with less than a window
+    left."""
     calls = []
 
     def search(pixels, maps, material, size, loss, trust=None, margin=0.25, **_):
@@ -136,8 +135,7 @@ def test_the_lobe_is_searched_again_after_the_release(dataset, tmp_path, monkeyp
                      lobe_researches=2)
     m = Fitter(dataset, cfg, tmp_path / "again").run(progress=False)
     assert m["lobe_search_step"] == 12
-    assert m["lobe_researches"] == [[28, 256], [49, 256]]  # every texel of 16² moved
-    assert m["lobe_researches_undone"] == []  # moving nothing, the fit kept improving
+    assert m["lobe_researches"] == [[28, 256], [44, 256]]  # every texel of 16² moved
     assert calls == [0.25, lobe_hold.RESEARCH_MARGIN, lobe_hold.RESEARCH_MARGIN]
     calls.clear()
     cfg = replace(cfg, optim=replace(cfg.optim, lobe_researches=0))
@@ -153,13 +151,12 @@ def test_the_lobe_is_searched_again_after_the_release(dataset, tmp_path, monkeyp
 
 def test_resume_across_a_research_repeats_the_uninterrupted_fit(dataset, tmp_path,
                                                               monkeypatch):
-    """The re-searches made, and the one being judged, are part of the checkpoint: a
-    fit interrupted after the first (step 28) makes only the second when resumed, and
-    ends as the whole one."""
+    """The re-searches made are part of the checkpoint: a fit interrupted after the
+    first (step 28) makes only the second when resumed, and ends as the whole one."""
     cfg = fit_config(60, lobe_delay=0.2, lobe_plateau=0.0, lobe_early_search=False,
                      lobe_researches=2)
     whole = Fitter(dataset, cfg, tmp_path / "whole").run(progress=False)
-    assert [s for s, _ in whole["lobe_researches"]] == [28, 49]
+    assert [s for s, _ in whole["lobe_researches"]] == [28, 44]
     interrupted_fit(dataset, cfg, tmp_path / "r", 32, monkeypatch)  # after checkpoint 30
     again = Fitter(dataset, cfg, tmp_path / "r").run(resume=True, progress=False)
     for k in ("lobe_search_step", "lobe_researches", "albedo_rmse", "roughness_rmse",
@@ -167,38 +164,45 @@ def test_resume_across_a_research_repeats_the_uninterrupted_fit(dataset, tmp_pat
         assert again[k] == whole[k], k
 
 
-def test_a_research_that_leaves_the_fit_worse_is_undone(dataset, tmp_path, monkeypatch):
-    """A re-search (step 28) that sends every texel's albedo to the bottom of its range:
-    two windows later (step 48) the loss is still above the window's before it, so the
-    fit returns to its state before the re-search (maps and optimiser); the next one,
-    due at 44, is made after the judgement (step 49)."""
-    calls = []
+@pytest.mark.parametrize("wanted", ["one", "two", "all"])
+def test_a_research_reads_the_batches_that_show_each_texel_often_enough(
+        dataset, tmp_path, monkeypatch, wanted):
+    """Where the fit shades its pixels in batches, the first search ranks its candidates
+    on the first batch; each re-search on the fewest batches whose share of the pixels
+    shows the median observed texel ``RESEARCH_PIXELS`` times (as one batch: the first
+    ones, every pixel of them once), all of them at most; the room the plan needs for a
+    re-search is the first search's duration times the batches it reads."""
+    seen = []
 
     def search(pixels, maps, material, size, loss, trust=None, margin=0.25, **_):
-        calls.append(margin)
-        values = {} if len(calls) == 1 else {"albedo": torch.zeros_like(maps["albedo"])}
-        return LobeFound(values, torch.ones(size, dtype=torch.bool), 1.0)
+        seen.append((margin, pixels))
+        return LobeFound({}, torch.ones(size, dtype=torch.bool), 1.0)
 
     monkeypatch.setattr(lobe_hold, "lobe_search", search)
     cfg = fit_config(60, lobe_delay=0.2, lobe_plateau=0.0, lobe_early_search=False,
-                     lobe_researches=2)
-    f = Fitter(dataset, cfg, tmp_path / "undo")
-    judged, judge = [], f.hold._judge
-    monkeypatch.setattr(f.hold, "_judge", lambda fitter: (
-        judge(fitter), judged.append({k: v.detach().clone() for k, v in f.params().items()})))
-    before = None
-    while f.step < 60 and not f.hold.undone:
-        if f.step == 28:
-            before = {k: v.detach().clone() for k, v in f.params().items()}
-        f.losses.append(f._one_step())
-    assert f.step == 49 and f.hold.undone == [28] and f.hold.trial is None
-    assert len(judged) == 48 - 28  # from the step after the re-search to the judgement
-    for k, v in judged[-1].items():  # back to the maps before the re-search
-        torch.testing.assert_close(v, before[k], rtol=0, atol=0)
+                     lobe_researches=2, samples_per_step=3_000)
+    f = Fitter(dataset, cfg, tmp_path / "batches")
+    n, obs = len(f.batches), f.observation
+    assert n >= 3
+    per_batch = float(obs.pixels[obs.observed].median()) / n
+    read = {"one": 1, "two": 2, "all": n}[wanted]
+    monkeypatch.setattr(lobe_hold, "RESEARCH_PIXELS", (read - 0.5) * per_batch
+                        if wanted != "all" else 100 * n * per_batch)
+    assert f.hold.research_batches(f) == read
     m = f.run(progress=False)
-    assert m["lobe_researches"] == [[28, 256], [49, 256]]
-    assert m["lobe_researches_undone"] == [28]  # the second is not judged by step 60
-    assert calls == [0.25, lobe_hold.RESEARCH_MARGIN, lobe_hold.RESEARCH_MARGIN]
+    assert m["lobe_research_batches"] == read and len(seen) == 3
+    assert seen[0] == (0.25, f.batches[0])
+    margins, batches = zip(*seen[1:], strict=True)
+    assert margins == (lobe_hold.RESEARCH_MARGIN,) * 2 and batches[0] is batches[1]
+    if wanted == "all":
+        assert batches[0] is f.train.pixels
+    elif wanted == "one":
+        assert batches[0] is f.batches[0]
+    else:
+        want = torch.sort(torch.cat([b.pixels for b in f.batches[:2]])).values
+        assert torch.equal(batches[0].pixels, want)
+    f.hold.research_seconds, f.hold.search_seconds = 0.0, 0.5
+    assert f.hold._research_seconds(f) == 0.5 * read
 
 
 def _observation(pixels: torch.Tensor, frames: float = 3.0, informative: float = 0.5

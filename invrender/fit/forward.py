@@ -44,7 +44,8 @@ from invrender.shading.models import Material
 from invrender.shading.settings import RenderSettings
 
 __all__ = ["SampleBatch", "make_batch", "FixedShading", "prepare_fixed", "render_fixed",
-           "PixelBatch", "pixel_batches", "LitEntries", "with_lit_entries", "dark_lights"]
+           "PixelBatch", "pixel_batches", "pixel_union", "LitEntries", "with_lit_entries",
+           "dark_lights"]
 
 _GB_FIELDS = ("uv", "uv_grad", "position", "view_dir", "face_normal")
 
@@ -414,3 +415,13 @@ def pixel_batches(batch: SampleBatch, fixed: FixedShading, count: int,
         subsets = [with_lit_entries(s, entries) for s in subsets]
     return [PixelBatch(s, batch.targets[p], batch.frame_valid[p], p)
             for s, p in zip(subsets, parts, strict=True)]
+
+
+def pixel_union(batch: SampleBatch, fixed: FixedShading, parts: Sequence[PixelBatch]
+                ) -> PixelBatch:
+    """The pixels of several :func:`pixel_batches` of ``batch`` as one batch (in the
+    split's order, unpadded, without lit entries)."""
+    pixels = torch.sort(torch.cat([p.pixels for p in parts])).values
+    size = int(torch.bincount(fixed.sample_pixel, minlength=fixed.num_pixels)[pixels].sum())
+    return PixelBatch(_subset(fixed, pixels, size), batch.targets[pixels],
+                      batch.frame_valid[pixels], pixels)

@@ -38,13 +38,22 @@ times, at the released fit's plateaus or, where it keeps improving, at equal par
 the rest of the plan), once the normals have settled, and moves every trusted texel
 whose best candidate fits its own pixels better than the current maps
 (:data:`RESEARCH_MARGIN`); not where the budget left is short (:data:`RESEARCH_ROOM`).
-Where the lobe says little (a broad area light on rough, weakly specular texels), the
-texels a re-search moves fit its one batch of pixels better but the whole set worse
-(``blob_area``: train PSNR 48.5 dB without re-searches, 47.3 with, roughness 0.124
-against 0.148), so each re-search is judged :data:`RESEARCH_JUDGED` windows later: where
-the mean loss of the last window is not below that of the window before it, the fit
-returns to its state before it (the next re-search is still made: one undone by the
-loss's noise does not cost the others; one the fit stops before judging is kept).
+A re-search reads enough of the pixel batches for the median observed texel to be seen
+:data:`RESEARCH_PIXELS` times (:meth:`LobeHold.research_batches`; the first search reads
+one batch). With margin 0 a texel moves wherever its best candidate, its diffuse colour
+solved on the pixels read, fits them better than the current maps, which were fitted to
+all of them; on few pixels per texel it moves on their noise (``blob_area``: nine
+batches of 1.2 pixels per texel, Monte Carlo noise in the images; 60 s, seeds 0/1/2,
+well-observed roughness 0.145/0.151/0.146 from one batch, 0.142/0.137 from four, as the
+rule reads, 0.139/0.129/0.133 from all nine). Where one batch shows each texel often
+enough, reading more moves fewer texels out of wrong basins (``quad_flash``, 5.8 pixels
+per texel in one of three batches: 0.121/0.114/0.129 from one batch, 0.133/0.141/0.141
+from all three). Each re-search is kept. Judging one by the train loss two windows
+later, against the window before it, undid useful ones: on ``sphere_flash`` at 60 s all
+three were undone, for roughness 0.206 and 34.9 dB held-out, against 0.152 and 39.3 dB
+with them kept. Their loss is back at its level before them after two windows and
+below it after three, while the fit without them improves too, so no short window tells
+them apart.
 """
 
 from __future__ import annotations
@@ -56,14 +65,15 @@ from typing import TYPE_CHECKING
 
 import torch
 
+from invrender.fit.forward import PixelBatch, pixel_union
 from invrender.fit.lobe_search import LobeFound, lobe_search
 from invrender.fit.observation import Observation, block_confidences
 
 if TYPE_CHECKING:
     from invrender.fit.loop import Fitter
 
-__all__ = ["LobeHold", "EARLY_BETTER", "RESEARCH_MARGIN", "RESEARCH_ROOM",
-           "RESEARCH_JUDGED", "SEARCH_BLUR", "search_level"]
+__all__ = ["LobeHold", "EARLY_BETTER", "RESEARCH_MARGIN", "RESEARCH_PIXELS", "RESEARCH_ROOM",
+           "SEARCH_BLUR", "search_level"]
 
 #: The early search is taken where its cost is below this fraction of the late one's.
 EARLY_BETTER = 0.97
@@ -73,14 +83,13 @@ EARLY_BETTER = 0.97
 #: the lobe is informative: the spread test stays).
 RESEARCH_MARGIN = 0.0
 
-#: A search is made again only where the plan has this many times the first search's
-#: duration left (a short budget spends its time on steps).
+#: A re-search reads enough of the pixel batches for the median observed texel to be
+#: seen this many times (pixels counted as :class:`Observation` counts them).
+RESEARCH_PIXELS = 4.0
+
+#: A search is made again only where the plan has this many times a re-search's duration
+#: left (a short budget spends its time on steps).
 RESEARCH_ROOM = 5.0
-
-#: A re-search is judged this many loss windows after it (the first lets the fit settle
-#: from the moved texels' jump, the second is compared with the window before it).
-RESEARCH_JUDGED = 2
-
 
 #: The search's cost blur, in texels, where the median observed texel is seen by a pixel
 #: or more; ``2^k`` times it at :func:`search_level` ``k``.
@@ -127,9 +136,9 @@ class LobeHold:
         self.early: dict | None = None  # {step, found, params, opt}
         self.costs: list[float] = []  # the searches' costs, early then late
         self.researches: list[tuple[int, int]] = []  # (step, texels moved) of each re-search
-        self.search_seconds = 0.0  # the first search's duration
-        self.trial: dict | None = None  # {step, before, params, opt} of the last re-search
-        self.undone: list[int] = []  # the steps of the re-searches undone
+        self.search_seconds = 0.0  # the first search's duration (one batch of pixels)
+        self.research_seconds = 0.0  # the last re-search's
+        self._pixels: PixelBatch | None = None  # what the re-searches read
 
     # -- when -----------------------------------------------------------------------
     @staticmethod
@@ -185,19 +194,50 @@ class LobeHold:
             trust &= lobe > 0.5
         return trust
 
-    def _search(self, f: Fitter, **margin: float) -> LobeFound | None:
-        """The search over the step's first batch; None where it cannot move a texel (no
-        texel trusted) or the model is not searchable."""
+    def _search(self, f: Fitter, pixels: PixelBatch | None = None, **margin: float
+                ) -> LobeFound | None:
+        """The search over ``pixels`` (default: the step's first batch); None where it
+        cannot move a texel (no texel trusted) or the model is not searchable."""
         k = search_level(f.observation)
         trust = self._trust(f, k)
         if not bool(trust.any()):
             return None
-        pixels = f.batches[0] if f.batches else f.train.pixels
+        if pixels is None:
+            pixels = f.batches[0] if f.batches else f.train.pixels
         blur = SEARCH_BLUR * 2 ** k
         with torch.no_grad():
             return lobe_search(pixels, f.params(), f.material, f.resolution,
                                (f.cfg.loss.kind, f.cfg.loss.scale), trust=trust,
                                blur=blur, **margin)
+
+    @staticmethod
+    def research_batches(f: Fitter) -> int:
+        """How many of the pixel batches a re-search reads: the fewest whose share of the
+        pixels shows the median observed texel :data:`RESEARCH_PIXELS` times (all of them
+        at most; 1 without batches)."""
+        n, obs = max(len(f.batches), 1), f.observation
+        if n == 1 or not bool(obs.observed.any()):
+            return 1
+        per_batch = float(obs.pixels[obs.observed].median()) / n
+        return min(n, max(1, math.ceil(RESEARCH_PIXELS / max(per_batch, 1e-9))))
+
+    def _research_pixels(self, f: Fitter) -> PixelBatch:
+        """The pixels a re-search reads (:meth:`research_batches` of the batches, as one;
+        made at the first re-search, then kept)."""
+        if self._pixels is None:
+            b = self.research_batches(f)
+            if not f.batches or b >= len(f.batches):
+                self._pixels = f.train.pixels
+            elif b == 1:
+                self._pixels = f.batches[0]
+            else:
+                self._pixels = pixel_union(f.train.batch, f.train.fixed, f.batches[:b])
+        return self._pixels
+
+    def _research_seconds(self, f: Fitter) -> float:
+        """A re-search's expected duration: the last one's, else the first search's
+        times the batches it reads."""
+        return self.research_seconds or self.search_seconds * self.research_batches(f)
 
     def _research_due(self, f: Fitter) -> bool:
         """A search again, while re-searches remain and at least a window of the plan is
@@ -210,7 +250,7 @@ class LobeHold:
         if planned - f.step < self.window(f):
             return False
         budget = f.cfg.stop.time_budget_s
-        if budget > 0 and budget - f.elapsed < RESEARCH_ROOM * self.search_seconds:
+        if budget > 0 and budget - f.elapsed < RESEARCH_ROOM * self._research_seconds(f):
             return False
         last = self.researches[-1][0] if self.researches else self.search_step
         due = self.search_step + (done + 1) * (planned - self.search_step) / (k + 1)
@@ -223,14 +263,10 @@ class LobeHold:
         if not self._searchable(f):
             return
         if self.searched:
-            if self.trial is not None:
-                self._judge(f)
-            elif self._research_due(f):
-                w = self.window(f)
-                recent = f.losses[-w:]
-                self.trial = {"step": f.step, "before": sum(recent) / max(len(recent), 1),
-                              **_snapshot(f)}
-                found = self._search(f, margin=RESEARCH_MARGIN)
+            if self._research_due(f):
+                t0 = time.perf_counter()
+                found = self._search(f, self._research_pixels(f), margin=RESEARCH_MARGIN)
+                self.research_seconds = time.perf_counter() - t0
                 assert found is not None  # the first search found trusted texels
                 f.params.move_to(found.values, found.moved)
                 self.researches.append((f.step, int(found.moved.sum())))
@@ -264,19 +300,6 @@ class LobeHold:
         self.search_step = f.step
         self.search_changed = int(found.moved.sum())
 
-    def _judge(self, f: Fitter) -> None:
-        """:data:`RESEARCH_JUDGED` windows after a re-search: keep it where the last
-        window's mean loss is below the window's before it, else return to the state
-        before it."""
-        trial, w = self.trial, self.window(f)
-        assert trial is not None
-        if f.step < trial["step"] + RESEARCH_JUDGED * w:
-            return
-        if sum(f.losses[-w:]) / w >= trial["before"]:
-            _restore(f, trial)
-            self.undone.append(trial["step"])
-        self.trial = None
-
     # -- checkpoints ----------------------------------------------------------------
     def state_dict(self) -> dict:
         early = None
@@ -288,8 +311,8 @@ class LobeHold:
                 "search_changed": self.search_changed, "searched": self.searched,
                 "returned_to": self.returned_to, "early": early, "costs": self.costs,
                 "researches": [list(r) for r in self.researches],
-                "search_seconds": self.search_seconds, "trial": self.trial,
-                "undone": self.undone}
+                "search_seconds": self.search_seconds,
+                "research_seconds": self.research_seconds}
 
     def load_state_dict(self, state: dict) -> None:
         self.release_step = state.get("release_step")
@@ -300,8 +323,7 @@ class LobeHold:
         self.costs = list(state.get("costs", []))
         self.researches = [(int(s), int(m)) for s, m in state.get("researches", [])]
         self.search_seconds = float(state.get("search_seconds", 0.0))
-        self.trial = state.get("trial")
-        self.undone = [int(s) for s in state.get("undone", [])]
+        self.research_seconds = float(state.get("research_seconds", 0.0))
         early = state.get("early")
         if early is not None:
             early = {**early, "found": LobeFound(**early["found"])}
