@@ -45,3 +45,32 @@ def test_bench_fit_reads_finished_fits(tmp_path, synthetic_dataset, capsys):
     assert json.loads((out / "results.json").read_text())["datasets"]["ds"][
         "time_to_baseline"]["all"] == 40.0
     shutil.rmtree(out)
+
+
+def test_the_baseline_scores_the_lobe_on_the_lobe_mask_as_invrender_does(
+        synthetic_dataset, tmp_path):
+    """``score_maps`` scores the lobe (roughness) of ``_well`` on the lobe's own mask
+    where one is given, every other map on the well-observed one; a mask written as a
+    confidence PNG reads back as the same texels."""
+    import numpy as np
+    import torch
+
+    from invrender.bench.mitsuba_fit import load_well_mask, score_maps
+    from invrender.data.dataset import read_dataset
+    from invrender.io import write_png
+
+    ds = read_dataset(synthetic_dataset)
+    maps = ds.load_maps(["albedo", "roughness", "normal"])
+    size = int(maps["albedo"].shape[0])
+    wrong = dict(maps, roughness=maps["roughness"].clone())
+    wrong["roughness"][: size // 2] = (wrong["roughness"][: size // 2] + 0.3).clamp(0, 1)
+    well = torch.ones(size, size, dtype=torch.bool)
+    lobe = torch.zeros(size, size, dtype=torch.bool)
+    lobe[size // 2:] = True  # the rows left as they are
+    both = score_maps(ds, wrong, well, lobe)
+    assert both["roughness_rmse"] > 0.1 and both["roughness_rmse_well"] < 1e-6
+    assert both["albedo_rmse_well"] == both["albedo_rmse"] < 1e-6
+    alone = score_maps(ds, wrong, well)
+    assert alone["roughness_rmse_well"] == alone["roughness_rmse"] == both["roughness_rmse"]
+    write_png(tmp_path / "lobe_confidence.png", lobe.numpy().astype(np.float32), srgb=False)
+    assert torch.equal(load_well_mask(tmp_path / "lobe_confidence.png", size), lobe)

@@ -2,7 +2,7 @@
 AD baseline (``invrender.bench.mitsuba_fit``) at equal wall time, on every scene.
 
     .venv/bin/python experiments/generalization/run.py [--scenes a,b] [--budgets 30,60,300]
-        [--resume] [--table-only]
+        [--resume] [--table-only] [--rescore]
 
 For every scene (``scenes.py``; datasets made by ``make_datasets.py`` when missing) and
 every budget ``T``, one run at a time (never two fits in parallel):
@@ -108,12 +108,15 @@ def run_invrender(dataset: Path, out: Path, budget: float) -> dict:
     return m
 
 
-def run_baseline(dataset: Path, out: Path, budget: float, well: Path | None) -> dict:
-    """The Mitsuba AD baseline on ``dataset`` for ``budget`` seconds; its metrics.json."""
+def run_baseline(dataset: Path, out: Path, budget: float, maps: Path) -> dict:
+    """The Mitsuba AD baseline on ``dataset`` for ``budget`` seconds; its metrics.json,
+    scored on the texels invrender's fit in ``maps`` calls well observed (the lobe's on
+    its own mask, as invrender scores them)."""
     cmd = [sys.executable, "-m", "invrender.bench.mitsuba_fit", _relative(dataset), "--out",
            _relative(out), "--seconds", f"{budget:g}", "--test-spp", str(EVAL_SPP)]
-    if well is not None and well.is_file():
-        cmd += ["--well-mask", _relative(well)]
+    for flag, name in (("--well-mask", "confidence.png"), ("--lobe-mask", "lobe_confidence.png")):
+        if (maps / name).is_file():
+            cmd += [flag, _relative(maps / name)]
     t0 = time.perf_counter()
     code = _run(cmd, out.parent / f"{out.name}.log", 3 * budget + 600)
     if code != 0 or not (out / "metrics.json").is_file():
@@ -122,6 +125,37 @@ def run_baseline(dataset: Path, out: Path, budget: float, well: Path | None) -> 
     m = json.loads((out / "metrics.json").read_text())
     m["wall_seconds"] = round(time.perf_counter() - t0, 1)
     return m
+
+
+def rescore_baseline(dataset: Path, out: Path, maps: Path) -> dict:
+    """The baseline run in ``out`` scored again on the masks of invrender's fit in
+    ``maps`` (as :func:`run_baseline` scores a new run); its metrics.json, rewritten."""
+    from invrender.bench.mitsuba_fit import load_well_mask, read_maps, score_maps
+    from invrender.data.dataset import read_dataset
+    from invrender.io import write_json
+
+    fitted = read_maps(out / "maps")
+    size = int(fitted["albedo"].shape[0])
+    masks = [load_well_mask(maps / n, size) if (maps / n).is_file() else None
+             for n in ("confidence.png", "lobe_confidence.png")]
+    m = json.loads((out / "metrics.json").read_text())
+    m = {k: v for k, v in m.items() if not k.endswith("_well")}
+    m.update(score_maps(read_dataset(dataset), fitted, *masks))
+    write_json(out / "metrics.json", m)
+    return m
+
+
+def rescore_all(results: dict, scenes: list[str], budgets: list[float], runs: Path) -> None:
+    """:func:`rescore_baseline` for every baseline run under ``runs`` with a row in
+    ``results`` (updated in place)."""
+    for name in scenes:
+        for budget in budgets:
+            key = f"{budget:g}"
+            row = results["scenes"].get(name, {}).get(key, {})
+            out = runs / name / f"mitsuba_ad_{key}s"
+            if "mitsuba_ad" in row and (out / "metrics.json").is_file():
+                m = rescore_baseline(DATA / name, out, runs / name / f"invrender_{key}s" / "maps")
+                row["mitsuba_ad"].update({k: m[k] for k in KEPT if k in m})
 
 
 def mitsuba_judge(dataset: Path, maps_dir: Path) -> float:
@@ -193,11 +227,18 @@ def main(argv: list[str] | None = None) -> int:
                     help="keep runs that already have a metrics.json")
     ap.add_argument("--table-only", action="store_true",
                     help="rewrite the README table from results.json, run nothing")
+    ap.add_argument("--rescore", action="store_true",
+                    help="score the baseline runs there again on their invrender runs' "
+                    "masks, fit nothing")
     args = ap.parse_args(argv)
     results_path = HERE / "results.json"
     results = json.loads(results_path.read_text()) if results_path.is_file() else {}
     results.setdefault("scenes", {})
-    if args.table_only:
+    if args.rescore:
+        rescore_all(results, parse_scenes(args.scenes),
+                    [float(b) for b in args.budgets.split(",") if b.strip()], args.out)
+        results_path.write_text(json.dumps(results, indent=1) + "\n")
+    if args.table_only or args.rescore:
         write_readme_table(results)
         print(table(results))
         return 0
@@ -230,7 +271,7 @@ def main(argv: list[str] | None = None) -> int:
                 mf = row["mitsuba_ad"]
             else:
                 load = _load()
-                mf = run_baseline(dataset, mf_out, budget, ir_out / "maps" / "confidence.png")
+                mf = run_baseline(dataset, mf_out, budget, ir_out / "maps")
                 mf["load_start"] = load
                 mf["psnr_test_mitsuba"] = mf.get("psnr_test")
             row["mitsuba_ad"] = {k: mf[k] for k in KEPT if k in mf}

@@ -79,11 +79,13 @@ def _fit_invrender(dataset: Path, out: Path, budget: float) -> None:
     _run(cmd, out.with_suffix(".log"), 3 * budget + 600)
 
 
-def _fit_baseline(dataset: Path, out: Path, budget: float, well: Path) -> None:
+def _fit_baseline(dataset: Path, out: Path, budget: float, maps: Path) -> None:
+    """The baseline, its ``_well`` scores on invrender's masks in ``maps``."""
     cmd = [sys.executable, "-m", "invrender.bench.mitsuba_fit", str(dataset), "--out", str(out),
            "--seconds", f"{budget:g}"]
-    if well.is_file():
-        cmd += ["--well-mask", str(well)]
+    for flag, name in (("--well-mask", "confidence.png"), ("--lobe-mask", "lobe_confidence.png")):
+        if (maps / name).is_file():
+            cmd += [flag, str(maps / name)]
     _run(cmd, out.with_suffix(".log"), 3 * budget + 600)
 
 
@@ -153,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
             _fit_invrender(ds, ir, args.budget)
         if not (reuse and (mf / "metrics.json").is_file()):
             print(f"[bench fit] {ds.name}: Mitsuba AD baseline, {args.budget:g} s", flush=True)
-            _fit_baseline(ds, mf, args.budget, ir / "maps" / "confidence.png")
+            _fit_baseline(ds, mf, args.budget, ir / "maps")
         if not (ir / "metrics.json").is_file() or not (mf / "metrics.json").is_file():
             print(f"error: a fit of {ds.name} failed; see the logs beside {ir} and {mf}",
                   file=sys.stderr)

@@ -474,10 +474,13 @@ def load_well_mask(path: str | Path, size: int) -> torch.Tensor:
 
 
 def score_maps(dataset: Dataset, maps: Mapping[str, torch.Tensor],
-               well: torch.Tensor | None = None) -> dict[str, float]:
+               well: torch.Tensor | None = None, lobe_well: torch.Tensor | None = None
+               ) -> dict[str, float]:
     """Map errors of ``maps`` against the dataset's true maps (``{}`` without them):
     :func:`invrender.fit.metrics.map_errors` (height excluded: the baseline has none),
-    with ``_well`` variants over ``well`` (``[R, R]`` bool at the true resolution)."""
+    with ``_well`` variants over ``well`` (``[R, R]`` bool at the true resolution), the
+    lobe parameters' (roughness) over ``lobe_well`` where given, as invrender scores its
+    own (the texels whose highlight some frame shows)."""
     from invrender.fit.metrics import map_errors
 
     spec = dataset.material.spec
@@ -485,8 +488,9 @@ def score_maps(dataset: Dataset, maps: Mapping[str, torch.Tensor],
     if true is None:
         return {}
     masks = {"_well": well} if well is not None else None
+    lobe = {"_well": lobe_well} if lobe_well is not None and well is not None else None
     return map_errors({k: v for k, v in maps.items() if k != "height"}, true, spec,
-                      dataset.height_scale, masks)
+                      dataset.height_scale, masks, lobe)
 
 
 def read_maps(folder: str | Path, names: Sequence[str] = ("albedo", "roughness")
@@ -527,8 +531,10 @@ def _write_outputs(out: Path, fit: MitsubaFit, metrics: dict) -> None:
 
 
 def fit_dataset(dataset_dir: str | Path, out: str | Path, cfg: BaselineConfig,
-                well_mask: str | Path | None = None, log=print) -> dict:
-    """Fit, write ``<out>/maps`` and ``<out>/metrics.json``; returns the metrics."""
+                well_mask: str | Path | None = None, log=print,
+                lobe_mask: str | Path | None = None) -> dict:
+    """Fit, write ``<out>/maps`` and ``<out>/metrics.json``; returns the metrics (the
+    ``_well`` scores over ``well_mask``'s texels, the lobe's over ``lobe_mask``'s)."""
     ds = read_dataset(dataset_dir)
     out = Path(out)
     fit = MitsubaFit(ds, cfg)
@@ -536,7 +542,8 @@ def fit_dataset(dataset_dir: str | Path, out: str | Path, cfg: BaselineConfig,
     t_eval = time.perf_counter()
     maps = fit.maps()
     well = load_well_mask(well_mask, fit.final_resolution) if well_mask else None
-    metrics: dict = dict(score_maps(ds, maps, well))
+    lobe = load_well_mask(lobe_mask, fit.final_resolution) if lobe_mask else None
+    metrics: dict = dict(score_maps(ds, maps, well, lobe))
     metrics["psnr_train"] = image_psnr(ds, maps, fit.train_ids, cfg.test_spp)
     metrics["psnr_test"] = image_psnr(ds, maps, fit.test_ids, cfg.test_spp)
     metrics.update({
@@ -558,13 +565,15 @@ def fit_dataset(dataset_dir: str | Path, out: str | Path, cfg: BaselineConfig,
 def main(argv: list[str] | None = None) -> int:
     """``python -m invrender.bench.mitsuba_fit DATASET --out DIR --seconds 60``: one
     option per :class:`BaselineConfig` field (``--frames-per-step``, ``--level-at
-    0.1,0.25``, ``--mask-updates``, ...), plus ``--well-mask``."""
+    0.1,0.25``, ``--mask-updates``, ...), plus ``--well-mask`` and ``--lobe-mask``."""
     ap = argparse.ArgumentParser(prog="invrender bench mitsuba_fit",
                                  description=__doc__.splitlines()[0])
     ap.add_argument("dataset", help="dataset folder (transforms.json)")
     ap.add_argument("--out", required=True, help="output folder (maps/, metrics.json)")
     ap.add_argument("--well-mask", help="confidence image whose texels > 0.5 are scored "
                     "as well observed (e.g. an invrender fit's maps/confidence.png)")
+    ap.add_argument("--lobe-mask", help="the same for the lobe parameters (roughness), as "
+                    "invrender scores its own (an invrender fit's maps/lobe_confidence.png)")
     defaults = BaselineConfig()
     for f in fields(BaselineConfig):
         if f.name == "init":
@@ -579,9 +588,10 @@ def main(argv: list[str] | None = None) -> int:
             ap.add_argument(flag, type=type(value), default=value, help=f"default {value}")
     args = vars(ap.parse_args(argv))
     dataset, out, well = args.pop("dataset"), args.pop("out"), args.pop("well_mask")
+    lobe = args.pop("lobe_mask")
     args["level_at"] = tuple(float(x) for x in args["level_at"].split(",") if x.strip())
     try:
-        fit_dataset(dataset, out, BaselineConfig(**args), well)
+        fit_dataset(dataset, out, BaselineConfig(**args), well, lobe_mask=lobe)
     except InvrenderError as e:
         print(f"error: {e}")
         return 2
