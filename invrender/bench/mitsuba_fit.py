@@ -479,8 +479,7 @@ def score_maps(dataset: Dataset, maps: Mapping[str, torch.Tensor],
     """Map errors of ``maps`` against the dataset's true maps (``{}`` without them):
     :func:`invrender.fit.metrics.map_errors` (height excluded: the baseline has none),
     with ``_well`` variants over ``well`` (``[R, R]`` bool at the true resolution), the
-    lobe parameters' (roughness) over ``lobe_well`` where given, as invrender scores its
-    own (the texels whose highlight some frame shows)."""
+    lobe's (roughness) over ``lobe_well`` where given, as invrender scores its own."""
     from invrender.fit.metrics import map_errors
 
     spec = dataset.material.spec
@@ -533,8 +532,7 @@ def _write_outputs(out: Path, fit: MitsubaFit, metrics: dict) -> None:
 def fit_dataset(dataset_dir: str | Path, out: str | Path, cfg: BaselineConfig,
                 well_mask: str | Path | None = None, log=print,
                 lobe_mask: str | Path | None = None) -> dict:
-    """Fit, write ``<out>/maps`` and ``<out>/metrics.json``; returns the metrics (the
-    ``_well`` scores over ``well_mask``'s texels, the lobe's over ``lobe_mask``'s)."""
+    """Fit, write ``<out>/maps``, ``<out>/metrics.json`` (``_well`` on the masks); the metrics."""
     ds = read_dataset(dataset_dir)
     out = Path(out)
     fit = MitsubaFit(ds, cfg)
@@ -587,8 +585,8 @@ def main(argv: list[str] | None = None) -> int:
         else:
             ap.add_argument(flag, type=type(value), default=value, help=f"default {value}")
     args = vars(ap.parse_args(argv))
-    dataset, out, well = args.pop("dataset"), args.pop("out"), args.pop("well_mask")
-    lobe = args.pop("lobe_mask")
+    dataset, out, well, lobe = (args.pop(k) for k in ("dataset", "out", "well_mask",
+                                                      "lobe_mask"))
     args["level_at"] = tuple(float(x) for x in args["level_at"].split(",") if x.strip())
     try:
         fit_dataset(dataset, out, BaselineConfig(**args), well, lobe_mask=lobe)
