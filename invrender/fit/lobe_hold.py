@@ -47,7 +47,7 @@ batches of 1.2 pixels per texel, Monte Carlo noise in the images; 60 s, seeds 0/
 well-observed roughness 0.145/0.151/0.146 from one batch, 0.142/0.137 from four, as the
 rule reads, 0.139/0.129/0.133 from all nine). Where one batch shows each texel often
 enough, reading more moves fewer texels out of wrong basins (``quad_flash``, 5.8 pixels
-per texel in one of three batches: 0.121/0.114/0.129 from one batch, 0.133/0.141/0.141
+per texel in one of three batches: 0.141/0.114/0.129 from one batch, 0.133/0.141/0.141
 from all three). Each re-search is kept. Judging one by the train loss two windows
 later, against the window before it, undid useful ones: on ``sphere_flash`` at 60 s all
 three were undone, for roughness 0.206 and 34.9 dB held-out, against 0.152 and 39.3 dB
