@@ -281,10 +281,13 @@ def write_exr(path: str | os.PathLike, image: np.ndarray) -> None:
     if image.ndim != 3 or image.shape[-1] not in _CHANNELS:
         raise ValueError(f"write_exr expects [H, W] or [H, W, 1..4], got {image.shape}")
     name = _CHANNELS[image.shape[-1]]
-    data = image[..., 0] if image.shape[-1] == 1 else image
+    if image.shape[-1] in (1, 2):  # one array per channel (OpenEXR 3.5 interleaves 3 or 4 only)
+        channels = {c: np.ascontiguousarray(image[..., k]) for k, c in enumerate(name)}
+    else:
+        channels = {name: np.ascontiguousarray(image)}
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     with atomic_path(path) as tmp:
-        OpenEXR.File(header, {name: np.ascontiguousarray(data)}).write(str(tmp))
+        OpenEXR.File(header, channels).write(str(tmp))
 
 
 def read_exr(path: str | os.PathLike) -> np.ndarray:

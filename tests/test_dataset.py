@@ -10,7 +10,7 @@ import pytest
 
 from invrender.data.dataset import read_dataset
 from invrender.errors import InvrenderError
-from invrender.io import write_exr
+from invrender.io import read_exr, write_exr
 
 
 @pytest.fixture
@@ -92,3 +92,13 @@ def test_wrong_image_size_is_an_error(dataset_dir):
     write_exr(ds.frames[0].image_path, np.zeros((8, 8, 3), np.float32))
     with pytest.raises(InvrenderError, match="image is 8x8 but the camera says 32x32"):
         ds.load_image(0)
+
+
+@pytest.mark.parametrize("channels", [1, 2, 3, 4])
+def test_exr_files_round_trip_every_channel_count(tmp_path, channels):
+    """``write_exr`` then ``read_exr`` gives the float32 values back bit for bit for
+    Y, RG, RGB and RGBA images (RG is written one channel array at a time)."""
+    image = np.random.default_rng(channels).random((5, 7, channels), dtype=np.float32)
+    write_exr(tmp_path / "x.exr", image[..., 0] if channels == 1 else image)
+    got = read_exr(tmp_path / "x.exr")
+    assert got.dtype == np.float32 and np.array_equal(got, image)
