@@ -112,11 +112,11 @@ def run_baseline(dataset: Path, out: Path, budget: float, maps: Path) -> dict:
     """The Mitsuba AD baseline on ``dataset`` for ``budget`` seconds; its metrics.json,
     scored on the texels invrender's fit in ``maps`` calls well observed (the lobe's on
     its own mask, as invrender scores them)."""
+    from invrender.bench.fit_speed import baseline_mask_flags
+
     cmd = [sys.executable, "-m", "invrender.bench.mitsuba_fit", _relative(dataset), "--out",
-           _relative(out), "--seconds", f"{budget:g}", "--test-spp", str(EVAL_SPP)]
-    for flag, name in (("--well-mask", "confidence.png"), ("--lobe-mask", "lobe_confidence.png")):
-        if (maps / name).is_file():
-            cmd += [flag, _relative(maps / name)]
+           _relative(out), "--seconds", f"{budget:g}", "--test-spp", str(EVAL_SPP),
+           *baseline_mask_flags(maps, _relative)]
     t0 = time.perf_counter()
     code = _run(cmd, out.parent / f"{out.name}.log", 3 * budget + 600)
     if code != 0 or not (out / "metrics.json").is_file():
@@ -130,6 +130,7 @@ def run_baseline(dataset: Path, out: Path, budget: float, maps: Path) -> dict:
 def rescore_baseline(dataset: Path, out: Path, maps: Path) -> dict:
     """The baseline run in ``out`` scored again on the masks of invrender's fit in
     ``maps`` (as :func:`run_baseline` scores a new run); its metrics.json, rewritten."""
+    from invrender.bench.fit_speed import BASELINE_MASKS
     from invrender.bench.mitsuba_fit import load_well_mask, read_maps, score_maps
     from invrender.data.dataset import read_dataset
     from invrender.io import write_json
@@ -137,7 +138,7 @@ def rescore_baseline(dataset: Path, out: Path, maps: Path) -> dict:
     fitted = read_maps(out / "maps")
     size = int(fitted["albedo"].shape[0])
     masks = [load_well_mask(maps / n, size) if (maps / n).is_file() else None
-             for n in ("confidence.png", "lobe_confidence.png")]
+             for _, n in BASELINE_MASKS]
     m = json.loads((out / "metrics.json").read_text())
     m = {k: v for k, v in m.items() if not k.endswith("_well")}
     m.update(score_maps(read_dataset(dataset), fitted, *masks))
@@ -234,9 +235,9 @@ def main(argv: list[str] | None = None) -> int:
     results_path = HERE / "results.json"
     results = json.loads(results_path.read_text()) if results_path.is_file() else {}
     results.setdefault("scenes", {})
+    budgets = [float(b) for b in args.budgets.split(",") if b.strip()]
     if args.rescore:
-        rescore_all(results, parse_scenes(args.scenes),
-                    [float(b) for b in args.budgets.split(",") if b.strip()], args.out)
+        rescore_all(results, parse_scenes(args.scenes), budgets, args.out)
         results_path.write_text(json.dumps(results, indent=1) + "\n")
     if args.table_only or args.rescore:
         write_readme_table(results)
@@ -245,7 +246,6 @@ def main(argv: list[str] | None = None) -> int:
     results["machine"] = {"date": time.strftime("%Y-%m-%d %H:%M"), "cpus": os.cpu_count(),
                           "platform": platform.platform(), "python": platform.python_version(),
                           "load_start": _load()}
-    budgets = [float(b) for b in args.budgets.split(",") if b.strip()]
     for name in parse_scenes(args.scenes):
         dataset = DATA / name
         if not (dataset / "transforms.json").is_file():

@@ -25,9 +25,15 @@ import csv
 import json
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
-__all__ = ["time_to_quality", "main"]
+__all__ = ["time_to_quality", "baseline_mask_flags", "BASELINE_MASKS", "main"]
+
+#: The baseline's flags for an invrender fit's masks, and their files in its ``maps/``:
+#: the well-observed texels, and the lobe's own (roughness is scored on those, as
+#: invrender scores its own).
+BASELINE_MASKS = (("--well-mask", "confidence.png"), ("--lobe-mask", "lobe_confidence.png"))
 
 ERRORS = ("albedo_rmse", "roughness_rmse", "normal_mae_deg")
 
@@ -79,13 +85,17 @@ def _fit_invrender(dataset: Path, out: Path, budget: float) -> None:
     _run(cmd, out.with_suffix(".log"), 3 * budget + 600)
 
 
+def baseline_mask_flags(maps: Path, path: Callable[[Path], str] = str) -> list[str]:
+    """``mitsuba_fit``'s mask flags for the masks an invrender fit wrote in ``maps``
+    (each path written by ``path``)."""
+    return [a for flag, name in BASELINE_MASKS if (maps / name).is_file()
+            for a in (flag, path(maps / name))]
+
+
 def _fit_baseline(dataset: Path, out: Path, budget: float, maps: Path) -> None:
     """The baseline, its ``_well`` scores on invrender's masks in ``maps``."""
     cmd = [sys.executable, "-m", "invrender.bench.mitsuba_fit", str(dataset), "--out", str(out),
-           "--seconds", f"{budget:g}"]
-    for flag, name in (("--well-mask", "confidence.png"), ("--lobe-mask", "lobe_confidence.png")):
-        if (maps / name).is_file():
-            cmd += [flag, str(maps / name)]
+           "--seconds", f"{budget:g}", *baseline_mask_flags(maps)]
     _run(cmd, out.with_suffix(".log"), 3 * budget + 600)
 
 

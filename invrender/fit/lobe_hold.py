@@ -44,7 +44,7 @@ one batch). With margin 0 a texel moves wherever its best candidate, its diffuse
 solved on the pixels read, fits them better than the current maps, which were fitted to
 all of them; on few pixels per texel it moves on their noise (``blob_area``: nine
 batches of 1.2 pixels per texel, Monte Carlo noise in the images; 60 s, seeds 0/1/2,
-well-observed roughness 0.145/0.151/0.146 from one batch, 0.142/0.137 from four, as the
+well-observed roughness 0.146/0.151/0.146 from one batch, 0.142/0.137 from four, as the
 rule reads, 0.139/0.129/0.133 from all nine). Where one batch shows each texel often
 enough, reading more moves fewer texels out of wrong basins (``quad_flash``, 5.8 pixels
 per texel in one of three batches: 0.141/0.114/0.129 from one batch, 0.133/0.141/0.141
@@ -249,12 +249,14 @@ class LobeHold:
         planned = f.planned_steps or f.cfg.stop.max_steps
         if planned - f.step < self.window(f):
             return False
-        budget = f.cfg.stop.time_budget_s
-        if budget > 0 and budget - f.elapsed < RESEARCH_ROOM * self._research_seconds(f):
-            return False
         last = self.researches[-1][0] if self.researches else self.search_step
         due = self.search_step + (done + 1) * (planned - self.search_step) / (k + 1)
-        return f.step >= due or self._plateau(f, since=last)
+        if not (f.step >= due or self._plateau(f, since=last)):
+            return False
+        # last: the expected duration reads the observation's median (not every step)
+        budget = f.cfg.stop.time_budget_s
+        return not (budget > 0
+                    and budget - f.elapsed < RESEARCH_ROOM * self._research_seconds(f))
 
     def before_step(self, f: Fitter) -> None:
         """Make the early search after the first window; at the end of the hold, the
