@@ -15,7 +15,8 @@ texels through the adjoint of the map lookups). The candidate with the lowest im
 loss at each texel (costs blurred over a few texels, so neighbours choose coherently)
 wins; then each texel's winner is refined by two more candidates half a spacing either
 side of it (:data:`REFINE`). The well-observed texels where the winner beats the current
-maps at that texel by a clear margin move to it
+maps at that texel by a clear margin, and beats no lobe at all (:data:`BARE_MARGIN`),
+move to it
 (:meth:`~invrender.fit.params.MaterialParams.move_to`; the others keep their values).
 Models whose radiance is not affine in their diffuse parameter (``principled``: the base
 colour tints the specular) skip it.
@@ -34,13 +35,17 @@ from invrender.fit.observation import _splat
 from invrender.render.core import shade_texels, texel_table
 from invrender.shading.models import Material, ParamSpec
 
-__all__ = ["lobe_search", "LobeFound", "CANDIDATES", "SPREAD"]
+__all__ = ["lobe_search", "LobeFound", "BARE_MARGIN", "CANDIDATES", "SPREAD"]
 
 #: Values of the lobe tried per texel (spread over each lobe parameter's range).
 CANDIDATES = 12
 
 #: Then, per texel, its best candidate offset by these fractions of the spacing.
 REFINE = (-0.5, 0.5)
+
+#: A texel moves only where its best candidate's blurred cost is below the cost with no
+#: lobe at all (the diffuse colour solved alone) by more than this fraction of it.
+BARE_MARGIN = 0.05
 
 #: A texel moves only where the worst candidate's blurred cost exceeds the best's by
 #: more than this fraction of it.
@@ -182,9 +187,6 @@ class _Search:
                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(cost [H, W], diffuse [H, W, C], observation weight [H, W])`` of the lobe at
         ``t`` with the least-squares diffuse colour of every texel."""
-        fx = self.fixed
-        n, frames, w = fx.sample_pixel.numel(), fx.frames, fx.weight
-        dp = self.spec.param(self.d)
         s0 = self.shade(self.texels_with(t, 0.0))
         if self.shared is not None:
             dd, den = self.shared
@@ -193,7 +195,23 @@ class _Search:
             den = self._den(dd)
             if self.sharing:
                 self.shared = (dd, den)
-        num = _splat(None, self.size, (w * self.valid * dd * (self.targets - s0))
+        return self._solved(s0, dd, den)
+
+    def without_lobe(self) -> torch.Tensor:
+        """``[H, W]`` :meth:`candidate`'s cost with the lobe off: the diffuse term alone,
+        its colour solved (where that term is kept for every candidate,
+        :meth:`share_diffuse`)."""
+        assert self.shared is not None
+        dd, den = self.shared
+        return self._solved(torch.zeros_like(dd), dd, den)[0]
+
+    def _solved(self, s0: torch.Tensor, dd: torch.Tensor, den: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`candidate`'s figures from the radiance ``s0 [N, F·3]`` at diffuse 0, its
+        derivative ``dd`` in the diffuse parameter and ``den``, the splatted ``dd²``."""
+        fx = self.fixed
+        n, frames, dp = fx.sample_pixel.numel(), fx.frames, self.spec.param(self.d)
+        num = _splat(None, self.size, (fx.weight * self.valid * dd * (self.targets - s0))
                      .view(n, frames, 3).sum(1), fx)
         a = (num / den.clamp_min(1e-12)).clamp(dp.lo, dp.hi)[..., :dp.channels]
         a_s = fx.look_up(a.reshape(-1, dp.channels))
@@ -221,7 +239,11 @@ def lobe_search(pixels: PixelBatch, maps: dict[str, torch.Tensor], material: Mat
             below ``1 − margin`` times the current maps' cost there;
             It moves only where the candidates' blurred costs differ by more than
             :data:`SPREAD` of the best, too (the lobe is informative there: elsewhere
-            the winner would be arbitrary).
+            the winner would be arbitrary), and, where the diffuse term does not depend
+            on the lobe, only where the best beats the diffuse term alone by
+            :data:`BARE_MARGIN` (off its peak a narrow lobe shows nothing, so on pixels
+            that show no highlight the narrowest candidates all fit as well as no lobe:
+            the data does not show the lobe's width there).
         blur: the standard deviation, in texels, of the blur of the costs.
     Returns:
         a :class:`LobeFound`, or None for a model without lobe parameters, without a
@@ -251,13 +273,19 @@ def lobe_search(pixels: PixelBatch, maps: dict[str, torch.Tensor], material: Mat
             raw, a, _ = search.candidate(t)
             best = best.merge(_Best(_blur(raw, blur), raw, t, a))
         best_cost, best_raw, best_t, best_a = best
+        # the narrow lobes show no highlight off their peak: where the best candidate
+        # barely beats no lobe at all, the texel's pixels do not show its lobe
+        lobe_shown = torch.ones_like(best_cost, dtype=torch.bool)
+        if search.shared is not None:
+            bare = _blur(search.without_lobe(), blur)
+            lobe_shown = bare - best_cost > BARE_MARGIN * best_cost
         # texels no frame sees keep their values, and so do those the search does not
         # improve by a clear margin (it escapes local minima; it does not add noise).
         # The blur makes neighbours choose coherently, but a texel moves alone: whether
         # it gains is its own cost against its own (a blurred current cost would mix in
         # neighbours that already fit, and keep a small wrong patch where it is)
         seen = seen_weight > 1e-9
-        moved = (seen & (best_raw < (1.0 - margin) * raw_current)
+        moved = (seen & lobe_shown & (best_raw < (1.0 - margin) * raw_current)
                  & (worst_cost - best_cost > SPREAD * best_cost))
         if trust is not None:
             moved &= trust
