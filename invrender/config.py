@@ -172,6 +172,12 @@ class OptimConfig:
                               "gradient; 0 = never); each reads enough pixel batches "
                               "for the median observed texel to be seen 4 times "
                               "(invrender.fit.lobe_hold)", min=0)
+    lobe_outliers: bool = _f(True, "before each re-search, move the well-observed texels "
+                             "whose lobe lies far from their neighbourhood's median to that "
+                             "median lobe and diffuse colour (a small patch stuck in a broad "
+                             "lobe's basin with bent normals leaves it no other way; the "
+                             "re-search moves them back where their pixels show a lobe "
+                             "that fits clearly better; invrender.fit.lobe_outliers)")
     samples_per_step: int = _f(1_000_000, "shaded samples (pixel samples x frames x light "
                                "samples) per step: the train pixels are dealt at random "
                                "into equal batches of at most about this many and each "

@@ -446,14 +446,14 @@ def test_lobe_search_recovers_the_lobe_with_the_diffuse_solved(dataset, tmp_path
     """From the true normals but a wrong constant roughness and albedo, the per-texel
     search (diffuse colour solved in closed form per candidate) lands near the true
     roughness and albedo on the texels it restarts; ``move_to`` changes only those."""
-    from invrender.fit.lobe_search import lobe_search
+    from invrender.fit.lobe_search import MoveTest, lobe_search
 
     f = Fitter(dataset, fit_config(), tmp_path / "fit")
     true = f.true
     start = {**true, "roughness": torch.full_like(true["roughness"], 0.9),
              "albedo": torch.full_like(true["albedo"], 0.5)}
     values, changed, _ = lobe_search(f.train.pixels, start, f.material, f.resolution,
-                                  ("log_l1", 0.1), margin=0.1)
+                                  ("log_l1", 0.1), moves=MoveTest(margin=0.1))
     assert int(changed.sum()) > 0.3 * changed.numel()
     r_err = (values["roughness"] - true["roughness"]).abs()[changed].mean()
     a_err = (values["albedo"] - true["albedo"]).abs()[changed].mean()
@@ -489,20 +489,20 @@ def test_lobe_search_moves_a_small_wrong_patch_back(_synthetic_datasets, tmp_pat
 def test_lobe_candidates_are_finer_toward_the_narrow_lobes():
     """Roughness candidates are uniform in its square root (from 0.02 to 1 in 12: the
     first step 0.028 against a linear 0.089); shininess ones geometric."""
-    from invrender.fit.lobe_search import CANDIDATES, _value
+    from invrender.fit.lobe_search import CANDIDATES, candidate_value
     from invrender.shading.models import ParamSpec
 
     rough = ParamSpec("roughness", 1, 0.02, 1.0, 0.5, lobe=True)
     ts = torch.linspace(0, 1, CANDIDATES)
-    v = torch.tensor([_value(rough, float(t)) for t in ts])
+    v = torch.tensor([candidate_value(rough, float(t)) for t in ts])
     assert abs(float(v[0]) - 0.02) < 1e-9 and abs(float(v[-1]) - 1.0) < 1e-9
     torch.testing.assert_close(v.sqrt().diff(), torch.full((CANDIDATES - 1,),
                                                             (1 - 0.02 ** 0.5) / 11))
     assert float(v[1] - v[0]) < 0.35 * (0.98 / 11)
     shiny = ParamSpec("shininess", 1, 1.0, 1000.0, 30.0, lobe=True, log=True)
-    w = torch.tensor([_value(shiny, float(t)) for t in ts])
+    w = torch.tensor([candidate_value(shiny, float(t)) for t in ts])
     torch.testing.assert_close(w[1:] / w[:-1], torch.full((CANDIDATES - 1,), 1000 ** (1 / 11)))
-    torch.testing.assert_close(_value(rough, ts), v)  # per-texel t maps: the same values
+    torch.testing.assert_close(candidate_value(rough, ts), v)  # per-texel t maps: the same values
 
 
 def test_lobe_search_shades_a_lobe_free_diffuse_term_once(dataset, tmp_path, monkeypatch):

@@ -14,7 +14,7 @@ import invrender.fit.lobe_hold as lobe_hold
 from invrender.config import FitConfig, OptimConfig, StopConfig
 from invrender.data.dataset import read_dataset
 from invrender.fit.lobe_hold import LobeHold
-from invrender.fit.lobe_search import LobeFound
+from invrender.fit.lobe_search import FIRST_MOVES, LobeFound
 from invrender.fit.loop import Fitter
 from invrender.fit.observation import Observation
 from tests.fit_utils import interrupted_fit
@@ -126,8 +126,8 @@ def test_the_lobe_is_searched_again_after_the_release(dataset, tmp_path, monkeyp
     left."""
     calls = []
 
-    def search(pixels, maps, material, size, loss, trust=None, margin=0.25, **_):
-        calls.append(margin)
+    def search(pixels, maps, material, size, loss, trust=None, moves=FIRST_MOVES, **_):
+        calls.append(moves.margin)
         return LobeFound({}, torch.ones(size, dtype=torch.bool), 1.0)
 
     monkeypatch.setattr(lobe_hold, "lobe_search", search)
@@ -174,8 +174,8 @@ def test_a_research_reads_the_batches_that_show_each_texel_often_enough(
     re-search is the first search's duration times the batches it reads."""
     seen = []
 
-    def search(pixels, maps, material, size, loss, trust=None, margin=0.25, **_):
-        seen.append((margin, pixels))
+    def search(pixels, maps, material, size, loss, trust=None, moves=FIRST_MOVES, **_):
+        seen.append((moves.margin, pixels))
         return LobeFound({}, torch.ones(size, dtype=torch.bool), 1.0)
 
     monkeypatch.setattr(lobe_hold, "lobe_search", search)

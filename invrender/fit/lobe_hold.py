@@ -38,6 +38,15 @@ times, at the released fit's plateaus or, where it keeps improving, at equal par
 the rest of the plan), once the normals have settled, and moves every trusted texel
 whose best candidate fits its own pixels better than the current maps
 (:data:`RESEARCH_MARGIN`); not where the budget left is short (:data:`RESEARCH_ROOM`).
+Before each, the lobe outliers (a texel's lobe far from its neighbourhood's) take their
+neighbourhood's lobe and diffuse colour (:mod:`invrender.fit.lobe_outliers`,
+``fit.optim.lobe_outliers``), and the re-search decides where they stay. The early
+search makes no test against the diffuse term alone (``lobe_search``'s
+``bare_margin``): it is made while the held lobe is far off, and a texel whose pixels
+show no highlight is better at a narrow lobe than under the held one's glow, which
+bends the normals (``atlas_obj``, fixed 1000 steps: normals 2.75° with the test, 2.28°
+without; the later searches keep it: ``blob_area``'s roughness 0.132 without it, 0.107
+with it).
 A re-search reads enough of the pixel batches for the median observed texel to be seen
 :data:`RESEARCH_PIXELS` times (:meth:`LobeHold.research_batches`; the first search reads
 one batch). With margin 0 a texel moves wherever its best candidate, its diffuse colour
@@ -66,7 +75,8 @@ from typing import TYPE_CHECKING
 import torch
 
 from invrender.fit.forward import PixelBatch, pixel_union
-from invrender.fit.lobe_search import LobeFound, lobe_search
+from invrender.fit.lobe_outliers import lobe_outliers
+from invrender.fit.lobe_search import FIRST_MOVES, LobeFound, MoveTest, lobe_search
 from invrender.fit.observation import Observation, block_confidences
 
 if TYPE_CHECKING:
@@ -136,6 +146,7 @@ class LobeHold:
         self.early: dict | None = None  # {step, found, params, opt}
         self.costs: list[float] = []  # the searches' costs, early then late
         self.researches: list[tuple[int, int]] = []  # (step, texels moved) of each re-search
+        self.outliers: list[tuple[int, int]] = []  # (step, lobe outliers reset) before each
         self.search_seconds = 0.0  # the first search's duration (one batch of pixels)
         self.research_seconds = 0.0  # the last re-search's
         self._pixels: PixelBatch | None = None  # what the re-searches read
@@ -194,10 +205,11 @@ class LobeHold:
             trust &= lobe > 0.5
         return trust
 
-    def _search(self, f: Fitter, pixels: PixelBatch | None = None, **margin: float
-                ) -> LobeFound | None:
-        """The search over ``pixels`` (default: the step's first batch); None where it
-        cannot move a texel (no texel trusted) or the model is not searchable."""
+    def _search(self, f: Fitter, pixels: PixelBatch | None = None,
+                moves: MoveTest = FIRST_MOVES) -> LobeFound | None:
+        """The search over ``pixels`` (default: the step's first batch), moving texels
+        where ``moves`` says; None where it cannot move a texel (no texel trusted) or
+        the model is not searchable."""
         k = search_level(f.observation)
         trust = self._trust(f, k)
         if not bool(trust.any()):
@@ -208,7 +220,7 @@ class LobeHold:
         with torch.no_grad():
             return lobe_search(pixels, f.params(), f.material, f.resolution,
                                (f.cfg.loss.kind, f.cfg.loss.scale), trust=trust,
-                               blur=blur, **margin)
+                               moves=moves, blur=blur)
 
     @staticmethod
     def research_batches(f: Fitter) -> int:
@@ -220,6 +232,16 @@ class LobeHold:
             return 1
         per_batch = float(obs.pixels[obs.observed].median()) / n
         return min(n, max(1, math.ceil(RESEARCH_PIXELS / max(per_batch, 1e-9))))
+
+    def _reset_outliers(self, f: Fitter) -> int:
+        """Move the trusted lobe outliers to their neighbourhood's lobe and diffuse colour
+        (:func:`~invrender.fit.lobe_outliers.lobe_outliers`); returns how many moved."""
+        trust = self._trust(f, search_level(f.observation))
+        with torch.no_grad():
+            values, where = lobe_outliers(f.params(), f.spec, trust)
+            if bool(where.any()):
+                f.params.move_to(values, where)
+        return int(where.sum())
 
     def _research_pixels(self, f: Fitter) -> PixelBatch:
         """The pixels a re-search reads (:meth:`research_batches` of the batches, as one;
@@ -267,15 +289,18 @@ class LobeHold:
         if self.searched:
             if self._research_due(f):
                 t0 = time.perf_counter()
-                found = self._search(f, self._research_pixels(f), margin=RESEARCH_MARGIN)
+                reset = self._reset_outliers(f) if f.cfg.optim.lobe_outliers else 0
+                found = self._search(f, self._research_pixels(f),
+                                     MoveTest(margin=RESEARCH_MARGIN))
                 self.research_seconds = time.perf_counter() - t0
                 assert found is not None  # the first search found trusted texels
                 f.params.move_to(found.values, found.moved)
                 self.researches.append((f.step, int(found.moved.sum())))
+                self.outliers.append((f.step, reset))
             return
         ended = self.released(f)
         if not ended and self._early_due(f):
-            found = self._search(f)
+            found = self._search(f, moves=MoveTest(bare=None))
             if found is None:  # nothing to search: neither now nor at the end
                 self.searched = True
                 return
@@ -313,6 +338,7 @@ class LobeHold:
                 "search_changed": self.search_changed, "searched": self.searched,
                 "returned_to": self.returned_to, "early": early, "costs": self.costs,
                 "researches": [list(r) for r in self.researches],
+                "outliers": [list(r) for r in self.outliers],
                 "search_seconds": self.search_seconds,
                 "research_seconds": self.research_seconds}
 
@@ -324,6 +350,7 @@ class LobeHold:
         self.returned_to = state.get("returned_to")
         self.costs = list(state.get("costs", []))
         self.researches = [(int(s), int(m)) for s, m in state.get("researches", [])]
+        self.outliers = [(int(s), int(m)) for s, m in state.get("outliers", [])]
         self.search_seconds = float(state.get("search_seconds", 0.0))
         self.research_seconds = float(state.get("research_seconds", 0.0))
         early = state.get("early")

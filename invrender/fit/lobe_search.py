@@ -7,7 +7,7 @@ combination that fits the train pixels but not a new view. Once the normals have
 (at the end of the lobe's hold, :mod:`invrender.fit.lobe_hold`), the fit therefore
 searches the lobe directly: for each candidate value ``t`` of the lobe parameters
 (:data:`CANDIDATES` values over each lobe parameter's range, finer toward the narrow
-lobes, :func:`_value`; all lobe parameters moved together), the radiance of every sample
+lobes, :func:`candidate_value`; all lobe parameters moved together), the radiance of every sample
 is affine in the diffuse colour ``a`` (``L = a·D(t) + S(t)``, both terms from two
 evaluations of the shading core), so the least-squares colour of each texel is
 ``a_t = Σ w D (y − S) / Σ w D²`` over the pixel-frames that see it (sums spread over the
@@ -35,7 +35,8 @@ from invrender.fit.observation import _splat
 from invrender.render.core import shade_texels, texel_table
 from invrender.shading.models import Material, ParamSpec
 
-__all__ = ["lobe_search", "LobeFound", "BARE_MARGIN", "CANDIDATES", "SPREAD"]
+__all__ = ["lobe_search", "LobeFound", "BARE_MARGIN", "CANDIDATES", "SPREAD",
+           "MoveTest", "FIRST_MOVES", "candidate_value", "candidate_position"]
 
 #: Values of the lobe tried per texel (spread over each lobe parameter's range).
 CANDIDATES = 12
@@ -50,6 +51,20 @@ BARE_MARGIN = 0.05
 #: A texel moves only where the worst candidate's blurred cost exceeds the best's by
 #: more than this fraction of it.
 SPREAD = 0.25
+
+
+class MoveTest(NamedTuple):
+    """Where :func:`lobe_search` moves a texel to its best candidate."""
+
+    margin: float = 0.25
+    """Its cost below ``1 − margin`` times the current maps' cost at that texel."""
+    bare: float | None = BARE_MARGIN
+    """Its blurred cost below the diffuse term's alone by this fraction of it (None: no
+    such test)."""
+
+
+#: The first search's test (and :func:`lobe_search`'s default).
+FIRST_MOVES = MoveTest()
 
 
 class LobeFound(NamedTuple):
@@ -81,7 +96,7 @@ class _Best(NamedTuple):
                      torch.where(better[..., None], other.diffuse, self.diffuse))
 
 
-def _value(p: ParamSpec, t: float | torch.Tensor) -> float | torch.Tensor:
+def candidate_value(p: ParamSpec, t: float | torch.Tensor) -> float | torch.Tensor:
     """The candidate at ``t`` in ``[0, 1]`` of ``p``'s range: geometric for a ``log``
     parameter; for a non-negative one uniform in its square root (roughness 0.02–1:
     0.02, 0.048, 0.088, 0.14, …, 0.84, 1), so the narrow lobes, whose highlights change
@@ -92,6 +107,19 @@ def _value(p: ParamSpec, t: float | torch.Tensor) -> float | torch.Tensor:
     if p.lo >= 0:
         return (math.sqrt(p.lo) + t * (math.sqrt(p.hi) - math.sqrt(p.lo))) ** 2
     return p.lo + t * (p.hi - p.lo)
+
+
+def candidate_position(p: ParamSpec, v: torch.Tensor) -> torch.Tensor:
+    """``[H, W]`` the place ``t`` in ``[0, 1]`` of ``p``'s range of the map ``v [H, W, C]``
+    (its first channel, clamped to the range): the inverse of :func:`candidate_value`."""
+    x = v[..., 0].clamp(p.lo, p.hi)
+    if p.log:
+        t = torch.log(x / p.lo) / math.log(p.hi / p.lo)
+    elif p.lo >= 0:
+        t = (x.sqrt() - math.sqrt(p.lo)) / (math.sqrt(p.hi) - math.sqrt(p.lo))
+    else:
+        t = (x - p.lo) / (p.hi - p.lo)
+    return t.clamp(0.0, 1.0)
 
 
 def _blur(x: torch.Tensor, sigma: float = 1.5) -> torch.Tensor:
@@ -132,7 +160,7 @@ class _Search:
         m = dict(self.maps)
         for p in self.spec.lobe_params:
             ref = self.maps[p.name]
-            v = _value(p, lobe_t)
+            v = candidate_value(p, lobe_t)
             m[p.name] = (torch.full_like(ref, v) if isinstance(v, float)
                          else v[..., None].to(ref.dtype).expand_as(ref))
         ref = self.maps[self.d]
@@ -221,7 +249,7 @@ class _Search:
 
 def lobe_search(pixels: PixelBatch, maps: dict[str, torch.Tensor], material: Material,
                 size: tuple[int, int], loss: tuple[str, float],
-                trust: torch.Tensor | None = None, *, margin: float = 0.25,
+                trust: torch.Tensor | None = None, *, moves: MoveTest = FIRST_MOVES,
                 blur: float = 1.5) -> LobeFound | None:
     """The best lobe parameters and diffuse colour per texel (module docstring), over
     :data:`CANDIDATES` values of the lobe.
@@ -235,15 +263,15 @@ def lobe_search(pixels: PixelBatch, maps: dict[str, torch.Tensor], material: Mat
             candidate's cost per texel blurred over its neighbourhood, so neighbouring
             texels choose coherently).
         trust: ``[H, W]`` bool, the texels allowed to move (well observed).
-        margin: a texel moves only where the best candidate's cost at that texel is
-            below ``1 − margin`` times the current maps' cost there;
-            It moves only where the candidates' blurred costs differ by more than
+        moves: where a texel moves (:class:`MoveTest`). It moves only where the best
+            candidate's cost at that texel is below ``1 − margin`` times the current
+            maps' cost there. It moves only where the candidates' blurred costs differ by more than
             :data:`SPREAD` of the best, too (the lobe is informative there: elsewhere
             the winner would be arbitrary), and, where the diffuse term does not depend
             on the lobe, only where the best beats the diffuse term alone by
-            :data:`BARE_MARGIN` (off its peak a narrow lobe shows nothing, so on pixels
-            that show no highlight the narrowest candidates all fit as well as no lobe:
-            the data does not show the lobe's width there).
+            ``bare`` (off its peak a narrow lobe shows nothing, so on pixels that show
+            no highlight the narrowest candidates all fit as well as no lobe: the data
+            does not show the lobe's width there).
         blur: the standard deviation, in texels, of the blur of the costs.
     Returns:
         a :class:`LobeFound`, or None for a model without lobe parameters, without a
@@ -276,16 +304,16 @@ def lobe_search(pixels: PixelBatch, maps: dict[str, torch.Tensor], material: Mat
         # the narrow lobes show no highlight off their peak: where the best candidate
         # barely beats no lobe at all, the texel's pixels do not show its lobe
         lobe_shown = torch.ones_like(best_cost, dtype=torch.bool)
-        if search.shared is not None:
+        if search.shared is not None and moves.bare is not None:
             bare = _blur(search.without_lobe(), blur)
-            lobe_shown = bare - best_cost > BARE_MARGIN * best_cost
+            lobe_shown = bare - best_cost > moves.bare * best_cost
         # texels no frame sees keep their values, and so do those the search does not
         # improve by a clear margin (it escapes local minima; it does not add noise).
         # The blur makes neighbours choose coherently, but a texel moves alone: whether
         # it gains is its own cost against its own (a blurred current cost would mix in
         # neighbours that already fit, and keep a small wrong patch where it is)
         seen = seen_weight > 1e-9
-        moved = (seen & lobe_shown & (best_raw < (1.0 - margin) * raw_current)
+        moved = (seen & lobe_shown & (best_raw < (1.0 - moves.margin) * raw_current)
                  & (worst_cost - best_cost > SPREAD * best_cost))
         if trust is not None:
             moved &= trust
@@ -293,5 +321,5 @@ def lobe_search(pixels: PixelBatch, maps: dict[str, torch.Tensor], material: Mat
         cost = float(best_raw[seen].sum())
     out = {spec.diffuse_param: best_a}
     for p in spec.lobe_params:
-        out[p.name] = _value(p, best_t)[..., None].expand(*best_t.shape, p.channels)
+        out[p.name] = candidate_value(p, best_t)[..., None].expand(*best_t.shape, p.channels)
     return LobeFound(out, moved, cost)

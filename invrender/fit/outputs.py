@@ -96,6 +96,7 @@ def run_info(f: Any) -> dict:
         "lobe_search_costs": [round(c, 3) for c in f.hold.costs],
         "lobe_search_texels": f.hold.search_changed,
         "lobe_researches": [list(r) for r in f.hold.researches],
+        "lobe_outliers_reset": [list(r) for r in f.hold.outliers],
         "lobe_research_batches": f.hold.research_batches(f),
         "anneal_start_step": None if f.anneal is None else f.anneal.start,
         "shadows": None if f.occlusion is None else f.occlusion.backend,
