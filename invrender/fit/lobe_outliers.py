@@ -15,9 +15,10 @@ candidate spacing, :func:`~invrender.fit.lobe_search.candidate_position`) from t
 neighbourhood's median diffuse colour; the height is left as it is. The re-search made
 right after keeps the texel there unless its pixels show a lobe that fits clearly
 better (its margin and its test against no lobe at all), and the fit's steps then bend
-the normals to the lobe's highlights (``quad_flash``, fixed 1000 steps, seeds 0 / 1:
-albedo 0.033 / 0.031 → 0.020 / 0.022, roughness 0.151 / 0.123 → 0.074 / 0.086, normals
-1.46° / 1.65° → 1.22° / 1.28°). Resetting the height there as well (to a fill from the
+the normals to the lobe's highlights (``quad_flash``, fixed 1000 steps, well-observed
+albedo / roughness / normals: seed 0, against the search's test against no lobe alone,
+0.033 / 0.151 / 1.46° → 0.020 / 0.074 / 1.22°; seed 1, against neither, 0.031 / 0.123 /
+1.65° → 0.022 / 0.086 / 1.28°). Resetting the height there as well (to a fill from the
 surrounding texels) did worse (0.027 / 0.099 / 1.51°).
 """
 
