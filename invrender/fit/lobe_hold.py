@@ -41,8 +41,8 @@ whose best candidate fits its own pixels better than the current maps
 Before each, the lobe outliers (a texel's lobe far from its neighbourhood's) take their
 neighbourhood's lobe and diffuse colour (:mod:`invrender.fit.lobe_outliers`,
 ``fit.optim.lobe_outliers``), and the re-search decides where they stay. The early
-search makes no test against the diffuse term alone (``lobe_search``'s
-``bare_margin``): it is made while the held lobe is far off, and a texel whose pixels
+search makes no test against the diffuse term alone (``MoveTest.bare`` None): it is
+made while the held lobe is far off, and a texel whose pixels
 show no highlight is better at a narrow lobe than under the held one's glow, which
 bends the normals (``atlas_obj``, fixed 1000 steps: normals 2.75° with the test, 2.28°
 without; the later searches keep it: ``blob_area``'s roughness 0.132 without it, 0.107
