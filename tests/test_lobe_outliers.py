@@ -106,24 +106,33 @@ def test_a_patch_as_wide_as_the_neighbourhood_is_not_an_outlier():
 
 
 def test_outliers_are_reset_before_each_research_and_reported(_synthetic_datasets,
-                                                               tmp_path):
-    """A fit with re-searches reports the outliers it reset before each
+                                                               tmp_path, monkeypatch):
+    """A fit with re-searches looks for outliers before each and reports what it reset
     (``lobe_outliers_reset``, one entry per re-search); with ``lobe_outliers`` off it
-    resets none."""
+    does not look, and resets none."""
     from dataclasses import replace
 
+    import invrender.fit.lobe_hold as lobe_hold
     from invrender.config import OptimConfig
 
+    calls = []
+
+    def counted(*args, **kw):
+        calls.append(1)
+        return lobe_outliers(*args, **kw)
+
+    monkeypatch.setattr(lobe_hold, "lobe_outliers", counted)
     ds = read_dataset(_synthetic_datasets(16))
     cfg = FitConfig(compile=False, stop=StopConfig(max_steps=60, time_budget_s=0.0),
                     optim=OptimConfig(lobe_delay=0.2, lobe_plateau=0.0,
                                       lobe_early_search=False, lobe_researches=2))
     m = Fitter(ds, cfg, tmp_path / "on").run(progress=False)
     assert [s for s, _ in m["lobe_outliers_reset"]] == [s for s, _ in m["lobe_researches"]]
-    assert len(m["lobe_researches"]) == 2
+    assert len(m["lobe_researches"]) == 2 and len(calls) == 2
+    calls.clear()
     off = replace(cfg, optim=replace(cfg.optim, lobe_outliers=False))
     m = Fitter(ds, off, tmp_path / "off").run(progress=False)
-    assert all(n == 0 for _, n in m["lobe_outliers_reset"])
+    assert all(n == 0 for _, n in m["lobe_outliers_reset"]) and calls == []
 
 
 def test_the_search_does_not_move_a_lobe_the_pixels_do_not_show(synthetic_dataset,

@@ -70,7 +70,9 @@ def lobe_outliers(maps: dict[str, torch.Tensor], spec: ModelSpec, trust: torch.T
         trust: ``[H, W]`` bool, the texels that may move (the search's).
     Returns:
         ``({lobe params and diffuse param: [H, W, C]} neighbourhood medians, where [H, W]
-        bool)``; ``where`` is all False for a model without lobe or diffuse parameter.
+        bool)``; ``where`` is all False for a model without lobe or diffuse parameter
+        (and the values empty), or where no trusted texel is an outlier (the values
+        then hold the lobe's medians only).
     """
     where = torch.zeros_like(trust, dtype=torch.bool)
     if not spec.lobe_params or spec.diffuse_param is None:
@@ -81,7 +83,10 @@ def lobe_outliers(maps: dict[str, torch.Tensor], spec: ModelSpec, trust: torch.T
         median = median_filter(t, radius)
         where |= (t - median).abs() > spread
         values[p.name] = candidate_value(p, median)[..., None].expand(*t.shape, p.channels)
+    where &= trust
+    if not bool(where.any()):  # the diffuse medians are needed only where one moves
+        return values, where
     diffuse = maps[spec.diffuse_param]
     values[spec.diffuse_param] = torch.stack(
         [median_filter(diffuse[..., c], radius) for c in range(diffuse.shape[-1])], -1)
-    return values, where & trust
+    return values, where

@@ -265,13 +265,13 @@ def lobe_search(pixels: PixelBatch, maps: dict[str, torch.Tensor], material: Mat
         trust: ``[H, W]`` bool, the texels allowed to move (well observed).
         moves: where a texel moves (:class:`MoveTest`). It moves only where the best
             candidate's cost at that texel is below ``1 − margin`` times the current
-            maps' cost there. It moves only where the candidates' blurred costs differ by more than
-            :data:`SPREAD` of the best, too (the lobe is informative there: elsewhere
-            the winner would be arbitrary), and, where the diffuse term does not depend
-            on the lobe, only where the best beats the diffuse term alone by
-            ``bare`` (off its peak a narrow lobe shows nothing, so on pixels that show
-            no highlight the narrowest candidates all fit as well as no lobe: the data
-            does not show the lobe's width there).
+            maps' cost there; where the candidates' blurred costs differ by more than
+            :data:`SPREAD` of the best (the lobe is informative there: elsewhere the
+            winner would be arbitrary); and, where the diffuse term does not depend on
+            the lobe, where the best beats the diffuse term alone by ``bare`` (off its
+            peak a narrow lobe shows nothing, so on pixels that show no highlight the
+            narrowest candidates all fit as well as no lobe: the data does not show the
+            lobe's width there).
         blur: the standard deviation, in texels, of the blur of the costs.
     Returns:
         a :class:`LobeFound`, or None for a model without lobe parameters, without a
