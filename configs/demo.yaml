@@ -21,5 +21,8 @@ render:
   spp: 256
 fit:
   render: {supersample: 2}
-  # stopping: the defaults (convergence, or 120 s from the start of the fit, or 1000
-  # steps); `fit.stop.max_steps=300 fit.stop.time_budget_s=0` fixes the step count
+  # stopping: 30 s from the start of the fit (set-up included), or convergence, or 1000
+  # steps. The default budget is 120 s; on this dataset 30 s gives the maps of 1000
+  # steps (README, "Measured figures"). `fit.stop.max_steps=300 fit.stop.time_budget_s=0`
+  # fixes the step count
+  stop: {time_budget_s: 30}
