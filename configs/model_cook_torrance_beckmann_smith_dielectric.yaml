@@ -23,3 +23,6 @@ render:
   spp: 256
 fit:
   render: {supersample: 2}
+  # stopping: the demo's (configs/demo.yaml): 30 s from the start of the fit, or
+  # convergence, or 1000 steps; the default budget is 120 s
+  stop: {time_budget_s: 30}
