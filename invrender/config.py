@@ -196,8 +196,11 @@ class LossConfig:
 
     kind: str = _f("log_l1", "'log_l1' (L1 of log(1+x/c), robust to highlights), 'l1' or "
                    "'l2'", choices=["log_l1", "l1", "l2"])
-    scale: float = _f(0.1, "c of log_l1: radiance where the log compression starts",
-                      min=1e-6)
+    scale: float = _f(0.1, "c of log_l1: radiance where the log compression starts (at "
+                      "most: see noise_multiple)", min=1e-6)
+    noise_multiple: float = _f(120.0, "c is at most this many times the images' noise RMS "
+                               "(render_info.json, where given) and at least scale / 10; "
+                               "0 = c is scale (invrender.fit.losses.loss_scale)", min=0.0)
 
 
 @dataclass

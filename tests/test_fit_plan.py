@@ -210,3 +210,35 @@ def test_lobe_delay_steps_caps_the_hold(datasets, tmp_path):
     assert capped.run(progress=False)["lobe_search_step"] == 2
     plain = Fitter(ds, fit_config(6, optim=OptimConfig(lobe_delay=0.9)), tmp_path / "plain")
     assert plain.run(progress=False)["lobe_search_step"] == 5  # progress 5/5 >= 0.9
+
+
+@pytest.mark.parametrize("info", [{"noise_rms": 2e-4}, {"noise_rms": 5e-3}, {"spp": 4},
+                                  "not json", None])
+def test_the_loss_scale_reads_the_datasets_noise(datasets, tmp_path, info):
+    """``render_info.json``'s ``noise_rms`` lowers ``c`` to 120 noise levels (never
+    above ``fit.loss.scale``); without it (missing, no key, malformed) ``c`` is scale;
+    the plan and the metrics say which, and the step's loss uses it."""
+    import shutil
+
+    root = tmp_path / "ds"
+    shutil.copytree(datasets["plain"], root)
+    (root / "render_info.json").unlink(missing_ok=True)
+    if info is not None:
+        (root / "render_info.json").write_text(info if isinstance(info, str) else
+                                               json.dumps(info))
+    ds = read_dataset(root)
+    want = 0.024 if info == {"noise_rms": 2e-4} else 0.1
+    assert ds.noise_rms() == (info.get("noise_rms") if isinstance(info, dict) else None)
+    f = Fitter(ds, fit_config(2), tmp_path / "f")
+    assert f.loss_scale == pytest.approx(want)
+    m = f.run(progress=False)
+    assert m["loss_scale"] == pytest.approx(want)
+    assert f._loss_terms(f._batch_now())[0].scale == pytest.approx(want)
+    plan = {e["name"]: e for e in json.loads((tmp_path / "f" / "plan.json").read_text())["plan"]}
+    entry = plan["loss_scale_from_noise"]
+    assert entry["used"] == (want < 0.1)
+    assert ("noise RMS" in entry["why"]) and (("above it" in entry["why"]) ==
+                                              (info == {"noise_rms": 5e-3}))
+    g = Fitter(ds, fit_config(0, loss=replace(FitConfig().loss, noise_multiple=0.0)),
+               tmp_path / "g")
+    assert g.loss_scale == 0.1

@@ -32,3 +32,15 @@ def test_log_loss_is_finite_at_zero_and_bad_kinds_are_refused():
     assert torch.isfinite(loss) and torch.isfinite(pred.grad).all()
     with pytest.raises(ValueError, match="unknown loss 'l3'"):
         TargetLoss(torch.zeros(1), "l3", 1.0)
+
+
+def test_loss_scale_follows_the_noise_within_its_range():
+    from invrender.fit.losses import SCALE_FLOOR, loss_scale
+
+    assert loss_scale(0.1, 100.0, 2.3e-4) == pytest.approx(0.023)
+    assert loss_scale(0.1, 100.0, 5e-3) == 0.1  # noisy images: never above scale
+    assert loss_scale(0.1, 100.0, 1e-7) == pytest.approx(SCALE_FLOOR * 0.1)  # the floor
+    for noise in (None, 0.0, -1.0, float("nan"), float("inf")):
+        assert loss_scale(0.1, 100.0, noise) == 0.1
+    assert loss_scale(0.1, 0.0, 2.3e-4) == 0.1  # off
+    assert loss_scale(0.5, 100.0, 2.3e-4) == pytest.approx(0.05)  # scale / 10 binds

@@ -31,6 +31,11 @@ it when it refines the geometry or the cameras.
 viewer model the relief with the height and normal maps on it. With ``"displaced"``
 the images (and masks) are of the displaced surface, ``p + N · (s · h(uv) − bias)`` on
 the base mesh subdivided ``levels`` times (:func:`invrender.mapping.displace.displaced_mesh`).
+
+An optional ``render_info.json`` beside ``transforms.json`` (``invrender render`` writes
+one) may give ``"noise_rms"``: the images' Monte Carlo noise, the RMS over covered pixels
+of one render against another of other seeds, over √2. The fit's loss reads it
+(:func:`invrender.fit.losses.loss_scale`); a dataset without it is fitted as before.
 """
 
 from __future__ import annotations
@@ -85,6 +90,16 @@ class Dataset:
 
     def load_mesh(self) -> Mesh:
         return load_mesh(self.mesh_path)
+
+    def noise_rms(self) -> float | None:
+        """The images' noise RMS from ``render_info.json`` (module docstring); None where
+        the file, or a finite positive ``"noise_rms"`` in it, is missing."""
+        path = self.root / "render_info.json"
+        try:
+            value = float(read_json(path).get("noise_rms"))
+        except (InvrenderError, AttributeError, TypeError, ValueError):
+            return None
+        return value if math.isfinite(value) and value > 0 else None
 
     def check_height_scale(self, mesh: Mesh) -> None:
         """A one-line error where ``height_scale`` exceeds :data:`MAX_RELIEF_DIAMETERS`

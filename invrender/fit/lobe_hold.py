@@ -219,7 +219,7 @@ class LobeHold:
         blur = SEARCH_BLUR * 2 ** k
         with torch.no_grad():
             return lobe_search(pixels, f.params(), f.material, f.resolution,
-                               (f.cfg.loss.kind, f.cfg.loss.scale), trust=trust,
+                               (f.cfg.loss.kind, f.loss_scale), trust=trust,
                                moves=moves, blur=blur)
 
     @staticmethod

@@ -39,7 +39,7 @@ from invrender.fit.forward import (
 from invrender.fit.frames import FrameSet, group_by_camera, masked_psnr, rasterize_frames
 from invrender.fit.geometry import GeometryParams
 from invrender.fit.lobe_hold import LobeHold
-from invrender.fit.losses import TargetLoss
+from invrender.fit.losses import TargetLoss, loss_scale
 from invrender.fit.metrics import constrained_texels, map_errors, resample_maps
 from invrender.fit.observation import (
     Observation,
@@ -100,8 +100,8 @@ class Fitter:
         self.t_start = time.perf_counter()
         self.dataset, self.cfg, self.out_dir = dataset, cfg, Path(out_dir)
         self.device = resolve_device(cfg.device)
-        self.material = dataset.material
-        self.spec = self.material.spec
+        self.material, self.spec = dataset.material, dataset.material.spec
+        self.loss_scale = loss_scale(cfg.loss.scale, cfg.loss.noise_multiple, dataset.noise_rms())
         mesh_cpu = dataset.load_mesh()
         dataset.check_height_scale(mesh_cpu)
         self.mesh = mesh_cpu.to(self.device)
@@ -187,7 +187,7 @@ class Fitter:
                 with torch.no_grad():
                     start = self.train.fixed.look_up(texel_table(self.params(), self.spec))
                 s = lobe_sensitivity(self.train.batch, self.train.fixed, start, self.material,
-                                     self.resolution, cfg.loss.scale)
+                                     self.resolution, self.loss_scale)
                 informative = 1.0 - torch.exp(-s / kappa)
                 conf = informative * obs.confidence
                 self.lobe_reason = lobe_unconstrained(conf, cfg.skip)
@@ -246,7 +246,7 @@ class Fitter:
         cached = self._loss_cache.get(id(batch))
         if cached is None or cached[0] is not batch:
             valid = batch.frame_valid[..., None]
-            cached = (batch, TargetLoss(batch.targets, self.cfg.loss.kind, self.cfg.loss.scale),
+            cached = (batch, TargetLoss(batch.targets, self.cfg.loss.kind, self.loss_scale),
                       valid, float(valid.sum()) * 3)
             self._loss_cache[id(batch)] = cached
         return cached[1:]

@@ -16,13 +16,14 @@ import torch
 
 from invrender.config import SkipConfig
 from invrender.fit.forward import FixedShading
+from invrender.fit.losses import SCALE_FLOOR
 from invrender.io import write_json
 from invrender.ops import texture_kernel
 from invrender.render.native import native_applies
 from invrender.shading.models import Material
 
 __all__ = ["PlanEntry", "LIT_FRACTION", "lobe_held", "lobe_unconstrained", "height_held",
-           "use_lit_entries", "native_plan", "fit_plan", "write_plan"]
+           "use_lit_entries", "native_plan", "fit_plan", "write_plan", "loss_entry"]
 
 #: Shade only the lit entries where at most this share of the light table is lit. A
 #: lit entry costs about 1.3–1.4× a dense one (its gathers, and the scatter into pixels
@@ -107,6 +108,7 @@ def fit_plan(fitter: Any) -> list[PlanEntry]:
         f"shadow rays ({occ.backend}): the mesh can shadow itself" if occ is not None else
         "render.shadows is off" if shadows == "off" else
         "the mesh cannot shadow itself (planar or convex): no shadow rays")))
+    entries.append(loss_entry(f))
     entries.append(PlanEntry("mipmaps", fixed.mipmapped, (
         f"texels minified up to {fixed.minification:.1f}x: prefiltered lookups"
         if fixed.mipmapped else
@@ -135,6 +137,21 @@ def fit_plan(fitter: Any) -> list[PlanEntry]:
     entries.append(PlanEntry("native_kernel", f.native, f.native_why))
     entries.append(PlanEntry("compile", f.compile_plan == "compiled", f.compile_plan))
     return entries
+
+
+def loss_entry(f: Any) -> PlanEntry:
+    """The loss's ``c`` and where it came from (:func:`~invrender.fit.losses.loss_scale`)."""
+    c, noise, loss = f.loss_scale, f.dataset.noise_rms(), f.cfg.loss
+    if loss.kind != "log_l1":
+        return PlanEntry("loss_scale_from_noise", False, f"loss {loss.kind!r}: no log scale")
+    if c < loss.scale:
+        return PlanEntry("loss_scale_from_noise", True, (
+            f"log_l1 c {c:.3g}: {loss.noise_multiple:g} x the images' noise RMS {noise:.2e} "
+            f"(render_info.json), within [{SCALE_FLOOR:g}, 1] x fit.loss.scale"))
+    why = ("fit.loss.noise_multiple is 0" if loss.noise_multiple <= 0 else
+           "the dataset gives no noise RMS (render_info.json)" if noise is None else
+           f"{loss.noise_multiple:g} x the images' noise RMS {noise:.2e} is above it")
+    return PlanEntry("loss_scale_from_noise", False, f"log_l1 c {c:.3g} (fit.loss.scale): {why}")
 
 
 def native_plan(f) -> tuple[bool, str]:

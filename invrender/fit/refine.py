@@ -71,8 +71,8 @@ class RefinePath:
         cfg = self.fitter.cfg.loss
         total, count = 0.0, 0
         for v, img in zip(views, self.render_views(views, maps), strict=True):
-            per = image_loss(img[:, v.mask], v.targets[:, v.mask], cfg.kind, cfg.scale,
-                             reduce=False)
+            per = image_loss(img[:, v.mask], v.targets[:, v.mask], cfg.kind,
+                             self.fitter.loss_scale, reduce=False)
             total = total + per.sum()
             count += per.numel()
         return total / max(count, 1)
