@@ -21,9 +21,8 @@ the bitmaps with ``mi.ad.Adam`` against the train images under a wall-time budge
   through the whole render (``integrator="prb"``, ``max_depth = 2``, is the
   alternative), at ``spp`` samples with a new seed every render, and back-propagates the
   loss of each frame before the next is rendered;
-- loss: the mean over all pixels of ``|log(1 + I/c) − log(1 + T/c)|``, ``c = 0.1``
-  (the same robust loss that invrender's fit uses by default: L2 on linear radiance is
-  dominated by a few highlight pixels of ~100-800);
+- loss: the mean over all pixels of ``|log(1 + I/c) − log(1 + T/c)|`` (L2 is ruled by a few
+  highlights of ~100-800), ``c`` from the images' noise as in invrender's fit (``loss_scale``);
 - coarse to fine: the maps start at ``start_resolution`` and double (bilinear
   upsampling of the parameters, Adam state reset) at the fractions ``level_at`` of the
   budget until they reach the dataset's true-map resolution (or ``resolution``);
@@ -116,6 +115,7 @@ import torch.nn.functional as F
 
 from invrender.data.dataset import Dataset, read_dataset
 from invrender.errors import InvrenderError
+from invrender.fit.losses import loss_scale
 from invrender.shading.models import DEFAULT_MODEL
 
 __all__ = ["BaselineConfig", "MitsubaFit", "render_dataset_frames", "image_psnr",
@@ -142,6 +142,7 @@ class BaselineConfig:
     resolution: int = 0
     loss: str = "log_l1"
     loss_scale: float = 0.1
+    noise_multiple: float = 120.0
     mask_updates: bool = False
     test_spp: int = 64
     seed: int = 0
@@ -204,6 +205,7 @@ class MitsubaFit:
 
         self.t_start = time.perf_counter()
         self.ds, self.cfg = dataset, cfg
+        self.loss_c = loss_scale(cfg.loss_scale, cfg.noise_multiple, dataset.noise_rms())
         self.material = dataset.material
         if self.material.model not in SUPPORTED_MODELS:
             raise InvrenderError(f"the Mitsuba baseline fits {SUPPORTED_MODELS}, not "
@@ -214,7 +216,6 @@ class MitsubaFit:
             raise InvrenderError(f"loss must be 'log_l1', 'l1' or 'l2', got {cfg.loss!r}")
         self.mi = mi = load_mitsuba()
         import drjit as dr
-
         self.dr = dr
         names = [p.name for p in self.material.spec.params]
         true = dataset.load_maps(names + ["normal"])
@@ -238,7 +239,7 @@ class MitsubaFit:
         self.targets: dict[int, object] = {}
         for i in self.train_ids:
             t = mi.TensorXf(dataset.load_image(i))
-            self.targets[i] = (dr.log(1.0 + t / cfg.loss_scale) if cfg.loss == "log_l1" else t)
+            self.targets[i] = (dr.log(1.0 + t / self.loss_c) if cfg.loss == "log_l1" else t)
         self._init_optimizer(self.levels[0])
         self.rng = np.random.default_rng(cfg.seed)
         self.queue: list[int] = []
@@ -393,7 +394,7 @@ class MitsubaFit:
                             integrator=self.integrator, spp=cfg.spp,
                             seed=int(self.rng.integers(0, 2**31 - 1)))
             if cfg.loss == "log_l1":
-                diff = dr.abs(dr.log(1.0 + dr.maximum(img, 0.0) / cfg.loss_scale)
+                diff = dr.abs(dr.log(1.0 + dr.maximum(img, 0.0) / self.loss_c)
                               - self.targets[i])
             elif cfg.loss == "l1":
                 diff = dr.abs(img - self.targets[i])
@@ -547,7 +548,7 @@ def fit_dataset(dataset_dir: str | Path, out: str | Path, cfg: BaselineConfig,
     metrics.update({
         "method": "mitsuba_ad", "fit_seconds": round(seconds, 2),
         "setup_seconds": round(fit.setup_seconds, 2), "iterations": fit.iterations,
-        "renders": fit.renders, "resolution": fit.final_resolution,
+        "renders": fit.renders, "resolution": fit.final_resolution, "loss_scale": fit.loss_c,
         "levels": fit.levels, "light_sets": len(fit.scenes),
         "train_frames": len(fit.train_ids), "test_frames": len(fit.test_ids),
         "eval_seconds": round(time.perf_counter() - t_eval, 2),
@@ -585,8 +586,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             ap.add_argument(flag, type=type(value), default=value, help=f"default {value}")
     args = vars(ap.parse_args(argv))
-    dataset, out, well, lobe = (args.pop(k) for k in ("dataset", "out", "well_mask",
-                                                      "lobe_mask"))
+    dataset, out, well, lobe = (args.pop(k) for k in ("dataset", "out", "well_mask", "lobe_mask"))
     args["level_at"] = tuple(float(x) for x in args["level_at"].split(",") if x.strip())
     try:
         fit_dataset(dataset, out, BaselineConfig(**args), well, lobe_mask=lobe)
