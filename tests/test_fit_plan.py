@@ -228,7 +228,7 @@ def test_the_loss_scale_reads_the_datasets_noise(datasets, tmp_path, info):
                                                json.dumps(info))
     ds = read_dataset(root)
     want = 0.024 if info == {"noise_rms": 2e-4} else 0.1
-    assert ds.noise_rms() == (info.get("noise_rms") if isinstance(info, dict) else None)
+    assert ds.noise_rms == (info.get("noise_rms") if isinstance(info, dict) else None)
     f = Fitter(ds, fit_config(2), tmp_path / "f")
     assert f.loss_scale == pytest.approx(want)
     m = f.run(progress=False)

@@ -205,7 +205,7 @@ class MitsubaFit:
 
         self.t_start = time.perf_counter()
         self.ds, self.cfg = dataset, cfg
-        self.loss_c = loss_scale(cfg.loss_scale, cfg.noise_multiple, dataset.noise_rms())
+        self.loss_c = loss_scale(cfg.loss_scale, cfg.noise_multiple, dataset.noise_rms)
         self.material = dataset.material
         if self.material.model not in SUPPORTED_MODELS:
             raise InvrenderError(f"the Mitsuba baseline fits {SUPPORTED_MODELS}, not "

@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -91,9 +92,10 @@ class Dataset:
     def load_mesh(self) -> Mesh:
         return load_mesh(self.mesh_path)
 
+    @cached_property
     def noise_rms(self) -> float | None:
-        """The images' noise RMS from ``render_info.json`` (module docstring); None where
-        the file, or a finite positive ``"noise_rms"`` in it, is missing."""
+        """The images' noise RMS from ``render_info.json`` (module docstring), read once;
+        None where the file, or a finite positive ``"noise_rms"`` in it, is missing."""
         path = self.root / "render_info.json"
         try:
             value = float(read_json(path).get("noise_rms"))

@@ -101,7 +101,7 @@ class Fitter:
         self.dataset, self.cfg, self.out_dir = dataset, cfg, Path(out_dir)
         self.device = resolve_device(cfg.device)
         self.material, self.spec = dataset.material, dataset.material.spec
-        self.loss_scale = loss_scale(cfg.loss.scale, cfg.loss.noise_multiple, dataset.noise_rms())
+        self.loss_scale = loss_scale(cfg.loss.scale, cfg.loss.noise_multiple, dataset.noise_rms)
         mesh_cpu = dataset.load_mesh()
         dataset.check_height_scale(mesh_cpu)
         self.mesh = mesh_cpu.to(self.device)

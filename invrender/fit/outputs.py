@@ -100,7 +100,7 @@ def run_info(f: Any) -> dict:
         "lobe_research_batches": f.hold.research_batches(f),
         "anneal_start_step": None if f.anneal is None else f.anneal.start,
         "shadows": None if f.occlusion is None else f.occlusion.backend,
-        "loss_scale": f.loss_scale, "noise_rms": f.dataset.noise_rms(),
+        "loss_scale": f.loss_scale, "noise_rms": f.dataset.noise_rms,
         "relief": f.relief, "relief_reason": f.relief_reason,
         "max_minification": round(fixed.minification, 3), "mipmapped": fixed.mipmapped,
         "resolution": list(f.resolution), "height_scale": f.height_scale,

@@ -141,7 +141,7 @@ def fit_plan(fitter: Any) -> list[PlanEntry]:
 
 def loss_entry(f: Any) -> PlanEntry:
     """The loss's ``c`` and where it came from (:func:`~invrender.fit.losses.loss_scale`)."""
-    c, noise, loss = f.loss_scale, f.dataset.noise_rms(), f.cfg.loss
+    c, noise, loss = f.loss_scale, f.dataset.noise_rms, f.cfg.loss
     if loss.kind != "log_l1":
         return PlanEntry("loss_scale_from_noise", False, f"loss {loss.kind!r}: no log scale")
     if c < loss.scale:
