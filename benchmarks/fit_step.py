@@ -147,7 +147,7 @@ def kernel_floor(f, fixed, table, storage: torch.dtype | None = None, native: bo
 def precision_floors(f, fixed, table, reference: torch.Tensor) -> dict:
     """:func:`kernel_floor` with the geometry stored in float16 and bfloat16: seconds and
     the radiance's error against ``reference`` in the log loss's units."""
-    c = f.cfg.loss.scale
+    c = f.loss_scale
     out = {}
     for name, dtype in (("float16", torch.float16), ("bfloat16", torch.bfloat16)):
         seconds, rad = kernel_floor(f, fixed, table, dtype)

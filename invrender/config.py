@@ -196,11 +196,12 @@ class LossConfig:
 
     kind: str = _f("log_l1", "'log_l1' (L1 of log(1+x/c), robust to highlights), 'l1' or "
                    "'l2'", choices=["log_l1", "l1", "l2"])
-    scale: float = _f(0.1, "c of log_l1: radiance where the log compression starts (at "
-                      "most: see noise_multiple)", min=1e-6)
+    relative_scale: float = _f(1.25, "c of log_l1 (where its log compression starts) at most, "
+                               "in units of the train images' mean covered radiance, so "
+                               "the loss is the same at any exposure", min=1e-6)
     noise_multiple: float = _f(120.0, "c is at most this many times the images' noise RMS "
-                               "(render_info.json, where given) and at least scale / 10; "
-                               "0 = c is scale (invrender.fit.losses.loss_scale)", min=0.0)
+                               "(render_info.json, where given), at least a tenth of its "
+                               "ceiling; 0 = the ceiling (invrender.fit.losses)", min=0.0)
 
 
 @dataclass
@@ -327,19 +328,18 @@ MOVED_KEYS = {
     "fit.supersample": "fit.render.supersample", "fit.light_samples": "fit.render.light_samples",
     "fit.ambient_samples": "fit.render.ambient_samples", "fit.mip": "fit.render.texture.mip",
     "fit.max_anisotropy": "fit.render.texture.max_anisotropy",
-    "fit.loss_scale": "fit.loss.scale", "fit.height_smoothness": "fit.priors.height_smoothness",
-    "fit.roughness_init": "fit.init.values.roughness",
-    "fit.albedo_init": "fit.init.values.albedo",
+    "fit.loss_scale": "fit.loss.relative_scale", "fit.loss.scale": "fit.loss.relative_scale",
+    "fit.height_smoothness": "fit.priors.height_smoothness",
+    "fit.roughness_init": "fit.init.values.roughness", "fit.albedo_init": "fit.init.values.albedo",
     "fit.refine_cameras": "fit.geometry.refine_cameras",
     "fit.refine_vertices": "fit.geometry.refine_vertices", "fit.geometry_lr": "fit.geometry.lr",
     "fit.silhouette_weight": "fit.geometry.silhouette_weight",
     "fit.silhouette_sigma": "fit.geometry.silhouette_sigma",
-    "fit.test_pose_steps": "fit.geometry.test_pose_steps",
+    "fit.test_pose_steps": "fit.geometry.test_pose_steps", "material.k_s": "material.constants.k_s",
     "fit.vertex_smoothness": "fit.geometry.vertex_smoothness",
-    "material.k_s": "material.constants.k_s",
     "view.supersample": "view.render.supersample", "view.ambient": "view.render.ambient",
-    "view.light_samples": "view.render.light_samples",
-    "view.ambient_samples": "view.render.ambient_samples",
+    "view.light_samples": "view.render.light_samples", "view.ambient_samples":
+    "view.render.ambient_samples",
 }
 #: Keys that became sections: a plain value given for them names the field it went to.
 MOVED_VALUES = {"fit.loss": "fit.loss.kind"}

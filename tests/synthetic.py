@@ -23,9 +23,10 @@ LIGHTS = [PointLight([1.7, 1.6, 1.1], [7.0, 7.0, 7.0]),
 
 
 def write_torch_dataset(root: Path, map_res: int = 16, image: int = 32, views: int = 3,
-                        k_s: float = 0.2, height_scale: float = 0.02) -> Path:
+                        k_s: float = 0.2, height_scale: float = 0.02,
+                        exposure: float = 1.0) -> Path:
     """A dataset in the documented format, rendered with the PyTorch renderer
-    (:func:`invrender.render.image.render`)."""
+    (:func:`invrender.render.image.render`), its lights' intensities times ``exposure``."""
     mesh = make_quad()
     metric = texel_metric(mesh, (map_res, map_res))
     maps = procedural_maps(map_res, lambda h: normal_from_height(h, height_scale, metric), seed=1)
@@ -34,6 +35,7 @@ def write_torch_dataset(root: Path, map_res: int = 16, image: int = 32, views: i
     frames, train, test = [], [], []
     for c, cam in enumerate(cams):
         for k, light in enumerate(LIGHTS):
+            light = PointLight(light.position, [exposure * v for v in light.intensity])
             img = render(mesh, cam, [light], material, maps.as_dict(),
                          RenderSettings(supersample=2))[..., :3].numpy()
             path = f"images/c{c}_l{k}.exr"

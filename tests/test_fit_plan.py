@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 from dataclasses import replace
 
+import numpy as np
 import pytest
 import torch
 
@@ -215,10 +216,13 @@ def test_lobe_delay_steps_caps_the_hold(datasets, tmp_path):
 @pytest.mark.parametrize("info", [{"noise_rms": 2e-4}, {"noise_rms": 5e-3}, {"spp": 4},
                                   "not json", None])
 def test_the_loss_scale_reads_the_datasets_noise(datasets, tmp_path, info):
-    """``render_info.json``'s ``noise_rms`` lowers ``c`` to 120 noise levels (never
-    above ``fit.loss.scale``); without it (missing, no key, malformed) ``c`` is scale;
-    the plan and the metrics say which, and the step's loss uses it."""
+    """``c``'s ceiling is ``fit.loss.relative_scale`` times the train images' mean
+    covered radiance; ``render_info.json``'s ``noise_rms`` lowers it to 120 noise levels
+    (never below a tenth of the ceiling); without it (missing, no key, malformed) ``c``
+    is the ceiling; the plan and the metrics say which, and the step's loss uses it."""
     import shutil
+
+    from invrender.io import read_exr
 
     root = tmp_path / "ds"
     shutil.copytree(datasets["plain"], root)
@@ -227,18 +231,46 @@ def test_the_loss_scale_reads_the_datasets_noise(datasets, tmp_path, info):
         (root / "render_info.json").write_text(info if isinstance(info, str) else
                                                json.dumps(info))
     ds = read_dataset(root)
-    want = 0.024 if info == {"noise_rms": 2e-4} else 0.1
     assert ds.noise_rms == (info.get("noise_rms") if isinstance(info, dict) else None)
     f = Fitter(ds, fit_config(2), tmp_path / "f")
+    lit = [read_exr(ds.frames[i].image_path) for i in ds.split["train"]]
+    lit = np.concatenate([im[im.max(-1) > 0].reshape(-1) for im in lit])
+    level = f.radiance_level  # the covered pixels' mean: about that of the lit ones
+    assert level == pytest.approx(float(lit.mean()), rel=0.1)
+    ceiling = 1.25 * level
+    want = 120 * 2e-4 if info == {"noise_rms": 2e-4} else ceiling
+    assert 0.1 * ceiling < 0.024 < ceiling  # the noise sets c between the bounds here
     assert f.loss_scale == pytest.approx(want)
     m = f.run(progress=False)
-    assert m["loss_scale"] == pytest.approx(want)
+    assert m["loss_scale"] == pytest.approx(want) and m["radiance_level"] == level
     assert f._loss_terms(f._batch_now())[0].scale == pytest.approx(want)
     plan = {e["name"]: e for e in json.loads((tmp_path / "f" / "plan.json").read_text())["plan"]}
     entry = plan["loss_scale_from_noise"]
-    assert entry["used"] == (want < 0.1)
+    assert entry["used"] == (want < ceiling) and "mean covered radiance" in entry["why"]
     assert ("noise RMS" in entry["why"]) and (("above it" in entry["why"]) ==
                                               (info == {"noise_rms": 5e-3}))
     g = Fitter(ds, fit_config(0, loss=replace(FitConfig().loss, noise_multiple=0.0)),
                tmp_path / "g")
-    assert g.loss_scale == 0.1
+    assert g.loss_scale == pytest.approx(ceiling)
+
+
+def test_the_fit_is_the_same_at_any_exposure(tmp_path):
+    """Lights 20 times brighter (images and noise too): ``c`` 20 times larger, the same
+    losses and maps after the same steps (float32 rounding). With an absolute ``c`` the
+    exposure chose between the loss's absolute and relative regimes."""
+    fits = []
+    for k in (1.0, 20.0):
+        root = write_torch_dataset(tmp_path / f"x{k:g}", exposure=k)
+        (root / "render_info.json").write_text(json.dumps({"noise_rms": k * 2e-4}))
+        f = Fitter(read_dataset(root), fit_config(6), tmp_path / f"f{k:g}")
+        f.run(progress=False)
+        fits.append(f)
+    one, bright = fits
+    assert bright.radiance_level == pytest.approx(20 * one.radiance_level, rel=1e-5)
+    assert bright.loss_scale == pytest.approx(20 * one.loss_scale, rel=1e-5)
+    assert [r["loss"] for r in bright.curve_rows] == pytest.approx(
+        [r["loss"] for r in one.curve_rows], rel=1e-5)
+    # the height where its gradient is about 0: Adam moves it by up to lr on rounding
+    for name, v in one.params().items():
+        tol = 0.2 * OptimConfig().lr if name == "height" else 1e-5
+        torch.testing.assert_close(bright.params()[name], v, rtol=1e-4, atol=tol)

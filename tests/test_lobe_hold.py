@@ -242,6 +242,6 @@ def test_minified_texels_are_trusted_by_their_blocks(monkeypatch):
                         lambda *a, blur, **k: seen.append(blur))
     fitter.batches, fitter.params = [SimpleNamespace()], dict
     fitter.material, fitter.resolution = None, (16, 16)
-    fitter.cfg.loss, fitter.loss_scale = SimpleNamespace(kind="log_l1", scale=0.1), 0.1
+    fitter.cfg.loss, fitter.loss_scale = SimpleNamespace(kind="log_l1", relative_scale=1.25), 0.1
     LobeHold()._search(fitter)
     assert seen == [lobe_hold.SEARCH_BLUR * 4]

@@ -3,6 +3,7 @@ equal to the plain one bit for bit, gradients finite at zero radiance, bad kinds
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -37,10 +38,43 @@ def test_log_loss_is_finite_at_zero_and_bad_kinds_are_refused():
 def test_loss_scale_follows_the_noise_within_its_range():
     from invrender.fit.losses import SCALE_FLOOR, loss_scale
 
-    assert loss_scale(0.1, 100.0, 2.3e-4) == pytest.approx(0.023)
-    assert loss_scale(0.1, 100.0, 5e-3) == 0.1  # noisy images: never above scale
-    assert loss_scale(0.1, 100.0, 1e-7) == pytest.approx(SCALE_FLOOR * 0.1)  # the floor
+    assert loss_scale(1.0, 100.0, 2.3e-4, 0.1) == pytest.approx(0.023)
+    assert loss_scale(1.0, 100.0, 5e-3, 0.1) == pytest.approx(0.1)  # noisy: the ceiling
+    assert loss_scale(1.0, 100.0, 1e-7, 0.1) == pytest.approx(SCALE_FLOOR * 0.1)  # the floor
     for noise in (None, 0.0, -1.0, float("nan"), float("inf")):
-        assert loss_scale(0.1, 100.0, noise) == 0.1
-    assert loss_scale(0.1, 0.0, 2.3e-4) == 0.1  # off
-    assert loss_scale(0.5, 100.0, 2.3e-4) == pytest.approx(0.05)  # scale / 10 binds
+        assert loss_scale(1.0, 100.0, noise, 0.1) == pytest.approx(0.1)
+    assert loss_scale(1.0, 0.0, 2.3e-4, 0.1) == pytest.approx(0.1)  # off
+    assert loss_scale(5.0, 100.0, 2.3e-4, 0.1) == pytest.approx(0.05)  # the floor binds
+    assert loss_scale(1.25, 100.0, None) == 1.25  # level 1 by default
+    for level in (0.0, -1.0, float("nan")):  # no usable level: the relative scale alone
+        assert loss_scale(1.25, 0.0, None, level) == 1.25
+
+
+def test_loss_scale_follows_the_exposure():
+    """Lights k times brighter make images and noise k times brighter: c scales by k, so
+    ``log(1 + x/c)`` and with it the loss and the fit are the same."""
+    from invrender.fit.losses import TargetLoss, loss_scale, radiance_level
+
+    g = torch.Generator().manual_seed(0)
+    target = torch.rand(64, 3, generator=g) ** 3
+    pred = target * (1 + 0.2 * torch.randn(64, 3, generator=g)).clamp_min(0)
+    losses = []
+    for k in (0.01, 1.0, 30.0):
+        for noise in (2e-4, 5e-3, None):
+            c = loss_scale(1.25, 120.0, None if noise is None else k * noise,
+                           radiance_level(k * target))
+            base = loss_scale(1.25, 120.0, noise, radiance_level(target))
+            assert c == pytest.approx(k * base, rel=1e-6)
+        losses.append(TargetLoss(k * target, "log_l1", c)(k * pred))
+    torch.testing.assert_close(losses[0], losses[1])
+    torch.testing.assert_close(losses[2], losses[1])
+
+
+def test_radiance_level():
+    from invrender.fit.losses import radiance_level
+
+    assert radiance_level(torch.tensor([0.1, 0.3, float("nan"), float("inf")])) == \
+        pytest.approx(0.2)
+    assert radiance_level(np.array([[0.2, 0.4]], np.float32)) == pytest.approx(0.3)
+    for empty in (torch.zeros(0), torch.zeros(5), np.full(3, np.nan)):
+        assert radiance_level(empty) == 1.0

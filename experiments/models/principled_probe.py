@@ -6,7 +6,7 @@ metallic at fixed diffuse reflectance, texel by texel, against the error of a fi
 Moves metallic by +0.1 and the base colour so that ``(1 - metallic) base_color`` (the
 diffuse reflectance) stays, shades the train samples with the true maps and the moved
 ones, and takes per texel the largest change of ``log(1 + L/c)`` (the loss's
-compression, c = fit.loss.scale) over the frames. Prints the fit's metallic and base
+compression, with the fit's c) over the frames. Prints the fit's metallic and base
 colour errors grouped by that sensitivity and by the true roughness.
 """
 
@@ -30,7 +30,7 @@ def main() -> int:
     ds_dir = Path(sys.argv[2] if len(sys.argv) > 2 else "runs/models/principled/dataset")
     cfg = load_config("configs/model_principled.yaml", ["fit.compile=false"])
     fitter = Fitter(read_dataset(ds_dir), cfg.fit, Path("runs/models_principled/_probe"))
-    true, spec, fx, c = fitter.true, fitter.spec, fitter.train.fixed, cfg.fit.loss.scale
+    true, spec, fx, c = fitter.true, fitter.spec, fitter.train.fixed, fitter.loss_scale
     m = true["metallic"]
     moved = dict(true)
     moved["metallic"] = (m + 0.1).clamp(0, 1)

@@ -1,7 +1,5 @@
 """A Mitsuba 3 AD baseline for the map fit (Mitsuba differentiates its own bitmaps).
 
-Mitsuba differentiates its own bitmap textures through its own integrator.
-
 Given a dataset (``transforms.json``, :func:`invrender.data.dataset.read_dataset`), it
 builds the dataset's mesh with the dataset's material as Mitsuba's BSDF
 (:func:`invrender.data.mitsuba_scene.material_bsdf`: ``normalmap(blendbsdf(k_s,
@@ -22,7 +20,8 @@ the bitmaps with ``mi.ad.Adam`` against the train images under a wall-time budge
   alternative), at ``spp`` samples with a new seed every render, and back-propagates the
   loss of each frame before the next is rendered;
 - loss: the mean over all pixels of ``|log(1 + I/c) − log(1 + T/c)|`` (L2 is ruled by a few
-  highlights of ~100-800), ``c`` from the images' noise as in invrender's fit (``loss_scale``);
+  highlights of ~100-800), ``c`` from the train images' mean covered radiance and their
+  noise as in invrender's fit (``loss_scale``);
 - coarse to fine: the maps start at ``start_resolution`` and double (bilinear
   upsampling of the parameters, Adam state reset) at the fractions ``level_at`` of the
   budget until they reach the dataset's true-map resolution (or ``resolution``);
@@ -43,12 +42,12 @@ mask marks), ``psnr_train``, ``psnr_test`` (the frames re-rendered by Mitsuba's
 :func:`invrender.ops.metrics.psnr` over the pixels the mesh covers, linear radiance
 clipped to ``[0, 1]``), ``fit_seconds``, ``iterations``.
 
-Tuning (``experiments/generalization/tune_baseline.py``; results in its ``tuning.json``)
-was done on ONE scene, ``quad_flash`` (the other five scenes were never used), at a 30 s
-budget on the 2-core CPU with llvm_ad_rgb, while other jobs shared the machine (load
-average 2-4: the iteration counts of equal settings varied up to 2x, so differences
-below that noise were not acted on). Each row changes one setting from its round's
-base; a constant map scores albedo 0.232, roughness 0.286 RMSE here.
+Tuning (``experiments/generalization/tune_baseline.py``; results in its ``tuning.json``) was
+done on ONE scene, ``quad_flash`` (the other five scenes were never used), at a 30 s budget on
+the 2-core CPU with llvm_ad_rgb, while other jobs shared the machine (load average 2-4: the
+iteration counts of equal settings varied up to 2x, so differences below that noise were not
+acted on). Each row changes one setting from its round's base; a constant map scores albedo
+0.232, roughness 0.286 RMSE here.
 
 | 30 s on quad_flash | albedo | roughness | normal ° | PSNR | steps |
 |---|---|---|---|---|---|
@@ -75,23 +74,22 @@ base; a constant map scores albedo 0.232, roughness 0.286 RMSE here.
 | 60 s: the defaults | 0.062 | 0.273 | 2.02 | 28.8 | 445 |
 | 60 s: roughness lr x1 | 0.065 | 0.294 | 2.06 | 28.5 | 240 |
 
-(B1: prb, spp 4, 2 frames per step, lr 0.03, log-L1, coarse to fine from 16²,
-roughness lr x0.5, lobe delay 0.2. normal: mean angular error; PSNR: held-out, dB;
-* kept.) Chosen: the round-3 base
-(``direct``, spp 4, 2 frames per step, lr 0.03 with roughness x0.5, cosine decay to
-x0.1, log-L1, coarse to fine from 16², no lobe delay). Higher learning rates buy
-held-out PSNR (wider, brighter highlights) at the cost of every map error, and the maps
-are what is scored. The ``direct`` integrator wins because on these scenes (point
-lights, one bounce) PRB's second (replay) pass costs more than Dr.Jit's AD of a 4-spp
-frame. The roughness is the weak spot at these budgets: it stays near the constant's
-error (its gradient reaches a texel only when a highlight falls on it).
+(B1: prb, spp 4, 2 frames per step, lr 0.03, log-L1, coarse to fine from 16², roughness lr x0.5,
+lobe delay 0.2. normal: mean angular error; PSNR: held-out, dB; * kept.) Chosen: the round-3
+base (``direct``, spp 4, 2 frames per step, lr 0.03 with roughness x0.5, cosine decay to x0.1,
+log-L1, coarse to fine from 16², no lobe delay). Higher learning rates buy held-out PSNR (wider,
+brighter highlights) at the cost of every map error, and the maps are what is scored. The
+``direct`` integrator wins because on these scenes (point lights, one bounce) PRB's second
+(replay) pass costs more than Dr.Jit's AD of a 4-spp frame. The roughness is the weak spot at
+these budgets: it stays near the constant's error (its gradient reaches a texel only when a
+highlight falls on it).
 
-The tuning runs above changed the bitmaps' resolution at each coarse-to-fine level,
-which made Dr.Jit compile every scene's kernels again per level (1.5-9 s each, per
-light set); the bitmaps now stay at the final resolution and the coarse parameters are
-upsampled into them differentiably, so each scene compiles once (``blob_area``, 40 s:
-39 steps instead of 19). The defaults rerun so, 30 s on ``quad_flash`` at load average
-5: albedo 0.068, roughness 0.261, normal 7.38°, PSNR 21.1 dB, 70 steps.
+The tuning runs above changed the bitmaps' resolution at each coarse-to-fine level, which made
+Dr.Jit compile every scene's kernels again per level (1.5-9 s each, per light set); the bitmaps
+now stay at the final resolution and the coarse parameters are upsampled into them
+differentiably, so each scene compiles once (``blob_area``, 40 s: 39 steps instead of 19). The
+defaults rerun so, 30 s on ``quad_flash`` at load average 5: albedo 0.068, roughness 0.261,
+normal 7.38°, PSNR 21.1 dB, 70 steps.
 
 Run: ``python -m invrender.bench.mitsuba_fit DATASET --out DIR --seconds 60``
 (``main(argv)`` is what ``invrender bench`` calls).
@@ -115,7 +113,7 @@ import torch.nn.functional as F
 
 from invrender.data.dataset import Dataset, read_dataset
 from invrender.errors import InvrenderError
-from invrender.fit.losses import loss_scale
+from invrender.fit.losses import loss_scale, radiance_level
 from invrender.shading.models import DEFAULT_MODEL
 
 __all__ = ["BaselineConfig", "MitsubaFit", "render_dataset_frames", "image_psnr",
@@ -141,7 +139,7 @@ class BaselineConfig:
     level_at: tuple[float, ...] = (0.1, 0.25, 0.45, 0.65)
     resolution: int = 0
     loss: str = "log_l1"
-    loss_scale: float = 0.1
+    relative_scale: float = 1.25
     noise_multiple: float = 120.0
     mask_updates: bool = False
     test_spp: int = 64
@@ -205,7 +203,6 @@ class MitsubaFit:
 
         self.t_start = time.perf_counter()
         self.ds, self.cfg = dataset, cfg
-        self.loss_c = loss_scale(cfg.loss_scale, cfg.noise_multiple, dataset.noise_rms)
         self.material = dataset.material
         if self.material.model not in SUPPORTED_MODELS:
             raise InvrenderError(f"the Mitsuba baseline fits {SUPPORTED_MODELS}, not "
@@ -237,8 +234,13 @@ class MitsubaFit:
         self.integrator = mi.load_dict(integ)
         self.sensors: dict[int, object] = {}
         self.targets: dict[int, object] = {}
-        for i in self.train_ids:
-            t = mi.TensorXf(dataset.load_image(i))
+        images = {i: dataset.load_image(i) for i in self.train_ids}
+        covered = [(im if (m := dataset.load_mask(i)) is None else im[m > 0.5]).reshape(-1)
+                   for i, im in images.items()]  # where a frame has no mask: all its pixels
+        self.loss_c = loss_scale(cfg.relative_scale, cfg.noise_multiple, dataset.noise_rms,
+                                 radiance_level(np.concatenate(covered)))
+        for i, image in images.items():
+            t = mi.TensorXf(image)
             self.targets[i] = (dr.log(1.0 + t / self.loss_c) if cfg.loss == "log_l1" else t)
         self._init_optimizer(self.levels[0])
         self.rng = np.random.default_rng(cfg.seed)
@@ -287,8 +289,7 @@ class MitsubaFit:
         self.opt = mi.ad.Adam(lr=cfg.lr, mask_updates=cfg.mask_updates)
         self._operators: dict[tuple[int, int], tuple[list, list]] = {}
         self.opt["albedo"] = mi.TensorXf(np.full((r, r, 3), cfg.init["albedo"], np.float32))
-        self.opt["roughness"] = mi.TensorXf(np.full((r, r, 1), cfg.init["roughness"],
-                                                    np.float32))
+        self.opt["roughness"] = mi.TensorXf(np.full((r, r, 1), cfg.init["roughness"], np.float32))
         self.opt["slope"] = mi.TensorXf(np.zeros((r, r, 2), np.float32))
 
     # -- parameters -----------------------------------------------------------------
@@ -438,8 +439,7 @@ def render_dataset_frames(dataset: Dataset, maps: Mapping[str, torch.Tensor],
 
     cams = [dataset.frames[i].camera for i in frame_ids]
     jobs = [RenderJob(k, list(dataset.frames[i].lights)) for k, i in enumerate(frame_ids)]
-    return render_frames(dataset.load_mesh(), dict(maps), dataset.material, cams, jobs, spp,
-                         seed)
+    return render_frames(dataset.load_mesh(), dict(maps), dataset.material, cams, jobs, spp, seed)
 
 
 def image_psnr(dataset: Dataset, maps: Mapping[str, torch.Tensor], frame_ids: Sequence[int],

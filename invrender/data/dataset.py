@@ -35,7 +35,8 @@ the base mesh subdivided ``levels`` times (:func:`invrender.mapping.displace.dis
 An optional ``render_info.json`` beside ``transforms.json`` (``invrender render`` writes
 one) may give ``"noise_rms"``: the images' Monte Carlo noise, the RMS over covered pixels
 of one render against another of other seeds, over √2. The fit's loss reads it
-(:func:`invrender.fit.losses.loss_scale`); a dataset without it is fitted as before.
+(:func:`invrender.fit.losses.loss_scale`); without it, the loss's scale follows the
+images' exposure alone.
 """
 
 from __future__ import annotations

@@ -10,9 +10,9 @@ take, and where the priors act.
 
 Stopping: at convergence (the smoothed loss improves by less than
 ``fit.stop.tolerance`` over ``patience`` steps), at ``fit.stop.time_budget_s`` wall
-seconds from the start of the fit, or at ``max_steps``. The learning-rate schedule runs
-over a planned number of steps fixed once from the measured seconds per step (and
-stored in the checkpoint), so a resumed fit repeats an uninterrupted one exactly.
+seconds from the start of the fit, or at ``max_steps``. The rate's schedule runs over
+steps planned once from the measured seconds per step (kept in the checkpoint), so a
+resumed fit repeats an uninterrupted one exactly.
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ from invrender.fit.forward import (
 from invrender.fit.frames import FrameSet, group_by_camera, masked_psnr, rasterize_frames
 from invrender.fit.geometry import GeometryParams
 from invrender.fit.lobe_hold import LobeHold
-from invrender.fit.losses import TargetLoss, loss_scale
+from invrender.fit.losses import TargetLoss, loss_scale, radiance_level
 from invrender.fit.metrics import constrained_texels, map_errors, resample_maps
 from invrender.fit.observation import (
     Observation,
@@ -101,7 +101,6 @@ class Fitter:
         self.dataset, self.cfg, self.out_dir = dataset, cfg, Path(out_dir)
         self.device = resolve_device(cfg.device)
         self.material, self.spec = dataset.material, dataset.material.spec
-        self.loss_scale = loss_scale(cfg.loss.scale, cfg.loss.noise_multiple, dataset.noise_rms)
         mesh_cpu = dataset.load_mesh()
         dataset.check_height_scale(mesh_cpu)
         self.mesh = mesh_cpu.to(self.device)
@@ -118,6 +117,9 @@ class Fitter:
                                  "down -z) and the split")
         self.resolution = self._resolution(resolution, train.batch)
         self.train = train.prepare(self.resolution, settings, self.occlusion, self.refining)
+        level = radiance_level(self.train.batch.targets[self.train.batch.frame_valid > 0])
+        self.radiance_level, self.loss_scale = level, loss_scale(  # exposure and noise
+            cfg.loss.relative_scale, cfg.loss.noise_multiple, dataset.noise_rms, level)
         self.test_cameras = len(group_by_camera(dataset, dataset.split["test"]))
         self.observation = observe(self.train.batch, self.train.fixed, self.resolution,
                                    cfg.priors.confidence_pixels)
@@ -404,15 +406,13 @@ class Fitter:
     # -- optimisation ---------------------------------------------------------------
     def _progress(self) -> float:
         """Fraction of the planned schedule done: 0 at the first step, 1 at the last."""
-        total = self.planned_steps or self.cfg.stop.max_steps
-        return self.step / max(total - 1, 1)
+        return self.step / max((self.planned_steps or self.cfg.stop.max_steps) - 1, 1)
 
     def _rate(self) -> float:
         """The schedule's rate now: the cosine over the plan, or the anneal's."""
-        o = self.cfg.optim
         if self.anneal is not None:
             return self.anneal.rate(self.step)
-        return cosine(self._progress(), o.lr, o.lr_final_factor)
+        return cosine(self._progress(), self.cfg.optim.lr, self.cfg.optim.lr_final_factor)
 
     def _set_lr(self) -> None:
         o = self.cfg.optim

@@ -101,6 +101,7 @@ def run_info(f: Any) -> dict:
         "anneal_start_step": None if f.anneal is None else f.anneal.start,
         "shadows": None if f.occlusion is None else f.occlusion.backend,
         "loss_scale": f.loss_scale, "noise_rms": f.dataset.noise_rms,
+        "radiance_level": f.radiance_level,
         "relief": f.relief, "relief_reason": f.relief_reason,
         "max_minification": round(fixed.minification, 3), "mipmapped": fixed.mipmapped,
         "resolution": list(f.resolution), "height_scale": f.height_scale,

@@ -140,18 +140,21 @@ def fit_plan(fitter: Any) -> list[PlanEntry]:
 
 
 def loss_entry(f: Any) -> PlanEntry:
-    """The loss's ``c`` and where it came from (:func:`~invrender.fit.losses.loss_scale`)."""
+    """The loss's ``c`` and where it came from (:func:`~invrender.fit.losses.loss_scale`):
+    ``used`` where the images' noise lowered it below its ceiling."""
     c, noise, loss = f.loss_scale, f.dataset.noise_rms, f.cfg.loss
     if loss.kind != "log_l1":
         return PlanEntry("loss_scale_from_noise", False, f"loss {loss.kind!r}: no log scale")
-    if c < loss.scale:
+    ceiling = (f"{loss.relative_scale:g} x the train images' mean covered radiance "
+               f"{f.radiance_level:.3g} (fit.loss.relative_scale)")
+    if c < loss.relative_scale * f.radiance_level * (1 - 1e-9):
         return PlanEntry("loss_scale_from_noise", True, (
             f"log_l1 c {c:.3g}: {loss.noise_multiple:g} x the images' noise RMS {noise:.2e} "
-            f"(render_info.json), within [{SCALE_FLOOR:g}, 1] x fit.loss.scale"))
+            f"(render_info.json), within [{SCALE_FLOOR:g}, 1] x {ceiling}"))
     why = ("fit.loss.noise_multiple is 0" if loss.noise_multiple <= 0 else
            "the dataset gives no noise RMS (render_info.json)" if noise is None else
            f"{loss.noise_multiple:g} x the images' noise RMS {noise:.2e} is above it")
-    return PlanEntry("loss_scale_from_noise", False, f"log_l1 c {c:.3g} (fit.loss.scale): {why}")
+    return PlanEntry("loss_scale_from_noise", False, f"log_l1 c {c:.3g}, {ceiling}: {why}")
 
 
 def native_plan(f) -> tuple[bool, str]:
