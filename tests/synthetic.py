@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -24,18 +25,23 @@ LIGHTS = [PointLight([1.7, 1.6, 1.1], [7.0, 7.0, 7.0]),
 
 def write_torch_dataset(root: Path, map_res: int = 16, image: int = 32, views: int = 3,
                         k_s: float = 0.2, height_scale: float = 0.02,
-                        exposure: float = 1.0) -> Path:
+                        exposure: float = 1.0, world_scale: float = 1.0) -> Path:
     """A dataset in the documented format, rendered with the PyTorch renderer
-    (:func:`invrender.render.image.render`), its lights' intensities times ``exposure``."""
+    (:func:`invrender.render.image.render`), its lights' intensities times ``exposure``;
+    ``world_scale`` scales every length (mesh, cameras, lights, height) and the point
+    lights' intensities by its square, so the images are the same in any unit."""
     mesh = make_quad()
+    mesh = replace(mesh, positions=mesh.positions * world_scale)
+    height_scale = height_scale * world_scale
     metric = texel_metric(mesh, (map_res, map_res))
     maps = procedural_maps(map_res, lambda h: normal_from_height(h, height_scale, metric), seed=1)
-    cams = orbit_cameras(views, 3.4, [40.0, 60.0, 80.0], image, image, 40.0, 10.0)
+    cams = orbit_cameras(views, 3.4 * world_scale, [40.0, 60.0, 80.0], image, image, 40.0, 10.0)
     material = Material.of(DEFAULT_MODEL, k_s=k_s)
     frames, train, test = [], [], []
     for c, cam in enumerate(cams):
         for k, light in enumerate(LIGHTS):
-            light = PointLight(light.position, [exposure * v for v in light.intensity])
+            light = PointLight([world_scale * v for v in light.position],
+                               [exposure * world_scale ** 2 * v for v in light.intensity])
             img = render(mesh, cam, [light], material, maps.as_dict(),
                          RenderSettings(supersample=2))[..., :3].numpy()
             path = f"images/c{c}_l{k}.exr"

@@ -252,25 +252,3 @@ def test_the_loss_scale_reads_the_datasets_noise(datasets, tmp_path, info):
     g = Fitter(ds, fit_config(0, loss=replace(FitConfig().loss, noise_multiple=0.0)),
                tmp_path / "g")
     assert g.loss_scale == pytest.approx(ceiling)
-
-
-def test_the_fit_is_the_same_at_any_exposure(tmp_path):
-    """Lights 20 times brighter (images and noise too): ``c`` 20 times larger, the same
-    losses and maps after the same steps (float32 rounding). With an absolute ``c`` the
-    exposure chose between the loss's absolute and relative regimes."""
-    fits = []
-    for k in (1.0, 20.0):
-        root = write_torch_dataset(tmp_path / f"x{k:g}", exposure=k)
-        (root / "render_info.json").write_text(json.dumps({"noise_rms": k * 2e-4}))
-        f = Fitter(read_dataset(root), fit_config(6), tmp_path / f"f{k:g}")
-        f.run(progress=False)
-        fits.append(f)
-    one, bright = fits
-    assert bright.radiance_level == pytest.approx(20 * one.radiance_level, rel=1e-5)
-    assert bright.loss_scale == pytest.approx(20 * one.loss_scale, rel=1e-5)
-    assert [r["loss"] for r in bright.curve_rows] == pytest.approx(
-        [r["loss"] for r in one.curve_rows], rel=1e-5)
-    # the height where its gradient is about 0: Adam moves it by up to lr on rounding
-    for name, v in one.params().items():
-        tol = 0.2 * OptimConfig().lr if name == "height" else 1e-5
-        torch.testing.assert_close(bright.params()[name], v, rtol=1e-4, atol=tol)

@@ -18,7 +18,7 @@ import torch
 from invrender.mapping.frame import SurfaceFrame, surface_frame
 from invrender.ops.raster import Rasterization, interpolate, rasterize
 from invrender.render.core import SurfacePoints
-from invrender.scene.camera import Camera
+from invrender.scene.camera import Camera, clip_range
 from invrender.scene.mesh import Mesh, face_normals
 from invrender.shading.brdf import safe_normalize
 
@@ -115,8 +115,11 @@ class GBuffer:
 
 
 def _clip(camera: Camera, s: int, pos_h: torch.Tensor, w2c: torch.Tensor) -> torch.Tensor:
-    big = camera.scaled(s)
-    clip_m = torch.as_tensor(big.projection(), dtype=torch.float64, device=pos_h.device) @ w2c
+    """Clip-space vertices ``[V, 4]``, the depth range set from the vertices' own."""
+    depth = -(pos_h.detach() @ w2c.detach()[2].to(pos_h.dtype))
+    near, far = clip_range(float(depth.min()), float(depth.max())) if len(depth) else (1, 2)
+    clip_m = torch.as_tensor(camera.scaled(s).projection(near, far), dtype=torch.float64,
+                             device=pos_h.device) @ w2c
     return pos_h @ clip_m.T
 
 

@@ -75,6 +75,18 @@ class Camera:
                       self.cy * factor)
 
 
+def clip_range(nearest: float, farthest: float) -> tuple[float, float]:
+    """``(near, far)`` for :meth:`Camera.projection` that keep everything at view depths
+    ``[nearest, farthest]`` (along ``-z`` in camera space; what lies behind the camera,
+    ``nearest < 0``, is clipped at ``near``), with a 1 % margin and ``near`` at least
+    ``1e-5 far`` for the depth's precision. Set from the scene, never in absolute
+    units, so a dataset in millimetres or in kilometres rasterizes as one in metres."""
+    far = max(farthest, 0.0) * 1.01
+    if not far > 0:  # nothing in front of the camera: any range clips it all
+        return 1.0, 2.0
+    return max(max(nearest, 0.0) * 0.99, 1e-5 * far), far
+
+
 def look_at(eye, target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0)) -> np.ndarray:
     """OpenGL camera-to-world ``[4, 4]`` at ``eye`` looking at ``target``."""
     eye, target, up = (np.asarray(x, dtype=np.float64) for x in (eye, target, up))

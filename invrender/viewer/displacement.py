@@ -44,7 +44,7 @@ from invrender.export.package import Package
 from invrender.mapping.displace import displaced_mesh, subdivide, subdivision_levels
 from invrender.mapping.metric import vertex_uv_metric
 from invrender.mapping.techniques import Technique
-from invrender.scene.camera import Camera
+from invrender.scene.camera import Camera, clip_range
 from invrender.scene.mesh import Mesh, face_normals
 from invrender.shading.settings import ReliefSettings, RenderSettings
 from invrender.viewer.glsl import assemble_shader
@@ -253,9 +253,7 @@ class Geometry:
         w2c = camera.world_to_camera()
         depth = -(w2c[:3, :3] @ self.center + w2c[:3, 3])[2]
         radius = self.radius + margin
-        far = max(depth + radius, 1e-3) * 1.01 + 1e-3
-        near = max(depth - radius, 0.0) * 0.99
-        return max(near, far * 1e-5), far
+        return clip_range(depth - radius, depth + radius)
 
     def path(self, tech: Technique) -> str:
         """What ``tech`` draws: ``"mesh"``, or displacement's path
