@@ -196,12 +196,12 @@ class LossConfig:
 
     kind: str = _f("log_l1", "'log_l1' (L1 of log(1+x/c), robust to highlights), 'l1' or "
                    "'l2'", choices=["log_l1", "l1", "l2"])
-    relative_scale: float = _f(1.25, "c of log_l1 (where its log compression starts) at most, "
-                               "in units of the train images' mean covered radiance, so "
-                               "the loss is the same at any exposure", min=1e-6)
-    noise_multiple: float = _f(120.0, "c is at most this many times the images' noise RMS "
-                               "(render_info.json, where given), at least a tenth of its "
-                               "ceiling; 0 = the ceiling (invrender.fit.losses)", min=0.0)
+    relative_scale: float = _f(1.0, "c of log_l1 (where its log compression starts) where "
+                               "the dataset states no noise, in units of the train images' "
+                               "level (invrender.fit.losses.radiance_level)", min=1e-6)
+    noise_multiple: float = _f(120.0, "c is this many times the images' noise RMS where "
+                               "render_info.json gives it, within 0.1-4 levels; 0 = "
+                               "relative_scale (invrender.fit.losses.loss_scale)", min=0.0)
 
 
 @dataclass

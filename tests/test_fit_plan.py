@@ -213,13 +213,14 @@ def test_lobe_delay_steps_caps_the_hold(datasets, tmp_path):
     assert plain.run(progress=False)["lobe_search_step"] == 5  # progress 5/5 >= 0.9
 
 
-@pytest.mark.parametrize("info", [{"noise_rms": 2e-4}, {"noise_rms": 5e-3}, {"spp": 4},
+@pytest.mark.parametrize("info", [{"noise_rms": 2e-4}, {"noise_rms": 5e-2}, {"spp": 4},
                                   "not json", None])
 def test_the_loss_scale_reads_the_datasets_noise(datasets, tmp_path, info):
-    """``c``'s ceiling is ``fit.loss.relative_scale`` times the train images' mean
-    covered radiance; ``render_info.json``'s ``noise_rms`` lowers it to 120 noise levels
-    (never below a tenth of the ceiling); without it (missing, no key, malformed) ``c``
-    is the ceiling; the plan and the metrics say which, and the step's loss uses it."""
+    """``render_info.json``'s ``noise_rms`` sets ``c`` to 120 noise levels within
+    [0.1, 4] x the train images' level (their covered radiance's mean, clipped at its
+    99th percentile); without it (missing, no key, malformed) ``c`` is
+    ``fit.loss.relative_scale`` levels; the plan and the metrics say which, and the
+    step's loss uses it."""
     import shutil
 
     from invrender.io import read_exr
@@ -231,24 +232,24 @@ def test_the_loss_scale_reads_the_datasets_noise(datasets, tmp_path, info):
         (root / "render_info.json").write_text(info if isinstance(info, str) else
                                                json.dumps(info))
     ds = read_dataset(root)
-    assert ds.noise_rms == (info.get("noise_rms") if isinstance(info, dict) else None)
+    noise = info.get("noise_rms") if isinstance(info, dict) else None
+    assert ds.noise_rms == noise
     f = Fitter(ds, fit_config(2), tmp_path / "f")
     lit = [read_exr(ds.frames[i].image_path) for i in ds.split["train"]]
     lit = np.concatenate([im[im.max(-1) > 0].reshape(-1) for im in lit])
-    level = f.radiance_level  # the covered pixels' mean: about that of the lit ones
-    assert level == pytest.approx(float(lit.mean()), rel=0.1)
-    ceiling = 1.25 * level
-    want = 120 * 2e-4 if info == {"noise_rms": 2e-4} else ceiling
-    assert 0.1 * ceiling < 0.024 < ceiling  # the noise sets c between the bounds here
+    level = f.radiance_level  # the covered pixels' clipped mean: about that of the lit ones
+    assert level == pytest.approx(float(np.minimum(lit, np.quantile(lit, 0.99)).mean()),
+                                  rel=0.1)
+    assert 0.1 * level < 120 * 2e-4 < 4 * level < 120 * 5e-2  # the noise binds, then 4
+    want = {None: level, 2e-4: 120 * 2e-4, 5e-2: 4 * level}[noise]
     assert f.loss_scale == pytest.approx(want)
     m = f.run(progress=False)
     assert m["loss_scale"] == pytest.approx(want) and m["radiance_level"] == level
     assert f._loss_terms(f._batch_now())[0].scale == pytest.approx(want)
     plan = {e["name"]: e for e in json.loads((tmp_path / "f" / "plan.json").read_text())["plan"]}
     entry = plan["loss_scale_from_noise"]
-    assert entry["used"] == (want < ceiling) and "mean covered radiance" in entry["why"]
-    assert ("noise RMS" in entry["why"]) and (("above it" in entry["why"]) ==
-                                              (info == {"noise_rms": 5e-3}))
+    assert entry["used"] == (noise is not None) and "images' level" in entry["why"]
+    assert ("noise RMS" in entry["why"]) and (("within" in entry["why"]) == entry["used"])
     g = Fitter(ds, fit_config(0, loss=replace(FitConfig().loss, noise_multiple=0.0)),
                tmp_path / "g")
-    assert g.loss_scale == pytest.approx(ceiling)
+    assert g.loss_scale == pytest.approx(level)

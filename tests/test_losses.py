@@ -36,15 +36,14 @@ def test_log_loss_is_finite_at_zero_and_bad_kinds_are_refused():
 
 
 def test_loss_scale_follows_the_noise_within_its_range():
-    from invrender.fit.losses import SCALE_FLOOR, loss_scale
+    from invrender.fit.losses import SCALE_CEILING, SCALE_FLOOR, loss_scale
 
     assert loss_scale(1.0, 100.0, 2.3e-4, 0.1) == pytest.approx(0.023)
-    assert loss_scale(1.0, 100.0, 5e-3, 0.1) == pytest.approx(0.1)  # noisy: the ceiling
-    assert loss_scale(1.0, 100.0, 1e-7, 0.1) == pytest.approx(SCALE_FLOOR * 0.1)  # the floor
-    for noise in (None, 0.0, -1.0, float("nan"), float("inf")):
-        assert loss_scale(1.0, 100.0, noise, 0.1) == pytest.approx(0.1)
-    assert loss_scale(1.0, 0.0, 2.3e-4, 0.1) == pytest.approx(0.1)  # off
-    assert loss_scale(5.0, 100.0, 2.3e-4, 0.1) == pytest.approx(0.05)  # the floor binds
+    assert loss_scale(1.0, 100.0, 5e-3, 0.1) == pytest.approx(0.1 * SCALE_CEILING)  # noisy
+    assert loss_scale(1.0, 100.0, 1e-7, 0.1) == pytest.approx(0.1 * SCALE_FLOOR)  # clean
+    for noise in (None, 0.0, -1.0, float("nan"), float("inf")):  # no noise: the scale
+        assert loss_scale(0.8, 100.0, noise, 0.1) == pytest.approx(0.08)
+    assert loss_scale(0.8, 0.0, 2.3e-4, 0.1) == pytest.approx(0.08)  # off
     assert loss_scale(1.25, 100.0, None) == 1.25  # level 1 by default
     for level in (0.0, -1.0, float("nan")):  # no usable level: the relative scale alone
         assert loss_scale(1.25, 0.0, None, level) == 1.25
@@ -61,9 +60,9 @@ def test_loss_scale_follows_the_exposure():
     losses = []
     for k in (0.01, 1.0, 30.0):
         for noise in (2e-4, 5e-3, None):
-            c = loss_scale(1.25, 120.0, None if noise is None else k * noise,
+            c = loss_scale(1.0, 120.0, None if noise is None else k * noise,
                            radiance_level(k * target))
-            base = loss_scale(1.25, 120.0, noise, radiance_level(target))
+            base = loss_scale(1.0, 120.0, noise, radiance_level(target))
             assert c == pytest.approx(k * base, rel=1e-6)
         losses.append(TargetLoss(k * target, "log_l1", c)(k * pred))
     torch.testing.assert_close(losses[0], losses[1])
@@ -71,10 +70,17 @@ def test_loss_scale_follows_the_exposure():
 
 
 def test_radiance_level():
+    """The mean clipped at the 99th percentile: a few hot pixels (or highlights) do not
+    set it, non-finite entries are left out, and an empty or black set gives 1."""
     from invrender.fit.losses import radiance_level
 
-    assert radiance_level(torch.tensor([0.1, 0.3, float("nan"), float("inf")])) == \
-        pytest.approx(0.2)
-    assert radiance_level(np.array([[0.2, 0.4]], np.float32)) == pytest.approx(0.3)
+    flat = torch.full((1000,), 0.1)
+    assert radiance_level(flat) == pytest.approx(0.1)
+    hot = torch.cat([flat, torch.full((5,), 1e4), torch.tensor([float("nan"), float("inf")])])
+    assert radiance_level(hot) == pytest.approx(0.1)  # the mean would be 50
+    ramp = np.linspace(0.0, 1.0, 10_001, dtype=np.float32)
+    assert radiance_level(ramp) == pytest.approx(0.5 - 0.01 ** 2 / 2, rel=1e-3)
+    big = torch.rand(3_000_000, generator=torch.Generator().manual_seed(0))
+    assert radiance_level(big) == pytest.approx(0.5 - 0.01 ** 2 / 2, rel=1e-3)
     for empty in (torch.zeros(0), torch.zeros(5), np.full(3, np.nan)):
         assert radiance_level(empty) == 1.0

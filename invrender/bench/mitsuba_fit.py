@@ -139,7 +139,7 @@ class BaselineConfig:
     level_at: tuple[float, ...] = (0.1, 0.25, 0.45, 0.65)
     resolution: int = 0
     loss: str = "log_l1"
-    relative_scale: float = 1.25
+    relative_scale: float = 1.0
     noise_multiple: float = 120.0
     mask_updates: bool = False
     test_spp: int = 64

@@ -16,7 +16,7 @@ import torch
 
 from invrender.config import SkipConfig
 from invrender.fit.forward import FixedShading
-from invrender.fit.losses import SCALE_FLOOR
+from invrender.fit.losses import SCALE_CEILING, SCALE_FLOOR
 from invrender.io import write_json
 from invrender.ops import texture_kernel
 from invrender.render.native import native_applies
@@ -141,20 +141,20 @@ def fit_plan(fitter: Any) -> list[PlanEntry]:
 
 def loss_entry(f: Any) -> PlanEntry:
     """The loss's ``c`` and where it came from (:func:`~invrender.fit.losses.loss_scale`):
-    ``used`` where the images' noise lowered it below its ceiling."""
-    c, noise, loss = f.loss_scale, f.dataset.noise_rms, f.cfg.loss
+    ``used`` where the images' noise set it."""
+    c, noise, loss, level = f.loss_scale, f.dataset.noise_rms, f.cfg.loss, f.radiance_level
     if loss.kind != "log_l1":
         return PlanEntry("loss_scale_from_noise", False, f"loss {loss.kind!r}: no log scale")
-    ceiling = (f"{loss.relative_scale:g} x the train images' mean covered radiance "
-               f"{f.radiance_level:.3g} (fit.loss.relative_scale)")
-    if c < loss.relative_scale * f.radiance_level * (1 - 1e-9):
+    levels = f"{c / level:.3g} x the train images' level {level:.3g}"
+    if noise is not None and loss.noise_multiple > 0:
         return PlanEntry("loss_scale_from_noise", True, (
-            f"log_l1 c {c:.3g}: {loss.noise_multiple:g} x the images' noise RMS {noise:.2e} "
-            f"(render_info.json), within [{SCALE_FLOOR:g}, 1] x {ceiling}"))
+            f"log_l1 c {c:.3g} ({levels}): {loss.noise_multiple:g} x the images' noise RMS "
+            f"{noise:.2e} (render_info.json), within [{SCALE_FLOOR:g}, {SCALE_CEILING:g}] "
+            "levels"))
     why = ("fit.loss.noise_multiple is 0" if loss.noise_multiple <= 0 else
-           "the dataset gives no noise RMS (render_info.json)" if noise is None else
-           f"{loss.noise_multiple:g} x the images' noise RMS {noise:.2e} is above it")
-    return PlanEntry("loss_scale_from_noise", False, f"log_l1 c {c:.3g}, {ceiling}: {why}")
+           "the dataset gives no noise RMS (render_info.json)")
+    return PlanEntry("loss_scale_from_noise", False,
+                     f"log_l1 c {c:.3g} ({levels}, fit.loss.relative_scale): {why}")
 
 
 def native_plan(f) -> tuple[bool, str]:
