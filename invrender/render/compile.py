@@ -119,6 +119,7 @@ class BackgroundKernel:
         self.calls += 1
         if self._failed:
             return _shade_kernel(*args)
+        ready = self._ready.is_set()  # read before the start: the first call is eager
         if self._thread is None:
             self._thread = threading.Thread(target=self._warm,
                                             args=(tuple(_detached(a) for a in args),),
@@ -126,7 +127,8 @@ class BackgroundKernel:
             self._thread.start()
             if self._blocking:
                 self._thread.join()
-        if self._ready.is_set() and not self._failed:
+                ready = True
+        if ready and not self._failed:
             if self.compiled_from is None:
                 self.compiled_from = self.calls
             return self._compiled(*args)
