@@ -34,8 +34,8 @@ import torch
 
 from invrender.ops.texture import build_mips
 from invrender.render.core import LightSamples, frame_incident, look_up, shade_texels
-from invrender.render.gbuffer import build_gbuffer, resolve
-from invrender.scene.camera import Camera, clip_range
+from invrender.render.gbuffer import build_gbuffer, fitted_world_to_clip, resolve
+from invrender.scene.camera import Camera
 from invrender.scene.lights import Light
 from invrender.scene.mesh import Mesh, vertex_normals
 from invrender.shading.lights import Occlusion
@@ -271,12 +271,9 @@ def soft_silhouette(geometry: GeometryParams, view: ViewTarget, sigma: float,
         positions = geometry.positions()
     cam = view.camera
     dev = positions.device
-    w2c = geometry.world_to_camera(view.index)
     pos_h = torch.cat([positions.double(),
                        torch.ones(len(positions), 1, dtype=torch.float64, device=dev)], 1)
-    depth = -(pos_h.detach() @ w2c.detach()[2])
-    near, far = clip_range(float(depth.min()), float(depth.max()))
-    clip_m = torch.as_tensor(cam.projection(near, far), dtype=torch.float64, device=dev) @ w2c
+    clip_m, near, far = fitted_world_to_clip(cam, pos_h, geometry.world_to_camera(view.index))
     soft = soft_rasterize((pos_h @ clip_m.T)[None], geometry.mesh.faces,
                           (cam.height, cam.width), sigma=sigma, faces_per_pixel=4,
                           z_near=near, z_far=far)

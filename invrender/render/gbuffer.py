@@ -22,7 +22,7 @@ from invrender.scene.camera import Camera, clip_range
 from invrender.scene.mesh import Mesh, face_normals
 from invrender.shading.brdf import safe_normalize
 
-__all__ = ["GBuffer", "build_gbuffer", "build_gbuffers", "resolve"]
+__all__ = ["GBuffer", "build_gbuffer", "build_gbuffers", "fitted_world_to_clip", "resolve"]
 
 _VIEWS_PER_PASS = 8  # views rasterized together (bounds the full-image buffers' memory)
 
@@ -114,13 +114,21 @@ class GBuffer:
         return (corners * self.bary.to(corners.dtype)[..., None]).sum(1)
 
 
-def _clip(camera: Camera, s: int, pos_h: torch.Tensor, w2c: torch.Tensor) -> torch.Tensor:
-    """Clip-space vertices ``[V, 4]``, the depth range set from the vertices' own."""
-    depth = -(pos_h.detach() @ w2c.detach()[2].to(pos_h.dtype))
+def fitted_world_to_clip(camera: Camera, pos_h: torch.Tensor, w2c: torch.Tensor
+                         ) -> tuple[torch.Tensor, float, float]:
+    """``(world_to_clip [4, 4], near, far)`` for ``camera`` at the pose ``w2c`` (float64,
+    differentiable in it), its depth range fitted to the homogeneous vertices ``pos_h``
+    ``[V, 4]`` (:func:`~invrender.scene.camera.clip_range`)."""
+    depth = -(pos_h.detach() @ w2c.detach()[2])
     near, far = clip_range(float(depth.min()), float(depth.max())) if len(depth) else (1, 2)
-    clip_m = torch.as_tensor(camera.scaled(s).projection(near, far), dtype=torch.float64,
-                             device=pos_h.device) @ w2c
-    return pos_h @ clip_m.T
+    proj = torch.as_tensor(camera.projection(near, far), dtype=torch.float64,
+                           device=pos_h.device)
+    return proj @ w2c, near, far
+
+
+def _clip(camera: Camera, s: int, pos_h: torch.Tensor, w2c: torch.Tensor) -> torch.Tensor:
+    """Clip-space vertices ``[V, 4]`` of ``camera`` at ``s x`` its resolution."""
+    return pos_h @ fitted_world_to_clip(camera.scaled(s), pos_h, w2c)[0].T
 
 
 def _gbuffer(mesh: Mesh, rast: Rasterization, camera: Camera, s: int, pos: torch.Tensor,
