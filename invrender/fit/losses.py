@@ -62,12 +62,15 @@ def radiance_level(values: torch.Tensor | np.ndarray) -> float:
     left out) clipped at their :data:`LEVEL_QUANTILE` quantile, so neither a few hot
     pixels nor the narrow highlights of a glossy scene set it; 1 where that is not
     positive (no covered pixel, all black). ``radiance_level(k x) = k radiance_level(x)``."""
-    v = torch.as_tensor(values).detach().reshape(-1).double()
+    v = torch.as_tensor(values).detach().reshape(-1)
+    v = v if v.is_floating_point() else v.double()
     v = v[torch.isfinite(v)]
     if not v.numel():
         return 1.0
-    probe = v[::max(1, v.numel() // 1_000_000)]  # torch.quantile's size limit
-    level = float(v.clamp_max(float(torch.quantile(probe, LEVEL_QUANTILE))).mean())
+    probe = v[::max(1, v.numel() // 1_000_000)].double()  # torch.quantile's size limit
+    top = float(torch.quantile(probe, LEVEL_QUANTILE))
+    # summed in float64 without a float64 copy of every value (the fit's targets)
+    level = float(v.clamp_max(top).sum(dtype=torch.float64)) / v.numel()
     return level if level > 0 else 1.0
 
 
