@@ -32,6 +32,7 @@ from invrender.data.mitsuba_scene import (
     material_bsdf,
     mitsuba_mesh,
     render_frames,
+    scene_points,
     sensor_dict,
 )
 from invrender.render.gbuffer import build_gbuffer
@@ -119,7 +120,7 @@ def mitsuba_image(mi, mesh, camera, bsdf, light, spp, integrator) -> np.ndarray:
     scene = mi.load_dict({"type": "scene", "integrator": integrator,
                           "shape": mitsuba_mesh(mi, mesh, bsdf),
                           "light": emitter_dict(light, mi)})
-    sensor = mi.load_dict(sensor_dict(mi, camera, spp, 0))
+    sensor = mi.load_dict(sensor_dict(mi, camera, spp, 0, points=scene_points(mesh, [light])))
     return np.asarray(mi.render(scene, sensor=sensor, spp=spp, seed=0), np.float32)[..., :3]
 
 

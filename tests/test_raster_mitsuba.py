@@ -20,7 +20,7 @@ import torch
 import trimesh
 from scipy.ndimage import binary_dilation, binary_erosion, maximum_filter, minimum_filter
 
-from invrender.data.mitsuba_scene import mitsuba_mesh, sensor_dict
+from invrender.data.mitsuba_scene import mitsuba_mesh, scene_points, sensor_dict
 from invrender.ops.raster import interpolate, rasterize
 from invrender.scene import Camera, Mesh, look_at, make_quad
 from invrender.scene.camera import pixel_rays
@@ -76,7 +76,7 @@ def face_normals(pos: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 def mitsuba_aovs(mi, meshes: list[Mesh], cam: Camera) -> dict[str, np.ndarray]:
-    sensor = sensor_dict(mi, cam, 1)
+    sensor = sensor_dict(mi, cam, 1, points=np.concatenate([scene_points(m) for m in meshes]))
     sensor["sampler"] = {"type": "stratified", "sample_count": 1, "jitter": False}
     scene = {"type": "scene", "sensor": sensor,
              "integrator": {"type": "aov",

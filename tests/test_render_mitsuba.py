@@ -26,6 +26,7 @@ from invrender.data.mitsuba_scene import (
     mitsuba_mesh,
     render_aovs,
     render_frames,
+    scene_points,
     sensor_dict,
 )
 from invrender.data.procedural import procedural_maps
@@ -277,7 +278,7 @@ def pixel_centre_hits(mi, mesh: Mesh, cam: Camera):
     """Mitsuba's first hits along rays through the pixel centres: valid, prim_index, uv,
     t, hit point p = o + t·d (float64 from the float32 ray), ray origin and direction."""
     scene = mi.load_dict({"type": "scene", "shape": mitsuba_mesh(mi, mesh, {"type": "diffuse"})})
-    sensor = mi.load_dict(sensor_dict(mi, cam, 1))
+    sensor = mi.load_dict(sensor_dict(mi, cam, 1, points=scene_points(mesh)))
     H, W = cam.height, cam.width
     cols, rows = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
     fx, fy = (cols / W).ravel().astype(np.float32), (rows / H).ravel().astype(np.float32)
@@ -408,7 +409,7 @@ def test_aov_integrator_uv_and_depth(mi, name, record_property):
     assert (err_t <= bound_t)[interior].all()
     # The ray origin really is on the near plane: t = |p − eye| − near / cos.
     fwd = -cam.camera_to_world[:3, 2]
-    near = sensor_dict(mi, cam, 1)["near_clip"]
+    near = sensor_dict(mi, cam, 1, points=scene_points(mesh))["near_clip"]  # render_aovs'
     dist = np.linalg.norm(hit["p"] - cam.position, axis=-1)
     cos = hit["d"] @ fwd
     assert (np.abs(t + near / np.where(cos > 0, cos, 1) - dist) <= 1e-5 * dist)[interior].all()

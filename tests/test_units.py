@@ -88,3 +88,36 @@ def test_the_fit_is_the_same_at_any_exposure(tmp_path):
     assert bright.radiance_level == pytest.approx(20 * one.radiance_level, rel=1e-5)
     assert bright.loss_scale == pytest.approx(20 * one.loss_scale, rel=1e-5)
     _same_fits(one, bright)
+
+
+@pytest.mark.mitsuba
+@pytest.mark.parametrize("unit", [1e-4, 1e5])
+def test_mitsuba_renders_the_same_in_any_unit(unit):
+    """A quad, its camera and its point light scaled by ``unit`` (the light ``unit²``
+    times stronger, so the irradiance is the same): Mitsuba's image is the same, and so is
+    the silhouette. With absolute clip planes (1e-3 to 1e4) the quad at 1e-4 lay before
+    the near plane and at 1e5 beyond the far one: black images."""
+    from invrender.data.mitsuba_scene import RenderJob, render_frames, render_masks
+    from invrender.scene import PointLight
+    from invrender.shading import DEFAULT_MODEL, Material
+    from tests import mitsuba_utils
+
+    mitsuba_utils.require_mitsuba()
+    mesh, material = make_quad(), Material(DEFAULT_MODEL, {"k_s": 0.2})
+    maps = {"albedo": torch.full((4, 4, 3), 0.6), "roughness": torch.full((4, 4, 1), 0.5)}
+
+    def image(k: float):
+        cam = orbit_cameras(1, 3.4 * k, [40.0], 24, 24, 40.0)[0]
+        light = PointLight([k, 2.0 * k, 2.0 * k], [5.0 * k * k] * 3)
+        scaled = replace(mesh, positions=mesh.positions * k)
+        img = render_frames(scaled, maps, material, [cam], [RenderJob(0, [light])], 4)[0]
+        return img, render_masks(scaled, [cam], 4)[0]
+
+    (ref, ref_mask), (img, mask) = image(1.0), image(unit)
+    assert ref_mask.mean() > 0.2 and ref.mean() > 0.01
+    torch.testing.assert_close(torch.from_numpy(mask), torch.from_numpy(ref_mask), atol=0.3,
+                               rtol=0)  # silhouette pixels: float rounding of the rays
+    assert abs(float(mask.mean()) - float(ref_mask.mean())) < 0.01
+    inside = (ref_mask == 1) & (mask == 1)
+    torch.testing.assert_close(torch.from_numpy(img[inside]), torch.from_numpy(ref[inside]),
+                               rtol=1e-3, atol=1e-5)

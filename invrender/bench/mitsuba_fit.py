@@ -261,7 +261,8 @@ class MitsubaFit:
                 "normal": torch.tensor([0.0, 0.0, 1.0]).expand(R, R, 3).contiguous()}
         bsdf = material_bsdf(mi, {k: v for k, v in init.items() if k in names + ["normal"]},
                              self.material)
-        self.shape = mitsuba_mesh(mi, self.ds.load_mesh(), bsdf)
+        self.mesh = self.ds.load_mesh()
+        self.shape = mitsuba_mesh(mi, self.mesh, bsdf)
         self.params = mi.traverse(self.shape)
         keys = list(self.params.keys())
 
@@ -366,15 +367,15 @@ class MitsubaFit:
 
     def _sensor(self, i: int):
         if i not in self.sensors:
-            from invrender.data.mitsuba_scene import sensor_dict
+            from invrender.data.mitsuba_scene import scene_points, sensor_dict
 
-            self.sensors[i] = self.mi.load_dict(sensor_dict(self.mi, self.ds.frames[i].camera,
-                                                            self.cfg.spp, self.cfg.seed))
+            points = scene_points(self.mesh, [lt for fr in self.ds.frames for lt in fr.lights])
+            self.sensors[i] = self.mi.load_dict(sensor_dict(
+                self.mi, self.ds.frames[i].camera, self.cfg.spp, self.cfg.seed, points=points))
         return self.sensors[i]
 
     def _set_lr(self, progress: float) -> None:
-        cfg = self.cfg
-        f = cfg.lr_final_factor
+        cfg, f = self.cfg, self.cfg.lr_final_factor
         lr = cfg.lr * (f + (1 - f) * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0))))
         rough = 0.0 if progress < cfg.lobe_delay else lr * cfg.roughness_lr_factor
         self.opt.set_learning_rate({"albedo": lr, "slope": lr, "roughness": rough})
@@ -534,8 +535,7 @@ def fit_dataset(dataset_dir: str | Path, out: str | Path, cfg: BaselineConfig,
                 well_mask: str | Path | None = None, log=print,
                 lobe_mask: str | Path | None = None) -> dict:
     """Fit, write ``<out>/maps``, ``<out>/metrics.json`` (``_well`` on the masks); the metrics."""
-    ds = read_dataset(dataset_dir)
-    out = Path(out)
+    ds, out = read_dataset(dataset_dir), Path(out)
     fit = MitsubaFit(ds, cfg)
     seconds = fit.run(log=log)
     t_eval = time.perf_counter()

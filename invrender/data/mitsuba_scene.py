@@ -19,7 +19,7 @@ import torch
 
 from invrender.data.mitsuba_variant import load_mitsuba
 from invrender.errors import InvrenderError
-from invrender.scene.camera import Camera
+from invrender.scene.camera import Camera, points_clip_range
 from invrender.scene.lights import (
     AmbientLight,
     BoxVolumeLight,
@@ -152,13 +152,44 @@ def mitsuba_mesh(mi, mesh: Mesh, bsdf: dict | None, name: str = "mesh"):
     return m
 
 
-def sensor_dict(mi, camera: Camera, spp: int, seed: int = 0, alpha: bool = False) -> dict:
+def emitter_points(light: Light) -> np.ndarray:
+    """``[K, 3]`` world points whose bounding box holds ``light``'s emitting shape (its
+    position for a point light; none, ``[0, 3]``, for lights at infinity)."""
+    if isinstance(light, PointLight):
+        return np.asarray([light.position], dtype=np.float64)
+    center = np.asarray(getattr(light, "center", ()), dtype=np.float64)
+    if isinstance(light, RectangleLight):
+        u, v = np.asarray(light.u_axis), np.asarray(light.v_axis)
+        return np.stack([center + a * u + b * v for a in (-1, 1) for b in (-1, 1)])
+    if isinstance(light, BoxVolumeLight):
+        half = np.asarray(light.half_size, dtype=np.float64)
+    elif isinstance(light, (DiskLight, SphereLight, SphereVolumeLight)):
+        half = np.full(3, float(light.radius))
+    else:
+        return np.zeros((0, 3))
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)])
+    return center + corners * half
+
+
+def scene_points(mesh: Mesh, lights: Sequence[Light] = ()) -> np.ndarray:
+    """``[N, 3]`` the mesh's vertices and the emitters' extents (:func:`emitter_points`):
+    what a sensor's clip planes must keep (:func:`sensor_dict`)."""
+    parts = [mesh.positions.detach().cpu().double().numpy().reshape(-1, 3)]
+    return np.concatenate(parts + [emitter_points(lt) for lt in lights])
+
+
+def sensor_dict(mi, camera: Camera, spp: int, seed: int = 0, alpha: bool = False, *,
+                points: np.ndarray) -> dict:
     """A Mitsuba ``perspective`` sensor with a box pixel filter (an RGBA film with
-    ``alpha``: the fourth channel is the covered fraction of each pixel)."""
+    ``alpha``: the fourth channel is the covered fraction of each pixel), its near and
+    far clip planes fitted to the world ``points [N, 3]`` it must see (:func:`scene_points`;
+    :func:`~invrender.scene.camera.points_clip_range`), so a scene in millimetres or in
+    kilometres renders as one in metres."""
     if abs(camera.fl_x - camera.fl_y) > 1e-6 * camera.fl_x:
         raise InvrenderError("Mitsuba's perspective sensor needs square pixels (fl_x == fl_y)")
+    near, far = points_clip_range(camera, points)
     d = {"type": "perspective", "fov": camera.fov_x_deg, "fov_axis": "x",
-         "near_clip": 1e-3, "far_clip": 1e4,
+         "near_clip": near, "far_clip": far,
          "to_world": mi.ScalarTransform4f(mitsuba_to_world(camera).tolist()),
          "film": {"type": "hdrfilm", "width": camera.width, "height": camera.height,
                   "rfilter": {"type": "box"}, "pixel_format": "rgba" if alpha else "rgb"},
@@ -273,7 +304,8 @@ def render_frames(mesh: Mesh, maps: MaterialMaps | dict, material: Material,
         maps = {**maps, "normal": mitsuba_normal_map(mesh, maps["normal"])}
     bsdf = material_bsdf(mi, maps, material)
     shape = mitsuba_mesh(mi, mesh, bsdf)
-    sensors = [mi.load_dict(sensor_dict(mi, c, spp, seed)) for c in cameras]
+    points = scene_points(mesh, [lt for job in jobs for lt in job.lights])
+    sensors = [mi.load_dict(sensor_dict(mi, c, spp, seed, points=points)) for c in cameras]
     by_light: dict[str, list[tuple[int, int]]] = {}
     lights_by_key: dict[str, PointLight] = {}
     for j, job in enumerate(jobs):
@@ -307,7 +339,8 @@ def render_masks(mesh: Mesh, cameras: Sequence[Camera], spp: int, seed: int = 0
                           "shape": mitsuba_mesh(mi, mesh, {"type": "diffuse"})})
     out = []
     for cam in cameras:
-        sensor = mi.load_dict(sensor_dict(mi, cam, spp, seed, alpha=True))
+        sensor = mi.load_dict(sensor_dict(mi, cam, spp, seed, alpha=True,
+                                          points=scene_points(mesh)))
         img = np.asarray(mi.render(scene, sensor=sensor, spp=spp, seed=seed), np.float32)
         out.append(np.clip(img[..., 3], 0.0, 1.0))
     return out
@@ -318,7 +351,7 @@ def render_aovs(mesh: Mesh, camera: Camera, aovs: str = "uv:uv,depth:depth",
     """Mitsuba ``aov`` integrator image ``[H, W, C]`` for the mesh alone (tests)."""
     mi = load_mitsuba()
     shape = mitsuba_mesh(mi, mesh, {"type": "diffuse"})
-    sensor = sensor_dict(mi, camera, spp, seed)
+    sensor = sensor_dict(mi, camera, spp, seed, points=scene_points(mesh))
     scene = mi.load_dict({"type": "scene", "integrator": {"type": "aov", "aovs": aovs},
                           "shape": shape, "sensor": sensor})
     return np.asarray(mi.render(scene, spp=spp, seed=seed), dtype=np.float32)
