@@ -18,7 +18,6 @@ from invrender.scene.obj import read_obj
 from tests.meshes import cylinder_point, grid_mesh, sphere_point
 
 ROOT = Path(__file__).resolve().parents[1]
-ATLAS = ROOT / "experiments" / "generalization" / "data" / "atlas_obj" / "mesh.obj"
 
 
 def trimesh_mesh(path: Path) -> Mesh:
@@ -186,10 +185,22 @@ def test_seam_splits_the_vertex(tmp_path):
     assert sorted(mesh.normals[at][:, 0].tolist()) == pytest.approx([float(n[0]), 0.0])
 
 
-@pytest.mark.skipif(not ATLAS.is_file(), reason="the generalization suite's atlas_obj "
-                    "dataset is not here (make it with the experiments' data step)")
-def test_atlas_mesh_reads_as_trimesh_does():
-    ours, theirs = load_mesh(ATLAS), trimesh_mesh(ATLAS)
+def test_an_xatlas_obj_reads_as_trimesh_reads_it(tmp_path):
+    """An icosphere unwrapped by xatlas into an atlas (seams everywhere, vertices split
+    along them) and written by xatlas's own OBJ writer, with normals: the same mesh as
+    trimesh reads, tensor for tensor (the generalization suite's ``atlas_obj`` is such a
+    file)."""
+    xatlas, trimesh = pytest.importorskip("xatlas"), pytest.importorskip("trimesh")
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    vmap, faces, uvs = xatlas.parametrize(np.asarray(sphere.vertices, np.float32),
+                                          np.asarray(sphere.faces, np.uint32))
+    positions = np.asarray(sphere.vertices, np.float32)[vmap]
+    normals = np.asarray(sphere.vertex_normals, np.float32)[vmap]
+    path = tmp_path / "atlas.obj"
+    xatlas.export(str(path), positions, faces, uvs, normals)
+    ours, theirs = load_mesh(path), trimesh_mesh(path)
+    assert ours.num_faces == len(sphere.faces) and ours.positions.shape[0] == len(vmap)
+    assert len(vmap) > len(sphere.vertices)  # split along the charts' seams
     assert_same_triangles(ours, theirs, normals=True)
     for k in ("positions", "faces", "uvs", "normals", "tangents"):
         assert torch.equal(getattr(ours, k), getattr(theirs, k)), k
