@@ -338,8 +338,8 @@ MOVED_KEYS = {
     "fit.test_pose_steps": "fit.geometry.test_pose_steps", "material.k_s": "material.constants.k_s",
     "fit.vertex_smoothness": "fit.geometry.vertex_smoothness",
     "view.supersample": "view.render.supersample", "view.ambient": "view.render.ambient",
-    "view.light_samples": "view.render.light_samples", "view.ambient_samples":
-    "view.render.ambient_samples",
+    "view.light_samples": "view.render.light_samples",
+    "view.ambient_samples": "view.render.ambient_samples",
 }
 #: Keys that became sections: a plain value given for them names the field it went to.
 MOVED_VALUES = {"fit.loss": "fit.loss.kind"}

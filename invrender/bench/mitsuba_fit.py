@@ -111,6 +111,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from invrender.data import mitsuba_scene as ms
 from invrender.data.dataset import Dataset, read_dataset
 from invrender.errors import InvrenderError
 from invrender.fit.losses import loss_scale, radiance_level
@@ -253,16 +254,15 @@ class MitsubaFit:
     def _build_scenes(self, names: list[str]) -> None:
         """The shape with the material's BSDF (constant bitmaps at the final resolution),
         the keys of its bitmaps, and one scene per distinct light set of the train frames."""
-        from invrender.data.mitsuba_scene import emitter_dict, material_bsdf, mitsuba_mesh
-
         mi, cfg, R = self.mi, self.cfg, self.final_resolution
         init = {"albedo": np.full((R, R, 3), cfg.init["albedo"], np.float32),
                 "roughness": np.full((R, R, 1), cfg.init["roughness"], np.float32),
                 "normal": torch.tensor([0.0, 0.0, 1.0]).expand(R, R, 3).contiguous()}
-        bsdf = material_bsdf(mi, {k: v for k, v in init.items() if k in names + ["normal"]},
-                             self.material)
-        self.mesh = self.ds.load_mesh()
-        self.shape = mitsuba_mesh(mi, self.mesh, bsdf)
+        maps = {k: v for k, v in init.items() if k in names + ["normal"]}
+        bsdf = ms.material_bsdf(mi, maps, self.material)
+        mesh = self.ds.load_mesh()
+        self.shape = ms.mitsuba_mesh(mi, mesh, bsdf)
+        self.points = ms.scene_points(mesh, [lt for fr in self.ds.frames for lt in fr.lights])
         self.params = mi.traverse(self.shape)
         keys = list(self.params.keys())
 
@@ -281,7 +281,7 @@ class MitsubaFit:
             if key not in self.scenes:
                 d = {"type": "scene", "shape": self.shape}
                 for k, lt in enumerate(self.ds.frames[i].lights):
-                    d[f"light{k}"] = emitter_dict(lt, mi)
+                    d[f"light{k}"] = ms.emitter_dict(lt, mi)
                 self.scenes[key] = mi.load_dict(d)
 
     def _init_optimizer(self, r: int) -> None:
@@ -367,11 +367,9 @@ class MitsubaFit:
 
     def _sensor(self, i: int):
         if i not in self.sensors:
-            from invrender.data.mitsuba_scene import scene_points, sensor_dict
-
-            points = scene_points(self.mesh, [lt for fr in self.ds.frames for lt in fr.lights])
-            self.sensors[i] = self.mi.load_dict(sensor_dict(
-                self.mi, self.ds.frames[i].camera, self.cfg.spp, self.cfg.seed, points=points))
+            self.sensors[i] = self.mi.load_dict(ms.sensor_dict(
+                self.mi, self.ds.frames[i].camera, self.cfg.spp, self.cfg.seed,
+                points=self.points))
         return self.sensors[i]
 
     def _set_lr(self, progress: float) -> None:
@@ -436,11 +434,10 @@ def render_dataset_frames(dataset: Dataset, maps: Mapping[str, torch.Tensor],
                           ) -> list[np.ndarray]:
     """The frames ``frame_ids`` rendered by Mitsuba (``direct``, as the datasets are)
     with ``maps`` (``albedo``, ``roughness``, unit ``normal``) on the dataset's mesh."""
-    from invrender.data.mitsuba_scene import RenderJob, render_frames
-
     cams = [dataset.frames[i].camera for i in frame_ids]
-    jobs = [RenderJob(k, list(dataset.frames[i].lights)) for k, i in enumerate(frame_ids)]
-    return render_frames(dataset.load_mesh(), dict(maps), dataset.material, cams, jobs, spp, seed)
+    jobs = [ms.RenderJob(k, list(dataset.frames[i].lights)) for k, i in enumerate(frame_ids)]
+    return ms.render_frames(dataset.load_mesh(), dict(maps), dataset.material, cams, jobs, spp,
+                            seed)
 
 
 def image_psnr(dataset: Dataset, maps: Mapping[str, torch.Tensor], frame_ids: Sequence[int],

@@ -157,10 +157,10 @@ def emitter_points(light: Light) -> np.ndarray:
     position for a point light; none, ``[0, 3]``, for lights at infinity)."""
     if isinstance(light, PointLight):
         return np.asarray([light.position], dtype=np.float64)
-    center = np.asarray(getattr(light, "center", ()), dtype=np.float64)
     if isinstance(light, RectangleLight):
-        u, v = np.asarray(light.u_axis), np.asarray(light.v_axis)
-        return np.stack([center + a * u + b * v for a in (-1, 1) for b in (-1, 1)])
+        c, u, v = (np.asarray(a, dtype=np.float64)
+                   for a in (light.center, light.u_axis, light.v_axis))
+        return np.stack([c + a * u + b * v for a in (-1, 1) for b in (-1, 1)])
     if isinstance(light, BoxVolumeLight):
         half = np.asarray(light.half_size, dtype=np.float64)
     elif isinstance(light, (DiskLight, SphereLight, SphereVolumeLight)):
@@ -168,7 +168,7 @@ def emitter_points(light: Light) -> np.ndarray:
     else:
         return np.zeros((0, 3))
     corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)])
-    return center + corners * half
+    return np.asarray(light.center, dtype=np.float64) + corners * half
 
 
 def scene_points(mesh: Mesh, lights: Sequence[Light] = ()) -> np.ndarray:
@@ -337,10 +337,9 @@ def render_masks(mesh: Mesh, cameras: Sequence[Camera], spp: int, seed: int = 0
     mi = load_mitsuba()
     scene = mi.load_dict({"type": "scene", "integrator": {"type": "direct"},
                           "shape": mitsuba_mesh(mi, mesh, {"type": "diffuse"})})
-    out = []
+    out, points = [], scene_points(mesh)
     for cam in cameras:
-        sensor = mi.load_dict(sensor_dict(mi, cam, spp, seed, alpha=True,
-                                          points=scene_points(mesh)))
+        sensor = mi.load_dict(sensor_dict(mi, cam, spp, seed, alpha=True, points=points))
         img = np.asarray(mi.render(scene, sensor=sensor, spp=spp, seed=seed), np.float32)
         out.append(np.clip(img[..., 3], 0.0, 1.0))
     return out

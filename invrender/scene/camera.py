@@ -89,13 +89,10 @@ def clip_range(nearest: float, farthest: float) -> tuple[float, float]:
 
 def points_clip_range(camera: Camera, points: np.ndarray) -> tuple[float, float]:
     """:func:`clip_range` of the view depths of world ``points [N, 3]`` in ``camera``:
-    near and far planes that keep every point in view ((1, 2) for no point)."""
-    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    if not len(p):
-        return 1.0, 2.0
+    near and far planes that keep every point in view (none in view for no point)."""
     w2c = camera.world_to_camera()
-    depth = -(p @ w2c[2, :3] + w2c[2, 3])
-    return clip_range(float(depth.min()), float(depth.max()))
+    depth = -(np.asarray(points, dtype=np.float64).reshape(-1, 3) @ w2c[2, :3] + w2c[2, 3])
+    return clip_range(float(depth.min(initial=np.inf)), float(depth.max(initial=-np.inf)))
 
 
 def look_at(eye, target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0)) -> np.ndarray:
