@@ -130,6 +130,10 @@ class OptimConfig:
     lr: float = _f(0.03, "learning rate of the map parameters", min=0.0, max=10.0)
     lr_final_factor: float = _f(0.1, "learning rate at the end relative to lr (cosine "
                                 "decay)", min=0.0, max=1.0)
+    lr_reference_pixels: float = _f(4.0, "pixels of a step's batch at which the median "
+                                    "observed texel takes the full lr; below, lr x sqrt("
+                                    "pixels / this): Adam's square-root batch scaling "
+                                    "(invrender.fit.schedule; 0 = always lr)", min=0.0)
     lobe_lr_factor: float = _f(0.5, "learning rate of the lobe parameters (roughness, "
                                "shininess, sigma, ...) relative to lr", min=0.0, max=10.0)
     lobe_delay: float = _f(0.2, "at most this fraction of the fit the lobe parameters are "
@@ -137,11 +141,8 @@ class OptimConfig:
                            "first, so misplaced highlights do not push the lobe into a "
                            "saturated local minimum; the hold ends earlier at its "
                            "plateau, lobe_plateau)", min=0.0, max=1.0)
-    lobe_delay_steps: int = _f(0, "at most this many steps of lobe_delay (0: no cap). On "
-                               "flash-lit data a lobe held wrong for long makes the normals "
-                               "absorb its highlights (atlas_obj at 300 s: 15 gives roughness "
-                               "0.146 against 0.292, normals 3.0 against 6.4 deg); on the "
-                               "demo it costs (albedo 0.0135 against 0.0080)", min=0)
+    lobe_delay_steps: int = _f(0, "at most this many steps of lobe_delay (0: no cap; a lobe "
+                               "held wrong for long bends the normals; README)", min=0)
     lobe_plateau: float = _f(0.02, "the hold ends before lobe_delay once the fit with the "
                              "lobe held stops improving: the mean loss of the last window "
                              "(whole epochs of the pixel batches, at least 10 steps) is "
@@ -153,10 +154,8 @@ class OptimConfig:
                                  "than the late one (a held lobe far off bends the normals "
                                  "to absorb its highlights; invrender.fit.lobe_hold)")
     lobe_early_hold: bool = _f(False, "hold the lobe at the early search's values for the "
-                               "rest of the hold instead of at the initial ones (better "
-                               "where the lobe is far from them, e.g. glossy surfaces under "
-                               "a flash: quad_flash +2.4 dB held-out; worse on the demo: "
-                               "-2.6 dB; README 'How the fit works')")
+                               "rest of the hold instead of at the initial ones (better where "
+                               "the lobe is far from them; README 'How the fit works')")
     lobe_search: bool = _f(True, "at the end of the hold, search the lobe parameters per "
                            "texel over their range, with the diffuse colour solved for each "
                            "candidate, and move the well-observed texels where the best "

@@ -24,7 +24,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from scenes import SCENES, SceneSpec, check_handedness  # noqa: E402
+from scenes import CHECKS, SCENES, SceneSpec, check_handedness  # noqa: E402
 
 from invrender.data.dataset import write_transforms  # noqa: E402
 from invrender.data.mitsuba_scene import render_frames, render_masks  # noqa: E402
@@ -108,19 +108,20 @@ def make_dataset(spec: SceneSpec, out: Path, log=print) -> dict:
 def parse_scenes(text: str | None) -> list[str]:
     """Scene names from ``"a,b"`` (None or empty: all); unknown names are an error."""
     names = [s.strip() for s in (text or "").split(",") if s.strip()] or list(SCENES)
-    bad = [n for n in names if n not in SCENES]
+    bad = [n for n in names if n not in SCENES and n not in CHECKS]
     if bad:
-        raise SystemExit(f"unknown scene(s) {bad}; known: {', '.join(SCENES)}")
+        raise SystemExit(f"unknown scene(s) {bad}; known: {', '.join([*SCENES, *CHECKS])}")
     return names
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenes", help=f"comma-separated subset of {', '.join(SCENES)}")
+    ap.add_argument("--scenes", help=f"comma-separated subset of {', '.join(SCENES)}, or "
+                    f"the datasets outside the table: {', '.join(CHECKS)}")
     ap.add_argument("--out", type=Path, default=DATA, help="folder of the datasets")
     args = ap.parse_args(argv)
     for name in parse_scenes(args.scenes):
-        make_dataset(SCENES[name], args.out / name)
+        make_dataset({**SCENES, **CHECKS}[name], args.out / name)
     return 0
 
 

@@ -21,11 +21,11 @@ import numpy as np
 
 from invrender.data.mitsuba_scene import RenderJob
 from invrender.scene.camera import Camera, look_at
-from invrender.scene.lights import Light, PointLight, RectangleLight
+from invrender.scene.lights import DirectionalLight, Light, PointLight, RectangleLight
 from invrender.scene.mesh import Mesh, load_mesh, make_quad, save_obj
 from invrender.shading.models import DEFAULT_MODEL, Material
 
-__all__ = ["SceneSpec", "SCENES", "BuiltScene", "grid_mesh", "uv_sphere", "torus",
+__all__ = ["SceneSpec", "SCENES", "CHECKS", "BuiltScene", "grid_mesh", "uv_sphere", "torus",
            "displaced_blob", "atlas_mesh", "uv_charts", "uv_signed_area", "check_handedness",
            "ring_cameras", "flash"]
 
@@ -97,6 +97,19 @@ def displaced_blob(nu: int = 128, nv: int = 64) -> Mesh:
              + 0.12 * np.cos(2 * phi + 1.0) * np.sin(2 * theta)
              - 0.18 * np.exp(-((theta / 0.55) ** 2)))
         return 0.85 * r[..., None] * _sphere_dir(u, v)
+
+    return grid_mesh(point, nu, nv)
+
+
+def vase(nu: int = 96, nv: int = 64) -> Mesh:
+    """A closed surface of revolution around ``y`` with a waist (radius
+    ``sin θ · (0.75 + 0.22 cos 3θ)`` at height ``1.1 cos θ``, ``θ = π v``): the waist is
+    concave and the flanks above and below it shadow it. uv as :func:`uv_sphere`."""
+
+    def point(u, v):
+        theta, phi = math.pi * v, 2 * math.pi * u
+        r = np.sin(theta) * (0.75 + 0.22 * np.cos(3 * theta))
+        return np.stack([r * np.cos(phi), 1.1 * np.cos(theta), -r * np.sin(phi)], -1)
 
     return grid_mesh(point, nu, nv)
 
@@ -341,6 +354,35 @@ def _quad_minified(folder: Path) -> BuiltScene:
     return _one_light_per_frame(make_quad(2.0), cams, lights, 2)
 
 
+def _sized_cameras(views: Sequence[tuple[float, float]], radius: float, width: int,
+                   height: int, fov_deg: float) -> list[Camera]:
+    """:func:`ring_cameras` at ``width x height`` pixels (``fov_deg`` horizontal)."""
+    square = ring_cameras(views, radius, width, fov_deg)
+    return [Camera.from_fov(c.camera_to_world, width, height, fov_deg) for c in square]
+
+
+def _quad_sun_cm(folder: Path) -> BuiltScene:
+    """A 200-unit quad, 10 portrait cameras, a directional light and two point lights."""
+    views = _golden_views(10, [22.0, 45.0, 65.0, 32.0, 55.0], offset=70.0)
+    cams = _sized_cameras(views, 340.0, 192, 288, 36.0)
+    lights = [DirectionalLight([0.3, -1.0, -0.4], [2.0] * 3),
+              PointLight([-120.0, 150.0, 60.0], [60000.0] * 3),
+              PointLight([100.0, 120.0, -90.0], [50000.0] * 3)]
+    return _one_light_per_frame(make_quad(200.0), cams, lights, 2)
+
+
+def _vase_flash(folder: Path) -> BuiltScene:
+    """The vase, 12 cameras of 320 x 240; a flash with a fixed light, then a low light."""
+    views = _golden_views(12, [5.0, 30.0, 50.0, -15.0, 20.0, 40.0], offset=33.0)
+    cams = _sized_cameras(views, 3.3, 320, 240, 45.0)
+    fixed, low = PointLight([-1.4, 2.2, 1.5], [8.0] * 3), PointLight([1.9, 0.3, -0.8], [7.0] * 3)
+    jobs = []
+    for c, cam in enumerate(cams):
+        jobs.append(RenderJob(c, [flash(cam, 0.15, 9.0), fixed]))
+        jobs.append(RenderJob(c, [low]))
+    return BuiltScene(vase(), cams, jobs, [len(cams) - 2, len(cams) - 1])
+
+
 def _lambert_ggx(k_s: float) -> Material:
     """The default model with specular weight ``k_s``."""
     return Material.of(DEFAULT_MODEL, k_s=k_s)
@@ -383,4 +425,20 @@ SCENES: dict[str, SceneSpec] = {s.name: s for s in [
               "heavy minification: a pixel covers 10-50 texels (more at grazing views), so "
               "no texel is resolved and the maps are only constrained as averages",
               _lambert_ggx(0.25), 512, 0.005, (0.15, 0.8), 16, 256, _quad_minified),
+]}
+
+#: Datasets outside the suite's table, for checking a change on data it was not chosen
+#: on (``make_datasets.py --scenes quad_sun_cm,vase_flash``; README, "The rate and the
+#: batches"): ``quad_sun_cm`` is where the batch rate's problem was found.
+CHECKS: dict[str, SceneSpec] = {s.name: s for s in [
+    SceneSpec("quad_sun_cm", "200-unit quad (centimetres) with 256x256 true maps; 10 "
+              "cameras 192x288 at 22-65 deg; a directional light and two point lights, one "
+              "per frame", "texels about the size of a pixel (2.6 pixels each over all "
+              "frames), so a pixel batch shows each texel in under a pixel",
+              _lambert_ggx(0.2), 256, 1.5, (0.2, 0.7), 32, 64, _quad_sun_cm),
+    SceneSpec("vase_flash", "vase (surface of revolution with a waist); 12 cameras 320x240 "
+              "at -15-50 deg; a flash beside the lens with a fixed light in one frame, then "
+              "a low light", "the waist is concave and shadowed; the caps are seen only at "
+              "grazing angles; two lights in one frame", _lambert_ggx(0.35), 128, 0.025,
+              (0.08, 0.5), 31, 64, _vase_flash),
 ]}

@@ -77,7 +77,7 @@ import torch
 from invrender.fit.forward import PixelBatch, pixel_union
 from invrender.fit.lobe_outliers import lobe_outliers
 from invrender.fit.lobe_search import FIRST_MOVES, LobeFound, MoveTest, lobe_search
-from invrender.fit.observation import Observation, block_confidences
+from invrender.fit.observation import block_confidences, search_level
 
 if TYPE_CHECKING:
     from invrender.fit.loop import Fitter
@@ -104,22 +104,6 @@ RESEARCH_ROOM = 5.0
 #: The search's cost blur, in texels, where the median observed texel is seen by a pixel
 #: or more; ``2^k`` times it at :func:`search_level` ``k``.
 SEARCH_BLUR = 1.5
-
-
-def search_level(obs: Observation) -> int:
-    """The scale ``k`` the search ranks its candidates at: the least ``k ≥ 0`` at which
-    the median observed texel's block of ``2^k × 2^k`` texels is seen by a pixel. 0
-    unless the maps are minified; where they are (``quad_minified``: 0.064 pixels per
-    texel, ``k = 2``) no texel is well observed alone, but a block of them is, and the
-    lobe is searched over such blocks (a blur ``2^k`` times wider; the trust summed
-    over them) instead of not at all."""
-    seen = obs.observed
-    if not bool(seen.any()):
-        return 0
-    median = float(obs.pixels[seen].median())
-    if median >= 1.0:
-        return 0
-    return min(int(math.ceil(-math.log2(max(median, 1e-6)) / 2)), 8)
 
 
 def _snapshot(f: Fitter) -> dict:

@@ -1,20 +1,19 @@
 """The deferred fit: rasterize each camera once, then optimise the maps with Adam.
 
-All frames seen from one camera share that camera's G-buffer. With the geometry and
-the cameras fixed (the default) nothing is re-rasterized during the fit; with
+All frames seen from one camera share that camera's G-buffer. With the geometry and the
+cameras fixed (the default) nothing is re-rasterized during the fit; with
 ``fit.geometry.refine_cameras`` or ``refine_vertices`` every step rasterizes the train
-cameras again (:mod:`invrender.fit.geometry`). Before the first step the train
-G-buffers give each texel's observation statistics (:mod:`invrender.fit.observation`):
-they set the map resolution when the dataset does not, how much detail each region may
-take, and where the priors act.
+cameras again (:mod:`invrender.fit.geometry`). Before the first step the train G-buffers
+give each texel's observation statistics (:mod:`invrender.fit.observation`): they set the
+map resolution when the dataset does not, how much detail each region may take, where
+the priors act, and the rate for the pixel batches (:func:`batch_rate_scale`).
 
-Stopping: at convergence (the smoothed loss improves by less than
-``fit.stop.tolerance`` over ``patience`` steps), at ``fit.stop.time_budget_s`` wall
-seconds from the start of the fit, or at ``max_steps``. The rate's schedule runs over
-steps planned once from the measured seconds per step (kept in the checkpoint), so a
-resumed fit repeats an uninterrupted one exactly.
+Stopping: at convergence (the smoothed loss improves by less than ``fit.stop.tolerance``
+over ``patience`` steps), at ``fit.stop.time_budget_s`` wall seconds from the start of
+the fit, or at ``max_steps``. The rate's schedule runs over steps planned once from the
+measured seconds per step (kept in the checkpoint), so a resumed fit repeats an
+uninterrupted one exactly.
 """
-
 from __future__ import annotations
 
 import math
@@ -62,7 +61,7 @@ from invrender.fit.plan import (
 from invrender.fit.priors import laplacian_penalty, weak_data_prior
 from invrender.fit.refine import RefinePath
 from invrender.fit.relief import relief_lookup, relief_plan
-from invrender.fit.schedule import ANNEAL_ABOVE, ANNEAL_WINDOWS, Anneal, cosine
+from invrender.fit.schedule import ANNEAL_ABOVE, ANNEAL_WINDOWS, Anneal, batch_rate_scale, cosine
 from invrender.io import atomic_path, write_json, write_png
 from invrender.mapping.metric import texel_metric
 from invrender.render.compile import BackgroundKernel, compile_plan
@@ -140,6 +139,8 @@ class Fitter:
         self._loss_cache: dict[int, tuple] = {}
         self.native, self.native_why = native_plan(self)
         self.batches = self._pixel_batches()
+        self.lr = cfg.optim.lr * batch_rate_scale(self.observation, len(self.batches),
+                                                  cfg.optim.lr_reference_pixels)
         self.kernel: Kernel | None = None  # the steps' shading kernel (run()); None: native
         self.compile_plan = ""  # set by run(): "compiled" or why not
         self.hold = LobeHold()
@@ -207,8 +208,7 @@ class Fitter:
             return fs
         r = self.cfg.render
         lookup = relief_lookup(fs.batch.uv, fs.batch.uv_grad, fs.batch.sample_pixel,
-                               self.metric, self.height_scale, self.relief, r.relief,
-                               r.texture)
+                               self.metric, self.height_scale, self.relief, r.relief, r.texture)
         return replace(fs, fixed=replace(fs.fixed, relief=lookup))
 
     def _init_optimizer(self) -> None:
@@ -412,7 +412,7 @@ class Fitter:
         """The schedule's rate now: the cosine over the plan, or the anneal's."""
         if self.anneal is not None:
             return self.anneal.rate(self.step)
-        return cosine(self._progress(), self.cfg.optim.lr, self.cfg.optim.lr_final_factor)
+        return cosine(self._progress(), self.lr, self.cfg.optim.lr_final_factor)
 
     def _set_lr(self) -> None:
         o = self.cfg.optim
@@ -474,7 +474,7 @@ class Fitter:
         if self.anneal is not None:  # annealing: it ends at its own step
             return ""
         o, n = self.cfg.optim, ANNEAL_WINDOWS * self.cfg.stop.patience
-        rate, final = self._rate(), o.lr * o.lr_final_factor
+        rate, final = self._rate(), self.lr * o.lr_final_factor
         left = (self.planned_steps or self.cfg.stop.max_steps) - self.step
         if rate <= ANNEAL_ABOVE * final or left <= n:
             return "converged"

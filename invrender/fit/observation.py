@@ -42,7 +42,7 @@ from invrender.render.core import shade_texels
 from invrender.shading.models import Material
 
 __all__ = ["Observation", "observe", "lobe_sensitivity", "level_masks", "choose_resolution",
-           "block_confidences"]
+           "block_confidences", "search_level", "batch_pixels"]
 
 
 @dataclass(frozen=True)
@@ -164,6 +164,32 @@ def block_confidences(obs: Observation, k: int, kappa: float
                               torch.zeros_like(obs.confidence)).clamp(0.0, 1.0)
     log_miss = torch.log1p(-informative.clamp(max=1.0 - 1e-6))
     return conf, (1.0 - torch.exp(_block_sum(log_miss, k))) * conf
+
+
+def search_level(obs: Observation) -> int:
+    """The scale ``k`` the search ranks its candidates at: the least ``k ≥ 0`` at which
+    the median observed texel's block of ``2^k × 2^k`` texels is seen by a pixel. 0
+    unless the maps are minified; where they are (``quad_minified``: 0.064 pixels per
+    texel, ``k = 2``) no texel is well observed alone, but a block of them is, and the
+    lobe is searched over such blocks (a blur ``2^k`` times wider; the trust summed
+    over them) instead of not at all."""
+    seen = obs.observed
+    if not bool(seen.any()):
+        return 0
+    median = float(obs.pixels[seen].median())
+    if median >= 1.0:
+        return 0
+    return min(int(math.ceil(-math.log2(max(median, 1e-6)) / 2)), 8)
+
+
+def batch_pixels(obs: Observation, batches: int) -> float:
+    """The pixels one of ``batches`` equal pixel batches shows the median observed texel
+    in; where the maps are minified, its block at :func:`search_level` (the detail the
+    pixels resolve). 0 where no texel is observed."""
+    seen = obs.observed
+    if not bool(seen.any()):
+        return 0.0
+    return float(obs.pixels[seen].median()) * 4 ** search_level(obs) / max(batches, 1)
 
 
 #: The most shading evaluations (samples × light samples) :func:`lobe_sensitivity`
