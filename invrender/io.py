@@ -167,6 +167,19 @@ def directory_lock(path: str | os.PathLike, what: str = "a run") -> Iterator[Pat
                 lock.unlink()
 
 
+#: :func:`atomic_path`'s temporary names: ``.<stem>.<random>.tmp<suffix>``.
+_TEMPORARY = re.compile(r"\.[^/]*\.[^./]+\.tmp(\.[^./]+)?")
+
+
+def _remove_temporaries(folder: Path) -> None:
+    """Delete the temporary files that :func:`atomic_path` left in ``folder``'s tree when
+    its process was killed between creating one and moving it into place (a resumed
+    stage would otherwise publish them beside its outputs)."""
+    for tmp in folder.rglob(".*.tmp*"):
+        if tmp.is_file() and _TEMPORARY.fullmatch(tmp.name):
+            tmp.unlink()
+
+
 @contextlib.contextmanager
 def atomic_directory(path: str | os.PathLike, partial: str | os.PathLike | None = None
                      ) -> Iterator[Path]:
@@ -196,6 +209,7 @@ def atomic_directory(path: str | os.PathLike, partial: str | os.PathLike | None 
     else:
         stage = Path(partial)
         stage.mkdir(parents=True, exist_ok=True)
+        _remove_temporaries(stage)
     done = False
     try:
         yield stage

@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 
 from invrender.errors import InvrenderError
-from invrender.io import atomic_directory
+from invrender.io import atomic_directory, atomic_path
 from invrender.pipeline import partial_directory, stage_directory
 
 
@@ -56,3 +56,30 @@ def test_atomic_directory_without_partial_removes_its_staging_on_error(tmp_path)
             raise RuntimeError("boom")
     assert (out / "x").read_text() == "old"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["pkg"]
+
+
+def test_a_resumed_stage_drops_the_temporaries_a_killed_write_left(tmp_path):
+    """A process killed inside :func:`atomic_path` (between its temporary file and the
+    move into place) leaves that file in the partial directory; the resumed stage
+    deletes it instead of publishing it beside its outputs, and keeps everything else
+    (hidden files of other names included)."""
+    out = tmp_path / "fit"
+    partial = partial_directory(out)
+    with pytest.raises(KeyboardInterrupt):
+        with stage_directory(out, overwrite=False, resume=False) as work:
+            (work / "checkpoints").mkdir()
+            (work / "checkpoints" / "last.pt").write_text("step 50")
+            with atomic_path(work / "maps" / "albedo.png") as tmp:
+                tmp.write_bytes(b"half a png")
+                left = tmp
+                raise KeyboardInterrupt  # atomic_path removes its file on an exception...
+    left.write_bytes(b"")  # ...so this stands for the one a SIGKILL leaves behind
+    (partial / "maps" / ".keep").write_text("")
+    (partial / ".a.tmp.png").write_text("not atomic_path's name")
+    assert left.parent == partial / "maps" and left.name.startswith(".albedo.")
+    with stage_directory(out, overwrite=False, resume=True) as work:
+        assert not left.exists()
+        assert (work / "checkpoints" / "last.pt").read_text() == "step 50"
+        (work / "maps" / "albedo.png").write_bytes(b"png")
+    assert sorted(p.name for p in (out / "maps").iterdir()) == [".keep", "albedo.png"]
+    assert (out / ".a.tmp.png").exists()
