@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -13,6 +14,7 @@ from invrender.data.dataset import read_dataset
 from invrender.fit.loop import Fitter
 from invrender.fit.observation import Observation, batch_pixels
 from invrender.fit.schedule import batch_rate_scale
+from invrender.io import read_exr, write_exr
 from tests.synthetic import write_torch_dataset
 
 
@@ -82,3 +84,33 @@ def test_a_fit_in_small_batches_runs_at_the_scaled_rate(dataset, tmp_path):
     assert "rate_for_batches" in plan and f"{small.lr:.3g}" in plan
     for cfg in (_config(0, 1e6), _config(3_000, 0.0)):
         assert Fitter(dataset, cfg, tmp_path / "whole").lr == lr
+
+
+@pytest.mark.slow
+def test_in_small_batches_the_scaled_rate_fits_noisy_images_better(tmp_path):
+    """Twelve batches that show the median texel in 0.31 pixels each, images with noise
+    (1 % of white): at the fixed rate the texels take full steps on their few pixels'
+    noise; at the scaled one (0.28 x) the same 600 steps end with better maps and a
+    better held-out image."""
+    root = write_torch_dataset(tmp_path / "ds", map_res=32, image=48, views=4)
+    rng = np.random.default_rng(0)
+    for path in sorted((root / "images").glob("*.exr")):
+        img = read_exr(path)
+        covered = img.sum(-1, keepdims=True) > 0
+        write_exr(path, (img + covered * rng.normal(0.0, 0.01, img.shape)).clip(0.0)
+                  .astype(np.float32))
+    ds = read_dataset(root)
+    runs = {}
+    for reference in (0.0, 4.0):
+        cfg = FitConfig(compile=False, stop=StopConfig(max_steps=600, time_budget_s=0.0,
+                                                       tolerance=0.0),
+                        optim=OptimConfig(samples_per_step=4_000,
+                                          lr_reference_pixels=reference))
+        f = Fitter(ds, cfg, tmp_path / f"fit{reference:g}")
+        runs[reference] = f.run(progress=False)
+        assert len(f.batches) >= 10
+    fixed, scaled = runs[0.0], runs[4.0]
+    assert scaled["lr"] < 0.4 * fixed["lr"]
+    assert scaled["albedo_rmse"] < 0.95 * fixed["albedo_rmse"]
+    assert scaled["roughness_rmse"] < 0.95 * fixed["roughness_rmse"]
+    assert scaled["psnr_test"] > fixed["psnr_test"] + 0.5
