@@ -19,6 +19,7 @@ import torch
 from invrender.errors import InvrenderError
 from invrender.export import Package, export_package, load_package
 from invrender.io import read_json
+from invrender.mapping.displace import subdivide
 from invrender.mapping.techniques import TECHNIQUES, SurfaceMapping
 from invrender.render.image import render as torch_render
 from invrender.scene.camera import Camera, look_at
@@ -29,10 +30,13 @@ from invrender.shading.models import Material
 from invrender.shading.settings import ReliefSettings, RenderSettings, TextureFilter
 from invrender.viewer import Viewer, view_package
 from invrender.viewer.displacement import (
+    MAX_TESS_LEVEL,
+    TESSELLATED_PER_DRAW,
     Geometry,
     can_tessellate,
     has_relief,
     presubdivision_levels,
+    tessellation_draws,
 )
 from invrender.viewer.glsl import shader_source
 from tests.gl_utils import psnr_peak
@@ -278,6 +282,40 @@ def test_the_marching_techniques_share_one_march():
         assert '#include "relief.glsl"' in src and "for (" not in src, tech
     assert TECHNIQUES["relief_shadow"].self_shadow
     assert "RELIEF_SHADOW" in shader_source("lights.glsl")
+
+
+@pytest.mark.gl
+def test_tessellation_draws_every_patch_of_a_fine_height_map(gl_ctx, tmp_path):
+    """A 256² height map on the two-triangle quad: 32 pre-subdivided patches at level
+    64, about 2^17 triangles, which llvmpipe drew with whole patches missing in one
+    draw call. In draws of at most TESSELLATED_PER_DRAW triangles, tessellation covers
+    what CPU subdivision covers and agrees with it."""
+    if not can_tessellate(gl_ctx):
+        pytest.skip("this OpenGL has no tessellation shaders (< 4.0)")
+    pkg = load_package(export(tmp_path / "fine", relief_maps(256)))
+    with Viewer(pkg, SIZE, SIZE, SETTINGS, ctx=gl_ctx) as viewer:
+        tess = viewer.render_rgba(camera(40.0), LIGHTS, "displacement")
+        viewer.tessellation = False
+        cpu = viewer.render_rgba(camera(40.0), LIGHTS, "displacement")
+    assert (cpu[..., 3] > 0.5).mean() > 0.5
+    assert np.abs(tess[..., 3] - cpu[..., 3]).max() < 0.3  # no patch missing
+    assert psnr_peak(tess, cpu) >= 35.0
+
+
+def test_tessellation_draws_group_patches_within_the_budget():
+    """Consecutive patches in vertex order, each draw's ``Σ n²`` within the budget,
+    every vertex drawn once; a patch over the budget is drawn alone."""
+    quad = make_quad(2.0)
+    fine = subdivide(quad, presubdivision_levels(quad, (256, 256), ReliefSettings()))
+    draws = tessellation_draws(fine, (256, 256), 1.0)
+    per_draw = TESSELLATED_PER_DRAW // MAX_TESS_LEVEL ** 2  # patches at level 64
+    assert len(draws) == math.ceil(fine.num_faces / per_draw)
+    assert draws[0][0] == 0 and sum(n for _, n in draws) == 3 * fine.num_faces
+    assert all(a + n == b for (a, n), (b, _) in zip(draws, draws[1:], strict=False))
+    assert all(n // 3 <= per_draw for _, n in draws)
+    assert tessellation_draws(quad, (64, 64), 1.0) == ((0, 6),)  # 2 x 64²: one draw
+    assert tessellation_draws(quad, (64, 64), 1.0, budget=1) == ((0, 3), (3, 3))
+    assert tessellation_draws(quad, (8, 8), 4.0, budget=8) == ((0, 6),)  # 2 x 2²
 
 
 def test_presubdivision_keeps_tessellation_levels_within_the_limit():

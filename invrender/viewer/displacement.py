@@ -51,7 +51,8 @@ from invrender.viewer.glsl import assemble_shader
 
 __all__ = ["VERTEX_LAYOUT", "TESSELLATION_GL", "MAX_TESS_LEVEL", "DISPLACEMENT_PATHS",
            "vertex_data", "vertex_array", "can_tessellate", "presubdivision_levels",
-           "tessellation_stages", "height_range", "relief_extent", "has_relief",
+           "tessellation_stages", "tessellation_draws", "TESSELLATED_PER_DRAW", "height_range",
+           "relief_extent", "has_relief",
            "DisplacedGeometry", "Geometry"]
 
 #: ``(attribute, floats)`` of the interleaved, unindexed vertex buffers.
@@ -61,6 +62,11 @@ VERTEX_LAYOUT = (("in_position", 3), ("in_normal", 3), ("in_tangent", 4), ("in_u
 TESSELLATION_GL = 400
 #: The most segments the tessellator cuts an edge into (GL 4.0's least maximum).
 MAX_TESS_LEVEL = 64
+#: The most triangles one draw call of the tessellation path is planned to generate
+#: (:func:`tessellation_draws`). Mesa's llvmpipe drops whole patches of a larger draw:
+#: a two-triangle quad with a 256² height map (32 patches at level 64, about 2^17
+#: triangles) lost a fifth of its pixels in one draw and none in draws of 16 patches.
+TESSELLATED_PER_DRAW = 1 << 16
 DISPLACEMENT_PATHS = ("tessellation", "cpu subdivision")
 _TESSELLATION_SHADERS = {"vertex_shader": "displace.vert.glsl",
                          "tess_control_shader": "displace.tesc.glsl",
@@ -127,6 +133,31 @@ def presubdivision_levels(mesh: Mesh, map_size: tuple[int, int],
     return subdivision_levels(mesh, map_size, relief.texels_per_edge * MAX_TESS_LEVEL)
 
 
+def tessellation_draws(mesh: Mesh, map_size: tuple[int, int], texels_per_edge: float,
+                       budget: int = TESSELLATED_PER_DRAW) -> tuple[tuple[int, int], ...]:
+    """``(first vertex, vertices)`` of the draw calls that together draw ``mesh``'s
+    patches (:func:`vertex_data`'s order), consecutive patches grouped while the
+    triangles they generate stay within ``budget``: a patch's edges get the levels of
+    ``displace.tesc.glsl`` (``ceil(span / texels_per_edge)`` within
+    ``[1, MAX_TESS_LEVEL]``) and it makes at most ``n²`` triangles at its largest level
+    ``n``; a patch over the budget is drawn alone."""
+    f = mesh.faces.long()
+    if f.shape[0] == 0:
+        return ()
+    uv = mesh.uvs.double() * torch.tensor([map_size[1], map_size[0]], dtype=torch.float64)
+    span = torch.stack([(uv[f[:, a]] - uv[f[:, b]]).abs().max(-1).values
+                        for a, b in ((0, 1), (1, 2), (2, 0))]).max(0).values
+    level = (span / texels_per_edge).ceil().clamp(1, MAX_TESS_LEVEL)
+    draws, first, load = [], 0, 0
+    for k, made in enumerate((level * level).long().tolist()):
+        if load and load + made > budget:
+            draws.append((3 * first, 3 * (k - first)))
+            first, load = k, 0
+        load += made
+    draws.append((3 * first, 3 * (f.shape[0] - first)))
+    return tuple(draws)
+
+
 def tessellation_stages(defines: Mapping[str, Any] | None = None
                         ) -> dict[str, tuple[str, list[str]]]:
     """``{moderngl stage keyword: (GLSL 400 source, files)}`` of the displacement
@@ -144,7 +175,9 @@ class DisplacedGeometry:
 
     Attributes:
         vbo: the buffer (:data:`VERTEX_LAYOUT`), None before :meth:`update`;
-        vertices: its vertex count; path: the path it was built for;
+        vertices: its vertex count; draws: ``(first, vertices)`` of its draw calls
+        (:func:`tessellation_draws` on the tessellation path, else one);
+        path: the path it was built for;
         built: the mesh in the buffer; key: what it was built from.
     """
 
@@ -154,6 +187,7 @@ class DisplacedGeometry:
         self.ctx, self.mesh, self.height = ctx, mesh, height
         self.vbo: Any = None
         self.vertices = 0
+        self.draws: tuple[tuple[int, int], ...] = ()
         self.path: str | None = None
         self.built: Mesh | None = None
         self.key: tuple | None = None
@@ -181,6 +215,8 @@ class DisplacedGeometry:
         self.release()
         self.vbo = self.ctx.buffer(data.tobytes())
         self.vertices, self.path, self.key, self.built = len(data), path, key, mesh
+        self.draws = (tessellation_draws(mesh, size, tpe) if path == "tessellation"
+                      else ((0, len(data)),))
         self._can_shadow = None
         return True
 
@@ -263,13 +299,13 @@ class Geometry:
         return DISPLACEMENT_PATHS[0] if self._tessellation else DISPLACEMENT_PATHS[1]
 
     def vertex_array(self, key: tuple, prog: Any, tech: Technique, bias: float,
-                     settings: RenderSettings) -> tuple[Any, int, int]:
-        """``(vertex array, primitive, vertices)`` of program ``prog`` (cached under
+                     settings: RenderSettings) -> tuple[Any, int, tuple[tuple[int, int], ...]]:
+        """``(vertex array, primitive, draws)`` of program ``prog`` (cached under
         ``key``, whose last item is :meth:`path`) drawing ``tech``'s geometry with the
         parallax bias ``bias`` and ``settings``."""
         import moderngl
 
-        vbo, count = self.vbo, self.vertices
+        vbo, draws = self.vbo, ((0, self.vertices),)
         if tech.displaces:
             if self._displaced is None:
                 self._displaced = DisplacedGeometry(self.ctx, self.package.mesh,
@@ -278,13 +314,13 @@ class Geometry:
                                       settings.relief, settings.texture.wrap):
                 for stale in [k for k in self._vaos if k[-1] != "mesh"]:
                     self._vaos.pop(stale).release()
-            vbo, count = self._displaced.vbo, self._displaced.vertices
+            vbo, draws = self._displaced.vbo, self._displaced.draws
         if key not in self._vaos:
             self._vaos[key] = vertex_array(self.ctx, prog, vbo)
         if key[-1] != DISPLACEMENT_PATHS[0]:
-            return self._vaos[key], moderngl.TRIANGLES, count
+            return self._vaos[key], moderngl.TRIANGLES, draws
         self.ctx.patch_vertices = 3
-        return self._vaos[key], moderngl.PATCHES, count
+        return self._vaos[key], moderngl.PATCHES, draws
 
     def caster(self, tech: Technique, bias: float, settings: RenderSettings
                ) -> DisplacedGeometry | None:

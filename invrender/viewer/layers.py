@@ -4,6 +4,7 @@ shell before the mesh for the marching techniques' silhouettes
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -51,9 +52,10 @@ class Shell:
             self._chart = None
 
 
-def draw_surface(ctx: Any, fbo: Any, prog: Any, vao: Any, mode: int, count: int,
-                 shell: float, blend: bool) -> None:
-    """Draw ``vao`` into the bound ``fbo`` with the depth test: the shell pass
+def draw_surface(ctx: Any, fbo: Any, prog: Any, vao: Any, mode: int,
+                 draws: Sequence[tuple[int, int]], shell: float, blend: bool) -> None:
+    """Draw ``vao`` (its ``(first, vertices)`` ranges ``draws``, one call each) into the
+    bound ``fbo`` with the depth test: the shell pass
     (``u_shell = shell``, where ``shell > 0``), then the mesh (``u_shell = 0``) behind it.
     With ``blend`` a depth pre-pass keeps the nearest surface of each sample; it alone
     is then composited over the background (premultiplied "over"). moderngl applies a
@@ -62,13 +64,17 @@ def draw_surface(ctx: Any, fbo: Any, prog: Any, vao: Any, mode: int, count: int,
 
     uniform = prog.get("u_shell", None)
 
+    def draw() -> None:
+        for first, vertices in draws:
+            vao.render(mode, vertices=vertices, first=first)
+
     def layers() -> None:
         if shell > 0:
             uniform.value = float(shell)
-            vao.render(mode, vertices=count)
+            draw()
         if uniform is not None:
             uniform.value = 0.0
-        vao.render(mode, vertices=count)
+        draw()
 
     ctx.enable_only(moderngl.DEPTH_TEST)  # no culling: back faces shade dark
     if not blend:

@@ -425,7 +425,7 @@ class Viewer:
         for name, tex in self._textures.items():
             tex.use(location=self._units[name])
         key = (tech.name, self.shadows_for(tech, bias), geo.path(tech))
-        vao, mode, count = geo.vertex_array(key, prog, tech, bias, self._settings)
+        vao, mode, draws = geo.vertex_array(key, prog, tech, bias, self._settings)
         shell = self._shell.offset(tech, self.package.height_scale, bias,
                                    self._settings.relief.silhouettes)
         if shell > 0:
@@ -434,7 +434,7 @@ class Viewer:
         s = self.supersample
         self.ctx.viewport = (0, 0, self.width * s, self.height * s)
         self.fbo.clear(*self._settings.background, 0.0, depth=1.0)
-        draw_surface(self.ctx, self.fbo, prog, vao, mode, count, shell,
+        draw_surface(self.ctx, self.fbo, prog, vao, mode, draws, shell,
                      self.alpha.mode == "blend")
 
     def _set_relief(self, prog: Any) -> None:
