@@ -25,7 +25,7 @@ import torch
 from invrender.ops.texture import sample
 from invrender.scene.mesh import Mesh, vertex_normals, vertex_tangents
 
-__all__ = ["subdivide", "displace", "subdivision_levels", "displaced_mesh"]
+__all__ = ["subdivide", "displace", "face_spans", "subdivision_levels", "displaced_mesh"]
 
 MAX_FACES = 4_000_000
 
@@ -122,15 +122,22 @@ def displace(mesh: Mesh, height: torch.Tensor, height_scale: float, bias: float 
     return Mesh(p, f, mesh.uvs, n, vertex_tangents(p, f, mesh.uvs, n))
 
 
+def face_spans(mesh: Mesh, map_size: tuple[int, int]) -> torch.Tensor:
+    """``[F]`` float64: the most ``map_size = (H, W)`` texels any edge of each face spans,
+    ``max(|du| W, |dv| H)`` (the measure of the subdivision and of the viewer's
+    tessellation levels)."""
+    f = mesh.faces.long()
+    uv = mesh.uvs.double() * torch.tensor([map_size[1], map_size[0]], dtype=torch.float64)
+    return torch.stack([(uv[f[:, a]] - uv[f[:, b]]).abs().max(-1).values
+                        for a, b in ((0, 1), (1, 2), (2, 0))]).max(0).values
+
+
 def subdivision_levels(mesh: Mesh, map_size: tuple[int, int], texels_per_edge: float = 1.0,
                        max_faces: int = 1_000_000) -> int:
     """The fewest 1 → 4 splits after which no edge spans more than ``texels_per_edge``
     texels of a ``map_size = (H, W)`` map (so the displaced surface resolves the height
     map), or fewer where that would exceed ``max_faces`` faces."""
-    f = mesh.faces.long()
-    uv = mesh.uvs.double() * torch.tensor([map_size[1], map_size[0]], dtype=torch.float64)
-    span = torch.stack([(uv[f[:, a]] - uv[f[:, b]]).abs().max(-1).values
-                        for a, b in ((0, 1), (1, 2), (2, 0))]).max()
+    span = face_spans(mesh, map_size).max()
     want = max(0, math.ceil(math.log2(max(float(span) / texels_per_edge, 1.0))))
     budget = max(0, int(math.floor(math.log(max(max_faces / max(mesh.num_faces, 1), 1.0), 4))))
     return min(want, budget)

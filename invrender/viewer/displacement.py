@@ -41,7 +41,7 @@ import torch
 
 from invrender.errors import InvrenderError
 from invrender.export.package import Package
-from invrender.mapping.displace import displaced_mesh, subdivide, subdivision_levels
+from invrender.mapping.displace import displaced_mesh, face_spans, subdivide, subdivision_levels
 from invrender.mapping.metric import vertex_uv_metric
 from invrender.mapping.techniques import Technique
 from invrender.scene.camera import Camera, clip_range
@@ -141,20 +141,17 @@ def tessellation_draws(mesh: Mesh, map_size: tuple[int, int], texels_per_edge: f
     ``displace.tesc.glsl`` (``ceil(span / texels_per_edge)`` within
     ``[1, MAX_TESS_LEVEL]``) and it makes at most ``n²`` triangles at its largest level
     ``n``; a patch over the budget is drawn alone."""
-    f = mesh.faces.long()
-    if f.shape[0] == 0:
+    faces = mesh.num_faces
+    if faces == 0:
         return ()
-    uv = mesh.uvs.double() * torch.tensor([map_size[1], map_size[0]], dtype=torch.float64)
-    span = torch.stack([(uv[f[:, a]] - uv[f[:, b]]).abs().max(-1).values
-                        for a, b in ((0, 1), (1, 2), (2, 0))]).max(0).values
-    level = (span / texels_per_edge).ceil().clamp(1, MAX_TESS_LEVEL)
+    level = (face_spans(mesh, map_size) / texels_per_edge).ceil().clamp(1, MAX_TESS_LEVEL)
     draws, first, load = [], 0, 0
     for k, made in enumerate((level * level).long().tolist()):
         if load and load + made > budget:
             draws.append((3 * first, 3 * (k - first)))
             first, load = k, 0
         load += made
-    draws.append((3 * first, 3 * (f.shape[0] - first)))
+    draws.append((3 * first, 3 * (faces - first)))
     return tuple(draws)
 
 
