@@ -1,5 +1,5 @@
 """The learning rate for the pixel batches (:func:`invrender.fit.schedule.batch_rate_scale`,
-:func:`invrender.fit.observation.batch_pixels`)."""
+:meth:`invrender.fit.observation.Observation.batch_pixels`)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import torch
 from invrender.config import FitConfig, OptimConfig, StopConfig
 from invrender.data.dataset import read_dataset
 from invrender.fit.loop import Fitter
-from invrender.fit.observation import Observation, batch_pixels
+from invrender.fit.observation import Observation
 from invrender.fit.schedule import batch_rate_scale
 from invrender.io import read_exr, write_exr
 from tests.synthetic import write_torch_dataset
@@ -33,7 +33,7 @@ def test_batch_pixels_are_the_median_texels_pixels_per_batch(per_texel, batches,
     than a pixel, its block at the search level (the detail the pixels resolve)."""
     pixels = torch.full((16, 16), per_texel)
     pixels[0, 0] = 0.0  # an unobserved texel does not count toward the median
-    assert batch_pixels(_observation(pixels), batches) == pytest.approx(want)
+    assert _observation(pixels).batch_pixels(batches) == pytest.approx(want)
 
 
 @pytest.mark.parametrize("per_texel, batches, reference, want", [
@@ -45,12 +45,13 @@ def test_batch_pixels_are_the_median_texels_pixels_per_batch(per_texel, batches,
 def test_the_rate_scales_with_the_square_root_of_the_batch(per_texel, batches, reference,
                                                            want):
     obs = _observation(torch.full((8, 8), per_texel))
-    assert batch_rate_scale(obs, batches, reference) == pytest.approx(want)
+    scale = batch_rate_scale(obs.batch_pixels(batches), batches, reference)
+    assert scale == pytest.approx(want)
 
 
 def test_the_scale_never_exceeds_one_and_grows_with_the_batch():
     obs = _observation(torch.full((8, 8), 8.0))
-    scales = [batch_rate_scale(obs, n, 4.0) for n in (64, 16, 4, 2, 1)]
+    scales = [batch_rate_scale(obs.batch_pixels(n), n, 4.0) for n in (64, 16, 4, 2, 1)]
     assert all(0 < a < b for a, b in zip(scales[:3], scales[1:4], strict=True))
     assert scales[-2:] == [1.0, 1.0]
 
@@ -74,7 +75,7 @@ def test_a_fit_in_small_batches_runs_at_the_scaled_rate(dataset, tmp_path):
     small = Fitter(dataset, _config(3_000, 1e6), tmp_path / "small")
     n, lr = len(small.batches), small.cfg.optim.lr
     assert n >= 3
-    pixels = batch_pixels(small.observation, n)
+    pixels = small.observation.batch_pixels(n)
     assert small.lr == pytest.approx(lr * math.sqrt(pixels / 1e6))
     assert small._rate() == pytest.approx(small.lr)  # the cosine's start
     m = small.run(progress=False)

@@ -214,7 +214,7 @@ class LobeHold:
         n, obs = max(len(f.batches), 1), f.observation
         if n == 1 or not bool(obs.observed.any()):
             return 1
-        per_batch = float(obs.pixels[obs.observed].median()) / n
+        per_batch = obs.median_pixels / n
         return min(n, max(1, math.ceil(RESEARCH_PIXELS / max(per_batch, 1e-9))))
 
     def _reset_outliers(self, f: Fitter) -> int:

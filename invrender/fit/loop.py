@@ -14,6 +14,7 @@ the fit, or at ``max_steps``. The rate's schedule runs over steps planned once f
 measured seconds per step (kept in the checkpoint), so a resumed fit repeats an
 uninterrupted one exactly.
 """
+
 from __future__ import annotations
 
 import math
@@ -139,7 +140,8 @@ class Fitter:
         self._loss_cache: dict[int, tuple] = {}
         self.native, self.native_why = native_plan(self)
         self.batches = self._pixel_batches()
-        self.lr = cfg.optim.lr * batch_rate_scale(self.observation, len(self.batches),
+        self.batch_pixels = self.observation.batch_pixels(len(self.batches))
+        self.lr = cfg.optim.lr * batch_rate_scale(self.batch_pixels, len(self.batches),
                                                   cfg.optim.lr_reference_pixels)
         self.kernel: Kernel | None = None  # the steps' shading kernel (run()); None: native
         self.compile_plan = ""  # set by run(): "compiled" or why not
@@ -280,8 +282,7 @@ class Fitter:
         if self.true is None:
             return None
         true_here = resample_maps(self.true, self.resolution)
-        mask = constrained_texels(self.train.fixed, self.train.batch.uv, true_here,
-                                  self.material)
+        mask = constrained_texels(self.train.fixed, self.train.batch.uv, true_here, self.material)
         size = tuple(self.true["normal"].shape[:2])
         if tuple(mask.shape) != size:
             mask = resample_maps({"m": mask[..., None].float()}, size)["m"][..., 0] > 0.5
@@ -307,8 +308,7 @@ class Fitter:
                  "elapsed": self.elapsed, "params": self.params.state_dict(),
                  "opt": self.opt.state_dict(), "curve": self.curve_rows,
                  "losses": self.losses, "rasterizations": self.rasterizations,
-                 "compiled_from_step": self.compiled_from_step,
-                 "hold": self.hold.state_dict(),
+                 "compiled_from_step": self.compiled_from_step, "hold": self.hold.state_dict(),
                  "anneal": self.anneal.state_dict() if self.anneal else None}
         if self.geometry is not None:
             state["geometry"] = self.geometry.state_dict()

@@ -42,7 +42,7 @@ from invrender.render.core import shade_texels
 from invrender.shading.models import Material
 
 __all__ = ["Observation", "observe", "lobe_sensitivity", "level_masks", "choose_resolution",
-           "block_confidences", "search_level", "batch_pixels"]
+           "block_confidences", "search_level"]
 
 
 @dataclass(frozen=True)
@@ -76,14 +76,25 @@ class Observation:
         """``[H, W]`` bool: some lit frame sees the texel."""
         return self.pixel_frames > 0
 
+    @property
+    def median_pixels(self) -> float:
+        """The pixels that see the median observed texel (0 where none is observed)."""
+        obs = self.observed
+        return float(self.pixels[obs].median()) if bool(obs.any()) else 0.0
+
+    def batch_pixels(self, batches: int) -> float:
+        """The pixels one of ``batches`` equal pixel batches shows the median observed
+        texel in; where the maps are minified, its block at :func:`search_level` (the
+        detail the pixels resolve). 0 where no texel is observed."""
+        return self.median_pixels * 4 ** search_level(self) / max(batches, 1)
+
     def summary(self, well: float = 0.5) -> dict[str, float]:
         """Counts for ``metrics.json``: texels unobserved, well observed (confidence >
         ``well``), and the median pixels per observed texel."""
         obs = self.observed
-        med = float(self.pixels[obs].median()) if bool(obs.any()) else 0.0
         return {"texels": int(obs.numel()), "texels_unobserved": int((~obs).sum()),
                 "texels_well_observed": int((self.confidence > well).sum()),
-                "median_pixels_per_texel": round(med, 4)}
+                "median_pixels_per_texel": round(self.median_pixels, 4)}
 
 
 def _splat(batch: SampleBatch | None, size: tuple[int, int], values: torch.Tensor,
@@ -173,23 +184,12 @@ def search_level(obs: Observation) -> int:
     texel, ``k = 2``) no texel is well observed alone, but a block of them is, and the
     lobe is searched over such blocks (a blur ``2^k`` times wider; the trust summed
     over them) instead of not at all."""
-    seen = obs.observed
-    if not bool(seen.any()):
+    if not bool(obs.observed.any()):
         return 0
-    median = float(obs.pixels[seen].median())
+    median = obs.median_pixels
     if median >= 1.0:
         return 0
     return min(int(math.ceil(-math.log2(max(median, 1e-6)) / 2)), 8)
-
-
-def batch_pixels(obs: Observation, batches: int) -> float:
-    """The pixels one of ``batches`` equal pixel batches shows the median observed texel
-    in; where the maps are minified, its block at :func:`search_level` (the detail the
-    pixels resolve). 0 where no texel is observed."""
-    seen = obs.observed
-    if not bool(seen.any()):
-        return 0.0
-    return float(obs.pixels[seen].median()) * 4 ** search_level(obs) / max(batches, 1)
 
 
 #: The most shading evaluations (samples × light samples) :func:`lobe_sensitivity`

@@ -12,7 +12,6 @@ import torch
 
 from invrender.data.dataset import Dataset
 from invrender.fit.geometry import GeometryParams
-from invrender.fit.observation import batch_pixels
 from invrender.io import write_exr, write_png, write_text
 from invrender.scene.maps import encode_normal
 from invrender.shading.models import ModelSpec
@@ -89,7 +88,7 @@ def run_info(f: Any) -> dict:
         "lit_entries": f.lit_plan[0], "lobe_held": bool(f.lobe_reason),
         "height_held": bool(f.height_reason), "dark_lights": f.dark_lights,
         "pixel_batches": max(len(f.batches), 1), "lr": f.lr,
-        "batch_pixels": round(batch_pixels(f.observation, len(f.batches)), 4),
+        "batch_pixels": round(f.batch_pixels, 4),
         "compiled": f.compiled_from_step is not None,
         "compile_plan": f.compile_plan,
         "compiled_from_step": f.compiled_from_step, "lobe_search_step": f.hold.search_step,

@@ -17,7 +17,6 @@ import torch
 from invrender.config import SkipConfig
 from invrender.fit.forward import FixedShading
 from invrender.fit.losses import SCALE_CEILING, SCALE_FLOOR
-from invrender.fit.observation import batch_pixels
 from invrender.io import write_json
 from invrender.ops import texture_kernel
 from invrender.render.native import native_applies
@@ -110,7 +109,7 @@ def fit_plan(fitter: Any) -> list[PlanEntry]:
         "render.shadows is off" if shadows == "off" else
         "the mesh cannot shadow itself (planar or convex): no shadow rays")))
     entries.append(loss_entry(f))
-    pixels, lr = batch_pixels(f.observation, len(f.batches)), cfg.optim.lr
+    pixels, lr = f.batch_pixels, cfg.optim.lr
     entries.append(PlanEntry("rate_for_batches", f.lr < lr, (
         f"lr {f.lr:.3g} = {lr:g} x sqrt({pixels:.3g} / {cfg.optim.lr_reference_pixels:g}): "
         f"each of the {max(len(f.batches), 1)} pixel batches shows the median observed "

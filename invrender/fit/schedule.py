@@ -26,8 +26,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from invrender.fit.observation import Observation, batch_pixels
-
 __all__ = ["cosine", "Anneal", "ANNEAL_WINDOWS", "ANNEAL_ABOVE", "batch_rate_scale"]
 
 #: The anneal lasts this many convergence windows.
@@ -37,19 +35,18 @@ ANNEAL_WINDOWS = 2
 ANNEAL_ABOVE = 1.5
 
 
-def batch_rate_scale(obs: Observation, batches: int, reference: float) -> float:
+def batch_rate_scale(pixels: float, batches: int, reference: float) -> float:
     """The factor on ``fit.optim.lr`` for steps that each shade one of ``batches`` pixel
-    batches: ``min(1, sqrt(p / reference))``, with ``p`` the pixels a batch shows the
-    median observed texel in (or, where the maps are minified, its resolvable block;
-    :func:`~invrender.fit.observation.batch_pixels`). This is Adam's square-root scaling
-    of the rate with the batch size (Malladi et al., "On the SDEs and Scaling Rules for
-    Adaptive Gradient Algorithms", NeurIPS 2022): Adam steps every texel by about the
-    rate whatever the size of its gradient, so a texel that a batch shows in one or two
-    pixels takes full steps on their noise, and at the rate the demo was tuned for (4.3
-    pixels per batch) the maps wander (README, "The rate and the batches"). One batch
-    (every pixel in every step: no sampling noise), no observed texel or ``reference``
-    0 keep ``lr``."""
-    pixels = batch_pixels(obs, batches)
+    batches: ``min(1, sqrt(pixels / reference))``, with ``pixels`` those a batch shows
+    the median observed texel in (or, where the maps are minified, its resolvable
+    block; :meth:`~invrender.fit.observation.Observation.batch_pixels`). This is Adam's
+    square-root scaling of the rate with the batch size (Malladi et al., "On the SDEs
+    and Scaling Rules for Adaptive Gradient Algorithms", NeurIPS 2022): Adam steps
+    every texel by about the rate whatever the size of its gradient, so a texel that a
+    batch shows in one or two pixels takes full steps on their noise, and at the rate
+    the demo was tuned for (4.3 pixels per batch) the maps wander (README, "The rate
+    and the batches"). One batch (every pixel in every step: no sampling noise), no
+    observed texel or ``reference`` 0 keep ``lr``."""
     if batches <= 1 or reference <= 0 or pixels <= 0 or pixels >= reference:
         return 1.0
     return math.sqrt(pixels / reference)
