@@ -208,15 +208,17 @@ def check_handedness(mesh: Mesh) -> bool:
 
 # -- cameras and lights -------------------------------------------------------------------
 def ring_cameras(views: Sequence[tuple[float, float]], radius: float, size: int,
-                 fov_deg: float, target=(0.0, 0.0, 0.0)) -> list[Camera]:
+                 fov_deg: float, target=(0.0, 0.0, 0.0), height: int | None = None
+                 ) -> list[Camera]:
     """Cameras at ``(azimuth_deg, elevation_deg)`` on a sphere of ``radius`` around
-    ``target`` (``+y`` up, azimuth 0 on ``+z``), looking at it, ``size x size`` pixels."""
+    ``target`` (``+y`` up, azimuth 0 on ``+z``), looking at it, ``size x size`` pixels
+    (``size x height`` where given; ``fov_deg`` is horizontal)."""
     cams = []
     for az_deg, el_deg in views:
         az, el = math.radians(az_deg), math.radians(el_deg)
         eye = np.asarray(target, dtype=np.float64) + radius * np.array(
             [math.cos(el) * math.sin(az), math.sin(el), math.cos(el) * math.cos(az)])
-        cams.append(Camera.from_fov(look_at(eye, target), size, size, fov_deg))
+        cams.append(Camera.from_fov(look_at(eye, target), size, height or size, fov_deg))
     return cams
 
 
@@ -354,17 +356,10 @@ def _quad_minified(folder: Path) -> BuiltScene:
     return _one_light_per_frame(make_quad(2.0), cams, lights, 2)
 
 
-def _sized_cameras(views: Sequence[tuple[float, float]], radius: float, width: int,
-                   height: int, fov_deg: float) -> list[Camera]:
-    """:func:`ring_cameras` at ``width x height`` pixels (``fov_deg`` horizontal)."""
-    square = ring_cameras(views, radius, width, fov_deg)
-    return [Camera.from_fov(c.camera_to_world, width, height, fov_deg) for c in square]
-
-
 def _quad_sun_cm(folder: Path) -> BuiltScene:
     """A 200-unit quad, 10 portrait cameras, a directional light and two point lights."""
     views = _golden_views(10, [22.0, 45.0, 65.0, 32.0, 55.0], offset=70.0)
-    cams = _sized_cameras(views, 340.0, 192, 288, 36.0)
+    cams = ring_cameras(views, 340.0, 192, 36.0, height=288)
     lights = [DirectionalLight([0.3, -1.0, -0.4], [2.0] * 3),
               PointLight([-120.0, 150.0, 60.0], [60000.0] * 3),
               PointLight([100.0, 120.0, -90.0], [50000.0] * 3)]
@@ -374,7 +369,7 @@ def _quad_sun_cm(folder: Path) -> BuiltScene:
 def _vase_flash(folder: Path) -> BuiltScene:
     """The vase, 12 cameras of 320 x 240; a flash with a fixed light, then a low light."""
     views = _golden_views(12, [5.0, 30.0, 50.0, -15.0, 20.0, 40.0], offset=33.0)
-    cams = _sized_cameras(views, 3.3, 320, 240, 45.0)
+    cams = ring_cameras(views, 3.3, 320, 45.0, height=240)
     fixed, low = PointLight([-1.4, 2.2, 1.5], [8.0] * 3), PointLight([1.9, 0.3, -0.8], [7.0] * 3)
     jobs = []
     for c, cam in enumerate(cams):
