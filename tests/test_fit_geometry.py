@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
 
 from invrender.config import FitConfig, GeometryConfig, StopConfig
-from invrender.data.dataset import read_dataset
+from invrender.data.dataset import Dataset, read_dataset
 from invrender.data.procedural import procedural_maps
 from invrender.fit.geometry import (
     GeometryParams,
@@ -180,19 +181,37 @@ def _count_rasterizations(monkeypatch) -> list[int]:
     return calls
 
 
+def _declared(root) -> Dataset:
+    """The dataset as if it declared its (box) film: no reading of the silhouettes, whose
+    coverage windows would add their own rasterizations at set-up."""
+    return replace(read_dataset(root), film_declared=True)
+
+
 def test_fixed_geometry_rasterizes_each_camera_once(synthetic_dataset, tmp_path, monkeypatch):
     calls = _count_rasterizations(monkeypatch)
-    ds = read_dataset(synthetic_dataset)
-    m = Fitter(ds, fit_config(4, eval_every=2), tmp_path / "fit").run(progress=False)
+    m = Fitter(_declared(synthetic_dataset), fit_config(4, eval_every=2),
+               tmp_path / "fit").run(progress=False)
     assert m["cameras_rasterized"] == 3 and m["rasterizations"] == 3
     # one pass for the 2 train cameras, one for the held-out one, however many steps
     assert calls[0] == 2
     assert m["refined"] == []
 
 
-def test_refinement_rasterizes_every_step(synthetic_dataset, tmp_path, monkeypatch):
+def test_reading_the_film_rasterizes_at_set_up_only(synthetic_dataset, tmp_path, monkeypatch):
     calls = _count_rasterizations(monkeypatch)
     ds = read_dataset(synthetic_dataset)
+    counts = []
+    for steps in (2, 6):
+        calls[0] = 0
+        Fitter(ds, fit_config(steps, eval_every=2), tmp_path / f"fit{steps}").run(
+            progress=False)
+        counts.append(calls[0])
+    assert counts[0] == counts[1] > 2  # the film's windows, then the two passes
+
+
+def test_refinement_rasterizes_every_step(synthetic_dataset, tmp_path, monkeypatch):
+    calls = _count_rasterizations(monkeypatch)
+    ds = _declared(synthetic_dataset)
     cfg = fit_config(3, GeometryConfig(refine_cameras=True, test_pose_steps=4), eval_every=10)
     m = Fitter(ds, cfg, tmp_path / "fit").run(progress=False)
     # setup: 3 cameras (in 2 passes: train, held-out); each step: 2 train views;

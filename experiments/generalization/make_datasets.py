@@ -17,6 +17,7 @@ import argparse
 import shutil
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -68,13 +69,15 @@ def make_dataset(spec: SceneSpec, out: Path, log=print) -> dict:
                             "lights": [lt.to_json() for lt in job.lights],
                             "mask_path": f"masks/cam{c:03d}.exr"})
         (test if c in built.test_cameras else train).append(idx)
-    images = render_frames(mesh, maps, material, built.cameras, built.jobs, spec.spp, spec.seed)
+    film = spec.pixel_filter
+    cameras = [replace(c, pixel_filter=film) for c in built.cameras]
+    images = render_frames(mesh, maps, material, cameras, built.jobs, spec.spp, spec.seed)
     for fr, img in zip(frames_json, images, strict=True):
         write_exr(stage / fr["file_path"], img)
-    for c, mask in enumerate(render_masks(mesh, built.cameras, spec.spp, spec.seed)):
+    for c, mask in enumerate(render_masks(mesh, cameras, spec.spp, spec.seed)):
         write_exr(stage / f"masks/cam{c:03d}.exr", mask)
     probe = test[0] if test else 0
-    again = render_frames(mesh, maps, material, built.cameras, [built.jobs[probe]], spec.spp,
+    again = render_frames(mesh, maps, material, cameras, [built.jobs[probe]], spec.spp,
                           spec.seed + 1)[0]
     covered = images[probe].sum(-1) > 0
     noise_rms = float(np.sqrt(((again - images[probe]) ** 2)[covered].mean() / 2))
@@ -88,7 +91,8 @@ def make_dataset(spec: SceneSpec, out: Path, log=print) -> dict:
                      {"train": train, "test": test}, {k: f"gt/{k}.exr" for k in gt},
                      extra={"camera_angle_x": float(np.radians(cam0.fov_x_deg)),
                             "w": cam0.width, "h": cam0.height,
-                            "generator": f"experiments/generalization: {spec.name}"})
+                            "generator": f"experiments/generalization: {spec.name}",
+                            **({} if film.is_box else {"pixel_filter": film.to_json()})})
     info = {"scene": spec.name, "frames": len(built.jobs), "cameras": len(built.cameras),
             "train_frames": len(train), "test_frames": len(test),
             "vertices": int(mesh.positions.shape[0]), "faces": mesh.num_faces,

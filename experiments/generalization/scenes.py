@@ -23,6 +23,7 @@ from invrender.data.mitsuba_scene import RenderJob
 from invrender.scene.camera import Camera, look_at
 from invrender.scene.lights import DirectionalLight, Light, PointLight, RectangleLight
 from invrender.scene.mesh import Mesh, load_mesh, make_quad, save_obj
+from invrender.scene.pixel_filter import BOX, PixelFilter
 from invrender.shading.models import DEFAULT_MODEL, Material
 
 __all__ = ["SceneSpec", "SCENES", "CHECKS", "BuiltScene", "grid_mesh", "uv_sphere", "torus",
@@ -264,6 +265,8 @@ class SceneSpec:
         seed: seed of the procedural maps.
         spp: Mitsuba samples per pixel of the images (masks use the same).
         build: ``build(folder) -> BuiltScene`` (may write files such as an OBJ there).
+        pixel_filter: the film's filter of the images (``transforms.json``
+            ``"pixel_filter"`` where it is not the box).
     """
 
     name: str
@@ -276,6 +279,7 @@ class SceneSpec:
     seed: int
     spp: int
     build: Callable[[Path], BuiltScene] = field(repr=False)
+    pixel_filter: PixelFilter = BOX
 
 
 def _flash_rig(mesh: Mesh, cameras: list[Camera], fixed: PointLight, flash_intensity: float,
@@ -423,8 +427,10 @@ SCENES: dict[str, SceneSpec] = {s.name: s for s in [
 ]}
 
 #: Datasets outside the suite's table, for checking a change on data it was not chosen
-#: on (``make_datasets.py --scenes quad_sun_cm,vase_flash``; README, "The rate and the
-#: batches"): ``quad_sun_cm`` is where the batch rate's problem was found.
+#: on (``make_datasets.py --scenes quad_sun_cm,vase_flash,quad_flash_gaussian``; README,
+#: "The rate and the batches", "The pixel filter"): ``quad_sun_cm`` is where the batch
+#: rate's problem was found, ``quad_flash_gaussian`` is ``quad_flash`` through Mitsuba's
+#: default film filter.
 CHECKS: dict[str, SceneSpec] = {s.name: s for s in [
     SceneSpec("quad_sun_cm", "200-unit quad (centimetres) with 256x256 true maps; 10 "
               "cameras 192x288 at 22-65 deg; a directional light and two point lights, one "
@@ -436,4 +442,10 @@ CHECKS: dict[str, SceneSpec] = {s.name: s for s in [
               "a low light", "the waist is concave and shadowed; the caps are seen only at "
               "grazing angles; two lights in one frame", _lambert_ggx(0.35), 128, 0.025,
               (0.08, 0.5), 31, 64, _vase_flash),
+    SceneSpec("quad_flash_gaussian", "quad_flash's quad, maps, cameras and lights, rendered "
+              "through Mitsuba's default film filter (gaussian, stddev 0.5 pixel)",
+              "each pixel weighs the image plane over a radius of 2 pixels (the box: half a "
+              "pixel), so the flash's narrow highlights spread over several pixels",
+              _lambert_ggx(0.3), 128, 0.02, (0.05, 0.4), 11, 64, _quad_flash,
+              PixelFilter("gaussian")),
 ]}

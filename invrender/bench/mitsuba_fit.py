@@ -114,6 +114,7 @@ import torch.nn.functional as F
 from invrender.data import mitsuba_scene as ms
 from invrender.data.dataset import Dataset, read_dataset
 from invrender.errors import InvrenderError
+from invrender.fit.film import resolve_film
 from invrender.fit.losses import loss_scale, radiance_level
 from invrender.shading.models import DEFAULT_MODEL
 
@@ -533,6 +534,7 @@ def fit_dataset(dataset_dir: str | Path, out: str | Path, cfg: BaselineConfig,
                 lobe_mask: str | Path | None = None) -> dict:
     """Fit, write ``<out>/maps``, ``<out>/metrics.json`` (``_well`` on the masks); the metrics."""
     ds, out = read_dataset(dataset_dir), Path(out)
+    ds = resolve_film(ds, ds.load_mesh())[0]  # the film invrender's fit models too
     fit = MitsubaFit(ds, cfg)
     seconds = fit.run(log=log)
     t_eval = time.perf_counter()

@@ -13,6 +13,9 @@
                                            # "displaced" (the height as real geometry)
   "displacement": {"levels": 7, "faces": 32768, "height_scale": 0.1, "bias": 0.0},
                                            # "displaced" only: the rendered subdivision
+  "pixel_filter": "box",                   # the film's filter: "box" (the default),
+                                           # "tent" or "gaussian" ({"type": "gaussian",
+                                           # "stddev": 0.5} is Mitsuba's default film)
   "lights": [{"type": "point", "position": [x, y, z], "intensity": [r, g, b]}],
   "split": {"train": [0, 1, ...], "test": [...]},
   "maps": {"albedo": "gt/albedo.exr", ...},          # optional true maps
@@ -31,6 +34,12 @@ it when it refines the geometry or the cameras.
 viewer model the relief with the height and normal maps on it. With ``"displaced"``
 the images (and masks) are of the displaced surface, ``p + N · (s · h(uv) − bias)`` on
 the base mesh subdivided ``levels`` times (:func:`invrender.mapping.displace.displaced_mesh`).
+
+``pixel_filter`` (top level or per frame, like the intrinsics) names the reconstruction
+filter of the renderer's film (:mod:`invrender.scene.pixel_filter`), kept as each frame's
+``Camera.pixel_filter``: the fit places its samples for it. Mitsuba's own default film
+filter is ``gaussian``; where a dataset does not say, every camera gets ``box`` and the
+fit reads the filter from the silhouettes (:mod:`invrender.fit.film`).
 
 An optional ``render_info.json`` beside ``transforms.json`` (``invrender render`` writes
 one) may give ``"noise_rms"``: the images' Monte Carlo noise, the RMS over covered pixels
@@ -56,6 +65,7 @@ from invrender.scene.camera import Camera
 from invrender.scene.lights import Light, light_from_json
 from invrender.scene.maps import MAP_NAMES, MaterialMaps, decode_normal
 from invrender.scene.mesh import Mesh, load_mesh
+from invrender.scene.pixel_filter import pixel_filter_from_json
 from invrender.shading.models import Material
 
 FORMAT = "invrender-dataset/1"
@@ -89,6 +99,7 @@ class Dataset:
     surface: str = "normal_map"
     displacement: dict | None = None
     flat: bool = False  # it declares height_scale 0: a surface without relief
+    film_declared: bool = False  # it gives "pixel_filter" (top level or on a frame)
 
     def load_mesh(self) -> Mesh:
         return load_mesh(self.mesh_path)
@@ -201,7 +212,8 @@ class Dataset:
                             normal=decode_normal(m["normal"][..., :3]))
 
 
-_INTRINSICS = ("camera_angle_x", "camera_angle_y", "fl_x", "fl_y", "cx", "cy", "w", "h")
+_INTRINSICS = ("camera_angle_x", "camera_angle_y", "fl_x", "fl_y", "cx", "cy", "w", "h",
+               "pixel_filter")
 
 
 def _intrinsics(d: dict, base: dict, where: str) -> dict:
@@ -227,7 +239,8 @@ def _intrinsics(d: dict, base: dict, where: str) -> dict:
         raise InvrenderError(f"{where}: no focal length; add 'camera_angle_x' or 'fl_x'")
     cx = checks.number(merged.get("cx", w / 2), f"{where}: 'cx'")
     cy = checks.number(merged.get("cy", h / 2), f"{where}: 'cy'")
-    return {"w": w, "h": h, "fx": fx, "fy": fy, "cx": cx, "cy": cy}
+    film = pixel_filter_from_json(merged.get("pixel_filter", "box"), f"{where}: 'pixel_filter'")
+    return {"w": w, "h": h, "fx": fx, "fy": fy, "cx": cx, "cy": cy, "film": film}
 
 
 def _light(d: Any, where: str) -> Light:
@@ -269,7 +282,8 @@ def _frame(fr: Any, index: int, base: dict, top_lights: list[Light], root: Path,
         raise InvrenderError(f"{fw}: needs 'file_path' and 'transform_matrix'")
     m = _camera_to_world(fr["transform_matrix"], fw)
     intr = _intrinsics(fr, base, fw)
-    cam = Camera(m, intr["w"], intr["h"], intr["fx"], intr["fy"], intr["cx"], intr["cy"])
+    cam = Camera(m, intr["w"], intr["h"], intr["fx"], intr["fy"], intr["cx"], intr["cy"],
+                 intr["film"])
     lights = _lights(fr["lights"], f"{fw} lights") if "lights" in fr else top_lights
     if not lights:
         raise InvrenderError(f"{fw}: no lights; add a top-level or per-frame 'lights' list")
@@ -350,8 +364,10 @@ def read_dataset(root: str | Path, *, allow_outside: bool = False) -> Dataset:
                              f"{checks.short(displacement)}")
     height_scale = checks.number(d.get("height_scale", 0.0), f"{where}: 'height_scale'", 0.0)
     flat = "height_scale" in d and height_scale == 0.0
+    film_declared = "pixel_filter" in d or any(
+        isinstance(fr, dict) and "pixel_filter" in fr for fr in d["frames"])
     return Dataset(root, frames, mesh_path, material, height_scale, split, maps, surface,
-                   displacement, flat)
+                   displacement, flat, film_declared)
 
 
 def write_transforms(root: str | Path, frames: list[dict], mesh: str, material: Material,

@@ -180,7 +180,8 @@ def scene_points(mesh: Mesh, lights: Sequence[Light] = ()) -> np.ndarray:
 
 def sensor_dict(mi, camera: Camera, spp: int, seed: int = 0, alpha: bool = False, *,
                 points: np.ndarray) -> dict:
-    """A Mitsuba ``perspective`` sensor with a box pixel filter (an RGBA film with
+    """A Mitsuba ``perspective`` sensor with the camera's ``pixel_filter`` as its film's
+    filter (:mod:`invrender.scene.pixel_filter`; an RGBA film with
     ``alpha``: the fourth channel is the covered fraction of each pixel), its near and
     far clip planes fitted to the world ``points [N, 3]`` it must see (:func:`scene_points`;
     :func:`~invrender.scene.camera.points_clip_range`), so a scene in millimetres or in
@@ -192,7 +193,8 @@ def sensor_dict(mi, camera: Camera, spp: int, seed: int = 0, alpha: bool = False
          "near_clip": near, "far_clip": far,
          "to_world": mi.ScalarTransform4f(mitsuba_to_world(camera).tolist()),
          "film": {"type": "hdrfilm", "width": camera.width, "height": camera.height,
-                  "rfilter": {"type": "box"}, "pixel_format": "rgba" if alpha else "rgb"},
+                  "rfilter": camera.pixel_filter.mitsuba_dict(),
+                  "pixel_format": "rgba" if alpha else "rgb"},
          "sampler": {"type": "stratified", "sample_count": spp, "seed": seed}}
     ox = (camera.cx - camera.width / 2) / camera.width
     oy = (camera.cy - camera.height / 2) / camera.height
@@ -287,7 +289,8 @@ def render_frames(mesh: Mesh, maps: MaterialMaps | dict, material: Material,
                   cameras: Sequence[Camera],
                   jobs: Sequence[RenderJob], spp: int, seed: int = 0,
                   progress=None) -> list[np.ndarray]:
-    """Render frames with the ``direct`` integrator, one light at a time.
+    """Render frames with the ``direct`` integrator, one light at a time, each camera
+    through a film with its ``pixel_filter``.
 
     Mitsuba's ``direct`` integrator picks one emitter at random per sample, so each
     light is rendered alone and the images of a frame's lights are summed.
@@ -333,7 +336,7 @@ def render_frames(mesh: Mesh, maps: MaterialMaps | dict, material: Material,
 def render_masks(mesh: Mesh, cameras: Sequence[Camera], spp: int, seed: int = 0
                  ) -> list[np.ndarray]:
     """Silhouettes: per camera ``[H, W]`` float32, the fraction of each pixel the mesh
-    covers (the alpha of an RGBA film with the box filter, ``spp`` samples)."""
+    covers (the alpha of an RGBA film with the camera's pixel filter, ``spp`` samples)."""
     mi = load_mitsuba()
     scene = mi.load_dict({"type": "scene", "integrator": {"type": "direct"},
                           "shape": mitsuba_mesh(mi, mesh, {"type": "diffuse"})})

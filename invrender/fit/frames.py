@@ -31,7 +31,8 @@ __all__ = ["FrameSet", "RasterizedFrames", "group_by_camera", "rasterize_frames"
 
 def _camera_key(cam) -> tuple:
     return (tuple(np.round(cam.camera_to_world, 9).ravel()), cam.width, cam.height,
-            round(cam.fl_x, 6), round(cam.fl_y, 6), round(cam.cx, 6), round(cam.cy, 6))
+            round(cam.fl_x, 6), round(cam.fl_y, 6), round(cam.cx, 6), round(cam.cy, 6),
+            cam.pixel_filter)
 
 
 @dataclass(frozen=True)

@@ -29,6 +29,7 @@ from invrender.config import FitConfig
 from invrender.data.dataset import Dataset
 from invrender.errors import InvrenderError, first_line
 from invrender.fit.adam import Adam
+from invrender.fit.film import resolve_film
 from invrender.fit.forward import (
     PixelBatch,
     dark_lights,
@@ -98,14 +99,15 @@ class Fitter:
     def __init__(self, dataset: Dataset, cfg: FitConfig, out_dir: Path,
                  resolution: tuple[int, int] | None = None):
         self.t_start = time.perf_counter()
-        self.dataset, self.cfg, self.out_dir = dataset, cfg, Path(out_dir)
+        self.cfg, self.out_dir = cfg, Path(out_dir)
         self.device = resolve_device(cfg.device)
         self.material, self.spec = dataset.material, dataset.material.spec
         mesh_cpu = dataset.load_mesh()
         dataset.check_height_scale(mesh_cpu)
+        self.dataset, self.film = resolve_film(dataset, mesh_cpu)  # the images' film filter
+        dataset = self.dataset
         self.mesh = mesh_cpu.to(self.device)
-        names = [p.name for p in self.spec.params] + ["height", "normal"]
-        true = dataset.load_maps(names)
+        true = dataset.load_maps([p.name for p in self.spec.params] + ["height", "normal"])
         self.true = None if true is None else {k: v.to(self.device) for k, v in true.items()}
         settings = cfg.render
         self.occlusion = occluder_for(mesh_cpu, settings.shadows)
@@ -144,16 +146,14 @@ class Fitter:
         self.lr = cfg.optim.lr * batch_rate_scale(self.batch_pixels, len(self.batches),
                                                   cfg.optim.lr_reference_pixels)
         self.kernel: Kernel | None = None  # the steps' shading kernel (run()); None: native
-        self.compile_plan = ""  # set by run(): "compiled" or why not
+        self.compile_plan, self.stop_reason = "", ""  # set by run() (compiled or why not)
         self.hold = LobeHold()
         self.compiled_from_step: int | None = None
-        self.step, self.planned_steps = 0, 0
+        self.step, self.planned_steps, self.elapsed = 0, 0, 0.0
         self.anneal: Anneal | None = None  # started by a plateau at a high rate
-        self.elapsed = 0.0
         self.setup_seconds = time.perf_counter() - self.t_start
         self.curve_rows: list[dict] = []
         self.losses: list[float] = []
-        self.stop_reason = ""
 
     # -- set-up ---------------------------------------------------------------------
     def _resolution(self, given: tuple[int, int] | None, batch) -> tuple[int, int]:

@@ -109,6 +109,11 @@ def fit_plan(fitter: Any) -> list[PlanEntry]:
         "render.shadows is off" if shadows == "off" else
         "the mesh cannot shadow itself (planar or convex): no shadow rays")))
     entries.append(loss_entry(f))
+    film, s = f.film.pixel_filter, cfg.render.supersample
+    spots = ", ".join(f"({dx:+.3f}, {dy:+.3f})" for dx, dy in film.pattern(s))
+    entries.append(PlanEntry("pixel_filter", not film.is_box, (
+        f"{f.film.reason}; {s * s} samples a pixel at {spots} pixel from its centre"
+        if not film.is_box else f"{f.film.reason}; the {s} x {s} stratified grid")))
     pixels, lr = f.batch_pixels, cfg.optim.lr
     entries.append(PlanEntry("rate_for_batches", f.lr < lr, (
         f"lr {f.lr:.3g} = {lr:g} x sqrt({pixels:.3g} / {cfg.optim.lr_reference_pixels:g}): "

@@ -2,16 +2,18 @@
 
 Built from :func:`~invrender.ops.raster.rasterize` and
 :func:`~invrender.ops.raster.interpolate` at ``s × s`` stratified samples per pixel
-(``s = supersample``, the pixel centres of the camera scaled by ``s``); only samples
-that land on the mesh are stored, so every later stage costs in proportion to the
-covered area. Tensors live on the mesh's device, in the dtype of its positions (or of
-``positions`` when given).
+(``s = supersample``, the pixel centres of the camera scaled by ``s``), or, for a
+camera whose film has a wider pixel filter (``Camera.pixel_filter``), at the ``s²``
+offsets of :meth:`~invrender.scene.pixel_filter.PixelFilter.pattern` (one rasterization
+per offset, each of the camera's own size); only samples that land on the mesh are stored,
+so every later stage costs in proportion to the covered area. Tensors live on the
+mesh's device, in the dtype of its positions (or of ``positions`` when given).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -22,7 +24,8 @@ from invrender.scene.camera import Camera, clip_range
 from invrender.scene.mesh import Mesh, face_normals
 from invrender.shading.brdf import safe_normalize
 
-__all__ = ["GBuffer", "build_gbuffer", "build_gbuffers", "fitted_world_to_clip", "resolve"]
+__all__ = ["GBuffer", "build_gbuffer", "build_gbuffers", "fitted_world_to_clip",
+           "pixel_coverage", "resolve"]
 
 _VIEWS_PER_PASS = 8  # views rasterized together (bounds the full-image buffers' memory)
 
@@ -43,7 +46,9 @@ class GBuffer:
         coverage: ``[H·W]`` fraction of each pixel's samples on the mesh.
         height, width: the image size; supersample: ``s``.
         sample: ``[N]`` int64 sub-pixel sample ``row · W·s + col`` of the ``s``-times
-            larger grid (which samples of two G-buffers of one camera coincide).
+            larger grid (which samples of two G-buffers of one camera coincide); with a
+            wider pixel filter, sample ``(ky, kx)`` of pixel ``(r, c)`` is ``(r·s + ky) ·
+            W·s + c·s + kx``, the sorted order.
     """
 
     pixel: torch.Tensor
@@ -185,6 +190,8 @@ def build_gbuffer(mesh: Mesh, camera: Camera, supersample: int = 2, *,
            if world_to_camera is None else world_to_camera.to(torch.float64))
     pos_h = torch.cat([pos.double(), torch.ones(len(pos), 1, dtype=torch.float64,
                                                 device=pos.device)], 1)
+    if not camera.pixel_filter.is_box:
+        return _filtered([camera], supersample, mesh, pos, nrm, pos_h, [w2c])[0]
     big = camera.scaled(supersample)
     rast = rasterize(_clip(camera, supersample, pos_h, w2c)[None], mesh.faces,
                      (big.height, big.width))
@@ -193,8 +200,9 @@ def build_gbuffer(mesh: Mesh, camera: Camera, supersample: int = 2, *,
 
 def build_gbuffers(mesh: Mesh, cameras: Sequence[Camera], supersample: int = 2
                    ) -> list[GBuffer]:
-    """:func:`build_gbuffer` of several cameras, those of one image size rasterized in
-    one pass (the rasterizer bins every view's triangles together)."""
+    """:func:`build_gbuffer` of several cameras, those of one image size (and pixel
+    filter) rasterized in one pass (the rasterizer bins every view's triangles
+    together)."""
     if supersample < 1:
         raise ValueError(f"supersample must be >= 1, got {supersample}")
     pos, nrm = mesh.positions, mesh.normals.to(mesh.positions.dtype)
@@ -204,19 +212,84 @@ def build_gbuffers(mesh: Mesh, cameras: Sequence[Camera], supersample: int = 2
     w2cs = [torch.as_tensor(c.world_to_camera(), dtype=torch.float64, device=dev)
             for c in cameras]
     out: list[GBuffer | None] = [None] * len(cameras)
+    by_filter: dict = {}
+    for k, c in enumerate(cameras):
+        by_filter.setdefault(c.pixel_filter, []).append(k)
+    for film, ks in by_filter.items():
+        make = _rasterized if film.is_box else _filtered
+        views = make([cameras[k] for k in ks], supersample, mesh, pos, nrm, pos_h,
+                     [w2cs[k] for k in ks])
+        for k, gb in zip(ks, views, strict=True):
+            out[k] = gb
+    return out
+
+
+def _rasterized(cameras: list[Camera], s: int, mesh: Mesh, pos: torch.Tensor,
+                nrm: torch.Tensor, pos_h: torch.Tensor, w2cs: list[torch.Tensor]
+                ) -> list[GBuffer]:
+    """The views' G-buffers on their ``s``-times grids, by image size and in passes of
+    at most ``_VIEWS_PER_PASS`` views."""
+    out: list[GBuffer | None] = [None] * len(cameras)
     by_size: dict[tuple[int, int], list[int]] = {}
     for k, c in enumerate(cameras):
         by_size.setdefault((c.height, c.width), []).append(k)
     for (h, w), ks in by_size.items():
         for start in range(0, len(ks), _VIEWS_PER_PASS):
             chunk = ks[start:start + _VIEWS_PER_PASS]
-            clip = torch.stack([_clip(cameras[k], supersample, pos_h, w2cs[k]) for k in chunk])
-            rast = rasterize(clip, mesh.faces, (h * supersample, w * supersample))
+            clip = torch.stack([_clip(cameras[k], s, pos_h, w2cs[k]) for k in chunk])
+            rast = rasterize(clip, mesh.faces, (h * s, w * s))
             for b, k in enumerate(chunk):
                 one = Rasterization(rast.tri_id[b:b + 1], rast.bary[b:b + 1],
                                     rast.depth[b:b + 1], rast.bary_grad[b:b + 1])
-                out[k] = _gbuffer(mesh, one, cameras[k], supersample, pos, nrm, w2cs[k])
+                out[k] = _gbuffer(mesh, one, cameras[k], s, pos, nrm, w2cs[k])
     return out
+
+
+def _filtered(cameras: list[Camera], s: int, mesh: Mesh, pos: torch.Tensor,
+              nrm: torch.Tensor, pos_h: torch.Tensor, w2cs: list[torch.Tensor]
+              ) -> list[GBuffer]:
+    """The views' G-buffers (of cameras with one pixel filter) with sample ``k`` of each
+    pixel at the filter's offset ``pattern(s)[k]``: one rasterization per offset of the
+    cameras with their principal points moved by ``−(dx, dy)``, interleaved into the
+    ``s``-times grid's sample numbers (``k`` as the stratum ``(k // s, k % s)``)."""
+    parts: list[list[GBuffer]] = [[] for _ in cameras]
+    for dx, dy in cameras[0].pixel_filter.pattern(s):
+        moved = [replace(c, cx=c.cx - float(dx), cy=c.cy - float(dy)) for c in cameras]
+        for k, gb in enumerate(_rasterized(moved, 1, mesh, pos, nrm, pos_h, w2cs)):
+            parts[k].append(gb)
+    return [_interleaved(views, cam, s) for views, cam in zip(parts, cameras, strict=True)]
+
+
+def _interleaved(parts: list[GBuffer], camera: Camera, s: int) -> GBuffer:
+    """One G-buffer of ``s²`` one-sample-per-pixel ``parts`` (offset ``(ky, kx)`` at
+    ``parts[ky · s + kx]``), its samples in the order of their numbers."""
+    width = camera.width
+    sample = torch.cat([(gb.pixel // width * s + k // s) * (width * s)
+                        + gb.pixel % width * s + k % s for k, gb in enumerate(parts)])
+    order = torch.argsort(sample)
+
+    def cat(get):
+        return torch.cat([get(gb) for gb in parts])[order]
+
+    frame = SurfaceFrame(cat(lambda g: g.frame.normal), cat(lambda g: g.frame.tangent),
+                         cat(lambda g: g.frame.bitangent))
+    coverage = torch.stack([gb.coverage for gb in parts]).sum(0) / (s * s)
+    return GBuffer(cat(lambda g: g.pixel), cat(lambda g: g.face), cat(lambda g: g.bary),
+                   cat(lambda g: g.uv), cat(lambda g: g.uv_grad) / s,
+                   cat(lambda g: g.position), cat(lambda g: g.view_dir), frame,
+                   cat(lambda g: g.face_normal), coverage, camera.height, width, s,
+                   sample[order])
+
+
+def pixel_coverage(mesh: Mesh, camera: Camera, supersample: int) -> torch.Tensor:
+    """``[H, W]`` the fraction of each pixel's ``supersample²`` stratified samples that
+    land on ``mesh`` (the rasterizer's coverage alone: nothing interpolated)."""
+    pos_h = torch.cat([mesh.positions.double(), torch.ones(len(mesh.positions), 1,
+                       dtype=torch.float64, device=mesh.positions.device)], 1)
+    w2c = torch.as_tensor(camera.world_to_camera(), dtype=torch.float64, device=pos_h.device)
+    s, h, w = supersample, camera.height, camera.width
+    hit = rasterize(_clip(camera, s, pos_h, w2c)[None], mesh.faces, (h * s, w * s)).mask[0]
+    return hit.view(h, s, w, s).double().mean((1, 3))
 
 
 def resolve(values: torch.Tensor, pixel: torch.Tensor, weight: float | torch.Tensor,

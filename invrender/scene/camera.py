@@ -12,6 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from invrender.scene.pixel_filter import BOX, PixelFilter
+
 
 @dataclass
 class Camera:
@@ -22,6 +24,8 @@ class Camera:
         width, height: image size in pixels.
         fl_x, fl_y: focal lengths in pixels.
         cx, cy: principal point in pixels (``width/2, height/2`` when centred).
+        pixel_filter: the film's reconstruction filter the sensor's images are made with
+            (:mod:`invrender.scene.pixel_filter`; Mitsuba's film belongs to its sensor).
     """
 
     camera_to_world: np.ndarray
@@ -31,6 +35,7 @@ class Camera:
     fl_y: float
     cx: float
     cy: float
+    pixel_filter: PixelFilter = BOX
 
     @staticmethod
     def from_fov(camera_to_world, width: int, height: int, fov_x_deg: float) -> Camera:
@@ -72,7 +77,7 @@ class Camera:
         """The same camera with an image ``factor`` times larger in each axis."""
         return Camera(self.camera_to_world.copy(), self.width * factor, self.height * factor,
                       self.fl_x * factor, self.fl_y * factor, self.cx * factor,
-                      self.cy * factor)
+                      self.cy * factor, self.pixel_filter)
 
 
 def clip_range(nearest: float, farthest: float) -> tuple[float, float]:
