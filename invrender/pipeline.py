@@ -167,7 +167,8 @@ def render_stage(cfg: Config, out: Path, log=print) -> dict:
                      {"train": train, "test": test},
                      {k: f"gt/{k}.exr" for k in gt},
                      extra={"camera_angle_x": float(np.radians(cam0.fov_x_deg)),
-                            "w": cam0.width, "h": cam0.height, **surface_keys})
+                            "w": cam0.width, "h": cam0.height,
+                            "pixel_filter": cam0.pixel_filter.to_json(), **surface_keys})
     info = {"frames": len(jobs), "cameras": len(cameras), "lights": len(lights),
             "spp": rc.spp, "mitsuba_variant": choose_variant(), **surface_keys,
             "noise_rms": noise_rms, "noise_psnr_db": float(-10 * np.log10(max(

@@ -92,7 +92,7 @@ def make_dataset(spec: SceneSpec, out: Path, log=print) -> dict:
                      extra={"camera_angle_x": float(np.radians(cam0.fov_x_deg)),
                             "w": cam0.width, "h": cam0.height,
                             "generator": f"experiments/generalization: {spec.name}",
-                            **({} if film.is_box else {"pixel_filter": film.to_json()})})
+                            "pixel_filter": film.to_json()})
     info = {"scene": spec.name, "frames": len(built.jobs), "cameras": len(built.cameras),
             "train_frames": len(train), "test_frames": len(test),
             "vertices": int(mesh.positions.shape[0]), "faces": mesh.num_faces,

@@ -95,16 +95,18 @@ def _camera_rims(dataset: Dataset, mesh: Mesh, fids: list[int]
 def resolve_film(dataset: Dataset, mesh: Mesh) -> tuple[Dataset, FilmChoice]:
     """The dataset with its cameras' film filter, declared or read from the silhouettes
     (module docstring), and the choice with its reason."""
-    declared = dataset.film_declared
-    film = dataset.frames[dataset.split["train"][0]].camera.pixel_filter
-    if declared:
+    train = dataset.split["train"]
+    if not train:  # the fit says what is wrong with that
+        return dataset, FilmChoice(BOX, "box (the format's default): no train frames")
+    film = dataset.frames[train[0]].camera.pixel_filter
+    if dataset.film_declared:
         return dataset, FilmChoice(film, f"declared by the dataset: {film.to_json()}")
     if dataset.surface != "normal_map":
         return dataset, FilmChoice(BOX, "box (the format's default): the images show a "
                                    "displaced surface, whose silhouette is not the mesh's")
     from invrender.fit.frames import group_by_camera
 
-    groups = group_by_camera(dataset, dataset.split["train"])
+    groups = group_by_camera(dataset, train)
     order = np.linspace(0, len(groups) - 1, min(_CAMERAS, len(groups))).round().astype(int)
     parts: list[tuple] = []
     for k in order:  # spread over the cameras, until enough lit rim pixels are read
