@@ -262,18 +262,24 @@ def _rendered_dataset(root, film: PixelFilter, declare: bool, background: float 
 
 
 @pytest.mark.mitsuba
-@pytest.mark.parametrize("film", [BOX, GAUSS, PixelFilter("tent")])
-def test_the_film_is_read_from_the_silhouettes(tmp_path, film):
+@pytest.mark.parametrize("film, widths", [
+    (BOX, None), (GAUSS, (0.5,)), (PixelFilter("gaussian", stddev=0.3), (0.25, 0.3, 0.35)),
+    (PixelFilter("gaussian", stddev=0.8), (0.7, 0.8, 1.0)),
+    (PixelFilter("tent"), (0.35, 0.4, 0.45))])  # a tent of radius 1: variance 1/6
+def test_the_film_is_read_from_the_silhouettes(tmp_path, film, widths):
     from invrender.fit.film import resolve_film
 
     ds, mesh = _rendered_dataset(tmp_path / "ds", film, declare=False)
     assert not ds.film_declared
     resolved, choice = resolve_film(ds, mesh)
     assert choice.rim_pixels >= 40
-    expected = BOX if film.is_box else GAUSS  # a tent is nearer the Gaussian than the box
-    assert choice.pixel_filter == expected, choice.reason
-    assert {fr.camera.pixel_filter for fr in resolved.frames} == {expected}
-    assert (choice.spilled < 0.2) if film.is_box else (choice.spilled > 0.8)
+    got = choice.pixel_filter
+    if widths is None:
+        assert got == BOX and choice.spilled < 0.2, choice.reason
+    else:
+        assert got.kind == "gaussian" and got.stddev in widths, choice.reason
+        assert choice.spilled > 0.8
+    assert {fr.camera.pixel_filter for fr in resolved.frames} == {got}
 
 
 @pytest.mark.mitsuba
@@ -287,3 +293,25 @@ def test_a_declared_film_or_a_lit_background_is_not_read(tmp_path):
     resolved, choice = resolve_film(ds, mesh)
     assert choice.pixel_filter == BOX and "background is not black" in choice.reason
     assert resolved is ds
+
+
+def test_the_predicted_rim_of_a_straight_edge():
+    """An edge on a pixel boundary: the empty pixel beside it gets the Gaussian's tail
+    beyond ½ pixel, its covered neighbour the rest (ratio (1 − Φ(1)) / Φ(1) for σ = ½,
+    the cut at 2 pixels aside); the box predicts nothing."""
+    from invrender.fit.film import _SUPERSAMPLE, _spill
+
+    h, w, S = 12, 12, _SUPERSAMPLE
+    hits = torch.zeros(h * S, w * S, dtype=torch.bool)
+    hits[:, : 6 * S] = True  # columns 0-5 covered, 6-11 empty
+    cov = hits.view(h, S, w, S).double().mean((1, 3))
+    inner = (cov >= 1).double()
+    rim = torch.zeros(h, w, dtype=torch.bool)
+    rim[4:8, 6] = True
+    phi = 0.5 * (1 + math.erf(1 / math.sqrt(2)))
+    # only column 5 of the 3 x 3 neighbours is covered: its share is Φ(1)
+    got = _spill(hits, rim, inner, GAUSS)
+    assert np.allclose(got, (1 - phi) / phi, rtol=0.02)
+    assert np.allclose(_spill(hits, rim, inner, BOX), 0.0)
+    wide = _spill(hits, rim, inner, PixelFilter("gaussian", stddev=0.8))
+    assert np.all(wide > got)

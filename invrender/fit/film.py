@@ -5,12 +5,22 @@ keeps each sample in its own pixel. The two tell themselves apart at the silhoue
 box-filtered pixel that the mesh does not reach holds the background, while the Gaussian
 spreads the lit pixel beside it over it (an empty pixel whose centre lies ½–1 pixel from
 the edge gets 2–16 % of its neighbour's radiance). :func:`resolve_film` rasterizes a few
-train cameras' coverage at ``8 × 8`` samples per pixel in a few windows around their
+train cameras' coverage at ``8 × 8`` samples per pixel in windows around their
 silhouettes (so a pixel counted empty is at most 1/64 covered; up to 4 cameras, until
-200 lit rim pixels are read), takes their
-empty pixels beside a fully covered, lit one ("rim" pixels), and calls the film Gaussian
-where most of them hold more than :data:`RIM_SPILL` of their neighbour's radiance. It
-keeps the box, as the dataset format says, where there is nothing to read: a background
+200 lit rim pixels are read), takes their empty pixels beside a fully covered, lit one
+("rim" pixels), and calls the film Gaussian where most of them hold more than
+:data:`RIM_SPILL` of their neighbour's radiance.
+
+The Gaussian's width is then the one of :data:`_STDDEVS` whose predicted rim (the share
+of each rim pixel's filter weight on the mesh, over its covered neighbours' share, from
+the same 8 × 8 samples) is nearest the images' (median absolute difference). Mitsuba's
+default 0.5 stays unless another width halves that error (:data:`_CLEARLY`): a curved
+silhouette darkens toward its edge (the light and the view graze it), which the uniform
+radiance of the prediction does not, and reads a little narrow (``sphere_flash`` through
+σ = 0.5: 0.4, at 0.69 times 0.5's error). Mitsuba's Gaussian at σ = 0.3 and 0.8 read as
+0.3 and 0.8; a tent of radius 1 or 1.5 as the Gaussian of about its variance, 0.4 and 0.6.
+
+The box stays, as the dataset format says, where there is nothing to read: a background
 that is not black, too few rim pixels, or images of a displaced surface (their
 silhouette is not the base mesh's). A dataset that declares ``pixel_filter`` (top level
 or on any frame) is taken at its word.
@@ -25,7 +35,7 @@ import torch
 import torch.nn.functional as F
 
 from invrender.data.dataset import Dataset
-from invrender.render.gbuffer import pixel_coverage
+from invrender.render.gbuffer import pixel_coverage, sample_hits
 from invrender.scene.mesh import Mesh
 from invrender.scene.pixel_filter import BOX, PixelFilter
 
@@ -40,6 +50,9 @@ _ENOUGH_RIM = 200  # lit rim pixels after which no further camera is read
 _CAMERAS = 4  # train cameras read at most
 _SUPERSAMPLE = 8  # samples per pixel and axis of the rim's coverage
 _WINDOWS, _WINDOW = 6, 32  # windows per camera around the silhouette, their size (pixels)
+#: The Gaussian's widths (pixels) the rim is matched against; 0.5 is Mitsuba's default.
+_STDDEVS = (0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.6, 0.7, 0.8, 1.0, 1.2)
+_CLEARLY = 0.5  # another width replaces 0.5 where its median error is below this share
 _LIT = 0.05  # a neighbour counts as lit above this fraction of the images' level
 _BLACK = 1e-3  # the background counts as black below this fraction of the level
 
@@ -64,32 +77,74 @@ def _pool(x: torch.Tensor, k: int) -> torch.Tensor:
     return F.max_pool2d(x[None, None], k, 1, k // 2)[0, 0]
 
 
-def _camera_rims(dataset: Dataset, mesh: Mesh, fids: list[int]
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """For one camera's frames: (rim values, their lit neighbours' values, far background
-    values, the covered pixels' mean), each frame's channels summed. The rim is read in
-    windows of the image around its silhouette, rasterized at 8 × 8 samples per pixel."""
+def _around(x: torch.Tensor) -> torch.Tensor:
+    """``[h, w]`` the sum over each pixel's 3 × 3 neighbourhood."""
+    ones = torch.ones(1, 1, 3, 3, dtype=x.dtype, device=x.device)
+    return F.conv2d(x[None, None], ones, padding=1)[0, 0]
+
+
+def _spill(hits: torch.Tensor, rim: torch.Tensor, inner: torch.Tensor, film: PixelFilter
+           ) -> np.ndarray:
+    """At the ``rim`` pixels (``[h, w]`` bool), what a film with ``film`` predicts for
+    the rim's value over its mean fully covered (``inner``) neighbour's, for a uniform
+    radiance on the mesh, from the ``[h·S, w·S]`` sample hits (``S = _SUPERSAMPLE``). The
+    neighbours near the edge lose some of their own weight too, which the ratio keeps.
+    The separable filter runs along each axis in turn."""
+    S = _SUPERSAMPLE
+    reach = int(np.ceil(film.support - 0.5))
+    t = (np.arange(-reach * S, (reach + 1) * S) + 0.5) / S - 0.5  # from the pixel's centre
+    k = torch.from_numpy(film.weight(t) / film.weight(t).sum()).float().view(1, 1, -1).to(
+        hits.device)
+    x = F.conv1d(hits.float()[:, None], k, stride=S, padding=reach * S)  # [h·S, 1, w]
+    x = F.conv1d(x[:, 0].T.contiguous()[:, None], k, stride=S, padding=reach * S)  # [w, 1, h]
+    value = x[:, 0].T.double()
+    return (value / (_around(value * inner) / _around(inner).clamp(min=1)).clamp(
+        min=1e-12))[rim].numpy()
+
+
+def _camera_rims(dataset: Dataset, mesh: Mesh, fids: list[int]) -> dict:
+    """For one camera's frames, each frame's channels summed: the rim pixels' values
+    (``rim``), their brightest and their mean fully covered neighbour (``neighbour``,
+    ``mean``), per window its sample hits and rim (``windows``, for :func:`_spill`), the
+    far background's values (``far``) and the covered pixels' mean (``level``). The rim is
+    read in windows of the image around its silhouette, rasterized at 8 × 8 samples per
+    pixel."""
     cam = dataset.frames[fids[0]].camera
     img = torch.from_numpy(sum(dataset.load_image(i).astype(np.float64) for i in fids)).sum(-1)
     coarse = pixel_coverage(mesh, cam, 2)
     far = (coarse <= 0) & (_pool((coarse > 0).double(), 7) == 0)
     level = float(img[coarse > 0].mean()) if bool((coarse > 0).any()) else 0.0
     edge = torch.nonzero((coarse > 0) & (coarse < 1))
-    rims, neighbours = [], []
+    out: dict[str, list] = {"rim": [], "neighbour": [], "mean": [], "windows": []}
     for k in np.linspace(0, len(edge) - 1, min(_WINDOWS, len(edge))).round().astype(int):
         h, w = min(_WINDOW, cam.height), min(_WINDOW, cam.width)
         r0 = int(min(max(int(edge[k, 0]) - h // 2, 0), cam.height - h))
         c0 = int(min(max(int(edge[k, 1]) - w // 2, 0), cam.width - w))
         window = replace(cam, width=w, height=h, cx=cam.cx - c0, cy=cam.cy - r0)
-        cov = pixel_coverage(mesh, window, _SUPERSAMPLE)
+        hits = sample_hits(mesh, window, _SUPERSAMPLE)
+        cov = hits.view(h, _SUPERSAMPLE, w, _SUPERSAMPLE).double().mean((1, 3))
         sub = img[r0:r0 + h, c0:c0 + w]
         inner = (cov >= 1.0 - 1e-9).double()
         rim = (cov <= 0) & (_pool(inner, 3) > 0)
-        rims.append(sub[rim].numpy())
-        neighbours.append(_pool(sub * inner, 3)[rim].numpy())
-    empty = [np.zeros(0)]
-    return (np.concatenate(rims or empty), np.concatenate(neighbours or empty),
-            img[far].numpy(), level)
+        out["rim"].append(sub[rim].numpy())
+        out["neighbour"].append(_pool(sub * inner, 3)[rim].numpy())
+        out["mean"].append((_around(sub * inner) / _around(inner).clamp(min=1))[rim].numpy())
+        out["windows"].append((hits, rim, inner))
+    cat = {k: np.concatenate(out[k]) if out[k] else np.zeros(0)
+           for k in ("rim", "neighbour", "mean")}
+    return {**cat, "windows": out["windows"], "far": img[far].numpy(), "level": level}
+
+
+def _stddev(observed: np.ndarray, predicted: np.ndarray) -> tuple[float, float, float]:
+    """``(stddev, its median error, Mitsuba's default's)``: the candidate width whose
+    predicted spill is nearest the observed (median absolute difference), Mitsuba's
+    default 0.5 unless another is clearly nearer (:data:`_CLEARLY`)."""
+    errors = np.median(np.abs(predicted - observed[None]), axis=1)
+    default = _STDDEVS.index(0.5)
+    best = int(np.argmin(errors))
+    if errors[best] >= _CLEARLY * errors[default]:
+        best = default
+    return _STDDEVS[best], float(errors[best]), float(errors[default])
 
 
 def resolve_film(dataset: Dataset, mesh: Mesh) -> tuple[Dataset, FilmChoice]:
@@ -108,13 +163,13 @@ def resolve_film(dataset: Dataset, mesh: Mesh) -> tuple[Dataset, FilmChoice]:
 
     groups = group_by_camera(dataset, train)
     order = np.linspace(0, len(groups) - 1, min(_CAMERAS, len(groups))).round().astype(int)
-    parts: list[tuple] = []
+    parts: list[dict] = []
     for k in order:  # spread over the cameras, until enough lit rim pixels are read
         parts.append(_camera_rims(dataset, mesh, groups[k]))
-        level = float(np.mean([p[3] for p in parts]))
-        if sum(int((p[1] > _LIT * level).sum()) for p in parts) >= _ENOUGH_RIM:
+        level = float(np.mean([p["level"] for p in parts]))
+        if sum(int((p["neighbour"] > _LIT * level).sum()) for p in parts) >= _ENOUGH_RIM:
             break
-    far = np.concatenate([p[2] for p in parts])
+    far = np.concatenate([p["far"] for p in parts])
     if level <= 0:
         return dataset, FilmChoice(BOX, "box (the format's default): the cameras read see "
                                    "no lit surface")
@@ -122,8 +177,8 @@ def resolve_film(dataset: Dataset, mesh: Mesh) -> tuple[Dataset, FilmChoice]:
         return dataset, FilmChoice(BOX, "box (the format's default): the background is not "
                                    "black, so the silhouettes cannot tell the film's filter; "
                                    "declare 'pixel_filter' if it is not the box")
-    rim = np.concatenate([p[0] for p in parts])
-    neighbour = np.concatenate([p[1] for p in parts])
+    rim, neighbour, mean = (np.concatenate([p[k] for p in parts])
+                            for k in ("rim", "neighbour", "mean"))
     lit = neighbour > _LIT * level
     n = int(lit.sum())
     if n < _MIN_RIM:
@@ -137,6 +192,12 @@ def resolve_film(dataset: Dataset, mesh: Mesh) -> tuple[Dataset, FilmChoice]:
             f"{100 * median:.2f} %)")
     if spilled < SPILLED_FRACTION:
         return dataset, FilmChoice(BOX, f"box: {seen}", n, spilled)
-    gauss = PixelFilter("gaussian")
+    windows = [w for p in parts for w in p["windows"]]
+    predicted = np.stack([np.concatenate([_spill(*w, PixelFilter("gaussian", stddev=sd))
+                                          for w in windows]) for sd in _STDDEVS])
+    sd, err, err_default = _stddev(rim[lit] / np.maximum(mean[lit], 1e-30), predicted[:, lit])
+    gauss = PixelFilter("gaussian", stddev=sd)
+    width = ("Mitsuba's default film" if sd == 0.5 else "the width whose spill is nearest: "
+             f"{100 * err:.2f} % off, 0.5's {100 * err_default:.2f} %")
     return with_pixel_filter(dataset, gauss), FilmChoice(
-        gauss, f"gaussian, stddev 0.5 (Mitsuba's default film): {seen}", n, spilled)
+        gauss, f"gaussian, stddev {sd:g} ({width}): {seen}", n, spilled)

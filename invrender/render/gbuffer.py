@@ -25,7 +25,7 @@ from invrender.scene.mesh import Mesh, face_normals
 from invrender.shading.brdf import safe_normalize
 
 __all__ = ["GBuffer", "build_gbuffer", "build_gbuffers", "fitted_world_to_clip",
-           "pixel_coverage", "resolve"]
+           "pixel_coverage", "resolve", "sample_hits"]
 
 _VIEWS_PER_PASS = 8  # views rasterized together (bounds the full-image buffers' memory)
 
@@ -281,15 +281,20 @@ def _interleaved(parts: list[GBuffer], camera: Camera, s: int) -> GBuffer:
                    sample[order])
 
 
-def pixel_coverage(mesh: Mesh, camera: Camera, supersample: int) -> torch.Tensor:
-    """``[H, W]`` the fraction of each pixel's ``supersample²`` stratified samples that
-    land on ``mesh`` (the rasterizer's coverage alone: nothing interpolated)."""
+def sample_hits(mesh: Mesh, camera: Camera, supersample: int) -> torch.Tensor:
+    """``[H·s, W·s]`` bool: which of each pixel's ``s × s`` stratified samples land on
+    ``mesh`` (the rasterizer's coverage alone: nothing interpolated)."""
     pos_h = torch.cat([mesh.positions.double(), torch.ones(len(mesh.positions), 1,
                        dtype=torch.float64, device=mesh.positions.device)], 1)
     w2c = torch.as_tensor(camera.world_to_camera(), dtype=torch.float64, device=pos_h.device)
     s, h, w = supersample, camera.height, camera.width
-    hit = rasterize(_clip(camera, s, pos_h, w2c)[None], mesh.faces, (h * s, w * s)).mask[0]
-    return hit.view(h, s, w, s).double().mean((1, 3))
+    return rasterize(_clip(camera, s, pos_h, w2c)[None], mesh.faces, (h * s, w * s)).mask[0]
+
+
+def pixel_coverage(mesh: Mesh, camera: Camera, supersample: int) -> torch.Tensor:
+    """``[H, W]`` the fraction of each pixel's ``supersample²`` samples on ``mesh``."""
+    s, h, w = supersample, camera.height, camera.width
+    return sample_hits(mesh, camera, s).view(h, s, w, s).double().mean((1, 3))
 
 
 def resolve(values: torch.Tensor, pixel: torch.Tensor, weight: float | torch.Tensor,
