@@ -35,6 +35,7 @@ import torch
 import torch.nn.functional as F
 
 from invrender.data.dataset import Dataset
+from invrender.fit.frames import group_by_camera
 from invrender.render.gbuffer import pixel_coverage, sample_hits
 from invrender.scene.mesh import Mesh
 from invrender.scene.pixel_filter import BOX, PixelFilter
@@ -159,8 +160,6 @@ def resolve_film(dataset: Dataset, mesh: Mesh) -> tuple[Dataset, FilmChoice]:
     if dataset.surface != "normal_map":
         return dataset, FilmChoice(BOX, "box (the format's default): the images show a "
                                    "displaced surface, whose silhouette is not the mesh's")
-    from invrender.fit.frames import group_by_camera
-
     groups = group_by_camera(dataset, train)
     order = np.linspace(0, len(groups) - 1, min(_CAMERAS, len(groups))).round().astype(int)
     parts: list[dict] = []
