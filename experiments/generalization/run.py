@@ -246,6 +246,10 @@ def main(argv: list[str] | None = None) -> int:
     results["machine"] = {"date": time.strftime("%Y-%m-%d %H:%M"), "cpus": os.cpu_count(),
                           "platform": platform.platform(), "python": platform.python_version(),
                           "load_start": _load()}
+    outside = [n for n in parse_scenes(args.scenes) if n not in SCENES]
+    if outside:
+        raise SystemExit(f"{', '.join(outside)}: outside the suite's table (scenes.CHECKS); "
+                         "make it with make_datasets.py and fit it with invrender fit")
     for name in parse_scenes(args.scenes):
         dataset = DATA / name
         if not (dataset / "transforms.json").is_file():
