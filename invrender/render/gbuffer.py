@@ -28,6 +28,10 @@ __all__ = ["GBuffer", "build_gbuffer", "build_gbuffers", "fitted_world_to_clip",
            "pixel_coverage", "resolve", "sample_hits"]
 
 _VIEWS_PER_PASS = 8  # views rasterized together (bounds the full-image buffers' memory)
+#: The G-buffer's fields with a row per sample (besides the frame's).
+_PER_SAMPLE = ("pixel", "face", "bary", "uv", "uv_grad", "position", "view_dir", "face_normal",
+               "sample")
+_FRAME = ("normal", "tangent", "bitangent")
 
 
 @dataclass(frozen=True)
@@ -91,27 +95,30 @@ class GBuffer:
         return SurfacePoints(self.position, self.view_dir, self.frame, self.face_normal,
                              self.stratum, self.supersample ** 2)
 
+    def select(self, index: torch.Tensor) -> GBuffer:
+        """The samples ``index`` (an index or a mask ``[N]``), the coverage kept."""
+        frame = SurfaceFrame(*(getattr(self.frame, k)[index] for k in _FRAME))
+        return replace(self, frame=frame, **{k: getattr(self, k)[index] for k in _PER_SAMPLE})
+
+    @staticmethod
+    def concatenated(parts: Sequence[GBuffer], coverage: torch.Tensor) -> GBuffer:
+        """The samples of ``parts`` (of one camera and ``s``) in turn, with ``coverage``."""
+        frame = SurfaceFrame(*(torch.cat([getattr(g.frame, k) for g in parts]) for k in _FRAME))
+        return replace(parts[0], frame=frame, coverage=coverage,
+                       **{k: torch.cat([getattr(g, k) for g in parts]) for k in _PER_SAMPLE})
+
     @staticmethod
     def merged(first: GBuffer, keep_first: torch.Tensor, second: GBuffer,
                keep_second: torch.Tensor) -> GBuffer:
         """The samples ``keep_first`` of ``first`` followed by ``keep_second`` of
         ``second`` (a G-buffer of the same camera and ``s``), coverage recounted."""
-        parts = [(first, keep_first), (second, keep_second)]
-
-        def cat(get):
-            return torch.cat([get(g)[k] for g, k in parts])
-
-        pixel = cat(lambda g: g.pixel)
-        frame = SurfaceFrame(cat(lambda g: g.frame.normal), cat(lambda g: g.frame.tangent),
-                             cat(lambda g: g.frame.bitangent))
+        joined = GBuffer.concatenated([first.select(keep_first), second.select(keep_second)],
+                                      first.coverage)
+        pixel = joined.pixel
         coverage = torch.zeros_like(first.coverage).index_add_(
             0, pixel, torch.full((len(pixel),), first.weight, dtype=first.coverage.dtype,
                                  device=pixel.device))
-        return GBuffer(pixel, cat(lambda g: g.face), cat(lambda g: g.bary),
-                       cat(lambda g: g.uv), cat(lambda g: g.uv_grad), cat(lambda g: g.position),
-                       cat(lambda g: g.view_dir), frame, cat(lambda g: g.face_normal),
-                       coverage, first.height, first.width, first.supersample,
-                       cat(lambda g: g.sample))
+        return replace(joined, coverage=coverage)
 
     def interpolate(self, vertex_values: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
         """Per-vertex values ``[V, C]`` at the samples ``[N, C]`` (barycentric)."""
@@ -186,16 +193,10 @@ def build_gbuffer(mesh: Mesh, camera: Camera, supersample: int = 2, *,
         raise ValueError(f"supersample must be >= 1, got {supersample}")
     pos = mesh.positions if positions is None else positions
     nrm = (mesh.normals if normals is None else normals).to(pos.dtype)
-    w2c = (torch.as_tensor(camera.world_to_camera(), dtype=torch.float64, device=pos.device)
-           if world_to_camera is None else world_to_camera.to(torch.float64))
-    pos_h = torch.cat([pos.double(), torch.ones(len(pos), 1, dtype=torch.float64,
-                                                device=pos.device)], 1)
-    if not camera.pixel_filter.is_box:
-        return _filtered([camera], supersample, mesh, pos, nrm, pos_h, [w2c])[0]
-    big = camera.scaled(supersample)
-    rast = rasterize(_clip(camera, supersample, pos_h, w2c)[None], mesh.faces,
-                     (big.height, big.width))
-    return _gbuffer(mesh, rast, camera, supersample, pos, nrm, w2c)
+    w2c = (_world_to_camera(camera, pos.device) if world_to_camera is None
+           else world_to_camera.to(torch.float64))
+    make = _rasterized if camera.pixel_filter.is_box else _filtered
+    return make([camera], supersample, mesh, pos, nrm, _homogeneous(pos), [w2c])[0]
 
 
 def build_gbuffers(mesh: Mesh, cameras: Sequence[Camera], supersample: int = 2
@@ -206,11 +207,8 @@ def build_gbuffers(mesh: Mesh, cameras: Sequence[Camera], supersample: int = 2
     if supersample < 1:
         raise ValueError(f"supersample must be >= 1, got {supersample}")
     pos, nrm = mesh.positions, mesh.normals.to(mesh.positions.dtype)
-    dev = pos.device
-    pos_h = torch.cat([pos.double(), torch.ones(len(pos), 1, dtype=torch.float64,
-                                                device=dev)], 1)
-    w2cs = [torch.as_tensor(c.world_to_camera(), dtype=torch.float64, device=dev)
-            for c in cameras]
+    pos_h = _homogeneous(pos)
+    w2cs = [_world_to_camera(c, pos.device) for c in cameras]
     out: list[GBuffer | None] = [None] * len(cameras)
     by_filter: dict = {}
     for k, c in enumerate(cameras):
@@ -264,29 +262,29 @@ def _interleaved(parts: list[GBuffer], camera: Camera, s: int) -> GBuffer:
     """One G-buffer of ``s²`` one-sample-per-pixel ``parts`` (offset ``(ky, kx)`` at
     ``parts[ky · s + kx]``), its samples in the order of their numbers."""
     width = camera.width
-    sample = torch.cat([(gb.pixel // width * s + k // s) * (width * s)
-                        + gb.pixel % width * s + k % s for k, gb in enumerate(parts)])
-    order = torch.argsort(sample)
-
-    def cat(get):
-        return torch.cat([get(gb) for gb in parts])[order]
-
-    frame = SurfaceFrame(cat(lambda g: g.frame.normal), cat(lambda g: g.frame.tangent),
-                         cat(lambda g: g.frame.bitangent))
+    numbered = [replace(gb, supersample=s, uv_grad=gb.uv_grad / s,
+                        sample=(gb.pixel // width * s + k // s) * (width * s)
+                        + gb.pixel % width * s + k % s) for k, gb in enumerate(parts)]
     coverage = torch.stack([gb.coverage for gb in parts]).sum(0) / (s * s)
-    return GBuffer(cat(lambda g: g.pixel), cat(lambda g: g.face), cat(lambda g: g.bary),
-                   cat(lambda g: g.uv), cat(lambda g: g.uv_grad) / s,
-                   cat(lambda g: g.position), cat(lambda g: g.view_dir), frame,
-                   cat(lambda g: g.face_normal), coverage, camera.height, width, s,
-                   sample[order])
+    joined = GBuffer.concatenated(numbered, coverage)
+    return joined.select(torch.argsort(joined.sample))
+
+
+def _homogeneous(positions: torch.Tensor) -> torch.Tensor:
+    """``[V, 4]`` float64 homogeneous vertices of ``positions [V, 3]``."""
+    return torch.cat([positions.double(), torch.ones(len(positions), 1, dtype=torch.float64,
+                                                     device=positions.device)], 1)
+
+
+def _world_to_camera(camera: Camera, device: torch.device) -> torch.Tensor:
+    return torch.as_tensor(camera.world_to_camera(), dtype=torch.float64, device=device)
 
 
 def sample_hits(mesh: Mesh, camera: Camera, supersample: int) -> torch.Tensor:
     """``[H·s, W·s]`` bool: which of each pixel's ``s × s`` stratified samples land on
     ``mesh`` (the rasterizer's coverage alone: nothing interpolated)."""
-    pos_h = torch.cat([mesh.positions.double(), torch.ones(len(mesh.positions), 1,
-                       dtype=torch.float64, device=mesh.positions.device)], 1)
-    w2c = torch.as_tensor(camera.world_to_camera(), dtype=torch.float64, device=pos_h.device)
+    pos_h = _homogeneous(mesh.positions)
+    w2c = _world_to_camera(camera, pos_h.device)
     s, h, w = supersample, camera.height, camera.width
     return rasterize(_clip(camera, s, pos_h, w2c)[None], mesh.faces, (h * s, w * s)).mask[0]
 
