@@ -211,12 +211,13 @@ class PriorConfig:
     height_smoothness: float = _f(1e-4, "weight of the height Laplacian penalty on every "
                                   "texel (removes the null space of central differences)",
                                   min=0.0)
-    confidence_pixels: float = _f(1.0, "pixels of observation at which a texel's "
-                                  "confidence is 1 - 1/e (confidence = 1 - exp(-pixels / "
-                                  "this))", min=1e-6)
+    confidence_pixels: float = _f(1.0, "pixel frames at which a texel's confidence is "
+                                  "1 - 1/e (1 - exp(-pixel frames / this))", min=1e-6)
     weak_weight: float = _f(1.0, "weight of the priors on poorly observed texels: "
                             "smoothness of every map and flatness of the height, times "
                             "(1 - confidence)", min=0.0)
+    ambiguity_weight: float = _f(3.0, "albedo smoothness weight x (1 - shading confidence)"
+                                 ": a grazing light shades albedo and tilt alike", min=0.0)
     adaptive_resolution: bool = _f(True, "hold each texel's detail to the finest pyramid "
                                    "level the pixels that see it can resolve (no texel is "
                                    "fitted from less than about one pixel; for the lobe maps, "

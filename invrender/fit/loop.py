@@ -43,13 +43,18 @@ from invrender.fit.lobe_hold import LobeHold
 from invrender.fit.losses import TargetLoss, loss_scale, radiance_level
 from invrender.fit.metrics import constrained_texels, map_errors, resample_maps
 from invrender.fit.observation import (
-    Observation,
     choose_resolution,
     level_masks,
     lobe_sensitivity,
     observe,
 )
-from invrender.fit.outputs import camera_rows, run_info, save_maps, write_curve
+from invrender.fit.outputs import (
+    camera_rows,
+    run_info,
+    save_maps,
+    write_curve,
+    write_observation,
+)
 from invrender.fit.params import MaterialParams
 from invrender.fit.plan import (
     fit_plan,
@@ -60,11 +65,11 @@ from invrender.fit.plan import (
     use_lit_entries,
     write_plan,
 )
-from invrender.fit.priors import laplacian_penalty, weak_data_prior
+from invrender.fit.priors import laplacian_penalty, prior_weights, weak_data_prior
 from invrender.fit.refine import RefinePath
 from invrender.fit.relief import relief_lookup, relief_plan
 from invrender.fit.schedule import ANNEAL_ABOVE, ANNEAL_WINDOWS, Anneal, batch_rate_scale, cosine
-from invrender.io import atomic_path, write_json, write_png
+from invrender.io import atomic_path, write_json
 from invrender.mapping.metric import texel_metric
 from invrender.render.compile import BackgroundKernel, compile_plan
 from invrender.render.core import Kernel, eager_kernel, texel_table
@@ -182,12 +187,11 @@ class Fitter:
         self.params = MaterialParams(self.spec, self.resolution, cfg.pyramid_levels, hs,
                                      metric, dict(cfg.init.values), masks, self.device)
         kappa = cfg.priors.confidence_pixels
-        self.weakness = kappa * (1.0 - obs.confidence)
         self.observations = float(self.train.batch.frame_valid.sum())
-        self.lobe_weakness = self.weakness
+        informative = None
         if self.spec.lobe_params:
             if self.lobe_reason:  # the lobe is off: nothing to measure
-                conf = torch.zeros_like(obs.confidence)
+                conf = informative = torch.zeros_like(obs.confidence)
             else:
                 with torch.no_grad():
                     start = self.train.fixed.look_up(texel_table(self.params(), self.spec))
@@ -200,7 +204,8 @@ class Fitter:
                     masks = level_masks(obs.pixels * informative, cfg.pyramid_levels)
                     self.params.set_masks([p.name for p in self.spec.lobe_params], masks)
             self.observation = replace(obs, lobe_confidence=conf)
-            self.lobe_weakness = kappa * (1.0 - conf)
+        self.prior_weights = prior_weights(obs, informative, kappa,
+                                           cfg.priors.ambiguity_weight)
         held = [p.name for p in self.spec.lobe_params] if self.lobe_reason else []
         self.params.freeze(held + (["height"] if self.height_reason else []))
 
@@ -361,7 +366,7 @@ class Fitter:
             loss = loss + cfg.priors.height_smoothness * laplacian_penalty(maps["height"])
         if cfg.priors.weak_weight > 0:
             loss = loss + cfg.priors.weak_weight * weak_data_prior(
-                maps, self.spec, self.weakness, self.lobe_weakness, self.observations)
+                maps, self.spec, self.prior_weights, self.observations)
         return loss
 
     # -- scores ---------------------------------------------------------------------
@@ -568,22 +573,11 @@ class Fitter:
             rows = camera_rows(self.dataset, self.camera_groups, self.geometry)
         write_json(self.out_dir / "cameras.json", {"frames": rows})
 
-    def _write_observation(self, obs: Observation) -> None:
-        maps_dir = self.out_dir / "maps"
-        write_png(maps_dir / "confidence.png", obs.confidence.cpu().numpy(), srgb=False)
-        write_png(maps_dir / "observed.png", obs.observed.float().cpu().numpy(), srgb=False)
-        if obs.lobe_confidence is not None:
-            write_png(maps_dir / "lobe_confidence.png", obs.lobe_confidence.cpu().numpy(),
-                      srgb=False)
-        if self.constrained is not None:
-            write_png(maps_dir / "constrained.png", self.constrained.float().cpu().numpy(),
-                      srgb=False)
-
     def finish(self) -> dict:
         with torch.no_grad():
             maps = self.params()
         save_maps(self.out_dir / "maps", maps, self.spec)
-        self._write_observation(self.observation)
+        write_observation(self.out_dir / "maps", self.observation, self.constrained)
         aligned = self.refine.align_test_cameras(maps) if self.refine is not None else {}
         metrics = self.evaluate(with_images=True)
         metrics.update(aligned)

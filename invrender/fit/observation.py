@@ -14,6 +14,10 @@ The fit uses them three ways:
 - **Confidence** ``c = 1 − exp(−pixel_frames / κ)``: the priors of
   :mod:`invrender.fit.priors` act with weight ``1 − c``, so well-observed texels follow
   the data and poorly observed ones stay smooth and flat.
+- **Shading confidence**: the same of the pixel frames that fix the albedo once the
+  normal is free too (:func:`albedo_pixel_frames`). A texel lit from one direction at a
+  grazing angle is seen by many pixel frames, but a darker albedo under a normal tilted
+  toward the light shades it alike; the albedo's and the lobe's priors act there.
 - **Resolvable detail**: the pixels that see a block of ``2^k × 2^k`` texels are the sum
   of its texels' pixels; level ``k`` of the map pyramid adds detail only where that sum
   reaches one pixel (:func:`level_masks`), so no texel is fitted from less than about
@@ -41,8 +45,8 @@ from invrender.ops.texture import bilinear_operator
 from invrender.render.core import shade_texels
 from invrender.shading.models import Material
 
-__all__ = ["Observation", "observe", "lobe_sensitivity", "level_masks", "choose_resolution",
-           "block_confidences", "search_level"]
+__all__ = ["Observation", "observe", "albedo_pixel_frames", "lobe_sensitivity", "level_masks",
+           "choose_resolution", "block_confidences", "search_level"]
 
 
 @dataclass(frozen=True)
@@ -61,6 +65,9 @@ class Observation:
         lobe_confidence: the same for the lobe parameters (roughness, shininess, …),
             from how much the frames' radiance at the texel moves with them
             (:func:`lobe_sensitivity`); None until set.
+        albedo_pixel_frames: the pixel frames that fix the albedo with the normal free
+            (:func:`albedo_pixel_frames`); None: unknown.
+        shading_confidence: ``confidence`` made from them; None: ``confidence``.
     """
 
     pixels: torch.Tensor
@@ -70,6 +77,8 @@ class Observation:
     light_rank: torch.Tensor
     confidence: torch.Tensor
     lobe_confidence: torch.Tensor | None = None
+    albedo_pixel_frames: torch.Tensor | None = None
+    shading_confidence: torch.Tensor | None = None
 
     @property
     def observed(self) -> torch.Tensor:
@@ -129,8 +138,9 @@ def observe(batch: SampleBatch, fixed: FixedShading, size: tuple[int, int],
     per_cam = torch.stack([(batch.sample_camera == c).to(w.dtype)
                            for c in range(int(batch.sample_camera.max()) + 1)], -1) \
         if n else w.new_zeros(0, 1)
+    info = _shading_gradients(dirs, batch.face_normal, lit_frames)
     stats = _splat(batch, size, torch.cat([w, w * lit_frames.sum(1, keepdim=True), w * cos_v,
-                                           w * outer, w * per_cam], 1), fixed)
+                                           w * outer, w * info, w * per_cam], 1), fixed)
     pixels, pf = stats[..., 0], stats[..., 1]
     fore = stats[..., 2] / pixels.clamp_min(1e-12)
     cov = stats[..., 3:12].reshape(*size, 3, 3)
@@ -138,8 +148,64 @@ def observe(batch: SampleBatch, fixed: FixedShading, size: tuple[int, int],
     p = ev / ev.sum(-1, keepdim=True).clamp_min(1e-30)
     rank = torch.exp(-(p * torch.log(p.clamp_min(1e-30))).sum(-1)).to(w.dtype)
     rank = torch.where(pf > 0, rank, torch.zeros_like(rank))
-    cameras = (stats[..., 12:] > 0.05).sum(-1).to(w.dtype)
-    return Observation(pixels, pf, cameras, fore, rank, _confidence(pf, pixels, kappa))
+    cameras = (stats[..., 22:] > 0.05).sum(-1).to(w.dtype)
+    albedo_pf = albedo_pixel_frames(_symmetric4(stats[..., 12:22]))
+    return Observation(pixels, pf, cameras, fore, rank, _confidence(pf, pixels, kappa),
+                       albedo_pixel_frames=albedo_pf,
+                       shading_confidence=_confidence(albedo_pf, pixels, kappa))
+
+
+#: The prior on a texel's tilt in :func:`albedo_pixel_frames`, per pixel frame: its
+#: normal is not free but tied to its neighbours' through the height.
+TILT_PRIOR = 0.1
+
+_UPPER = [(i, j) for i in range(4) for j in range(i, 4)]
+
+
+def _shading_gradients(directions: torch.Tensor, normal: torch.Tensor,
+                       lit: torch.Tensor) -> torch.Tensor:
+    """``[N, 10]``: per sample, the upper triangle of ``Σ_f lit_f g_f g_fᵀ`` over its
+    frames, ``g = (1, l_t / cos θ_l)`` the gradient of a diffuse pixel's log radiance
+    ``log a + log(n · l)`` in ``log a`` and in the normal's tilt (``l_t``: the light
+    direction's part in the tangent plane). ``directions [N, F, 3]``, ``normal [N, 3]``,
+    ``lit [N, F]``."""
+    n = normal[:, None, :]
+    cos = (directions * n).sum(-1, keepdim=True).clamp_min(0.05)
+    g = torch.cat([torch.ones_like(cos), (directions - cos * n) / cos], -1)  # [N, F, 4]
+    return torch.stack([(g[..., i] * g[..., j] * lit).sum(1) for i, j in _UPPER], -1)
+
+
+def _symmetric4(upper: torch.Tensor) -> torch.Tensor:
+    """``[..., 4, 4]`` from the upper triangles ``[..., 10]`` of :func:`_shading_gradients`."""
+    m = upper.new_zeros(*upper.shape[:-1], 4, 4)
+    for k, (i, j) in enumerate(_UPPER):
+        m[..., i, j] = m[..., j, i] = upper[..., k]
+    return m
+
+
+def albedo_pixel_frames(information: torch.Tensor, tilt_prior: float = TILT_PRIOR
+                        ) -> torch.Tensor:
+    """``[H, W]``: the pixel frames a texel's albedo is worth once its normal is free.
+
+    ``information [H, W, 4, 4]`` is ``J = Σ g gᵀ`` over the pixel frames that see the
+    texel (:func:`_shading_gradients`; ``J₀₀`` its pixel frames), in ``(log a, tilt)``.
+    The albedo's share is the Schur complement ``J₀₀ − bᵀ (C + ε J₀₀ I)⁻¹ b`` (``b``,
+    ``C``: ``J``'s tilt column and block; ``ε`` :data:`tilt_prior`), i.e. ``1 /
+    (J⁻¹)₀₀`` with the tilt held by a prior of ``ε`` per pixel frame. It is ``J₀₀``
+    where the light falls square on (a tilt then changes ``n · l`` to second order
+    only) or comes from spread directions, and a small fraction of it where one light
+    grazes the texel: the classical albedo–normal ambiguity of photometric stereo
+    (Woodham 1980: three light directions fix both, one fixes neither)."""
+    j00 = information[..., 0, 0]
+    b = information[..., 1:, 0]
+    eye = torch.eye(3, dtype=information.dtype, device=information.device)
+    c = information[..., 1:, 1:] + tilt_prior * j00.clamp_min(1e-12)[..., None, None] * eye
+    seen = j00 > 0
+    out = torch.zeros_like(j00)
+    if bool(seen.any()):
+        x = torch.linalg.solve(c[seen], b[seen][..., None])[..., 0]
+        out[seen] = (j00[seen] - (b[seen] * x).sum(-1)).clamp(0.0)
+    return torch.minimum(out, j00.clamp_min(0.0))
 
 
 def _confidence(pixel_frames: torch.Tensor, pixels: torch.Tensor, kappa: float

@@ -12,11 +12,12 @@ import torch
 
 from invrender.data.dataset import Dataset
 from invrender.fit.geometry import GeometryParams
+from invrender.fit.observation import Observation
 from invrender.io import write_exr, write_png, write_text
 from invrender.scene.maps import encode_normal
 from invrender.shading.models import ModelSpec
 
-__all__ = ["save_maps", "write_curve", "camera_rows", "run_info"]
+__all__ = ["save_maps", "write_observation", "write_curve", "camera_rows", "run_info"]
 
 
 def save_maps(out_dir: Path, maps: dict[str, torch.Tensor], spec: ModelSpec) -> None:
@@ -33,6 +34,19 @@ def save_maps(out_dir: Path, maps: dict[str, torch.Tensor], spec: ModelSpec) -> 
     n = encode_normal(maps["normal"].detach().cpu()).numpy()
     write_exr(out_dir / "normal.exr", n)
     write_png(out_dir / "normal.png", n, srgb=False)
+
+
+def write_observation(maps_dir: Path, obs: Observation,
+                      constrained: torch.Tensor | None) -> None:
+    """The observation's maps next to the fitted ones: ``confidence.png``,
+    ``shading_confidence.png`` (:class:`~invrender.fit.observation.Observation`),
+    ``observed.png``, ``lobe_confidence.png`` and ``constrained.png`` where known."""
+    images = {"confidence": obs.confidence, "shading_confidence": obs.shading_confidence,
+              "observed": obs.observed.float(), "lobe_confidence": obs.lobe_confidence,
+              "constrained": None if constrained is None else constrained.float()}
+    for name, image in images.items():
+        if image is not None:
+            write_png(maps_dir / f"{name}.png", image.cpu().numpy(), srgb=False)
 
 
 def write_curve(path: Path, rows: list[dict]) -> None:
