@@ -11,11 +11,12 @@
   flatness (L1 of the tangent-space normal's tangential part) — normalised like the data
   term (per pixel-frame of observation), so a texel seen by about ``κ`` pixel-frames
   feels data and prior alike, and one that no frame sees follows the prior alone.
-  The albedo (every map but the lobe's) and the lobe weigh their smoothness by the
-  *shading* confidence instead (:attr:`~invrender.fit.observation.Observation.shading_confidence`):
-  where one light grazes a texel its pixels cannot tell a darker albedo from a normal
-  tilted toward the light, so those maps follow their neighbourhood there, the albedo's
-  ``ambiguity_weight`` times more; the height's flatness keeps the plain confidence (a
+- Where the shading is ambiguous (:attr:`~invrender.fit.observation.Observation.
+  shading_confidence` ``s`` below the confidence ``c``: lit by one light at a grazing
+  angle, a texel's pixels cannot tell a darker albedo from a normal tilted toward the
+  light) every map but the lobe's also takes :func:`edge_variation`, weighted up to
+  ``ambiguity_weight · κ (1 − s)`` on the texels a pixel resolves, and the lobe's
+  smoothness is weighted by ``s`` instead of ``c``; the height's flatness keeps ``c`` (a
   flat normal is no likelier there than elsewhere).
 """
 
@@ -31,8 +32,8 @@ import torch.nn.functional as F
 from invrender.fit.observation import Observation
 from invrender.shading.models import ModelSpec
 
-__all__ = ["laplacian_penalty", "weak_data_prior", "neighbour_mean", "PriorWeights",
-           "prior_weights"]
+__all__ = ["laplacian_penalty", "weak_data_prior", "neighbour_mean", "edge_variation",
+           "PriorWeights", "prior_weights"]
 
 
 @dataclass(frozen=True)
@@ -57,10 +58,10 @@ def prior_weights(obs: Observation, informative: torch.Tensor | None, kappa: flo
                   ambiguity_weight: float) -> PriorWeights:
     """The weights of ``obs`` (module docstring), with ``c`` its confidence and ``s``
     its shading confidence (``s ≤ c``): ``κ (1 − c)`` for the height's flatness and the
-    albedo's smoothness, then for the albedo the pull toward its neighbourhood that takes
-    it up to ``κ w (1 − s) min(1, pixels)`` (``w``: ``ambiguity_weight``; a texel seen by
-    less than a pixel is not resolved alone, and the pyramid's detail masks hold it to
-    what its block's pixels resolve), and ``κ (1 − informative · s)`` for the lobe,
+    albedo's smoothness, then for the albedo the edge variation that takes its weight up
+    to ``κ w (1 − s) min(1, pixels)`` (``w``: ``ambiguity_weight``; a texel seen by less
+    than a pixel is not resolved alone, and the pyramid's detail masks hold it to what
+    its block's pixels resolve), and ``κ (1 − informative · s)`` for the lobe,
     ``informative [H, W]`` being the share of a texel's pixels that show its lobe (None:
     the lobe is not fitted)."""
     conf = obs.confidence
