@@ -84,6 +84,12 @@ def _around(x: torch.Tensor) -> torch.Tensor:
     return F.conv2d(x[None, None], ones, padding=1)[0, 0]
 
 
+def _covered_mean(x: torch.Tensor, inner: torch.Tensor) -> torch.Tensor:
+    """``[h, w]`` the mean of ``x`` over each pixel's fully covered (``inner``) 3 × 3
+    neighbours."""
+    return _around(x * inner) / _around(inner).clamp(min=1)
+
+
 def _spill(hits: torch.Tensor, rim: torch.Tensor, inner: torch.Tensor, film: PixelFilter
            ) -> np.ndarray:
     """At the ``rim`` pixels (``[h, w]`` bool), what a film with ``film`` predicts for
@@ -99,8 +105,7 @@ def _spill(hits: torch.Tensor, rim: torch.Tensor, inner: torch.Tensor, film: Pix
     x = F.conv1d(hits.float()[:, None], k, stride=S, padding=reach * S)  # [h·S, 1, w]
     x = F.conv1d(x[:, 0].T.contiguous()[:, None], k, stride=S, padding=reach * S)  # [w, 1, h]
     value = x[:, 0].T.double()
-    return (value / (_around(value * inner) / _around(inner).clamp(min=1)).clamp(
-        min=1e-12))[rim].numpy()
+    return (value / _covered_mean(value, inner).clamp(min=1e-12))[rim].numpy()
 
 
 def _camera_rims(dataset: Dataset, mesh: Mesh, fids: list[int]) -> dict:
@@ -129,7 +134,7 @@ def _camera_rims(dataset: Dataset, mesh: Mesh, fids: list[int]) -> dict:
         rim = (cov <= 0) & (_pool(inner, 3) > 0)
         out["rim"].append(sub[rim].numpy())
         out["neighbour"].append(_pool(sub * inner, 3)[rim].numpy())
-        out["mean"].append((_around(sub * inner) / _around(inner).clamp(min=1))[rim].numpy())
+        out["mean"].append(_covered_mean(sub, inner)[rim].numpy())
         out["windows"].append((hits, rim, inner))
     cat = {k: np.concatenate(out[k]) if out[k] else np.zeros(0)
            for k in ("rim", "neighbour", "mean")}

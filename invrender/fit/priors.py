@@ -51,7 +51,7 @@ class PriorWeights:
     maps: torch.Tensor
     lobe: torch.Tensor
     flat: torch.Tensor
-    follow: torch.Tensor | None = None
+    follow: torch.Tensor
 
 
 def prior_weights(obs: Observation, informative: torch.Tensor | None, kappa: float,
@@ -112,11 +112,11 @@ def weak_data_prior(maps: Mapping[str, torch.Tensor], spec: ModelSpec,
             x, span = torch.log(x), math.log(p.hi / p.lo)
         else:
             span = p.hi - p.lo
-        mean = neighbour_mean(x)
-        dev = (x - mean).abs().mean(-1) / max(span, 1e-12)
+        span = max(span, 1e-12)
+        dev = (x - neighbour_mean(x)).abs().mean(-1) / span
         total = total + ((weights.lobe if p.lobe else weights.maps) * dev).sum()
-        if weights.follow is not None and not p.lobe:
-            total = total + edge_variation(x, weights.follow) / max(span, 1e-12)
+        if not p.lobe:
+            total = total + edge_variation(x, weights.follow) / span
     tangential = maps["normal"][..., :2].abs().sum(-1)
     total = total + (weights.flat * tangential).sum()
     return total / max(observations, 1.0)
