@@ -208,9 +208,9 @@ class PriorConfig:
     """Priors that act where the images say little (weighted by each texel's
     observation confidence) while well-observed texels follow the data."""
 
-    height_smoothness: float = _f(1e-4, "weight of the height Laplacian penalty on every "
-                                  "texel (removes the null space of central differences)",
-                                  min=0.0)
+    height_smoothness: float = _f(0.03, "weight of the height's odd-even penalty on every "
+                                  "texel (the checkerboard central differences cannot see; "
+                                  "zero on any quadratic)", min=0.0)
     confidence_pixels: float = _f(1.0, "pixel frames at which a texel's confidence is "
                                   "1 - 1/e (1 - exp(-pixel frames / this))", min=1e-6)
     weak_weight: float = _f(1.0, "weight of the priors on poorly observed texels: "

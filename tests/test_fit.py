@@ -19,7 +19,7 @@ from invrender.fit.frames import masked_psnr
 from invrender.fit.loop import Fitter
 from invrender.fit.observation import choose_resolution, level_masks
 from invrender.fit.params import MaterialParams
-from invrender.fit.priors import laplacian_penalty
+from invrender.fit.priors import odd_even_penalty
 from invrender.fit.schedule import ANNEAL_ABOVE, ANNEAL_WINDOWS, Anneal
 from invrender.mapping.height import height_slopes
 from invrender.mapping.metric import affine_metric
@@ -292,12 +292,12 @@ def test_lobe_maps_hold_their_detail_to_the_pixels_that_show_the_lobe(dataset, t
         img.set_masks([torch.ones(8, 8), torch.ones(3, 3), torch.ones(2, 2)])
 
 
-def test_laplacian_penalty_sees_the_checkerboard_central_differences_miss():
+def test_odd_even_penalty_sees_the_checkerboard_central_differences_miss():
     i, j = torch.meshgrid(torch.arange(8), torch.arange(8), indexing="ij")
     checker = ((i + j) % 2).float()[..., None]
     dx, dy = height_slopes(checker, 1.0, affine_metric((1.0, 1.0), (8, 8)))
     assert dx[1:-1, 1:-1].abs().max() == 0 and dy[1:-1, 1:-1].abs().max() == 0
-    assert laplacian_penalty(checker) > 1.0
+    assert odd_even_penalty(checker) > 1.0
 
 
 def test_observation_statistics_and_resolution(dataset, tmp_path):

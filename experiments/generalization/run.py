@@ -2,7 +2,7 @@
 AD baseline (``invrender.bench.mitsuba_fit``) at equal wall time, on every scene.
 
     .venv/bin/python experiments/generalization/run.py [--scenes a,b] [--budgets 30,60,300]
-        [--resume] [--table-only] [--rescore]
+        [--methods invrender,mitsuba_ad] [--resume] [--table-only] [--rescore]
 
 For every scene (``scenes.py``; datasets made by ``make_datasets.py`` when missing) and
 every budget ``T``, one run at a time (never two fits in parallel):
@@ -17,6 +17,10 @@ every budget ``T``, one run at a time (never two fits in parallel):
 (c) the same judge for both: invrender's fitted maps re-rendered by Mitsuba on the
     held-out frames exactly as the baseline's are (``psnr_test_mitsuba``; the
     baseline's ``psnr_test`` is already that).
+
+``--methods invrender`` runs (a) and (c) only and keeps the baseline's rows as
+``results.json`` has them (after a change to the fit: the baseline's well-observed masks
+come from the observation statistics, which no fit setting changes).
 
 Then writes ``results.json`` and the table between ``<!-- table:begin -->`` and
 ``<!-- table:end -->`` in ``README.md`` here. Outputs under
@@ -42,6 +46,7 @@ from make_datasets import DATA, make_dataset, parse_scenes  # noqa: E402
 from scenes import SCENES  # noqa: E402
 
 BUDGETS = (30, 60, 300)
+METHODS = ("invrender", "mitsuba_ad")
 EVAL_SPP = 64
 EVAL_SEED = 7
 BEGIN, END = "<!-- table:begin -->", "<!-- table:end -->"
@@ -224,6 +229,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--budgets", default=",".join(str(b) for b in BUDGETS),
                     help="wall-time budgets in seconds (comma-separated)")
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "generalization")
+    ap.add_argument("--methods", default=",".join(METHODS),
+                    help="comma-separated subset of invrender,mitsuba_ad to run; the "
+                    "others' rows are kept from results.json")
     ap.add_argument("--resume", action="store_true",
                     help="keep runs that already have a metrics.json")
     ap.add_argument("--table-only", action="store_true",
@@ -236,6 +244,10 @@ def main(argv: list[str] | None = None) -> int:
     results = json.loads(results_path.read_text()) if results_path.is_file() else {}
     results.setdefault("scenes", {})
     budgets = [float(b) for b in args.budgets.split(",") if b.strip()]
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown or not methods:
+        raise SystemExit(f"--methods {args.methods}: give one or both of {', '.join(METHODS)}")
     if args.rescore:
         rescore_all(results, parse_scenes(args.scenes), budgets, args.out)
         results_path.write_text(json.dumps(results, indent=1) + "\n")
@@ -260,20 +272,28 @@ def main(argv: list[str] | None = None) -> int:
             row = scene_results.setdefault(key, {})
             ir_out = args.out / name / f"invrender_{key}s"
             mf_out = args.out / name / f"mitsuba_ad_{key}s"
-            print(f"[{name}] {key} s: invrender fit", flush=True)
-            if args.resume and (ir_out / "metrics.json").is_file() and "invrender" in row:
+            if "invrender" not in methods:
+                if "invrender" not in row:
+                    raise SystemExit(f"{name} {key} s: no invrender row in results.json to keep")
+                ir = row["invrender"]
+            elif args.resume and (ir_out / "metrics.json").is_file() and "invrender" in row:
                 ir = row["invrender"]
             else:
+                print(f"[{name}] {key} s: invrender fit", flush=True)
                 load = _load()
                 ir = run_invrender(dataset, ir_out, budget)
                 ir["load_start"] = load
                 ir["psnr_test_mitsuba"] = mitsuba_judge(dataset, ir_out / "maps")
             row["invrender"] = {k: ir[k] for k in KEPT if k in ir}
             results_path.write_text(json.dumps(results, indent=1) + "\n")
-            print(f"[{name}] {key} s: mitsuba_ad baseline", flush=True)
-            if args.resume and (mf_out / "metrics.json").is_file() and "mitsuba_ad" in row:
+            if "mitsuba_ad" not in methods:
+                if "mitsuba_ad" not in row:
+                    raise SystemExit(f"{name} {key} s: no baseline row in results.json to keep")
+                mf = row["mitsuba_ad"]
+            elif args.resume and (mf_out / "metrics.json").is_file() and "mitsuba_ad" in row:
                 mf = row["mitsuba_ad"]
             else:
+                print(f"[{name}] {key} s: mitsuba_ad baseline", flush=True)
                 load = _load()
                 mf = run_baseline(dataset, mf_out, budget, ir_out / "maps")
                 mf["load_start"] = load

@@ -65,7 +65,7 @@ from invrender.fit.plan import (
     use_lit_entries,
     write_plan,
 )
-from invrender.fit.priors import laplacian_penalty, prior_weights, weak_data_prior
+from invrender.fit.priors import odd_even_penalty, odd_even_runs, prior_weights, weak_data_prior
 from invrender.fit.refine import RefinePath
 from invrender.fit.relief import relief_lookup, relief_plan
 from invrender.fit.schedule import ANNEAL_ABOVE, ANNEAL_WINDOWS, Anneal, batch_rate_scale, cosine
@@ -175,6 +175,7 @@ class Fitter:
         cfg = self.cfg
         metric = texel_metric(mesh_cpu, self.resolution)
         self.metric = metric
+        self.odd_even_runs = odd_even_runs(metric.to(self.device))
         hs = dataset.height_scale
         if hs <= 0:  # no declared height: fit one at a nominal scale for the normal map
             hs = 0.01 * max(mesh_cpu.uv_scale())
@@ -363,7 +364,8 @@ class Fitter:
             target, valid, count = self._loss_terms(batch)
             loss = (target(pred) * valid).sum() / count
         if cfg.priors.height_smoothness > 0:
-            loss = loss + cfg.priors.height_smoothness * laplacian_penalty(maps["height"])
+            loss = loss + cfg.priors.height_smoothness * odd_even_penalty(
+                maps["height"], self.odd_even_runs)
         if cfg.priors.weak_weight > 0:
             loss = loss + cfg.priors.weak_weight * weak_data_prior(
                 maps, self.spec, self.prior_weights, self.observations)

@@ -1,7 +1,9 @@
 """Priors of the fit.
 
-- :func:`laplacian_penalty` on the height everywhere: central differences cannot see
-  a checkerboard, so the images leave it free; a small Laplacian penalty removes it.
+- :func:`odd_even_penalty` on the height everywhere: central differences cannot see
+  a checkerboard, so the images leave it (and any slowly modulated one) nearly free; the
+  penalty is zero on every quadratic, so it costs the true relief only its third
+  differences.
 - :func:`weak_data_prior` where the images say little: each texel's term is weighted by
   ``1 − confidence`` (:mod:`invrender.fit.observation`) — every parameter map is held to
   its neighbourhood (L1 of the difference to the mean of the 4 neighbours, in units of
@@ -30,10 +32,11 @@ import torch
 import torch.nn.functional as F
 
 from invrender.fit.observation import Observation
+from invrender.mapping.metric import SurfaceMetric
 from invrender.shading.models import ModelSpec
 
-__all__ = ["laplacian_penalty", "weak_data_prior", "neighbour_mean", "edge_variation",
-           "PriorWeights", "prior_weights"]
+__all__ = ["odd_even_penalty", "OddEvenRuns", "odd_even_runs", "weak_data_prior",
+           "neighbour_mean", "edge_variation", "PriorWeights", "prior_weights"]
 
 
 @dataclass(frozen=True)
@@ -72,12 +75,55 @@ def prior_weights(obs: Observation, informative: torch.Tensor | None, kappa: flo
     return PriorWeights(kappa * (1.0 - conf), lobe, kappa * (1.0 - conf), kappa * follow)
 
 
-def laplacian_penalty(height: torch.Tensor) -> torch.Tensor:
-    """Mean squared discrete Laplacian of ``[H, W, 1]`` (penalises the checkerboard that
-    central differences cannot see)."""
+@dataclass(frozen=True)
+class OddEvenRuns:
+    """Where :func:`odd_even_penalty` applies: the runs of four texels in a row.
+
+    Attributes:
+        along_u: ``[H, W − 3]`` bool, the run starting at each texel along ``u``.
+        along_v: ``[H − 3, W]`` bool, along ``v``.
+        texels: the penalty's normaliser (the covered texels).
+    """
+
+    along_u: torch.Tensor
+    along_v: torch.Tensor
+    texels: int
+
+
+def odd_even_runs(metric: SurfaceMetric) -> OddEvenRuns:
+    """The runs of four texels of ``metric``'s layout that are covered by the mesh and lie
+    on one chart (texels of different charts are not neighbours on the surface)."""
+    chart, covered = metric.chart, metric.covered.bool()
+
+    def runs(c: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
+        first = c[:, :-3]
+        same = (c[:, 1:-2] == first) & (c[:, 2:-1] == first) & (c[:, 3:] == first)
+        return same & ok[:, :-3] & ok[:, 1:-2] & ok[:, 2:-1] & ok[:, 3:]
+
+    return OddEvenRuns(runs(chart, covered), runs(chart.t(), covered.t()).t(),
+                       max(int(covered.sum()), 1))
+
+
+def odd_even_penalty(height: torch.Tensor, runs: OddEvenRuns | None = None) -> torch.Tensor:
+    """Squared odd-even differences of ``height [H, W, 1]``, summed over ``runs`` (None:
+    every run of one chart covering the map) and divided by ``runs.texels``.
+
+    Along each axis the difference is the forward slope between texels ``j`` and ``j+1``
+    less the mean of their central slopes,
+    ``¼ (3 (h[j+1] − h[j]) − h[j+2] + h[j−1])``: 2 on a checkerboard of amplitude 1,
+    which central differences cannot see, and 0 on every quadratic (the classic remedy
+    for the odd-even decoupling of collocated grids)."""
     h = height[..., 0]
-    lap = (h[1:-1, :-2] + h[1:-1, 2:] + h[:-2, 1:-1] + h[2:, 1:-1] - 4 * h[1:-1, 1:-1])
-    return (lap * lap).mean()
+
+    def odd(x: torch.Tensor) -> torch.Tensor:
+        return 0.25 * (3.0 * (x[:, 2:-1] - x[:, 1:-2]) - x[:, 3:] + x[:, :-3])
+
+    a, b = odd(h), odd(h.t()).t()
+    if runs is None:
+        return ((a * a).sum() + (b * b).sum()) / (h.shape[0] * h.shape[1])
+    a = torch.where(runs.along_u, a, torch.zeros_like(a))
+    b = torch.where(runs.along_v, b, torch.zeros_like(b))
+    return ((a * a).sum() + (b * b).sum()) / runs.texels
 
 
 def neighbour_mean(x: torch.Tensor) -> torch.Tensor:
