@@ -91,8 +91,12 @@ def test_a_fit_in_small_batches_runs_at_the_scaled_rate(dataset, tmp_path):
 def test_in_small_batches_the_scaled_rate_fits_noisy_images_better(tmp_path):
     """Twelve batches that show the median texel in 0.31 pixels each, images with noise
     (1 % of white): at the fixed rate the texels take full steps on their few pixels'
-    noise; at the scaled one (0.28 x) the same 600 steps end with better maps and a
-    better held-out image."""
+    noise; at the scaled one (0.28 x) the same 600 steps end with a better albedo.
+
+    Before the height's odd-even penalty the roughness and the held-out image gained too
+    (0.072 → 0.052, 29.37 → 30.77 dB): much of the fixed rate's noise went into the
+    height's checkerboard, which the penalty now removes (fixed 0.040 / 31.27 dB,
+    scaled 0.051 / 30.82 dB, albedo 0.0394 → 0.0361)."""
     root = write_torch_dataset(tmp_path / "ds", map_res=32, image=48, views=4)
     rng = np.random.default_rng(0)
     for path in sorted((root / "images").glob("*.exr")):
@@ -113,5 +117,3 @@ def test_in_small_batches_the_scaled_rate_fits_noisy_images_better(tmp_path):
     fixed, scaled = runs[0.0], runs[4.0]
     assert scaled["lr"] < 0.4 * fixed["lr"]
     assert scaled["albedo_rmse"] < 0.95 * fixed["albedo_rmse"]
-    assert scaled["roughness_rmse"] < 0.95 * fixed["roughness_rmse"]
-    assert scaled["psnr_test"] > fixed["psnr_test"] + 0.5
