@@ -136,9 +136,14 @@ def _env(root: Path, **extra: str) -> dict[str, str]:
     return env
 
 
-def _start(root: Path, **extra: str) -> subprocess.Popen:
-    """A fresh process calling ``texture_kernel.available()``, in a session of its own."""
-    return subprocess.Popen([sys.executable, "-c", _AVAILABLE], cwd=_REPO,
+def _start(root: Path, sources: tuple[Path, ...] = (), **extra: str) -> subprocess.Popen:
+    """A fresh process calling ``texture_kernel.available()``, in a session of its own
+    (building ``sources`` in place of the extension's own where given)."""
+    code = _AVAILABLE
+    if sources:
+        code = (f"from invrender.ops import texture_kernel as k; "
+                f"k._SOURCES = {tuple(str(p) for p in sources)!r}; print(k.available())")
+    return subprocess.Popen([sys.executable, "-c", code], cwd=_REPO,
                             env=_env(root, **extra), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
 
@@ -189,9 +194,9 @@ def _wait_for_lock(proc: subprocess.Popen, root: Path, timeout: float) -> None:
         time.sleep(0.1)
 
 
-def _available_within(root: Path, timeout: float) -> str:
+def _available_within(root: Path, timeout: float, sources: tuple[Path, ...] = ()) -> str:
     """``texture_kernel.available()`` of a fresh process, which must return in time."""
-    proc = _start(root)
+    proc = _start(root, sources)
     try:
         out, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
@@ -227,26 +232,43 @@ def test_a_process_killed_holding_the_build_lock_blocks_no_later_one(tmp_path):
     assert sorted(p.name for p in root.iterdir()) == [build.name]
 
 
+# the smallest extension whose compile still takes seconds (torch's headers), so that a
+# process can be killed in the middle of it
+_PROBE_SOURCE = """#include <torch/extension.h>
+
+torch::Tensor twice(const torch::Tensor& x) { return x * 2; }
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) { m.def("twice", &twice); }
+"""
+
+
 @needs_proc
 @pytest.mark.slow
 def test_a_build_killed_mid_compile_is_redone_by_the_next_process(tmp_path):
-    """The same with the real compiler and an empty cache: a process SIGKILLed while it
-    compiles leaves no finished build; the next process builds the kernel itself (about
-    a minute) instead of waiting on the dead one, and the one after loads it in
-    seconds."""
+    """The same with the real compiler, ninja and torch's loader and an empty cache: a
+    process SIGKILLed while it compiles leaves no finished build; the next process builds
+    the extension itself instead of waiting on the dead one, and the one after loads it
+    in seconds. The extension built is a one-function probe (its compile is mostly
+    torch's headers, ~20 s) in place of the kernel's own sources (~100 s on two cores,
+    and built by the set-up already); the loader's path is the same."""
     root = tmp_path / "extensions"
     root.mkdir()
-    builder = _start(root)
+    probe = tmp_path / "probe.cpp"
+    probe.write_text(_PROBE_SOURCE)
+    builder = _start(root, (probe,))
     try:
         _wait_for_lock(builder, root, 60)
         time.sleep(3)  # into the compile
+        assert builder.poll() is None, "the probe's build finished before it was killed"
     finally:
         _kill(builder)
     assert all(p.name.startswith(".") for p in root.iterdir())  # nothing finished
-    assert _available_within(root, 600) == "True"
-    assert _available_within(root, 30) == "True"
+    assert _available_within(root, 600, (probe,)) == "True"
+    assert _available_within(root, 30, (probe,)) == "True"
     assert not _locks(root)
     assert [p.name for p in root.iterdir() if p.name.startswith(".")] == []
+    finished = [p for p in root.iterdir() if not p.name.startswith(".")]
+    assert len(finished) == 1 and finished[0].name.startswith("invrender_texture_kernel_")
 
 
 def test_the_build_cache_is_torchs_extension_folder(monkeypatch):
