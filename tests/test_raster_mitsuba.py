@@ -12,6 +12,7 @@ Measured figures are printed (``-s``) and recorded as junit properties.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -178,15 +179,20 @@ def test_rasterizer_matches_mitsuba_aovs(mi, name, record_property):
         record_property(f"{name}_{k}", v)
 
 
-def test_mitsuba_masks_are_the_rasterizers_coverage(mi):
+@pytest.mark.parametrize("shift", [(0.0, 0.0), (5.0, -4.0), (-3.5, 6.0)])
+def test_mitsuba_masks_are_the_rasterizers_coverage(mi, shift):
     """``render_masks`` (the dataset's silhouettes: the alpha of Mitsuba's RGBA film,
     box filter) equals the pixel coverage of the rasterizer at 8×8 samples per pixel
-    up to the sample counts' quantisation (non-square image, off-centre view)."""
+    up to the sample counts' quantisation (non-square image, off-centre view), with the
+    principal point at the image's centre and moved by ``shift`` pixels (``cx``, ``cy``:
+    Mitsuba's ``principal_point_offset`` has the opposite sign, which a dataset rendered
+    with it would show as an image shifted twice over)."""
     from invrender.data.mitsuba_scene import render_masks
     from invrender.render.gbuffer import build_gbuffer
 
     mesh = uv_sphere()
     cam = Camera.from_fov(look_at([0.7, 1.1, 2.9], [0.2, 0.0, 0.0]), 40, 30, 45.0)
+    cam = dataclasses.replace(cam, cx=cam.cx + shift[0], cy=cam.cy + shift[1])
     mask = render_masks(mesh, [cam], 256)[0]
     cov = build_gbuffer(mesh, cam, 8).coverage.view(cam.height, cam.width).numpy()
     edge = (cov > 0) & (cov < 1)

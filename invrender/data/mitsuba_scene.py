@@ -196,8 +196,11 @@ def sensor_dict(mi, camera: Camera, spp: int, seed: int = 0, alpha: bool = False
                   "rfilter": camera.pixel_filter.mitsuba_dict(),
                   "pixel_format": "rgba" if alpha else "rgb"},
          "sampler": {"type": "stratified", "sample_count": spp, "seed": seed}}
-    ox = (camera.cx - camera.width / 2) / camera.width
-    oy = (camera.cy - camera.height / 2) / camera.height
+    # Mitsuba's offsets are fractions of the film's width and height, their sign the
+    # opposite of the pixel shift of the principal point: measured against the
+    # rasterizer (tests/test_raster_mitsuba.py, the off-centre masks)
+    ox = -(camera.cx - camera.width / 2) / camera.width
+    oy = -(camera.cy - camera.height / 2) / camera.height
     if abs(ox) > 1e-9 or abs(oy) > 1e-9:
         d["principal_point_offset_x"] = ox
         d["principal_point_offset_y"] = oy
