@@ -161,6 +161,12 @@ def load_mesh(path: str | Path) -> Mesh:
     """Load an OBJ (:func:`invrender.scene.obj.read_obj`, numpy only) or a
     PLY/GLB/GLTF/OFF mesh (through trimesh) with UVs.
 
+    The texture coordinates are read as Mitsuba 3's loaders read them by default, so a
+    dataset rendered from the same file sees the same texels: an OBJ's ``vt`` has ``v``
+    up (``flip_tex_coords`` true in Mitsuba's ``obj`` plugin), a PLY's ``u, v`` (or
+    ``s, t``, ``texture_u, texture_v``) are taken as stored (``flip_tex_coords`` false
+    in its ``ply`` plugin), and glTF's are ``v`` down by that format's definition.
+
     Raises:
         InvrenderError: missing file, unreadable file, or a mesh without UVs.
     """
@@ -193,7 +199,8 @@ def load_mesh(path: str | Path) -> Mesh:
     if len(loaded.faces) == 0:
         raise InvrenderError(f"mesh {path} has no faces")
     uv = np.asarray(uv, dtype=np.float64).copy()
-    uv[:, 1] = 1.0 - uv[:, 1]  # trimesh keeps v up; ours is v down
+    if path.suffix.lower() != ".ply":  # trimesh turns glTF's v to v up; a PLY's it keeps
+        uv[:, 1] = 1.0 - uv[:, 1]
     normals = np.array(loaded.vertex_normals)  # the file's, else trimesh's own
     return Mesh.from_arrays(np.asarray(loaded.vertices), np.asarray(loaded.faces), uv, normals)
 
