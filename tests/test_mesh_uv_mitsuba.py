@@ -1,8 +1,9 @@
-"""``load_mesh`` reads a file's texture coordinates as Mitsuba 3's own loaders do: the
-uv that Mitsuba's ``obj`` and ``ply`` plugins give each pixel (its ``aov`` integrator)
-equal those of the mesh that ``load_mesh`` read from the same file and handed to Mitsuba
-in memory, so a dataset rendered from the file sees the fit's texels. glTF's uv are
-checked against the file's own accessor (v down by that format's definition)."""
+"""``load_mesh`` reads a file's texture coordinates, and computes the normals a file lacks,
+as Mitsuba 3's own loaders do: the uv and shading normals that Mitsuba's ``obj`` and
+``ply`` plugins give each pixel (its ``aov`` integrator) equal those of the mesh that
+``load_mesh`` read from the same file and handed to Mitsuba in memory, so a dataset
+rendered from the file sees the fit's texels and normals. glTF's uv are checked against
+the file's own accessor (v down by that format's definition)."""
 
 from __future__ import annotations
 
@@ -44,18 +45,20 @@ def _write_ply(path: Path, names: tuple[str, str]) -> None:
     path.write_text("\n".join(head + rows) + "\n")
 
 
-def _uv_image(mi, shape: dict, mesh: Mesh) -> np.ndarray:
-    """``[H, W, 2]`` Mitsuba's uv at each pixel centre of a fixed camera."""
-    cam = Camera.from_fov(look_at([0.3, 0.2, 3.0], [0.0, 0.0, 0.0]), 48, 36, 50.0)
-    scene = mi.load_dict({"type": "scene", "integrator": {"type": "aov", "aovs": "uv:uv"},
+def _aov_image(mi, shape: dict, mesh: Mesh, aov: str = "uv:uv", size: int = 48
+               ) -> np.ndarray:
+    """``[H, W, C]`` Mitsuba's ``aov`` at each pixel centre of a fixed camera."""
+    cam = Camera.from_fov(look_at([0.3, 0.2, 3.0], [0.0, 0.0, 0.0]), size, size * 3 // 4,
+                          50.0)
+    scene = mi.load_dict({"type": "scene", "integrator": {"type": "aov", "aovs": aov},
                           "sensor": sensor_dict(mi, cam, 1, points=scene_points(mesh)),
                           "shape": shape})
-    return np.array(mi.render(scene))[..., :2]
+    return np.array(mi.render(scene))
 
 
 def _assert_same_uv(mi, shape: dict, mesh: Mesh) -> None:
-    theirs, ours = _uv_image(mi, shape, mesh), _uv_image(mi, mitsuba_mesh(mi, mesh, None),
-                                                         mesh)
+    theirs = _aov_image(mi, shape, mesh)[..., :2]
+    ours = _aov_image(mi, mitsuba_mesh(mi, mesh, None), mesh)[..., :2]
     hit = (np.abs(theirs).sum(-1) > 0) & (np.abs(ours).sum(-1) > 0)
     assert hit.mean() > 0.3
     assert np.abs(theirs[hit] - ours[hit]).max() < 1e-5
@@ -81,6 +84,47 @@ def test_a_ply_reads_as_mitsubas_ply_plugin(tmp_path, names):
     mesh = load_mesh(path)
     assert np.allclose(mesh.uvs.numpy(), _FILE_UV, atol=1e-6)  # as stored
     _assert_same_uv(mi, {"type": "ply", "filename": str(path), "face_normals": True}, mesh)
+
+
+def _bumpy_sphere(path: Path) -> None:
+    """A coarse, uneven closed mesh (its vertex normals depend on the weighting) with uv,
+    written as OBJ or PLY (by ``path``'s suffix) without normals."""
+    trimesh = pytest.importorskip("trimesh")
+    ico = trimesh.creation.icosphere(subdivisions=2)
+    u = np.asarray(ico.vertices)
+    p = u * (1 + 0.15 * np.sin(3 * u[:, :1]) * np.cos(2 * u[:, 1:2]))
+    uv = 0.5 + 0.5 * u[:, :2]
+    if path.suffix == ".obj":
+        lines = [f"v {x} {y} {z}" for x, y, z in p] + [f"vt {a} {b}" for a, b in uv]
+        lines += ["f " + " ".join(f"{i + 1}/{i + 1}" for i in f) for f in ico.faces]
+    else:
+        lines = ["ply", "format ascii 1.0", f"element vertex {len(p)}", "property float x",
+                 "property float y", "property float z", "property float u",
+                 "property float v", f"element face {len(ico.faces)}",
+                 "property list uchar int vertex_indices", "end_header"]
+        lines += [f"{a[0]} {a[1]} {a[2]} {b[0]} {b[1]}" for a, b in zip(p, uv, strict=True)]
+        lines += [f"3 {a} {b} {c}" for a, b, c in ico.faces]
+    path.write_text("\n".join(lines) + "\n")
+
+
+@pytest.mark.mitsuba
+@pytest.mark.parametrize("suffix", [".obj", ".ply"])
+def test_normals_a_file_lacks_are_mitsubas(tmp_path, suffix):
+    """Angle-weighted, as Mitsuba's loaders compute them (area weighting was 0.4° off on
+    average, 1.3° at worst, on this mesh)."""
+    mi = mitsuba_utils.require_mitsuba()
+    path = tmp_path / f"bumpy{suffix}"
+    _bumpy_sphere(path)
+    mesh = load_mesh(path)
+    shape = {"type": suffix[1:], "filename": str(path)}
+    theirs = _aov_image(mi, shape, mesh, "n:sh_normal", 96)
+    ours = _aov_image(mi, mitsuba_mesh(mi, mesh, None), mesh, "n:sh_normal", 96)
+    hit = (np.abs(theirs).sum(-1) > 0) & (np.abs(ours).sum(-1) > 0)
+    assert hit.mean() > 0.2
+    cos = (theirs[hit] * ours[hit]).sum(-1) / (np.linalg.norm(theirs[hit], axis=-1)
+                                              * np.linalg.norm(ours[hit], axis=-1))
+    angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    assert angle.max() < 0.1, (angle.mean(), angle.max())
 
 
 def _glb_texcoords(path: Path) -> np.ndarray:

@@ -169,8 +169,8 @@ def test_hand_written_files_read_as_trimesh_does(tmp_path, name):
     if name != "QUADS":  # the relative corners there name the same tuples as others
         assert ours.positions.shape[0] == len({c for f in faces for c in f})  # one a tuple
     assert ours.num_faces == sum(len(f) - 2 for f in faces)
-    if not with_normals:  # computed: area-weighted (trimesh weighs by angle)
-        own = Mesh.from_arrays(ours.positions, ours.faces, ours.uvs)
+    if not with_normals:  # computed over the split vertices (against Mitsuba's own:
+        own = Mesh.from_arrays(ours.positions, ours.faces, ours.uvs)  # test_mesh_uv_mitsuba)
         assert torch.allclose(ours.normals, own.normals)
 
 

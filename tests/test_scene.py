@@ -10,7 +10,7 @@ import torch
 from invrender.errors import InvrenderError
 from invrender.scene import Mesh, load_mesh, make_quad
 from invrender.scene.maps import decode_normal, encode_normal
-from invrender.scene.mesh import save_obj
+from invrender.scene.mesh import corner_normals, save_obj, vertex_normals
 
 # --------------------------------------------------------------------------- tangents
 
@@ -24,6 +24,60 @@ def test_make_quad_frame():
     assert torch.allclose(b, torch.tensor([[0.0, 0.0, -1.0]]).expand(4, 3))
     assert q.uv_scale() == pytest.approx((2.0, 2.0))
     assert make_quad(3.0).uv_scale() == pytest.approx((3.0, 3.0))
+
+
+# --------------------------------------------------------------------------- normals
+
+
+def _angle_weighted_reference(p: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Vertex normals face by face and corner by corner, the corner's angle from acos."""
+    n = np.zeros_like(p)
+    for f in faces:
+        fn = np.cross(p[f[1]] - p[f[0]], p[f[2]] - p[f[0]])
+        if np.linalg.norm(fn) == 0:
+            continue
+        for k in range(3):
+            a, b = p[f[(k + 1) % 3]] - p[f[k]], p[f[(k + 2) % 3]] - p[f[k]]
+            cos = a @ b / (np.linalg.norm(a) * np.linalg.norm(b))
+            n[f[k]] += np.arccos(np.clip(cos, -1, 1)) * fn / np.linalg.norm(fn)
+    return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+
+def test_vertex_normals_weigh_faces_by_their_corner_angles():
+    rng = np.random.default_rng(3)
+    p = rng.standard_normal((30, 3))
+    faces = np.array([rng.choice(30, 3, replace=False) for _ in range(60)])
+    got = vertex_normals(torch.from_numpy(p), torch.from_numpy(faces)).numpy()
+    used = np.unique(faces)
+    np.testing.assert_allclose(got[used], _angle_weighted_reference(p, faces)[used],
+                               atol=1e-9)
+    # a fan of one wide and two thin triangles: area weighting would lean to the wide one
+    fan = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0.8], [-1, 0.05, 0], [-1, -0.05, 0.3]], float)
+    tris = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 4]])
+    np.testing.assert_allclose(vertex_normals(torch.from_numpy(fan), torch.from_numpy(tris))[0],
+                               _angle_weighted_reference(fan, tris)[0], atol=1e-9)
+
+
+def test_vertex_normals_of_degenerate_faces_stay_finite_with_their_gradients():
+    """A face with a zero-length edge and a collinear one add nothing; values and
+    gradients stay finite, and a vertex on degenerate faces only gets +y."""
+    p = torch.tensor([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 0], [2, 0, 0], [5, 5, 5]],
+                     dtype=torch.float64, requires_grad=True)
+    faces = torch.tensor([[0, 1, 2], [0, 3, 1], [0, 1, 4], [5, 5, 5]])
+    n = vertex_normals(p, faces)
+    assert torch.isfinite(n).all()
+    assert torch.allclose(n[:3], torch.tensor([[0.0, 0, 1]], dtype=torch.float64).expand(3, 3))
+    assert torch.equal(n[5], torch.tensor([0.0, 1, 0], dtype=torch.float64))
+    (g,) = torch.autograd.grad((n * torch.randn_like(n)).sum(), p)
+    assert torch.isfinite(g).all()
+    assert torch.isfinite(torch.autograd.grad(corner_normals(p, faces).sum(), p)[0]).all()
+
+
+def test_vertex_normals_gradcheck():
+    rng = np.random.default_rng(4)
+    p = torch.tensor(rng.standard_normal((8, 3)), requires_grad=True)
+    faces = torch.tensor([[0, 1, 2], [0, 2, 3], [0, 3, 4], [4, 5, 6], [1, 6, 7]])
+    assert torch.autograd.gradcheck(lambda x: vertex_normals(x, faces), (p,))
 
 
 def rotation(seed: int) -> np.ndarray:

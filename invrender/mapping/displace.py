@@ -23,7 +23,7 @@ import math
 import torch
 
 from invrender.ops.texture import sample
-from invrender.scene.mesh import Mesh, vertex_normals, vertex_tangents
+from invrender.scene.mesh import Mesh, corner_normals, vertex_normals, vertex_tangents
 
 __all__ = ["subdivide", "displace", "face_spans", "subdivision_levels", "displaced_mesh"]
 
@@ -77,13 +77,11 @@ def subdivide(mesh: Mesh, levels: int = 1) -> Mesh:
 
 def _welded_normals(base: torch.Tensor, positions: torch.Tensor, faces: torch.Tensor
                     ) -> torch.Tensor:
-    """Area-weighted normals of ``positions``, summed over the vertices that share one
-    ``base`` position (the copies of a uv seam)."""
+    """Angle-weighted normals of ``positions`` (:func:`~invrender.scene.mesh.corner_normals`),
+    summed over the vertices that share one ``base`` position (the copies of a uv seam)."""
     _, group = torch.unique(base.detach(), dim=0, return_inverse=True)
-    p0, p1, p2 = (positions[faces[:, k]] for k in range(3))
-    fn = torch.linalg.cross(p1 - p0, p2 - p0)
-    per_vertex = torch.zeros_like(positions).index_add_(0, faces.reshape(-1),
-                                                        fn.repeat_interleave(3, 0))
+    per_vertex = torch.zeros_like(positions).index_add_(
+        0, faces.reshape(-1), corner_normals(positions, faces).reshape(-1, 3))
     summed = torch.zeros(int(group.max()) + 1 if len(group) else 0, 3, dtype=positions.dtype,
                          device=positions.device).index_add_(0, group, per_vertex)
     n = summed[group]

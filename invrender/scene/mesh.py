@@ -38,7 +38,7 @@ class Mesh:
 
     @staticmethod
     def from_arrays(positions, faces, uvs, normals=None) -> Mesh:
-        """Build a mesh, computing normals (area-weighted) and tangents.
+        """Build a mesh, computing normals (angle-weighted, :func:`vertex_normals`) and tangents.
 
         Args:
             positions: ``[V, 3]``; faces: ``[F, 3]``; uvs: ``[V, 2]`` (v down);
@@ -81,12 +81,25 @@ class Mesh:
                       ("positions", "faces", "uvs", "normals", "tangents")))
 
 
+def corner_normals(positions: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """``[F, 3, 3]`` each face corner's share of its vertex's normal: the face's unit
+    normal times the face's angle at that corner (Thürmer and Wüthrich 1998, "Computing
+    vertex normals from polygonal facets"; the weighting Mitsuba 3 and trimesh use when a
+    file has no normals). Zero for a degenerate face, with finite gradients."""
+    p = positions[faces]  # [F, 3 corners, 3]
+    fn = torch.linalg.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    twice_area = (fn.square().sum(-1) + 1e-30).sqrt()  # = |a × b| at every corner
+    a, b = p.roll(-1, 1) - p, p.roll(-2, 1) - p  # the two edges leaving each corner
+    angle = torch.atan2(twice_area[:, None], (a * b).sum(-1))
+    return (fn / twice_area[:, None])[:, None, :] * angle[..., None]
+
+
 def vertex_normals(positions: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """Area-weighted vertex normals ``[V, 3]`` (a vertex on no face gets ``+y``)."""
-    p0, p1, p2 = (positions[faces[:, k]] for k in range(3))
-    fn = torch.linalg.cross(p1 - p0, p2 - p0)
-    n = torch.zeros_like(positions).index_add_(0, faces.reshape(-1), fn.repeat_interleave(3, 0))
-    fallback = torch.tensor([0.0, 1.0, 0.0], dtype=n.dtype).expand_as(n)
+    """Angle-weighted vertex normals ``[V, 3]`` (:func:`corner_normals`; a vertex on no
+    face, or whose faces cancel, gets ``+y``)."""
+    n = torch.zeros_like(positions).index_add_(0, faces.reshape(-1),
+                                               corner_normals(positions, faces).reshape(-1, 3))
+    fallback = torch.tensor([0.0, 1.0, 0.0], dtype=n.dtype, device=n.device).expand_as(n)
     ok = n.norm(dim=-1, keepdim=True) > 1e-20
     return torch.where(ok, torch.nn.functional.normalize(n, dim=-1, eps=1e-30), fallback)
 

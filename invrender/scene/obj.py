@@ -31,8 +31,8 @@ def read_obj(path: Path) -> Mesh:
     error's line number then counts a continued line as one). The vertices are the unique
     (position, uv, normal) corners, ordered by position index, so a uv seam splits them.
     Normals are the file's where every corner names one, else :meth:`Mesh.from_arrays`'
-    area-weighted ones over the split vertices (trimesh's path weights by corner angle:
-    the same where the faces around a vertex are coplanar, close elsewhere).
+    angle-weighted ones over the split vertices (as Mitsuba 3's ``obj`` plugin and
+    trimesh compute them).
 
     Raises:
         InvrenderError: unreadable file, malformed number or corner, index out of range,
