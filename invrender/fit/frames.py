@@ -92,7 +92,8 @@ class RasterizedFrames:
 
 
 def rasterize_frames(dataset: Dataset, mesh: Mesh, frame_ids: list[int],
-                     supersample: int) -> RasterizedFrames | None:
+                     supersample: int, tangent_frame: str = "vertex"
+                     ) -> RasterizedFrames | None:
     """Rasterize each distinct camera of ``frame_ids`` once (on the mesh's device) and
     load the images (None for no frames)."""
     if not frame_ids:
@@ -100,7 +101,8 @@ def rasterize_frames(dataset: Dataset, mesh: Mesh, frame_ids: list[int],
     dev = mesh.positions.device
     lights, targets = [], []
     groups = group_by_camera(dataset, frame_ids)
-    gbs = build_gbuffers(mesh, [dataset.frames[g[0]].camera for g in groups], supersample)
+    gbs = build_gbuffers(mesh, [dataset.frames[g[0]].camera for g in groups], supersample,
+                         tangent_frame=tangent_frame)
     for fids in groups:
         lights.append([dataset.frames[i].lights for i in fids])
         targets.append(torch.stack([torch.from_numpy(dataset.load_image(i)).reshape(-1, 3)
@@ -114,7 +116,8 @@ def build_frame_set(dataset: Dataset, mesh: Mesh, frame_ids: list[int],
                     occlusion: Occlusion | None = None,
                     keep_images: bool = False) -> FrameSet | None:
     """:func:`rasterize_frames`, then the fixed shading for maps of ``map_size``."""
-    raster = rasterize_frames(dataset, mesh, frame_ids, settings.supersample)
+    raster = rasterize_frames(dataset, mesh, frame_ids, settings.supersample,
+                              settings.tangent_frame)
     return None if raster is None else raster.prepare(map_size, settings, occlusion,
                                                       keep_images)
 

@@ -247,7 +247,8 @@ def render_view(geometry: GeometryParams, view: ViewTarget, levels: list[torch.T
     dtype = levels[0].dtype
     gb = build_gbuffer(geometry.mesh, cam, settings.supersample, positions=positions.to(dtype),
                        normals=normals.to(dtype),
-                       world_to_camera=geometry.world_to_camera(view.index))
+                       world_to_camera=geometry.world_to_camera(view.index),
+                       tangent_frame=settings.tangent_frame)
     F = len(view.lights)
     if gb.num_samples == 0:
         out = gb.uv.new_zeros(cam.height * cam.width, F * 3)

@@ -117,7 +117,8 @@ class Fitter:
         settings = cfg.render
         self.occlusion = occluder_for(mesh_cpu, settings.shadows)
         self.refining = cfg.geometry.refine_cameras or cfg.geometry.refine_vertices
-        train = rasterize_frames(dataset, self.mesh, dataset.split["train"], settings.supersample)
+        train = rasterize_frames(dataset, self.mesh, dataset.split["train"], settings.supersample,
+                                 settings.tangent_frame)
         if train is None or train.batch.num_samples == 0:
             raise InvrenderError(f"{dataset.root}: no train frame sees the mesh; check the "
                                  "cameras' transform_matrix (OpenGL axes: the camera looks "
@@ -277,7 +278,7 @@ class Fitter:
         """The held-out frames, rasterized and prepared on first use (the fit itself
         never reads them, so the set-up does not wait for them)."""
         raster = rasterize_frames(self.dataset, self.mesh, self.dataset.split["test"],
-                                  self.cfg.render.supersample)
+                                  self.cfg.render.supersample, self.cfg.render.tangent_frame)
         return None if raster is None else self._with_relief(raster.prepare(
             self.resolution, self.cfg.render, self.occlusion, self.refining))
 

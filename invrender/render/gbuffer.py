@@ -21,8 +21,9 @@ from invrender.mapping.frame import SurfaceFrame, surface_frame
 from invrender.ops.raster import Rasterization, interpolate, rasterize
 from invrender.render.core import SurfacePoints
 from invrender.scene.camera import Camera, clip_range
-from invrender.scene.mesh import Mesh, face_normals
+from invrender.scene.mesh import Mesh, face_normals, face_uv_derivatives
 from invrender.shading.brdf import safe_normalize
+from invrender.shading.settings import TANGENT_FRAMES
 
 __all__ = ["GBuffer", "build_gbuffer", "build_gbuffers", "fitted_world_to_clip",
            "pixel_coverage", "resolve", "sample_hits"]
@@ -143,8 +144,20 @@ def _clip(camera: Camera, s: int, pos_h: torch.Tensor, w2c: torch.Tensor) -> tor
     return pos_h @ fitted_world_to_clip(camera.scaled(s), pos_h, w2c)[0].T
 
 
+def _face_tangents(mesh: Mesh, pos: torch.Tensor, face: torch.Tensor,
+                   vertex_tangent: torch.Tensor) -> torch.Tensor:
+    """``[N, 4]`` the tangent of Mitsuba 3's ``normalmap`` at samples on faces ``face``
+    ``[N]``: each face's own ``∂p/∂u`` (of ``pos``), with the interpolated vertex tangent's
+    handedness, and that tangent itself where the face's uv is degenerate."""
+    dpdu = face_uv_derivatives(pos, mesh.faces.to(pos.device),
+                               mesh.uvs.to(pos.device, pos.dtype))[0][face]
+    ok = dpdu.norm(dim=-1, keepdim=True) > 0
+    return torch.cat([torch.where(ok, dpdu.to(vertex_tangent.dtype), vertex_tangent[:, :3]),
+                      vertex_tangent[:, 3:]], -1)
+
+
 def _gbuffer(mesh: Mesh, rast: Rasterization, camera: Camera, s: int, pos: torch.Tensor,
-             nrm: torch.Tensor, w2c: torch.Tensor) -> GBuffer:
+             nrm: torch.Tensor, w2c: torch.Tensor, tangent_frame: str) -> GBuffer:
     """The covered samples of one view's rasterization ``[1, H·s, W·s]``."""
     dtype, device = pos.dtype, pos.device
     width = camera.width * s
@@ -165,7 +178,10 @@ def _gbuffer(mesh: Mesh, rast: Rasterization, camera: Camera, s: int, pos: torch
                              with_grad=True)
     uv_grad = uv_grad.reshape(-1, 4).to(dtype)
     p = a[:, 2:5]
-    frame = surface_frame(a[:, 5:8], a[:, 8:12])
+    tangent = a[:, 8:12]
+    if tangent_frame == "face":
+        tangent = _face_tangents(mesh, pos, face, tangent)
+    frame = surface_frame(a[:, 5:8], tangent)
     eye = torch.linalg.inv(w2c)[:3, 3].to(dtype)
     geo = face_normals(pos, mesh.faces.to(device), nrm)[face]
     row, col = idx // width, idx % width
@@ -176,36 +192,45 @@ def _gbuffer(mesh: Mesh, rast: Rasterization, camera: Camera, s: int, pos: torch
                    geo.to(dtype), coverage, camera.height, camera.width, s, idx)
 
 
+def _check(supersample: int, tangent_frame: str) -> None:
+    if supersample < 1:
+        raise ValueError(f"supersample must be >= 1, got {supersample}")
+    if tangent_frame not in TANGENT_FRAMES:
+        raise ValueError(f"tangent_frame must be one of {TANGENT_FRAMES}, got {tangent_frame!r}")
+
+
 def build_gbuffer(mesh: Mesh, camera: Camera, supersample: int = 2, *,
                   positions: torch.Tensor | None = None, normals: torch.Tensor | None = None,
-                  world_to_camera: torch.Tensor | None = None) -> GBuffer:
+                  world_to_camera: torch.Tensor | None = None,
+                  tangent_frame: str = "vertex") -> GBuffer:
     """Rasterize ``mesh`` for ``camera`` at ``supersample²`` samples per pixel.
 
     Args:
         positions, normals: ``[V, 3]`` vertex positions and normals to use instead of the
             mesh's (refined geometry); their dtype is the G-buffer's.
         world_to_camera: ``[4, 4]`` pose to use instead of the camera's (intrinsics kept).
+        tangent_frame: the frame's tangent, ``"vertex"`` or ``"face"``
+            (:data:`~invrender.shading.settings.TANGENT_FRAMES`).
     Returns:
         The covered samples; differentiable with respect to ``positions``, ``normals``
         and ``world_to_camera`` through the barycentrics (coverage is not).
     """
-    if supersample < 1:
-        raise ValueError(f"supersample must be >= 1, got {supersample}")
+    _check(supersample, tangent_frame)
     pos = mesh.positions if positions is None else positions
     nrm = (mesh.normals if normals is None else normals).to(pos.dtype)
     w2c = (_world_to_camera(camera, pos.device) if world_to_camera is None
            else world_to_camera.to(torch.float64))
     make = _rasterized if camera.pixel_filter.is_box else _filtered
-    return make([camera], supersample, mesh, pos, nrm, _homogeneous(pos), [w2c])[0]
+    return make([camera], supersample, mesh, pos, nrm, _homogeneous(pos), [w2c],
+                tangent_frame)[0]
 
 
-def build_gbuffers(mesh: Mesh, cameras: Sequence[Camera], supersample: int = 2
-                   ) -> list[GBuffer]:
+def build_gbuffers(mesh: Mesh, cameras: Sequence[Camera], supersample: int = 2, *,
+                   tangent_frame: str = "vertex") -> list[GBuffer]:
     """:func:`build_gbuffer` of several cameras, those of one image size (and pixel
     filter) rasterized in one pass (the rasterizer bins every view's triangles
     together)."""
-    if supersample < 1:
-        raise ValueError(f"supersample must be >= 1, got {supersample}")
+    _check(supersample, tangent_frame)
     pos, nrm = mesh.positions, mesh.normals.to(mesh.positions.dtype)
     pos_h = _homogeneous(pos)
     w2cs = [_world_to_camera(c, pos.device) for c in cameras]
@@ -216,15 +241,15 @@ def build_gbuffers(mesh: Mesh, cameras: Sequence[Camera], supersample: int = 2
     for film, ks in by_filter.items():
         make = _rasterized if film.is_box else _filtered
         views = make([cameras[k] for k in ks], supersample, mesh, pos, nrm, pos_h,
-                     [w2cs[k] for k in ks])
+                     [w2cs[k] for k in ks], tangent_frame)
         for k, gb in zip(ks, views, strict=True):
             out[k] = gb
     return out
 
 
 def _rasterized(cameras: list[Camera], s: int, mesh: Mesh, pos: torch.Tensor,
-                nrm: torch.Tensor, pos_h: torch.Tensor, w2cs: list[torch.Tensor]
-                ) -> list[GBuffer]:
+                nrm: torch.Tensor, pos_h: torch.Tensor, w2cs: list[torch.Tensor],
+                tangent_frame: str) -> list[GBuffer]:
     """The views' G-buffers on their ``s``-times grids, by image size and in passes of
     at most ``_VIEWS_PER_PASS`` views."""
     out: list[GBuffer | None] = [None] * len(cameras)
@@ -239,13 +264,13 @@ def _rasterized(cameras: list[Camera], s: int, mesh: Mesh, pos: torch.Tensor,
             for b, k in enumerate(chunk):
                 one = Rasterization(rast.tri_id[b:b + 1], rast.bary[b:b + 1],
                                     rast.depth[b:b + 1], rast.bary_grad[b:b + 1])
-                out[k] = _gbuffer(mesh, one, cameras[k], s, pos, nrm, w2cs[k])
+                out[k] = _gbuffer(mesh, one, cameras[k], s, pos, nrm, w2cs[k], tangent_frame)
     return out
 
 
 def _filtered(cameras: list[Camera], s: int, mesh: Mesh, pos: torch.Tensor,
-              nrm: torch.Tensor, pos_h: torch.Tensor, w2cs: list[torch.Tensor]
-              ) -> list[GBuffer]:
+              nrm: torch.Tensor, pos_h: torch.Tensor, w2cs: list[torch.Tensor],
+              tangent_frame: str) -> list[GBuffer]:
     """The views' G-buffers (of cameras with one pixel filter) with sample ``k`` of each
     pixel at the filter's offset ``pattern(s)[k]``: one rasterization per offset of the
     cameras with their principal points moved by ``−(dx, dy)``, interleaved into the
@@ -253,7 +278,8 @@ def _filtered(cameras: list[Camera], s: int, mesh: Mesh, pos: torch.Tensor,
     parts: list[list[GBuffer]] = [[] for _ in cameras]
     for dx, dy in cameras[0].pixel_filter.pattern(s):
         moved = [replace(c, cx=c.cx - float(dx), cy=c.cy - float(dy)) for c in cameras]
-        for k, gb in enumerate(_rasterized(moved, 1, mesh, pos, nrm, pos_h, w2cs)):
+        for k, gb in enumerate(_rasterized(moved, 1, mesh, pos, nrm, pos_h, w2cs,
+                                           tangent_frame)):
             parts[k].append(gb)
     return [_interleaved(views, cam, s) for views, cam in zip(parts, cameras, strict=True)]
 

@@ -149,7 +149,8 @@ def _with_shell(mesh: Mesh, camera: Camera, gb: GBuffer, maps: Mapping,
     dtype = gb.uv.dtype
     normals = safe_normalize(mesh.normals.to(mesh.positions.dtype))
     shell = build_gbuffer(mesh, camera, settings.supersample,
-                          positions=mesh.positions + offset * normals)
+                          positions=mesh.positions + offset * normals,
+                          tangent_frame=settings.tangent_frame)
     heights = _height_lookup(maps, settings, dtype)
     ray = height_ray(shell.frame, shell.view_dir, shell.uv, _sample_metric(mesh, shell),
                      heights, mapping.height_scale, mapping.parallax_bias)
@@ -266,7 +267,7 @@ def render(mesh: Mesh, camera: Camera, lights: Sequence[Light], material: Materi
     if alpha.mode != "opaque" and "alpha" not in maps:
         raise ValueError(f"alpha mode {alpha.mode!r} needs maps['alpha'] [H, W, 1]")
     mesh, technique = _technique(mesh, maps, settings, mapping)
-    gb = build_gbuffer(mesh, camera, settings.supersample)
+    gb = build_gbuffer(mesh, camera, settings.supersample, tangent_frame=settings.tangent_frame)
     if technique is not None and technique[0].march is not None:
         gb = _with_shell(mesh, camera, gb, maps, settings, *technique)
     dtype, dev = gb.uv.dtype, gb.uv.device

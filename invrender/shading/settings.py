@@ -15,11 +15,15 @@ from typing import Any
 from invrender.errors import InvrenderError
 
 __all__ = ["RenderSettings", "TextureFilter", "ReliefSettings", "AlphaSettings", "setting",
-           "AMBIENT_MODES", "ALPHA_MODES", "SHADOW_MODES", "grid_size"]
+           "AMBIENT_MODES", "ALPHA_MODES", "SHADOW_MODES", "TANGENT_FRAMES", "grid_size"]
 
 AMBIENT_MODES = ("environment", "classic")
 ALPHA_MODES = ("opaque", "test", "blend")
 SHADOW_MODES = ("auto", "on", "off")
+#: where a normal map's tangent comes from: the mesh's per-vertex tangents interpolated
+#: (glTF's frame, the real-time viewer's) or each face's own ``∂p/∂u`` (Mitsuba 3's
+#: ``normalmap``, whose shading frame is ``s = ∂p/∂u`` made orthogonal to the shading normal)
+TANGENT_FRAMES = ("vertex", "face")
 MIP_MODES = ("none", "nearest", "linear")
 WRAP_MODES = ("repeat", "mirror", "clamp", "border")
 
@@ -147,6 +151,10 @@ class RenderSettings:
     shadows: str = setting("auto", "shadows of the mesh on itself: 'auto' (traced where the "
                            "mesh can shadow itself, skipped for planar and convex meshes), "
                            "'on' or 'off'", choices=list(SHADOW_MODES))
+    tangent_frame: str = setting("vertex", "a normal map's tangent: 'vertex' (the mesh's "
+                                 "per-vertex tangents interpolated, as glTF and the viewer) "
+                                 "or 'face' (each face's own dp/du, as Mitsuba 3's "
+                                 "normalmap)", choices=list(TANGENT_FRAMES))
     texture: TextureFilter = field(default_factory=TextureFilter,
                                    metadata={"help": "map lookups"})
     relief: ReliefSettings = field(default_factory=ReliefSettings,
@@ -156,6 +164,7 @@ class RenderSettings:
         _check_numbers(self, ("supersample", "light_samples", "ambient_samples"), integer=True)
         _check_range(self, "ambient")
         _check_range(self, "shadows")
+        _check_range(self, "tangent_frame")
         bg = tuple(float(x) for x in self.background)
         if len(bg) != 3 or not all(math.isfinite(x) for x in bg):
             raise InvrenderError(f"RenderSettings.background must be 3 finite numbers, got "
