@@ -18,6 +18,7 @@ from typing import Any
 
 import yaml
 
+from invrender.config_history import MOVED_KEYS, MOVED_VALUES
 from invrender.data.dataset import SURFACES
 from invrender.errors import InvrenderError
 from invrender.io import read_yaml, read_yaml_mapping
@@ -308,8 +309,9 @@ class FitConfig:
                      choices=["auto", "off", "pom", "relief", "relief_shadow"])
     stop: StopConfig = field(default_factory=StopConfig, metadata={"help": "stopping"})
     optim: OptimConfig = field(default_factory=OptimConfig, metadata={"help": "optimiser"})
-    render: RenderSettings = field(default_factory=RenderSettings,
-                                   metadata={"help": "the forward model's sampling"})
+    render: RenderSettings = field(default_factory=lambda: RenderSettings(tangent_frame="face"),
+                                   metadata={"help": "the forward model's sampling; its "
+                                             "tangent_frame is Mitsuba 3's, 'face'"})
     loss: LossConfig = field(default_factory=LossConfig, metadata={"help": "image loss"})
     priors: PriorConfig = field(default_factory=PriorConfig, metadata={"help": "priors"})
     init: InitConfig = field(default_factory=InitConfig, metadata={"help": "initial maps"})
@@ -317,32 +319,6 @@ class FitConfig:
                                      metadata={"help": "camera and vertex refinement"})
     skip: SkipConfig = field(default_factory=SkipConfig,
                              metadata={"help": "what the fit leaves out where not needed"})
-
-
-#: Keys of earlier releases → where they live now (a one-line error names the new place).
-MOVED_KEYS = {
-    "fit.steps": "fit.stop.max_steps", "fit.lr": "fit.optim.lr",
-    "fit.lr_final_factor": "fit.optim.lr_final_factor",
-    "fit.roughness_lr_factor": "fit.optim.lobe_lr_factor",
-    "fit.roughness_delay": "fit.optim.lobe_delay",
-    "fit.supersample": "fit.render.supersample", "fit.light_samples": "fit.render.light_samples",
-    "fit.ambient_samples": "fit.render.ambient_samples", "fit.mip": "fit.render.texture.mip",
-    "fit.max_anisotropy": "fit.render.texture.max_anisotropy",
-    "fit.loss_scale": "fit.loss.relative_scale", "fit.loss.scale": "fit.loss.relative_scale",
-    "fit.height_smoothness": "fit.priors.height_smoothness",
-    "fit.roughness_init": "fit.init.values.roughness", "fit.albedo_init": "fit.init.values.albedo",
-    "fit.refine_cameras": "fit.geometry.refine_cameras",
-    "fit.refine_vertices": "fit.geometry.refine_vertices", "fit.geometry_lr": "fit.geometry.lr",
-    "fit.silhouette_weight": "fit.geometry.silhouette_weight",
-    "fit.silhouette_sigma": "fit.geometry.silhouette_sigma",
-    "fit.test_pose_steps": "fit.geometry.test_pose_steps", "material.k_s": "material.constants.k_s",
-    "fit.vertex_smoothness": "fit.geometry.vertex_smoothness",
-    "view.supersample": "view.render.supersample", "view.ambient": "view.render.ambient",
-    "view.light_samples": "view.render.light_samples",
-    "view.ambient_samples": "view.render.ambient_samples",
-}
-#: Keys that became sections: a plain value given for them names the field it went to.
-MOVED_VALUES = {"fit.loss": "fit.loss.kind"}
 
 
 @dataclass
@@ -482,7 +458,11 @@ def _build(cls: type, data: dict, prefix: str = "") -> Any:
     for name, f in fields.items():
         if name in data:
             key = f"{prefix}.{name}" if prefix else name
-            kwargs[name] = _convert(data[name], hints[name], key, dict(f.metadata))
+            value = data[name]
+            if (dataclasses.is_dataclass(hints[name]) and isinstance(value, dict)
+                    and f.default_factory is not dataclasses.MISSING):
+                value = _merge(to_dict(f.default_factory()), value)  # the section's defaults
+            kwargs[name] = _convert(value, hints[name], key, dict(f.metadata))
     try:
         return cls(**kwargs)
     except InvrenderError as e:  # a settings object's own cross-field checks
@@ -586,15 +566,17 @@ def to_yaml(cfg: Config) -> str:
     return yaml.safe_dump(to_dict(cfg), sort_keys=False)
 
 
-def describe(cls: type = Config, prefix: str = "") -> list[str]:
-    """One line per key: ``key (type, default): help`` — for ``invrender config``."""
+def describe(cls: type = Config, prefix: str = "", defaults: Any = None) -> list[str]:
+    """One line per key: ``key (type, default): help`` — for ``invrender config``
+    (``defaults``: the section's default instance, where its parent sets one)."""
     lines = []
+    defaults = cls() if defaults is None else defaults
     for f in dataclasses.fields(cls):
         key = f"{prefix}{f.name}"
         tp = typing.get_type_hints(cls)[f.name]
+        default = getattr(defaults, f.name)
         if dataclasses.is_dataclass(tp):
-            lines += describe(tp, key + ".")
+            lines += describe(tp, key + ".", default)
             continue
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
         lines.append(f"{key} ({_type_name(tp)}, default {default!r}): {f.metadata['help']}")
     return lines

@@ -121,7 +121,9 @@ def render_stage(cfg: Config, out: Path, log=print) -> dict:
     sc, rc = cfg.scene, cfg.render
     mesh = make_quad(sc.quad_size) if sc.mesh == "quad" else load_mesh(sc.mesh)
     material = cfg.material.as_material()
-    metric = texel_metric(mesh, (sc.map_resolution, sc.map_resolution))
+    # the true normal map in the frame Mitsuba's normalmap applies it in (each face's
+    # dp/du), so the images show the displaced surface's normals
+    metric = texel_metric(mesh, (sc.map_resolution, sc.map_resolution), "face")
     maps = procedural_param_maps(material.spec.params, sc.map_resolution,
                                  lambda h: normal_from_height(h, sc.height_scale, metric),
                                  sc.seed, tuple(sc.roughness_range))
@@ -221,7 +223,7 @@ def normalize_height(height: torch.Tensor, height_scale: float
 
 def export_stage(cfg: Config, dataset_dir: Path, fit_dir: Path, out: Path, log=print) -> dict:
     from invrender.data.dataset import read_dataset
-    from invrender.export.package import export_package
+    from invrender.export.package import ExportOptions, export_package
     from invrender.io import read_exr
     from invrender.scene.maps import decode_normal
     ds = read_dataset(dataset_dir, allow_outside=cfg.allow_outside_paths)
@@ -237,7 +239,9 @@ def export_stage(cfg: Config, dataset_dir: Path, fit_dir: Path, out: Path, log=p
     refined = fit_dir / "mesh.obj"  # written by fit.refine_vertices
     mesh = load_mesh(refined) if refined.is_file() else ds.load_mesh()
     manifest = export_package(out, mesh, maps, ds.material, height_scale,
-                              height_bias=height_bias, compress=cfg.export.compress)
+                              height_bias=height_bias,
+                              options=ExportOptions(cfg.export.compress,
+                                                    str(fm.get("tangent_frame", "vertex"))))
     mark_done(out, {"files": len(manifest.get("files", {}))})
     log(f"[export] package -> {out}")
     return manifest

@@ -28,15 +28,20 @@ def _error_line(err: str) -> str:
 def test_run_end_to_end_for_a_model_without_roughness(tmp_path, capsys, tiny_overrides, model,
                                                       mitsuba_or_skip, gl_or_skip):
     """Models whose parameters are not albedo + roughness go through every stage,
-    report included (the maps figure shows the model's own parameter maps)."""
+    report included (the maps figure shows the model's own parameter maps); the package
+    records the fit's tangent frame (the default, and the other one)."""
+    frame = "vertex" if model == "phong" else "face"
     args = ["run", f"configs/model_{model}.yaml", f"output_dir={tmp_path}", "name=m",
-            *tiny_overrides]
+            *tiny_overrides, f"fit.render.tangent_frame={frame}"]
     code, out, err = _run(args, capsys)
     assert code == 0, err
     run = tmp_path / "m"
     for rel in ["report.md", "report/maps.png", "export/manifest.json", "viewer/normal.png"]:
         assert (run / rel).is_file(), rel
-    assert json.loads((run / "fit/metrics.json").read_text())["model"] == model
+    metrics = json.loads((run / "fit/metrics.json").read_text())
+    assert metrics["model"] == model and metrics["tangent_frame"] == frame
+    manifest = json.loads((run / "export/manifest.json").read_text())
+    assert manifest["normal_map"]["tangent_frame"] == frame
 
 
 @pytest.mark.mitsuba

@@ -13,7 +13,7 @@ import torch
 
 from invrender.data.procedural import procedural_maps
 from invrender.errors import InvrenderError
-from invrender.export import export_package, load_package
+from invrender.export import ExportOptions, export_package, load_package
 from invrender.export.dds import (
     FORMATS,
     compress_map,
@@ -38,6 +38,8 @@ from tests.test_viewer import LIGHTS, MODEL, bumpy_maps
 
 MATERIAL = Material(MODEL, {"k_s": 0.3})
 
+COMPRESS = ExportOptions(compress=True)
+
 
 def demo_maps(res: int):
     """The demo's procedural maps (tiles with noise, bricks) on the 2 × 2 quad."""
@@ -48,7 +50,7 @@ def demo_maps(res: int):
 @pytest.fixture(scope="module")
 def bumpy_package(tmp_path_factory):
     out = tmp_path_factory.mktemp("bc") / "pkg"
-    export_package(out, make_quad(2.0), demo_maps(128), MATERIAL, 0.05, compress=True)
+    export_package(out, make_quad(2.0), demo_maps(128), MATERIAL, 0.05, options=COMPRESS)
     return load_package(out)
 
 
@@ -122,7 +124,7 @@ def test_malformed_dds_is_a_one_line_error(tmp_path):
 
 def test_package_holds_the_compressed_maps(tmp_path):
     out = tmp_path / "pkg"
-    manifest = export_package(out, make_quad(2.0), bumpy_maps(16), MATERIAL, 0.1, compress=True)
+    manifest = export_package(out, make_quad(2.0), bumpy_maps(16), MATERIAL, 0.1, options=COMPRESS)
     assert manifest["files"]["compressed"] == {"albedo": "albedo.bc1.dds",
                                                "normal": "normal.bc5.dds"}
     entry = read_json(out / "manifest.json")["compressed"]["maps"]["normal"]
@@ -146,7 +148,7 @@ def test_package_holds_the_compressed_maps(tmp_path):
 
 def test_manifest_size_must_match_the_float_map(tmp_path):
     out = tmp_path / "pkg"
-    export_package(out, make_quad(2.0), bumpy_maps(16), MATERIAL, 0.1, compress=True)
+    export_package(out, make_quad(2.0), bumpy_maps(16), MATERIAL, 0.1, options=COMPRESS)
     write_dds(out / "normal.bc5.dds", compress_map(bumpy_maps(8).normal, "BC5_UNORM"))
     with pytest.raises(InvrenderError, match="normal.bc5.dds holds BC5_UNORM"):
         load_package(out)

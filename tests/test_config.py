@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 import yaml
 
@@ -17,8 +19,25 @@ def test_defaults_and_overrides():
     assert cfg.fit.render.texture.mip == "none"
     assert cfg.material.model == DEFAULT_MODEL
     assert cfg.material.as_material().constants["k_s"] == 0.2
-    # one set of render defaults: the fit and the viewer start from the same settings
-    assert Config().fit.render == Config().view.render == RenderSettings()
+    # one set of render defaults: the fit and the viewer start from the same settings,
+    # but for the frame of the normal map: the fit models Mitsuba 3's images (its
+    # normalmap's face frame), the viewer draws a package in the frame it records
+    fit_render = Config().fit.render
+    assert fit_render.tangent_frame == "face"
+    assert replace(fit_render, tangent_frame="vertex") == Config().view.render == RenderSettings()
+
+
+def test_a_section_given_in_part_keeps_its_parents_defaults(tmp_path):
+    """``fit.render`` defaults to the face frame (not RenderSettings' own default): a
+    config or an override that sets other keys of the section keeps it, and
+    ``invrender config`` shows it."""
+    assert load_config("configs/demo.yaml").fit.render.tangent_frame == "face"  # sets supersample
+    assert load_config(None, ["fit.render.supersample=1"]).fit.render.tangent_frame == "face"
+    assert load_config(None, ["fit.render.tangent_frame=vertex"]).fit.render.tangent_frame \
+        == "vertex"
+    lines = [line for line in describe(Config) if "render.tangent_frame" in line]
+    assert lines[0].startswith("fit.render.tangent_frame (str, default 'face')")
+    assert lines[1].startswith("view.render.tangent_frame (str, default 'vertex')")
 
 
 def test_override_values_are_yaml():

@@ -53,7 +53,7 @@ def make_dataset(spec: SceneSpec, out: Path, log=print) -> dict:
                            "normalmap would read them mirrored")
     R = spec.map_resolution
     material = spec.material
-    metric = texel_metric(mesh, (R, R))
+    metric = texel_metric(mesh, (R, R), "face")  # Mitsuba's normalmap frame
     maps = procedural_param_maps(material.spec.params, R,
                                  lambda h: normal_from_height(h, spec.height_scale, metric),
                                  spec.seed, tuple(spec.roughness_range))

@@ -28,6 +28,12 @@ lossy copies of the colour parameters and the normal map beside the exact EXRs.
   manifest's ``mode`` is ``"blend"`` (composite ``α·L + (1 − α)·background``) or
   ``"test"`` (discard where ``α < cutoff``), as glTF's ``alphaMode`` BLEND / MASK
   (:class:`~invrender.shading.settings.AlphaSettings`).
+- **Tangent frame** (manifest ``normal_map.tangent_frame``): ``"vertex"`` (the
+  default) or ``"face"``, the frame the normal map was made for. With ``"face"``
+  (Mitsuba 3's ``normalmap`` frame: each face's own ``∂p/∂u``) ``material.glb`` is
+  unwelded, each face's three vertices carrying that face's ``TANGENT``, so a glTF
+  viewer's interpolated tangents are the face's; :func:`load_package` gives the mesh
+  in the same form.
 - **Light map** (``lightmap.exr``, manifest ``"lightmap"``): linear RGB incident
   diffuse light in radiance units (irradiance/π), the game-engine "baked light map"
   convention: the renderers add ``ρ_d(uv) · lightmap(uv)`` to the direct lighting of
@@ -51,18 +57,32 @@ from typing import Any
 import numpy as np
 import torch
 
-from invrender import __version__
 from invrender.data import checks
 from invrender.errors import InvrenderError
 from invrender.export.dds import (
     CompressedMap,
     compress_map,
     compressible_maps,
-    manifest_entries,
     read_compressed,
     write_dds,
 )
 from invrender.export.gltf import glb_bytes
+from invrender.export.manifest import (
+    _REEXPORT,
+    FILES,
+    FIXED_FILES,
+    FORMAT,
+    FORMAT_VERSION,
+    GEOMETRY_MAPS,
+    MAP_CHANNELS,
+    OPTIONAL_MAPS,
+    ExportOptions,
+    build_manifest,
+    expected_channels,
+    map_file,
+    package_files,
+    tangent_frame_of,
+)
 from invrender.io import (
     atomic_directory,
     atomic_path,
@@ -74,55 +94,8 @@ from invrender.io import (
 )
 from invrender.scene.maps import MaterialMaps, decode_normal
 from invrender.scene.mesh import Mesh, load_mesh, save_obj
-from invrender.shading.models import DEFAULT_MODEL, Material, ModelSpec, get_model
+from invrender.shading.models import DEFAULT_MODEL, Material, ModelSpec
 from invrender.shading.settings import AlphaSettings
-
-FORMAT = "invrender-package"
-FORMAT_VERSION = 2  # 2: maps named by the model's parameters, optional alpha and light map
-
-#: The files every package has whatever its model.
-FIXED_FILES: tuple[str, ...] = ("material.glb", "height.png", "mesh.obj", "manifest.json")
-
-#: Maps that are not model parameters, with their channels (``[H, W, C]``).
-GEOMETRY_MAPS: dict[str, int] = {"height": 1, "normal": 3}
-OPTIONAL_MAPS: dict[str, int] = {"alpha": 1, "lightmap": 3}
-
-ALPHA_CONVENTION = ("straight (unassociated) alpha in [0, 1], read bilinearly at the uv; "
-                    "'test': fragments with alpha < cutoff are discarded, the rest are "
-                    "opaque; 'blend': alpha * L + (1 - alpha) * background, the nearest "
-                    "surface only (layers behind it are not composited: no sorting)")
-LIGHTMAP_CONVENTION = ("linear RGB incident diffuse light in radiance units (irradiance / "
-                       "pi), read bilinearly at the uv: L = direct lights + rho_d(uv) * "
-                       "lightmap(uv), rho_d the model's diffuse parameter map")
-NORMAL_CONVENTION = (
-    "glTF tangent space: +X along dp/du (vertex TANGENT.xyz), +Y toward decreasing v "
-    "(bitangent = TANGENT.w * cross(N, T)), +Z out of the surface")
-
-_REEXPORT = "re-export it with `invrender export`"
-
-
-def map_file(name: str) -> str:
-    """The file name of map ``name`` inside a package (``<name>.exr``)."""
-    return f"{name}.exr"
-
-
-def expected_channels(model: str) -> dict[str, int]:
-    """Channels of every map a package of ``model`` holds: the model's parameters (in
-    ``ParamSpec`` order), then ``height`` and ``normal``, then the optional maps."""
-    spec = get_model(model)
-    return {**{p.name: p.channels for p in spec.params}, **GEOMETRY_MAPS, **OPTIONAL_MAPS}
-
-
-#: Channels of the maps of a :data:`~invrender.shading.models.DEFAULT_MODEL` package.
-MAP_CHANNELS: dict[str, int] = {k: c for k, c in expected_channels(DEFAULT_MODEL).items()
-                                if k not in OPTIONAL_MAPS}
-
-#: File names of a :data:`~invrender.shading.models.DEFAULT_MODEL` package (the manifest
-#: lists each package's own files under ``"files"``; other models have other parameter
-#: maps, see :func:`map_file`).
-FILES: dict[str, str] = {"glb": "material.glb", "height_png": "height.png", "obj": "mesh.obj",
-                         "manifest": "manifest.json",
-                         **{k: map_file(k) for k in MAP_CHANNELS}}
 
 
 @dataclass
@@ -130,7 +103,9 @@ class Package:
     """A loaded package.
 
     Attributes:
-        mesh: the mesh (from ``mesh.obj``; tangents recomputed, uv ``v`` down).
+        mesh: the mesh (from ``mesh.obj``; tangents recomputed, uv ``v`` down; for a
+            package whose normal map is in the ``"face"`` frame,
+            :meth:`~invrender.scene.mesh.Mesh.with_face_tangents`).
         maps: float32 CPU maps ``[H, W, C]`` by name: the model's parameters (e.g.
             albedo ``[H, W, 3]``, roughness ``[H, W, 1]``), height ``[H, W, 1]``,
             normal ``[H, W, 3]`` (unit vectors), and ``alpha`` ``[H, W, 1]`` /
@@ -276,54 +251,6 @@ def _check_alpha(arrays: Mapping[str, np.ndarray], alpha: AlphaSettings | None
     return alpha
 
 
-def _manifest(arrays: Mapping[str, np.ndarray], material: Material, height_scale: float,
-              height_bias: float, mesh: Mesh, alpha: AlphaSettings | None,
-              compressed: Mapping[str, CompressedMap]) -> dict:
-    spec = material.spec
-    res = {k: [int(a.shape[0]), int(a.shape[1])] for k, a in arrays.items()}
-    params = [p.name for p in spec.params]
-    roles = {**{k: "parameter" for k in params}, "height": "height", "normal": "normal",
-             "alpha": "alpha", "lightmap": "lightmap"}
-    su, sv = mesh.uv_scale()
-    main = spec.diffuse_param if spec.diffuse_param in res else params[0]
-    manifest: dict[str, Any] = {
-        "format": FORMAT, "format_version": FORMAT_VERSION,
-        "writer": f"invrender {__version__}",
-        "model": material.model, "constants": dict(material.constants),
-        "material": material.to_json(), "parameters": params,
-        "diffuse_param": spec.diffuse_param, "height_scale": float(height_scale),
-        "height_bias": float(height_bias),
-        "uv_scale": [su, sv], "resolution": res[main], "map_resolution": res,
-        "maps": {k: {"file": map_file(k), "channels": int(a.shape[-1]), "role": roles[k]}
-                 for k, a in arrays.items()},
-        "mesh": {"vertices": int(mesh.positions.shape[0]), "faces": mesh.num_faces},
-        "files": {"glb": FILES["glb"], "mesh": FILES["obj"], "height_png": FILES["height_png"],
-                  "maps": {k: map_file(k) for k in arrays}},
-        "conventions": {
-            "uv": "origin at the top-left of row 0, u right, v down (glTF); mesh.obj stores "
-                  "vt with v up",
-            "albedo": "linear in the EXRs; sRGB 8-bit in the glb baseColorTexture",
-            "roughness": "perceptual; GGX alpha = roughness^2; glb metallicRoughness G",
-            "height": "h in [0, 1]; the relief is height_scale * h - height_bias world units "
-                      "above the mesh along its normal; height.png is 16-bit linear",
-        },
-        "normal_map": {"convention": NORMAL_CONVENTION,
-                       "exr_encoding": "unit",  # normal.exr holds n itself
-                       "glb_encoding": "0.5*n+0.5"},
-    }
-    if alpha is not None:
-        manifest["alpha"] = {"mode": alpha.mode, "cutoff": float(alpha.cutoff),
-                             "convention": ALPHA_CONVENTION}
-    if "lightmap" in arrays:
-        manifest["lightmap"] = {"multiplies": spec.diffuse_param,
-                                "convention": LIGHTMAP_CONVENTION}
-    if compressed:
-        manifest["compressed"] = manifest_entries(compressed)
-        manifest["files"]["compressed"] = {k: v["file"] for k, v in
-                                           manifest["compressed"]["maps"].items()}
-    return manifest
-
-
 def _write_all(stage: Path, mesh: Mesh, arrays: Mapping[str, np.ndarray], manifest: dict,
                alpha: AlphaSettings | None, compressed: Mapping[str, CompressedMap]) -> None:
     for name, a in arrays.items():
@@ -332,21 +259,11 @@ def _write_all(stage: Path, mesh: Mesh, arrays: Mapping[str, np.ndarray], manife
         write_dds(stage / manifest["files"]["compressed"][name], cm)
     write_png(stage / FILES["height_png"], arrays["height"][..., 0], srgb=False, bits=16)
     save_obj(mesh, stage / FILES["obj"])
-    data = glb_bytes(mesh, arrays, manifest["model"], alpha)
+    framed = mesh.with_face_tangents() if tangent_frame_of(manifest) == "face" else mesh
+    data = glb_bytes(framed, arrays, manifest["model"], alpha)
     with atomic_path(stage / FILES["glb"]) as tmp:
         tmp.write_bytes(data)
     write_json(stage / FILES["manifest"], manifest)  # last: marks a complete package
-
-
-def package_files(manifest: dict) -> set[str]:
-    """The file names a package's manifest claims (fixed files and its maps)."""
-    files = set(FIXED_FILES)
-    for group in ("maps", "compressed"):
-        try:
-            files |= {str(f) for f in manifest["files"][group].values()}
-        except (KeyError, TypeError, AttributeError):
-            pass
-    return files
 
 
 def _keep_foreign_files(out_dir: Path, stage: Path, ours: set[str]) -> None:
@@ -370,7 +287,8 @@ def _keep_foreign_files(out_dir: Path, stage: Path, ours: set[str]) -> None:
 
 def export_package(out_dir: str | os.PathLike, mesh: Mesh, maps: MapsLike,
                    material: Material, height_scale: float, *, height_bias: float = 0.0,
-                   alpha: AlphaSettings | None = None, compress: bool = False) -> dict:
+                   alpha: AlphaSettings | None = None,
+                   options: ExportOptions | None = None) -> dict:
     """Write a package (see the module docstring) into ``out_dir``, atomically.
 
     Files of an existing package that are not package files (e.g. notes) are kept;
@@ -391,8 +309,8 @@ def export_package(out_dir: str | os.PathLike, mesh: Mesh, maps: MapsLike,
             above the mesh (0: the mesh is the ``h = 0`` surface).
         alpha: how viewers apply the alpha map (``"blend"`` or ``"test"`` with its
             cutoff); None: blend where there is an alpha map.
-        compress: also write BC1 copies of the colour parameters and a BC5 copy of the
-            normal map, with full mip chains (:mod:`invrender.export.dds`).
+        options: BC1 / BC5 copies and the normal map's tangent frame
+            (:class:`~invrender.export.manifest.ExportOptions`; default: none, ``"vertex"``).
     Returns:
         The manifest dict (as written to ``manifest.json``).
     Raises:
@@ -408,6 +326,7 @@ def export_package(out_dir: str | os.PathLike, mesh: Mesh, maps: MapsLike,
     alpha = _check_alpha(arrays, alpha)
     height_scale = checks.number(height_scale, "height_scale", 0.0)
     height_bias = checks.number(height_bias, "height_bias")
+    options = ExportOptions() if options is None else options
     if out_dir.exists() and not out_dir.is_dir():
         raise InvrenderError(f"export target {out_dir} is a file; pass a directory path")
     if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / FILES["manifest"]).is_file():
@@ -415,8 +334,9 @@ def export_package(out_dir: str | os.PathLike, mesh: Mesh, maps: MapsLike,
                              "to replace it: export into a new or empty directory")
     compressed = ({k: compress_map(arrays[k], fmt)
                    for k, fmt in compressible_maps(material.spec, list(arrays)).items()}
-                  if compress else {})
-    manifest = _manifest(arrays, material, height_scale, height_bias, mesh, alpha, compressed)
+                  if options.compress else {})
+    manifest = build_manifest(arrays, material, height_scale, height_bias, mesh, alpha,
+                              compressed, options.tangent_frame)
     with atomic_directory(out_dir) as stage:
         _write_all(stage, mesh, arrays, manifest, alpha, compressed)
         _keep_foreign_files(out_dir, stage, package_files(manifest))
@@ -555,6 +475,8 @@ def load_package(path: str | os.PathLike, *, compressed: bool = True) -> Package
         raise InvrenderError(f"{mpath}: unknown normal_map.exr_encoding {encoding!r} "
                              f"(expected 'unit' or '0.5*n+0.5'); {_REEXPORT}")
     mesh = _load_obj(root, mesh_file)
+    if tangent_frame_of(manifest) == "face":
+        mesh = mesh.with_face_tangents()
     _check_magic(root / glb_file, b"glTF", "glTF binary (.glb)")
     _check_magic(root / png_file, b"\x89PNG\r\n\x1a\n", "PNG")
     return Package(mesh=mesh, maps=maps, material=material, height_scale=height_scale,
@@ -571,5 +493,6 @@ def as_package(package: str | os.PathLike | Package) -> Package:
 
 
 __all__ = ["FILES", "FIXED_FILES", "FORMAT", "FORMAT_VERSION", "GEOMETRY_MAPS",
-           "MAP_CHANNELS", "OPTIONAL_MAPS", "Package", "as_package", "expected_channels",
+           "MAP_CHANNELS", "OPTIONAL_MAPS", "ExportOptions", "Package", "as_package",
+           "expected_channels",
            "export_package", "glb_bytes", "load_package", "map_file", "package_files"]

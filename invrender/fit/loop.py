@@ -174,7 +174,7 @@ class Fitter:
 
     def _init_params(self, mesh_cpu, dataset: Dataset) -> None:
         cfg = self.cfg
-        metric = texel_metric(mesh_cpu, self.resolution)
+        metric = texel_metric(mesh_cpu, self.resolution, cfg.render.tangent_frame)
         self.metric = metric
         self.odd_even_runs = odd_even_runs(metric.to(self.device))
         hs = dataset.height_scale

@@ -120,6 +120,7 @@ def run_info(f: Any) -> dict:
         "relief": f.relief, "relief_reason": f.relief_reason,
         "max_minification": round(fixed.minification, 3), "mipmapped": fixed.mipmapped,
         "resolution": list(f.resolution), "height_scale": f.height_scale,
+        "tangent_frame": f.cfg.render.tangent_frame,
         "uv_scale": list(f.uv_scale), "device": str(f.device),
         "threads": torch.get_num_threads(), **f.observation.summary(),
         "well_observed_fraction": round(float((f.observation.confidence > 0.5)

@@ -29,6 +29,7 @@ import torch
 from invrender.mapping.frame import surface_frame
 from invrender.ops.raster import interpolate, rasterize
 from invrender.scene.mesh import Mesh, face_uv_derivatives
+from invrender.shading.settings import TANGENT_FRAMES
 
 __all__ = ["SurfaceMetric", "texel_metric", "affine_metric", "vertex_uv_metric",
            "face_charts"]
@@ -127,15 +128,21 @@ def _face_uv_per_world(mesh: Mesh) -> tuple[torch.Tensor, torch.Tensor, torch.Te
     return jac, torch.linalg.inv(safe), ok
 
 
-def texel_metric(mesh: Mesh, size: tuple[int, int]) -> SurfaceMetric:
+def texel_metric(mesh: Mesh, size: tuple[int, int], tangent_frame: str = "vertex"
+                 ) -> SurfaceMetric:
     """Rasterize the metric of ``mesh``'s uv layout at the centres of an ``H × W`` grid.
 
     uv outside ``[0, 1]`` (tiled layouts) is not unwrapped: where no texel centre lies on
     a usable triangle the mesh's mean affine metric (:meth:`Mesh.uv_scale`) is used.
+    ``tangent_frame`` is the frame ``T``, ``B`` of the shading
+    (:attr:`~invrender.shading.settings.RenderSettings.tangent_frame`: ``"face"`` takes
+    each face's own ``∂p/∂u``, :meth:`Mesh.with_face_tangents`).
 
     Returns:
         :class:`SurfaceMetric` on the CPU, float32.
     """
+    if tangent_frame not in TANGENT_FRAMES:
+        raise ValueError(f"tangent_frame must be one of {TANGENT_FRAMES}, got {tangent_frame!r}")
     h, w = int(size[0]), int(size[1])
     jac, gram_inv, ok = _face_uv_per_world(mesh)
     uv = mesh.uvs.double().cpu()
@@ -146,8 +153,9 @@ def texel_metric(mesh: Mesh, size: tuple[int, int]) -> SurfaceMetric:
     tri = rast.tri_id[0]
     covered = tri >= 0
     covered &= ok[tri.clamp_min(0)]
-    frame_attr = torch.cat([mesh.normals, mesh.tangents], 1).double().cpu()
-    attrs = interpolate(frame_attr, rast, faces)[0]
+    framed = mesh.with_face_tangents() if tangent_frame == "face" else mesh
+    frame_attr = torch.cat([framed.normals, framed.tangents], 1).double().cpu()
+    attrs = interpolate(frame_attr, rast, framed.faces.cpu())[0]
     fr = surface_frame(attrs[..., :3], attrs[..., 3:7])
     tb = torch.stack([fr.tangent, fr.bitangent], -1)  # [H, W, 3, 2]
     t = tri.clamp_min(0)

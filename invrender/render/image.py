@@ -149,8 +149,7 @@ def _with_shell(mesh: Mesh, camera: Camera, gb: GBuffer, maps: Mapping,
     dtype = gb.uv.dtype
     normals = safe_normalize(mesh.normals.to(mesh.positions.dtype))
     shell = build_gbuffer(mesh, camera, settings.supersample,
-                          positions=mesh.positions + offset * normals,
-                          tangent_frame=settings.tangent_frame)
+                          positions=mesh.positions + offset * normals)
     heights = _height_lookup(maps, settings, dtype)
     ray = height_ray(shell.frame, shell.view_dir, shell.uv, _sample_metric(mesh, shell),
                      heights, mapping.height_scale, mapping.parallax_bias)
@@ -249,7 +248,9 @@ def render(mesh: Mesh, camera: Camera, lights: Sequence[Light], material: Materi
             optionally ``"normal"`` ``[H, W, 3]`` (unit tangent-space normals),
             ``"alpha"`` ``[H, W, 1]``, ``"lightmap"`` ``[H, W, 3]``.
         settings: supersampling, light and ambient samples, ambient convention,
-            background, shadows and the texture filter (default :class:`RenderSettings`).
+            background, shadows, the tangent frame (``"face"``: drawn as
+            :meth:`Mesh.with_face_tangents`) and the texture filter (default
+            :class:`RenderSettings`).
         alpha: how ``maps["alpha"]`` applies (default: blend when there is one).
         mapping: the mapping technique, its height field and the shading frequency
             (default: normal mapping where ``maps`` has a normal map, per sample); a
@@ -266,8 +267,10 @@ def render(mesh: Mesh, camera: Camera, lights: Sequence[Light], material: Materi
         alpha = AlphaSettings("blend" if "alpha" in maps else "opaque")
     if alpha.mode != "opaque" and "alpha" not in maps:
         raise ValueError(f"alpha mode {alpha.mode!r} needs maps['alpha'] [H, W, 1]")
+    if settings.tangent_frame == "face":
+        mesh = mesh.with_face_tangents()
     mesh, technique = _technique(mesh, maps, settings, mapping)
-    gb = build_gbuffer(mesh, camera, settings.supersample, tangent_frame=settings.tangent_frame)
+    gb = build_gbuffer(mesh, camera, settings.supersample)
     if technique is not None and technique[0].march is not None:
         gb = _with_shell(mesh, camera, gb, maps, settings, *technique)
     dtype, dev = gb.uv.dtype, gb.uv.device

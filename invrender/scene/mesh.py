@@ -80,6 +80,28 @@ class Mesh:
         return Mesh(*(getattr(self, k).to(device) for k in
                       ("positions", "faces", "uvs", "normals", "tangents")))
 
+    def with_face_tangents(self) -> Mesh:
+        """This mesh unwelded, three vertices per face (positions, normals and uv copied),
+        each corner's tangent its face's own unit ``∂p/∂u`` with the vertex's handedness
+        (the vertex tangent where the face's uv is degenerate). The three corners share
+        it, so interpolated it stays the face's, and every frame built from it (glTF
+        viewers, the viewer, :func:`~invrender.mapping.frame.surface_frame`) makes it
+        orthogonal to the interpolated normal: the frame of
+        ``RenderSettings.tangent_frame = "face"``, Mitsuba 3's ``normalmap`` frame. (The
+        tangents are not orthogonal to the corner normals, unlike :attr:`tangents`
+        otherwise.)"""
+        f = self.faces.long()
+        corner = f.reshape(-1)
+        n, t = self.normals[corner], self.tangents[corner]
+        dpdu = face_uv_derivatives(self.positions.double(), f, self.uvs.double())[0]
+        d = dpdu.repeat_interleave(3, 0)
+        ok = d.norm(dim=-1, keepdim=True) > 0
+        d = torch.nn.functional.normalize(d, dim=-1, eps=1e-300).to(n.dtype)
+        tangents = torch.cat([torch.where(ok, d, t[:, :3]), t[:, 3:]], -1)
+        faces = torch.arange(len(corner), dtype=self.faces.dtype,
+                             device=self.faces.device).reshape(-1, 3)
+        return Mesh(self.positions[corner], faces, self.uvs[corner], n, tangents)
+
 
 def corner_normals(positions: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     """``[F, 3, 3]`` each face corner's share of its vertex's normal: the face's unit

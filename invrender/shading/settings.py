@@ -152,9 +152,10 @@ class RenderSettings:
                            "mesh can shadow itself, skipped for planar and convex meshes), "
                            "'on' or 'off'", choices=list(SHADOW_MODES))
     tangent_frame: str = setting("vertex", "a normal map's tangent: 'vertex' (the mesh's "
-                                 "per-vertex tangents interpolated, as glTF and the viewer) "
-                                 "or 'face' (each face's own dp/du, as Mitsuba 3's "
-                                 "normalmap)", choices=list(TANGENT_FRAMES))
+                                 "per-vertex tangents interpolated, as glTF) or 'face' (each "
+                                 "face's own dp/du, as Mitsuba 3's normalmap); a fit's "
+                                 "package records it and the viewer draws the package in it",
+                                 choices=list(TANGENT_FRAMES))
     texture: TextureFilter = field(default_factory=TextureFilter,
                                    metadata={"help": "map lookups"})
     relief: ReliefSettings = field(default_factory=ReliefSettings,
