@@ -145,7 +145,7 @@ def test_a_heights_world_normals_do_not_depend_on_the_frame():
     for frame in ("vertex", "face"):
         metric = texel_metric(mesh, (res, res), frame).to(dtype=torch.float64)
         maps[frame] = normal_from_height(h, 0.05, metric)
-        fr, covered = _texel_frames(mesh, res, frame)
+        fr, _ = _texel_frames(mesh, res, frame)
         n = maps[frame]
         world[frame] = n[..., :1] * fr.tangent + n[..., 1:2] * fr.bitangent + n[..., 2:] * fr.normal
     fr_face, covered = _texel_frames(mesh, res, "face")

@@ -93,8 +93,8 @@ class ExportOptions:
 
 
 def build_manifest(arrays: Mapping[str, np.ndarray], material: Material, height_scale: float,
-              height_bias: float, mesh: Mesh, alpha: AlphaSettings | None,
-              compressed: Mapping[str, CompressedMap], tangent_frame: str) -> dict:
+                   height_bias: float, mesh: Mesh, alpha: AlphaSettings | None,
+                   compressed: Mapping[str, CompressedMap], tangent_frame: str) -> dict:
     """The ``manifest.json`` of a package of these maps (see :mod:`invrender.export.package`)."""
     spec = material.spec
     res = {k: [int(a.shape[0]), int(a.shape[1])] for k, a in arrays.items()}

@@ -494,5 +494,5 @@ def as_package(package: str | os.PathLike | Package) -> Package:
 
 __all__ = ["FILES", "FIXED_FILES", "FORMAT", "FORMAT_VERSION", "GEOMETRY_MAPS",
            "MAP_CHANNELS", "OPTIONAL_MAPS", "ExportOptions", "Package", "as_package",
-           "expected_channels",
-           "export_package", "glb_bytes", "load_package", "map_file", "package_files"]
+           "expected_channels", "export_package", "glb_bytes", "load_package", "map_file",
+           "package_files"]

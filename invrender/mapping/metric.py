@@ -29,7 +29,7 @@ import torch
 from invrender.mapping.frame import surface_frame
 from invrender.ops.raster import interpolate, rasterize
 from invrender.scene.mesh import Mesh, face_uv_derivatives
-from invrender.shading.settings import TANGENT_FRAMES
+from invrender.shading.settings import check_tangent_frame
 
 __all__ = ["SurfaceMetric", "texel_metric", "affine_metric", "vertex_uv_metric",
            "face_charts"]
@@ -141,8 +141,7 @@ def texel_metric(mesh: Mesh, size: tuple[int, int], tangent_frame: str = "vertex
     Returns:
         :class:`SurfaceMetric` on the CPU, float32.
     """
-    if tangent_frame not in TANGENT_FRAMES:
-        raise ValueError(f"tangent_frame must be one of {TANGENT_FRAMES}, got {tangent_frame!r}")
+    check_tangent_frame(tangent_frame)
     h, w = int(size[0]), int(size[1])
     jac, gram_inv, ok = _face_uv_per_world(mesh)
     uv = mesh.uvs.double().cpu()

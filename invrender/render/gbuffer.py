@@ -21,9 +21,9 @@ from invrender.mapping.frame import SurfaceFrame, surface_frame
 from invrender.ops.raster import Rasterization, interpolate, rasterize
 from invrender.render.core import SurfacePoints
 from invrender.scene.camera import Camera, clip_range
-from invrender.scene.mesh import Mesh, face_normals, face_uv_derivatives
+from invrender.scene.mesh import Mesh, face_normals, face_tangents
 from invrender.shading.brdf import safe_normalize
-from invrender.shading.settings import TANGENT_FRAMES
+from invrender.shading.settings import check_tangent_frame
 
 __all__ = ["GBuffer", "build_gbuffer", "build_gbuffers", "fitted_world_to_clip",
            "pixel_coverage", "resolve", "sample_hits"]
@@ -144,18 +144,6 @@ def _clip(camera: Camera, s: int, pos_h: torch.Tensor, w2c: torch.Tensor) -> tor
     return pos_h @ fitted_world_to_clip(camera.scaled(s), pos_h, w2c)[0].T
 
 
-def _face_tangents(mesh: Mesh, pos: torch.Tensor, face: torch.Tensor,
-                   vertex_tangent: torch.Tensor) -> torch.Tensor:
-    """``[N, 4]`` the tangent of Mitsuba 3's ``normalmap`` at samples on faces ``face``
-    ``[N]``: each face's own ``∂p/∂u`` (of ``pos``), with the interpolated vertex tangent's
-    handedness, and that tangent itself where the face's uv is degenerate."""
-    dpdu = face_uv_derivatives(pos, mesh.faces.to(pos.device),
-                               mesh.uvs.to(pos.device, pos.dtype))[0][face]
-    ok = dpdu.norm(dim=-1, keepdim=True) > 0
-    return torch.cat([torch.where(ok, dpdu.to(vertex_tangent.dtype), vertex_tangent[:, :3]),
-                      vertex_tangent[:, 3:]], -1)
-
-
 def _gbuffer(mesh: Mesh, rast: Rasterization, camera: Camera, s: int, pos: torch.Tensor,
              nrm: torch.Tensor, w2c: torch.Tensor, tangent_frame: str) -> GBuffer:
     """The covered samples of one view's rasterization ``[1, H·s, W·s]``."""
@@ -180,7 +168,8 @@ def _gbuffer(mesh: Mesh, rast: Rasterization, camera: Camera, s: int, pos: torch
     p = a[:, 2:5]
     tangent = a[:, 8:12]
     if tangent_frame == "face":
-        tangent = _face_tangents(mesh, pos, face, tangent)
+        tangent = face_tangents(pos, mesh.faces.to(device), mesh.uvs.to(device, dtype), face,
+                                tangent)
     frame = surface_frame(a[:, 5:8], tangent)
     eye = torch.linalg.inv(w2c)[:3, 3].to(dtype)
     geo = face_normals(pos, mesh.faces.to(device), nrm)[face]
@@ -195,8 +184,7 @@ def _gbuffer(mesh: Mesh, rast: Rasterization, camera: Camera, s: int, pos: torch
 def _check(supersample: int, tangent_frame: str) -> None:
     if supersample < 1:
         raise ValueError(f"supersample must be >= 1, got {supersample}")
-    if tangent_frame not in TANGENT_FRAMES:
-        raise ValueError(f"tangent_frame must be one of {TANGENT_FRAMES}, got {tangent_frame!r}")
+    check_tangent_frame(tangent_frame)
 
 
 def build_gbuffer(mesh: Mesh, camera: Camera, supersample: int = 2, *,

@@ -92,15 +92,29 @@ class Mesh:
         otherwise.)"""
         f = self.faces.long()
         corner = f.reshape(-1)
-        n, t = self.normals[corner], self.tangents[corner]
-        dpdu = face_uv_derivatives(self.positions.double(), f, self.uvs.double())[0]
-        d = dpdu.repeat_interleave(3, 0)
-        ok = d.norm(dim=-1, keepdim=True) > 0
-        d = torch.nn.functional.normalize(d, dim=-1, eps=1e-300).to(n.dtype)
-        tangents = torch.cat([torch.where(ok, d, t[:, :3]), t[:, 3:]], -1)
+        n = self.normals[corner]
+        of_face = torch.arange(len(f), device=f.device).repeat_interleave(3)
+        tangents = face_tangents(self.positions.double(), f, self.uvs.double(), of_face,
+                                 self.tangents[corner], unit=True)
         faces = torch.arange(len(corner), dtype=self.faces.dtype,
                              device=self.faces.device).reshape(-1, 3)
         return Mesh(self.positions[corner], faces, self.uvs[corner], n, tangents)
+
+
+def face_tangents(positions: torch.Tensor, faces: torch.Tensor, uvs: torch.Tensor,
+                  face: torch.Tensor, fallback: torch.Tensor, unit: bool = False
+                  ) -> torch.Tensor:
+    """``[N, 4]`` the tangent of Mitsuba 3's ``normalmap`` at ``N`` points on the faces
+    ``face`` ``[N]`` of ``positions`` ``[V, 3]``, ``faces`` ``[F, 3]``, ``uvs`` ``[V, 2]``:
+    the face's ``∂p/∂u`` (normalised, in ``positions``' dtype, with ``unit``) with the
+    handedness ``w`` of ``fallback`` ``[N, 4]`` (the points' vertex tangents), and
+    ``fallback`` itself where the face's uv is degenerate. In ``fallback``'s dtype."""
+    dpdu = face_uv_derivatives(positions, faces, uvs)[0][face]
+    ok = dpdu.norm(dim=-1, keepdim=True) > 0
+    if unit:
+        dpdu = torch.nn.functional.normalize(dpdu, dim=-1, eps=1e-300)
+    return torch.cat([torch.where(ok, dpdu.to(fallback.dtype), fallback[:, :3]),
+                      fallback[:, 3:]], -1)
 
 
 def corner_normals(positions: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:

@@ -15,7 +15,8 @@ from typing import Any
 from invrender.errors import InvrenderError
 
 __all__ = ["RenderSettings", "TextureFilter", "ReliefSettings", "AlphaSettings", "setting",
-           "AMBIENT_MODES", "ALPHA_MODES", "SHADOW_MODES", "TANGENT_FRAMES", "grid_size"]
+           "AMBIENT_MODES", "ALPHA_MODES", "SHADOW_MODES", "TANGENT_FRAMES", "check_tangent_frame",
+           "grid_size"]
 
 AMBIENT_MODES = ("environment", "classic")
 ALPHA_MODES = ("opaque", "test", "blend")
@@ -24,6 +25,15 @@ SHADOW_MODES = ("auto", "on", "off")
 #: (glTF's frame, the real-time viewer's) or each face's own ``∂p/∂u`` (Mitsuba 3's
 #: ``normalmap``, whose shading frame is ``s = ∂p/∂u`` made orthogonal to the shading normal)
 TANGENT_FRAMES = ("vertex", "face")
+
+
+def check_tangent_frame(tangent_frame: str) -> None:
+    """ValueError unless ``tangent_frame`` is one of :data:`TANGENT_FRAMES` (the check of
+    the functions that take one)."""
+    if tangent_frame not in TANGENT_FRAMES:
+        raise ValueError(f"tangent_frame must be one of {TANGENT_FRAMES}, got {tangent_frame!r}")
+
+
 MIP_MODES = ("none", "nearest", "linear")
 WRAP_MODES = ("repeat", "mirror", "clamp", "border")
 
