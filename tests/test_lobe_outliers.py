@@ -12,7 +12,12 @@ import invrender.fit.lobe_outliers as outliers_module
 from invrender.config import FitConfig, StopConfig
 from invrender.data.dataset import read_dataset
 from invrender.fit.forward import PixelBatch
-from invrender.fit.lobe_outliers import OUTLIER_RADIUS, lobe_outliers, median_filter
+from invrender.fit.lobe_outliers import (
+    OUTLIER_RADIUS,
+    OUTLIER_SPREAD,
+    lobe_outliers,
+    median_filter,
+)
 from invrender.fit.lobe_search import MoveTest, candidate_position, candidate_value, lobe_search
 from invrender.fit.loop import Fitter
 from invrender.shading.models import Material, ParamSpec
@@ -77,6 +82,23 @@ def test_a_small_patch_far_from_its_neighbourhood_is_an_outlier():
     torch.testing.assert_close(values["roughness"][where], torch.full((9, 1), 0.1))
     torch.testing.assert_close(values["albedo"][where], torch.full((9, 3), 0.4))
     assert set(values) == {"roughness", "albedo"}  # the height is left as it is
+
+
+def test_a_patch_two_candidate_spacings_off_is_an_outlier_and_one_spacing_is_not():
+    """In the broad half (roughness 0.8) a patch at 0.4 (0.30 of the range off in the
+    search's spacing: ``sphere_flash``'s wrong basins) is an outlier; one at 0.65 (0.10
+    off, about one candidate spacing of 1/11: the search's rounding) is not."""
+    spec = Material.of("lambert_ggx").spec
+    p = spec.param("roughness")
+    for value, outlier in ((0.4, True), (0.65, False)):
+        gap = float(candidate_position(p, torch.tensor([[[0.8]]]))
+                    - candidate_position(p, torch.tensor([[[value]]])))
+        assert (gap > OUTLIER_SPREAD) == outlier
+        maps = _maps()
+        maps["roughness"][10:13, 22:25] = value
+        _, where = lobe_outliers(maps, spec, torch.ones(32, 32, dtype=torch.bool))
+        assert int(where.sum()) == (9 if outlier else 0)
+        assert not outlier or bool(where[10:13, 22:25].all())
 
 
 def test_only_trusted_texels_are_outliers_and_a_lobe_free_model_has_none():

@@ -20,6 +20,12 @@ albedo / roughness / normals: seed 0, against the search's test against no lobe 
 0.033 / 0.151 / 1.46° → 0.020 / 0.074 / 1.22°; seed 1, against neither, 0.031 / 0.123 /
 1.65° → 0.022 / 0.086 / 1.28°). Resetting the height there as well (to a fill from the
 surrounding texels) did worse (0.027 / 0.099 / 1.51°).
+
+A wrong basin need not be that far off: ``sphere_flash`` keeps patches of roughness
+0.4–0.6 where the truth is 0.75–0.9, about 0.25 of the range in the search's spacing.
+A spread of 0.15 (0.35 before) resets them too (about 1000 of 16384 texels per
+re-search there, against 60–150); the re-search gives back the texels whose own pixels
+fit better at a lobe of their own, so only the basins move (README, "Lobe outliers").
 """
 
 from __future__ import annotations
@@ -35,8 +41,9 @@ __all__ = ["lobe_outliers", "median_filter", "OUTLIER_RADIUS", "OUTLIER_SPREAD"]
 OUTLIER_RADIUS = 7
 
 #: A texel is an outlier where its lobe lies more than this fraction of the lobe's range
-#: (in the search's spacing) from its neighbourhood's median.
-OUTLIER_SPREAD = 0.35
+#: (in the search's spacing) from its neighbourhood's median: 1.65 candidate spacings
+#: (1/11 each), so a patch one candidate off, the search's own rounding, stays.
+OUTLIER_SPREAD = 0.15
 
 #: Rows of the map filtered at a time (bounds the median filter's memory).
 _ROWS = 64
