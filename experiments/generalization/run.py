@@ -18,6 +18,12 @@ every budget ``T``, one run at a time (never two fits in parallel):
     held-out frames exactly as the baseline's are (``psnr_test_mitsuba``; the
     baseline's ``psnr_test`` is already that).
 
+Before a scene's first timed baseline fit, one untimed baseline fit of
+:data:`WARMUP_SECONDS` (``<scene>/mitsuba_ad_warmup/``): Dr.Jit compiles its kernels on
+first use and caches them on disk, so on a fresh machine the first timed fit of each
+scene would spend part of its budget compiling (``blob_area``: 6 iterations in 30 s
+cold, 133 warm).
+
 ``--methods invrender`` runs (a) and (c) only and keeps the baseline's rows as
 ``results.json`` has them (after a change to the fit: the baseline's well-observed masks
 come from the observation statistics, which no fit setting changes).
@@ -48,6 +54,10 @@ from scenes import SCENES  # noqa: E402
 BUDGETS = (30, 60, 300)
 METHODS = ("invrender", "mitsuba_ad")
 EVAL_SPP = 64
+#: Seconds of the untimed baseline fit that warms Dr.Jit's kernel cache per scene: its
+#: schedule passes through every map resolution and its evaluation renders the held-out
+#: frames, so every kernel the timed fits use is compiled.
+WARMUP_SECONDS = 10.0
 EVAL_SEED = 7
 BEGIN, END = "<!-- table:begin -->", "<!-- table:end -->"
 KEPT = ("albedo_rmse", "albedo_rmse_well", "roughness_rmse", "roughness_rmse_well",
@@ -130,6 +140,33 @@ def run_baseline(dataset: Path, out: Path, budget: float, maps: Path) -> dict:
     m = json.loads((out / "metrics.json").read_text())
     m["wall_seconds"] = round(time.perf_counter() - t0, 1)
     return m
+
+
+def run_method(method: str, dataset: Path, out: Path, budget: float, maps: Path) -> dict:
+    """One timed fit of ``method`` (``invrender`` or ``mitsuba_ad``) with its
+    Mitsuba-judged held-out PSNR; ``maps``: invrender's fitted maps of the same budget
+    (the baseline's score masks)."""
+    print(f"[{dataset.name}] {budget:g} s: {method}", flush=True)
+    load = _load()
+    if method == "invrender":
+        m = run_invrender(dataset, out, budget)
+        m["psnr_test_mitsuba"] = mitsuba_judge(dataset, out / "maps")
+    else:
+        m = run_baseline(dataset, out, budget, maps)
+        m["psnr_test_mitsuba"] = m.get("psnr_test")
+    m["load_start"] = load
+    return m
+
+
+def warm_baseline(dataset: Path, out: Path) -> None:
+    """One untimed baseline fit of :data:`WARMUP_SECONDS` on ``dataset`` (module
+    docstring); a failure is reported and left to the timed fit to raise."""
+    cmd = [sys.executable, "-m", "invrender.bench.mitsuba_fit", _relative(dataset), "--out",
+           _relative(out), "--seconds", f"{WARMUP_SECONDS:g}", "--test-spp", str(EVAL_SPP)]
+    t0 = time.perf_counter()
+    code = _run(cmd, out.parent / f"{out.name}.log", 600)
+    status = "done" if code == 0 else f"exited with {code}"
+    print(f"  mitsuba_ad warm-up {status} in {time.perf_counter() - t0:.1f} s", flush=True)
 
 
 def rescore_baseline(dataset: Path, out: Path, maps: Path) -> dict:
@@ -267,39 +304,25 @@ def main(argv: list[str] | None = None) -> int:
         if not (dataset / "transforms.json").is_file():
             make_dataset(SCENES[name], dataset)
         scene_results = results["scenes"].setdefault(name, {})
+        warm = "mitsuba_ad" not in methods
         for budget in budgets:
             key = f"{budget:g}"
             row = scene_results.setdefault(key, {})
             ir_out = args.out / name / f"invrender_{key}s"
-            mf_out = args.out / name / f"mitsuba_ad_{key}s"
-            if "invrender" not in methods:
-                if "invrender" not in row:
-                    raise SystemExit(f"{name} {key} s: no invrender row in results.json to keep")
-                ir = row["invrender"]
-            elif args.resume and (ir_out / "metrics.json").is_file() and "invrender" in row:
-                ir = row["invrender"]
-            else:
-                print(f"[{name}] {key} s: invrender fit", flush=True)
-                load = _load()
-                ir = run_invrender(dataset, ir_out, budget)
-                ir["load_start"] = load
-                ir["psnr_test_mitsuba"] = mitsuba_judge(dataset, ir_out / "maps")
-            row["invrender"] = {k: ir[k] for k in KEPT if k in ir}
-            results_path.write_text(json.dumps(results, indent=1) + "\n")
-            if "mitsuba_ad" not in methods:
-                if "mitsuba_ad" not in row:
-                    raise SystemExit(f"{name} {key} s: no baseline row in results.json to keep")
-                mf = row["mitsuba_ad"]
-            elif args.resume and (mf_out / "metrics.json").is_file() and "mitsuba_ad" in row:
-                mf = row["mitsuba_ad"]
-            else:
-                print(f"[{name}] {key} s: mitsuba_ad baseline", flush=True)
-                load = _load()
-                mf = run_baseline(dataset, mf_out, budget, ir_out / "maps")
-                mf["load_start"] = load
-                mf["psnr_test_mitsuba"] = mf.get("psnr_test")
-            row["mitsuba_ad"] = {k: mf[k] for k in KEPT if k in mf}
-            results_path.write_text(json.dumps(results, indent=1) + "\n")
+            for method in METHODS:
+                kept = row.get(method)
+                out = args.out / name / f"{method}_{key}s"
+                if method not in methods:
+                    if kept is None:
+                        raise SystemExit(f"{name} {key} s: no {method} row in results.json "
+                                         "to keep")
+                elif not (args.resume and (out / "metrics.json").is_file() and kept):
+                    if method == "mitsuba_ad" and not warm:
+                        warm_baseline(dataset, args.out / name / "mitsuba_ad_warmup")
+                        warm = True
+                    kept = run_method(method, dataset, out, budget, ir_out / "maps")
+                row[method] = {k: kept[k] for k in KEPT if k in kept}
+                results_path.write_text(json.dumps(results, indent=1) + "\n")
             for method, m in row.items():
                 print(f"  {method:10s} albedo {_fmt(m.get('albedo_rmse'))} roughness "
                       f"{_fmt(m.get('roughness_rmse'))} normal "
