@@ -21,9 +21,9 @@ albedo / roughness / normals: seed 0, against the search's test against no lobe 
 1.65° → 0.022 / 0.086 / 1.28°). Resetting the height there as well (to a fill from the
 surrounding texels) did worse (0.027 / 0.099 / 1.51°).
 
-A wrong basin need not be that far off: ``sphere_flash`` keeps patches of roughness
-0.4–0.6 where the truth is 0.75–0.9, about 0.25 of the range in the search's spacing.
-A spread of 0.15 (0.35 before) resets them too (about 1000 of 16384 texels per
+A wrong basin need not be that far off: ``sphere_flash`` kept patches of roughness
+below 0.6 where the truth is above 0.75, about 0.25 of the range off in the search's
+spacing. A spread of 0.15 (0.35 before) resets them too (570–980 of 16384 texels per
 re-search there, against 60–150); the re-search gives back the texels whose own pixels
 fit better at a lobe of their own, so only the basins move (README, "Lobe outliers").
 """
