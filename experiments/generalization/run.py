@@ -123,15 +123,20 @@ def run_invrender(dataset: Path, out: Path, budget: float) -> dict:
     return m
 
 
+def _baseline_command(dataset: Path, out: Path, seconds: float) -> list[str]:
+    """The baseline's command line for a ``seconds`` fit of ``dataset`` into ``out``, its
+    held-out frames rendered at :data:`EVAL_SPP` (the score masks are the caller's)."""
+    return [sys.executable, "-m", "invrender.bench.mitsuba_fit", _relative(dataset), "--out",
+            _relative(out), "--seconds", f"{seconds:g}", "--test-spp", str(EVAL_SPP)]
+
+
 def run_baseline(dataset: Path, out: Path, budget: float, maps: Path) -> dict:
     """The Mitsuba AD baseline on ``dataset`` for ``budget`` seconds; its metrics.json,
     scored on the texels invrender's fit in ``maps`` calls well observed (the lobe's on
     its own mask, as invrender scores them)."""
     from invrender.bench.fit_speed import baseline_mask_flags
 
-    cmd = [sys.executable, "-m", "invrender.bench.mitsuba_fit", _relative(dataset), "--out",
-           _relative(out), "--seconds", f"{budget:g}", "--test-spp", str(EVAL_SPP),
-           *baseline_mask_flags(maps, _relative)]
+    cmd = [*_baseline_command(dataset, out, budget), *baseline_mask_flags(maps, _relative)]
     t0 = time.perf_counter()
     code = _run(cmd, out.parent / f"{out.name}.log", 3 * budget + 600)
     if code != 0 or not (out / "metrics.json").is_file():
@@ -161,10 +166,9 @@ def run_method(method: str, dataset: Path, out: Path, budget: float, maps: Path)
 def warm_baseline(dataset: Path, out: Path) -> None:
     """One untimed baseline fit of :data:`WARMUP_SECONDS` on ``dataset`` (module
     docstring); a failure is reported and left to the timed fit to raise."""
-    cmd = [sys.executable, "-m", "invrender.bench.mitsuba_fit", _relative(dataset), "--out",
-           _relative(out), "--seconds", f"{WARMUP_SECONDS:g}", "--test-spp", str(EVAL_SPP)]
     t0 = time.perf_counter()
-    code = _run(cmd, out.parent / f"{out.name}.log", 600)
+    code = _run(_baseline_command(dataset, out, WARMUP_SECONDS),
+                out.parent / f"{out.name}.log", 600)
     status = "done" if code == 0 else f"exited with {code}"
     print(f"  mitsuba_ad warm-up {status} in {time.perf_counter() - t0:.1f} s", flush=True)
 
